@@ -1,0 +1,1 @@
+"""Switching decisions: when to trust the learned predictor, when to fall back."""

@@ -1,0 +1,1 @@
+"""Models that map (history, scene, reference path) to a future."""

@@ -1,0 +1,1 @@
+"""Data: INTERACTION track files, maps, reference paths, samples, generated scenarios, replay."""

@@ -1,0 +1,1 @@
+"""The daemon, the wire schema, Rerun logging and the command line."""

@@ -1,0 +1,55 @@
+"""`hybrid-predict`: one console script, one subcommand module each.
+
+Each module in COMMAND_MODULES exposes `register(subparsers)`, which adds its
+parser(s) and sets `run=callable(args) -> int` as a default. Heavy imports
+happen inside the run functions so that `--help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+COMMAND_MODULES = (
+    "service.commands.synth",
+    "service.commands.data",
+)
+
+
+class CliError(Exception):
+    """A bad argument or input the user can fix; printed without a traceback, exit 2."""
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Keeps the examples in descriptions as written and shows defaults."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="hybrid-predict",
+        description="Streaming motion prediction with a learned predictor, a failure "
+        "detector and a planning fallback.",
+        formatter_class=HelpFormatter,
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.run(args))
+    except CliError as exc:
+        print(f"hybrid-predict {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Subcommands of the `hybrid-predict` command line, one module each."""
