@@ -79,9 +79,9 @@ def smooth_polyline(
     k = np.arange(-half, half + 1)
     kernel = np.exp(-0.5 * (k / sigma) ** 2)
     kernel /= kernel.sum()
-    out = np.stack(
-        [np.convolve(padded[:, i], kernel, mode="same") for i in range(2)], axis=1
-    )[pad : pad + len(pts)]
+    out = np.stack([np.convolve(padded[:, i], kernel, mode="same") for i in range(2)], axis=1)[
+        pad : pad + len(pts)
+    ]
     # Near the ends the kernel is wider than the padding on short paths: pin the ends.
     out[0], out[-1] = pts[0], pts[-1]
     return out
@@ -105,7 +105,9 @@ class ReferencePath:
     def __post_init__(self) -> None:
         p = self.xy_m.shape[0]
         if self.xy_m.shape != (p, 2) or p < 2:
-            raise ValueError(f"path {self.path_id}: xy_m must be (P >= 2, 2), got {self.xy_m.shape}")
+            raise ValueError(
+                f"path {self.path_id}: xy_m must be (P >= 2, 2), got {self.xy_m.shape}"
+            )
         if self.s_m.shape != (p,) or self.speed_limit_mps.shape != (p,):
             raise ValueError(f"path {self.path_id}: s_m and speed_limit_mps must be ({p},)")
         if np.any(np.diff(self.s_m) <= 0):
@@ -234,13 +236,15 @@ class ReferencePath:
         xy_m: FloatArray,
         s_hint_m: FloatArray | float | None = None,
         window_m: FloatArray | float = HINT_WINDOW_M,
+        heading_hint_rad: float | None = None,
     ) -> tuple[FloatArray, FloatArray]:
         """Frenet (s, d) of (..., 2) points, each shaped (...).
 
-        Without a hint the nearest foot point on the whole path wins. With a hint
-        (scalar or shaped like the points) only foot points with |s - hint| <=
-        window are considered; a point with none in its window falls back to the
-        nearest overall.
+        Without hints the nearest foot point on the whole path wins. With an arc
+        length hint (scalar or shaped like the points) only foot points with
+        |s - hint| <= window are considered; with a heading hint only segments
+        running within 90 degrees of it. A point left with no candidate falls
+        back to the nearest overall.
         """
         pts = np.asarray(xy_m, dtype=np.float64)
         shape = pts.shape[:-1]
@@ -257,12 +261,17 @@ class ReferencePath:
         offset = w - tau[..., None] * t[None]
         dist2 = np.einsum("nsk,nsk->ns", offset, offset)
         s_cand = self.s_m[:-1][None, :] + tau
+        excluded = np.zeros(dist2.shape, dtype=bool)
         if s_hint_m is not None:
             hint = np.broadcast_to(np.asarray(s_hint_m, dtype=np.float64), shape).reshape(-1, 1)
             win = np.broadcast_to(np.asarray(window_m, dtype=np.float64), shape).reshape(-1, 1)
-            outside = np.abs(s_cand - hint) > win
-            none_inside = outside.all(axis=1, keepdims=True)
-            dist2 = np.where(outside & ~none_inside, np.inf, dist2)
+            excluded |= np.abs(s_cand - hint) > win
+        if heading_hint_rad is not None:
+            direction = np.array([np.cos(heading_hint_rad), np.sin(heading_hint_rad)])
+            excluded |= (t @ direction <= 0.0)[None, :]
+        if excluded.any():
+            none_left = excluded.all(axis=1, keepdims=True)
+            dist2 = np.where(excluded & ~none_left, np.inf, dist2)
         best = np.argmin(dist2, axis=1)
         rows = np.arange(len(p))
         s = s_cand[rows, best]
@@ -275,14 +284,21 @@ class ReferencePath:
     ) -> tuple[FloatArray, FloatArray]:
         """Frenet (s, d), each (T,), of a (T, 2) trajectory travelled along the path.
 
-        The first point is projected (near `s_start_hint_m` if given); every later
-        point is searched near s0 + distance travelled so far, within a window that
-        grows with that distance, so the result is continuous along paths that
-        pass close to themselves.
+        The first point is projected near `s_start_hint_m` if given, else onto a
+        segment running the way the trajectory sets off (its first metre of
+        travel), which tells apart the two legs of a U-turn; every later point is
+        searched near s0 + distance travelled so far, within a window that grows
+        with that distance, so the result is continuous along paths that pass
+        close to themselves.
         """
         xy = np.asarray(xy_m, dtype=np.float64)
-        s0, _ = self.project(xy[:1], s_start_hint_m)
         travelled = arc_length_m(xy) if len(xy) > 1 else np.zeros(1)
+        heading = None
+        away = np.flatnonzero(np.hypot(*(xy - xy[0]).T) >= 1.0)
+        if s_start_hint_m is None and len(away):
+            step = xy[away[0]] - xy[0]
+            heading = float(np.arctan2(step[1], step[0]))
+        s0, _ = self.project(xy[:1], s_start_hint_m, heading_hint_rad=heading)
         hint = s0[0] + travelled
         window = HINT_WINDOW_M + 0.5 * travelled
         return self.project(xy, hint, window)

@@ -3,12 +3,24 @@ neighbours and its reference path."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Final
 
 import numpy as np
 
-from replay.types import FUTURE_FRAMES, HISTORY_FRAMES, Recording
+from replay.arrays import BoolArray, IntArray
+from replay.geometry import ReferencePath
+from replay.types import (
+    FUTURE_FRAMES,
+    HISTORY_FRAMES,
+    AgentKey,
+    Recording,
+    Sample,
+    SceneFrame,
+    Track,
+    scene_frames,
+)
 
 DEFAULT_STRIDE_FRAMES: Final = 5
 NEIGHBOUR_RADIUS_M: Final = 30.0
@@ -29,7 +41,9 @@ class SampleConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"SampleConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not self.neighbour_radius_m > 0:
-            raise ValueError(f"SampleConfig.neighbour_radius_m must be > 0, got {self.neighbour_radius_m}")
+            raise ValueError(
+                f"SampleConfig.neighbour_radius_m must be > 0, got {self.neighbour_radius_m}"
+            )
 
     @property
     def window_frames(self) -> int:
@@ -47,3 +61,112 @@ def count_windows(recording: Recording, config: SampleConfig = SampleConfig()) -
         long_runs = runs[runs >= config.window_frames]
         total += int(np.sum((long_runs - config.window_frames) // config.stride_frames + 1))
     return total
+
+
+def build_samples(
+    recording: Recording,
+    paths: Mapping[AgentKey, ReferencePath],
+    config: SampleConfig = SampleConfig(),
+    routes: Mapping[AgentKey, str] | None = None,
+) -> list[Sample]:
+    """Cut every window of every track (per case for challenge files), in track
+    then time order. `paths` must hold a reference path for every track; `routes`
+    optionally names each track's route (generated data)."""
+    samples: list[Sample] = []
+    for case_id in recording.case_ids:
+        tracks = recording.tracks_of_case(case_id)
+        missing = [str(t.key) for t in tracks if t.key not in paths]
+        if missing:
+            raise ValueError(f"{recording.source}: no reference path for tracks {missing[:5]}")
+        samples.extend(_case_samples(recording.source, tracks, paths, config, routes or {}))
+    return samples
+
+
+def _rows_at(track: Track, frame_ids: IntArray) -> tuple[IntArray, BoolArray]:
+    """Row index of each wanted frame in a track, and whether the track has it."""
+    idx = np.searchsorted(track.frame_ids, frame_ids)
+    idx_clipped = np.minimum(idx, len(track) - 1)
+    valid = track.frame_ids[idx_clipped] == frame_ids
+    return idx_clipped, valid
+
+
+def _case_samples(
+    source: str,
+    tracks: tuple[Track, ...],
+    paths: Mapping[AgentKey, ReferencePath],
+    config: SampleConfig,
+    routes: Mapping[AgentKey, str],
+) -> list[Sample]:
+    frames = {f.frame_id: f for f in scene_frames(tracks)}
+    by_key = {t.key: t for t in tracks}
+    h, w = config.history_frames, config.window_frames
+    out: list[Sample] = []
+    for track in tracks:
+        breaks = np.flatnonzero(np.diff(track.frame_ids) != 1) + 1
+        edges = np.r_[0, breaks, len(track)]
+        for run_start, run_end in zip(edges[:-1], edges[1:]):
+            for start in range(int(run_start), int(run_end) - w + 1, config.stride_frames):
+                current = start + h - 1
+                frame = frames[int(track.frame_ids[current])]
+                out.append(
+                    _sample(source, track, start, current, frame, by_key, paths, config, routes)
+                )
+    return out
+
+
+def _sample(
+    source: str,
+    track: Track,
+    start: int,
+    current: int,
+    frame: SceneFrame,
+    by_key: Mapping[AgentKey, Track],
+    paths: Mapping[AgentKey, ReferencePath],
+    config: SampleConfig,
+    routes: Mapping[AgentKey, str],
+) -> Sample:
+    h, w = config.history_frames, config.window_frames
+    window_frames = track.frame_ids[start : start + w]
+    origin = track.xy_m[current]
+    dist = np.hypot(*(frame.xy_m - origin).T)
+    order = np.argsort(dist, kind="stable")
+    keys = [
+        frame.keys[i]
+        for i in order
+        if dist[i] <= config.neighbour_radius_m and frame.keys[i] != track.key
+    ]
+    k = len(keys)
+    xy = np.zeros((k, w, 2))
+    valid = np.zeros((k, w), dtype=bool)
+    length = np.zeros(k)
+    width = np.zeros(k)
+    for j, key in enumerate(keys):
+        other = by_key[key]
+        rows, ok = _rows_at(other, window_frames)
+        xy[j, ok] = other.xy_m[rows[ok]]
+        valid[j] = ok
+        length[j] = other.length_m or 0.0
+        width[j] = other.width_m or 0.0
+    return Sample(
+        target=track.key,
+        source=source,
+        frame_id=int(track.frame_ids[current]),
+        timestamp_ms=int(track.timestamp_ms[current]),
+        agent_type=track.agent_type,
+        length_m=track.length_m or 0.0,
+        width_m=track.width_m or 0.0,
+        history_xy_m=track.xy_m[start : current + 1],
+        history_velocity_mps=track.velocity_mps[start : current + 1],
+        current_heading_rad=float(track.yaw_rad[current]),
+        future_xy_m=track.xy_m[current + 1 : start + w],
+        reference_path=paths[track.key],
+        neighbour_keys=tuple(keys),
+        neighbour_history_xy_m=xy[:, :h],
+        neighbour_history_valid=valid[:, :h],
+        neighbour_future_xy_m=xy[:, h:],
+        neighbour_future_valid=valid[:, h:],
+        neighbour_length_m=length,
+        neighbour_width_m=width,
+        neighbour_paths=tuple(paths[key] for key in keys),
+        route_id=routes.get(track.key),
+    )

@@ -1,0 +1,108 @@
+"""A track file together with the reference path of every track in it.
+
+Two kinds of file, one result (DESIGN.md section 2):
+- a generated file `.../vehicle_tracks_<seed>.csv` with `map.json` and
+  `routes_<seed>.csv` beside it: each track follows its route's centreline;
+- any other INTERACTION file: each track's reference path is its own full
+  track, smoothed, resampled every 0.5 m and extended straight at both ends.
+  Real files carry no speed limits; unless one is given, the file's 95th
+  percentile of moving vehicle speed stands in for it (at least 5 m/s).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Final
+
+import numpy as np
+
+from replay.geometry import ReferencePath
+from replay.interaction import read_recording
+from replay.maps import MapFileError, RoadMap, load_assignment, load_map
+from replay.samples import SampleConfig, build_samples
+from replay.types import AgentKey, Recording, Sample
+
+MIN_INFERRED_LIMIT_MPS: Final = 5.0
+MOVING_SPEED_MPS: Final = 0.5
+_GENERATED_NAME = re.compile(r"vehicle_tracks_(?P<seed>\w+)\.csv$")
+
+
+@dataclass(frozen=True, eq=False)
+class TrackSource:
+    """A recording with a reference path per track. `routes` (track -> route id)
+    and `road_map` exist only for generated files."""
+
+    recording: Recording
+    paths: dict[AgentKey, ReferencePath]
+    routes: dict[AgentKey, str]
+    road_map: RoadMap | None
+
+    def samples(self, config: SampleConfig = SampleConfig()) -> list[Sample]:
+        return build_samples(self.recording, self.paths, config, self.routes)
+
+
+def companion_files(track_file: Path) -> tuple[Path, Path] | None:
+    """(map file, assignment file) of a generated track file, or None when absent."""
+    match = _GENERATED_NAME.search(track_file.name)
+    if match is None:
+        return None
+    map_file = track_file.with_name("map.json")
+    routes_file = track_file.with_name(f"routes_{match['seed']}.csv")
+    if map_file.exists() and routes_file.exists():
+        return map_file, routes_file
+    return None
+
+
+def inferred_speed_limit_mps(recording: Recording) -> float:
+    """A stand-in speed limit for a file that has none (module docstring)."""
+    speeds = [t.speed_mps for t in recording.tracks if t.agent_type.is_vehicle]
+    if not speeds:
+        speeds = [t.speed_mps for t in recording.tracks]
+    pooled = np.concatenate(speeds)
+    moving = pooled[pooled > MOVING_SPEED_MPS]
+    if len(moving) == 0:
+        return MIN_INFERRED_LIMIT_MPS
+    return max(float(np.percentile(moving, 95)), MIN_INFERRED_LIMIT_MPS)
+
+
+def own_track_paths(
+    recording: Recording, speed_limit_mps: float | None = None
+) -> dict[AgentKey, ReferencePath]:
+    """Each track's own full track as its reference path."""
+    limit = inferred_speed_limit_mps(recording) if speed_limit_mps is None else speed_limit_mps
+    return {
+        t.key: ReferencePath.from_track(str(t.key), t.xy_m, float(t.yaw_rad[0]), limit)
+        for t in recording.tracks
+    }
+
+
+def route_paths(
+    recording: Recording, road_map: RoadMap, assignment: dict[int, str], source: str
+) -> tuple[dict[AgentKey, ReferencePath], dict[AgentKey, str]]:
+    """Each track's route centreline (one shared path object per route)."""
+    by_route = road_map.reference_paths()
+    paths: dict[AgentKey, ReferencePath] = {}
+    routes: dict[AgentKey, str] = {}
+    for track in recording.tracks:
+        route_id = assignment.get(track.key.track_id)
+        if route_id is None:
+            raise MapFileError(f"{source}: track {track.key} has no route in the assignment file")
+        paths[track.key] = by_route[route_id]
+        routes[track.key] = route_id
+    return paths, routes
+
+
+def load_source(path: Path | str, speed_limit_mps: float | None = None) -> TrackSource:
+    """Read a track file and give every track its reference path (module docstring)."""
+    track_file = Path(path)
+    recording = read_recording(track_file)
+    companions = companion_files(track_file)
+    if companions is None:
+        return TrackSource(recording, own_track_paths(recording, speed_limit_mps), {}, None)
+    map_file, routes_file = companions
+    road_map = load_map(map_file)
+    assignment = load_assignment(routes_file, road_map)
+    paths, routes = route_paths(recording, road_map, assignment, str(routes_file))
+    return TrackSource(recording, paths, routes, road_map)
