@@ -64,8 +64,10 @@ def motion_quantiles(tracks: Iterable[Track]) -> dict[str, dict[str, float]]:
     out: dict[str, dict[str, float]] = {}
     for name, parts in pools.items():
         values = np.concatenate(parts) if parts else np.zeros(0)
-        row = {f"p{q}": (float(np.percentile(values, q)) if len(values) else float("nan"))
-               for q in QUANTILES}
+        row = {
+            f"p{q}": (float(np.percentile(values, q)) if len(values) else float("nan"))
+            for q in QUANTILES
+        }
         row["n"] = float(len(values))
         out[name] = row
     return out

@@ -313,4 +313,3 @@ class Sample:
     @property
     def current_speed_mps(self) -> float:
         return float(np.hypot(*self.history_velocity_mps[-1]))
-
