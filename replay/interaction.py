@@ -1,0 +1,784 @@
+"""INTERACTION track files: the one adapter between their CSV columns and our types.
+
+Everything a raw file can vary in is normalised here, once; downstream code sees
+`Recording` / `Track` only, never a CSV column name.
+
+Accepted variants, told apart by the header (columns in any order):
+
+    vehicle               track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,psi_rad,length,width
+    pedestrian/bicycle    track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy
+    challenge_vehicle     case_id, then the vehicle columns
+    challenge_pedestrian  case_id, then the pedestrian columns
+
+- Columns beyond these (e.g. `acc_long`, `acc_lat`) are accepted, left unread and
+  named in `Recording.extra_columns`.
+- A file without `agent_type` is accepted: every track of a vehicle-format file is
+  read as `car`, of a pedestrian-format file as `pedestrian/bicycle` (the only
+  type the dataset uses in each), and `Recording.defaulted_agent_type` is True.
+- agent_type values that are not INTERACTION types are read as `other`, counted,
+  and reported as warnings (`read_recording_with_warnings`, `inspect_file`).
+- Tolerated: a UTF-8 BOM, CRLF (or CR) line endings, whitespace around fields and
+  names, upper-case column names, trailing empty lines, ids written as floats
+  (`1.0`, as the prediction-challenge files do), rows in any order.
+- A track's agent type and box are those of its first frame; a box or type that
+  changes between rows is accepted (with a warning).
+
+Rejected with `TrackFileError` (a ValueError naming file, 1-based line with the
+header as line 1, and column): an empty file or header only, missing required
+columns (named), duplicate or empty column names, a wrong field count, an empty
+line between rows, a value that is not a plain decimal number, NaN or inf, an id
+that is not a non-negative integer (`1.5`), length or width <= 0, an empty
+agent_type, a duplicate (case, track, frame), and a timestamp that disagrees with
+its frame id at 10 Hz. Checks run in that order over the whole file and the
+earliest offending line of the first failing check is reported. Nothing is
+returned unless every row passed: the file is parsed completely, then built.
+
+Writing emits the dataset's own column order for the recording's format, rows
+sorted by (case_id,) track_id, frame_id, with fixed formatting (x, y, vx, vy,
+psi_rad to 3 decimals, i.e. millimetres and milliradians; length, width to 2;
+ids and timestamps as integers, `\\n` line ends), so the bytes are a pure
+function of the data (of the float values: as with printf, a value that rounds
+to zero from below is written `-0.000`, so a file that has such fields keeps
+them through a read and a write). Extra columns are not written; a file read
+without agent_type is written with it.
+"""
+
+from __future__ import annotations
+
+import csv
+import gc
+import logging
+import math
+import operator
+import os
+import secrets
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from itertools import chain
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+
+from replay.arrays import FloatArray, IntArray
+from replay.types import (
+    FRAME_PERIOD_MS,
+    FRAME_PERIOD_S,
+    AgentKey,
+    AgentType,
+    Recording,
+    Track,
+    TrackFormat,
+)
+
+log = logging.getLogger(__name__)
+
+# Column names and orders as the dataset spells them: INTERACTION "details and
+# format" page and the `Key` class of the dataset's python/utils/dataset_reader.py.
+CASE_ID: Final = "case_id"
+TRACK_ID: Final = "track_id"
+FRAME_ID: Final = "frame_id"
+TIMESTAMP_MS: Final = "timestamp_ms"
+AGENT_TYPE: Final = "agent_type"
+VEHICLE_COLUMNS: Final = (
+    TRACK_ID,
+    FRAME_ID,
+    TIMESTAMP_MS,
+    AGENT_TYPE,
+    "x",
+    "y",
+    "vx",
+    "vy",
+    "psi_rad",
+    "length",
+    "width",
+)
+# Pedestrian/bicycle files carry no yaw and no box (same source).
+PEDESTRIAN_COLUMNS: Final = VEHICLE_COLUMNS[:8]
+BOX_COLUMNS: Final = ("psi_rad", "length", "width")
+# The prediction-challenge files prefix every row with the case it belongs to;
+# track ids restart in every case (INTERACTION prediction challenge data format).
+CHALLENGE_PREFIX: Final = (CASE_ID,)
+ID_COLUMNS: Final = (CASE_ID, TRACK_ID, FRAME_ID)
+
+# The only agent types each file kind carries in the published data (dataset
+# paper, section III; vehicle_tracks_*.csv / pedestrian_tracks_*.csv): the
+# defaults for files that lack the column.
+DEFAULT_VEHICLE_TYPE: Final = AgentType.CAR
+DEFAULT_PEDESTRIAN_TYPE: Final = AgentType.PEDESTRIAN_BICYCLE
+
+# 10 Hz: timestamp_ms = 100 * frame_id in the published files (dataset paper,
+# section III); we allow any constant offset per file (per case in challenge
+# files) and 1 ms of rounding.
+TIMESTAMP_TOLERANCE_MS: Final = 1.0
+# Ids go through float64 (challenge files write `1.0`): exact up to 2**53.
+MAX_ID: Final = 2**53
+
+XY_DECIMALS: Final = 3  # x, y, vx, vy, psi_rad as the published files write them
+BOX_DECIMALS: Final = 2  # length, width
+_CHUNK_ROWS: Final = 65536
+_FIELD_FORMATS: Final = {
+    CASE_ID: "%d",
+    TRACK_ID: "%d",
+    FRAME_ID: "%d",
+    TIMESTAMP_MS: "%d",
+    AGENT_TYPE: "%s",
+    "length": f"%.{BOX_DECIMALS}f",
+    "width": f"%.{BOX_DECIMALS}f",
+}  # every other column: XY_DECIMALS
+
+
+def columns_of(track_format: TrackFormat) -> tuple[str, ...]:
+    """The dataset's column order for a format: what `write_recording` emits."""
+    base = VEHICLE_COLUMNS if track_format.has_box else PEDESTRIAN_COLUMNS
+    return CHALLENGE_PREFIX + base if track_format.has_case else base
+
+
+def format_of(has_case: bool, has_box: bool) -> TrackFormat:
+    if has_case:
+        return TrackFormat.CHALLENGE_VEHICLE if has_box else TrackFormat.CHALLENGE_PEDESTRIAN
+    return TrackFormat.VEHICLE if has_box else TrackFormat.PEDESTRIAN
+
+
+class TrackFileError(ValueError):
+    """A track file that cannot be read. `line` is 1-based (the header is line 1);
+    `column` is the 1-based field number and `column_name` its header name, both
+    None where the fault is not in one field (empty file, missing columns)."""
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        line: int,
+        reason: str,
+        column: int | None = None,
+        column_name: str | None = None,
+    ) -> None:
+        self.path = str(path)
+        self.line = line
+        self.column = column
+        self.column_name = column_name
+        self.reason = reason
+        where = f"line {line}"
+        if column is not None:
+            where += f", column {column}" + (f" ({column_name})" if column_name else "")
+        super().__init__(f"{self.path}: {where}: {reason}")
+
+
+@dataclass(frozen=True)
+class Header:
+    """A parsed header: the format it implies and where each known column sits.
+
+    names: every header name in file order (stripped, lower case); index: known
+    column name -> 0-based field index; extra_columns: the names we do not read.
+    """
+
+    format: TrackFormat
+    names: tuple[str, ...]
+    index: dict[str, int]
+    extra_columns: tuple[str, ...]
+
+    @property
+    def has_agent_type(self) -> bool:
+        return AGENT_TYPE in self.index
+
+    def column(self, name: str) -> tuple[int, str]:
+        """(1-based field number, name) for error messages."""
+        return self.index[name] + 1, name
+
+
+def parse_header(line: str, path: str | os.PathLike[str] = "<text>") -> Header:
+    """Tell the format from a header line (BOM already removed)."""
+    if not line.strip():
+        raise TrackFileError(path, 1, "empty header line")
+    try:
+        fields = next(csv.reader([line], strict=True))
+    except csv.Error as exc:
+        raise TrackFileError(path, 1, f"unreadable header: {exc}") from None
+    names = tuple(f.strip().lower() for f in fields)
+    index: dict[str, int] = {}
+    for i, name in enumerate(names):
+        if not name:
+            raise TrackFileError(path, 1, "empty column name", i + 1)
+        if name in names[:i]:
+            raise TrackFileError(path, 1, f"duplicate column name {name!r}", i + 1, name)
+        if name in VEHICLE_COLUMNS or name == CASE_ID:
+            index[name] = i
+    required = [c for c in PEDESTRIAN_COLUMNS if c != AGENT_TYPE]
+    box_present = [c for c in BOX_COLUMNS if c in index]
+    if box_present:
+        required += BOX_COLUMNS
+    missing = [c for c in required if c not in index]
+    if missing:
+        hint = (
+            f" ({', '.join(box_present)} present: a vehicle file needs psi_rad, length, width)"
+            if box_present and set(missing) <= set(BOX_COLUMNS)
+            else ""
+        )
+        raise TrackFileError(path, 1, f"missing required columns: {', '.join(missing)}{hint}")
+    extra = tuple(n for n in names if n not in index)
+    return Header(format_of(CASE_ID in index, bool(box_present)), names, index, extra)
+
+
+# ---------------------------------------------------------------------------- reading
+
+
+@dataclass(frozen=True)
+class _Rows:
+    """Every data row of a file, one array per column, in file order. N rows."""
+
+    line: IntArray  # (N,) 1-based line numbers
+    case: IntArray | None
+    track: IntArray
+    frame: IntArray
+    timestamp_ms: FloatArray
+    agent_code: IntArray  # (N,) index into agent_raw
+    agent_raw: tuple[str, ...]  # distinct raw agent_type values (stripped)
+    values: dict[str, FloatArray]  # x, y, vx, vy (+ psi_rad, length, width)
+
+
+def _value_problem(text: str) -> str | None:
+    """Why a field is not a plain finite decimal number, or None if it is.
+    The slow twin of the vectorised conversion, used only to locate a fault."""
+    s = text.strip()
+    if not s:
+        return "empty value"
+    if "_" in s or not s.isascii():
+        return f"not a number: {text!r}"
+    try:
+        v = float(s)
+    except ValueError:
+        return f"not a number: {text!r}"
+    if not math.isfinite(v):
+        return f"not a finite number: {text!r}"
+    return None
+
+
+def _convert_floats(values: list[str], strict_chars: bool) -> tuple[FloatArray | None, int]:
+    """(array, -1), or (None, index of the first bad value)."""
+    try:
+        out = np.fromiter(map(float, values), np.float64, len(values))
+    except ValueError:
+        out = None
+    if out is not None:
+        finite = np.isfinite(out)
+        bad = -1 if finite.all() else int(np.argmin(finite))
+        if strict_chars:  # only when the body has '_' or non-ASCII somewhere
+            joined = "".join(values)
+            if "_" in joined or not joined.isascii():
+                odd = next(i for i, v in enumerate(values) if "_" in v or not v.isascii())
+                bad = odd if bad < 0 else min(bad, odd)
+        if bad < 0:
+            return out, -1
+    return None, next(i for i, v in enumerate(values) if _value_problem(v) is not None)
+
+
+def _decode(path: Path, data: bytes) -> str:
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line_start = data.rfind(b"\n", 0, exc.start) + 1
+        line = data.count(b"\n", 0, exc.start) + 1
+        column = data.count(b",", line_start, exc.start) + 1
+        raise TrackFileError(path, line, f"not UTF-8 text (byte {exc.start})", column) from None
+    if "\r" in text:
+        text = text.replace("\r\n", "\n").replace("\r", "\n")
+    return text
+
+
+def _body_fields(
+    path: Path, body: list[str], n_fields: int, quoted: bool
+) -> Iterator[tuple[int, list[str]]]:
+    """(first row index, flat field list) per chunk of rows; checks field counts first."""
+    if quoted:
+        rows: list[list[str]] = []
+        reader = csv.reader(body, strict=True)
+        was_enabled = gc.isenabled()
+        gc.disable()  # a million small lists would trigger collection after collection
+        try:
+            while True:
+                try:
+                    row = next(reader)
+                except StopIteration:
+                    break
+                except csv.Error as exc:
+                    raise TrackFileError(
+                        path, reader.line_num + 1, f"unreadable row: {exc}"
+                    ) from None
+                if reader.line_num != len(rows) + 1:
+                    raise TrackFileError(path, len(rows) + 2, "quoted field spans lines")
+                rows.append(row)
+        finally:
+            if was_enabled:
+                gc.enable()
+        counts = np.fromiter(map(len, rows), np.int64, len(rows))
+    else:
+        count = operator.methodcaller("count", ",")
+        counts = np.fromiter(map(count, body), np.int64, len(body)) + 1
+    wrong = np.flatnonzero(counts != n_fields)
+    if len(wrong):
+        i = int(wrong[0])
+        if not body[i].strip():
+            raise TrackFileError(path, i + 2, "empty line between rows")
+        raise TrackFileError(path, i + 2, f"{counts[i]} fields, the header has {n_fields}")
+    for a in range(0, len(body), _CHUNK_ROWS):
+        b = min(a + _CHUNK_ROWS, len(body))
+        if quoted:
+            yield a, list(chain.from_iterable(rows[a:b]))
+        else:
+            yield a, ",".join(body[a:b]).split(",")
+
+
+def _parse_rows(
+    path: Path, header: Header, body: list[str], quoted: bool, strict_chars: bool
+) -> _Rows:
+    n_fields = len(header.names)
+    numeric = [c for c in header.index if c != AGENT_TYPE]
+    parts: dict[str, list[FloatArray]] = {c: [] for c in numeric}
+    agent_index: dict[str, int] = {}  # raw value as written -> code
+    agent_parts: list[IntArray] = []
+    for start, flat in _body_fields(path, body, n_fields, quoted):
+        first_bad: tuple[int, int, str] | None = None  # (row, field index, reason)
+        for name in numeric:
+            j = header.index[name]
+            arr, bad = _convert_floats(flat[j::n_fields], strict_chars)
+            if arr is None:
+                value = flat[bad * n_fields + j]
+                cand = (start + bad, j, _value_problem(value) or f"bad value {value!r}")
+                first_bad = cand if first_bad is None else min(first_bad, cand)
+            else:
+                parts[name].append(arr)
+        if header.has_agent_type:
+            j = header.index[AGENT_TYPE]
+            column = flat[j::n_fields]
+            for raw in set(column) - agent_index.keys():
+                agent_index[raw] = len(agent_index)
+            codes = np.fromiter(map(agent_index.__getitem__, column), np.int64, len(column))
+            agent_parts.append(codes)
+            empty = [code for raw, code in agent_index.items() if not raw.strip()]
+            if empty:
+                hit = np.flatnonzero(np.isin(codes, empty))
+                if len(hit):
+                    cand = (start + int(hit[0]), j, "empty agent_type")
+                    first_bad = cand if first_bad is None else min(first_bad, cand)
+        if first_bad is not None:
+            row, j, reason = first_bad
+            raise TrackFileError(path, row + 2, reason, j + 1, header.names[j])
+
+    n = len(body)
+    cols = {c: np.concatenate(p) for c, p in parts.items()}
+    line = np.arange(2, n + 2, dtype=np.int64)
+    # Range checks, all columns at once: the earliest offending line is reported.
+    faults: list[tuple[int, int, str]] = []  # (row, field index, reason)
+    for name, v in cols.items():
+        checks: list[tuple[np.ndarray, str]] = []
+        if name in ID_COLUMNS:
+            checks = [(v != np.trunc(v), "not an integer"), (v < 0, "negative")]
+            checks.append((v > MAX_ID, f"larger than {MAX_ID}"))
+        elif name in ("length", "width"):
+            checks = [(~(v > 0), "not > 0")]
+        for mask, reason in checks:
+            if mask.any():
+                faults.append((int(np.argmax(mask)), header.index[name], reason))
+    if faults:
+        row, j, reason = min(faults)
+        raw = next(csv.reader([body[row]]))[j].strip()
+        raise TrackFileError(
+            path, row + 2, f"{header.names[j]} {raw!r} is {reason}", j + 1, header.names[j]
+        )
+    ids = {name: cols[name].astype(np.int64) for name in ID_COLUMNS if name in cols}
+    if agent_parts:
+        agent_code = np.concatenate(agent_parts)
+        agent_raw = tuple(sorted(agent_index, key=agent_index.__getitem__))
+    else:
+        agent_code = np.zeros(n, np.int64)
+        agent_raw = ("",)
+    value_names = ("x", "y", "vx", "vy") + (BOX_COLUMNS if header.format.has_box else ())
+    return _Rows(
+        line=line,
+        case=ids.get(CASE_ID),
+        track=ids[TRACK_ID],
+        frame=ids[FRAME_ID],
+        timestamp_ms=cols[TIMESTAMP_MS],
+        agent_code=agent_code,
+        agent_raw=agent_raw,
+        values={c: cols[c] for c in value_names},
+    )
+
+
+def _group_medians(values: FloatArray, groups: IntArray) -> FloatArray:
+    """Per-row lower median of `values` over the rows sharing its group label."""
+    order = np.lexsort((values, groups))
+    g = groups[order]
+    starts = np.flatnonzero(np.r_[True, g[1:] != g[:-1]])
+    ends = np.r_[starts[1:], len(g)]
+    medians = values[order][starts + (ends - starts - 1) // 2]
+    out = np.empty_like(values)
+    out[order] = np.repeat(medians, ends - starts)
+    return out
+
+
+def timestamp_offset_ms(
+    frame_ids: IntArray, timestamp_ms: FloatArray, groups: IntArray
+) -> FloatArray:
+    """(N,) per-row offset of its group (file, or case): the lower median of
+    timestamp_ms - 100 * frame_id over the group, so that one bad row is the one
+    reported, not every row measured against it."""
+    return _group_medians(timestamp_ms - FRAME_PERIOD_MS * frame_ids.astype(np.float64), groups)
+
+
+def _check_keys_and_time(path: Path, header: Header, rows: _Rows) -> IntArray:
+    """Duplicate and timestamp checks; returns the (case, track, frame) sort order."""
+    case = rows.case if rows.case is not None else np.zeros_like(rows.track)
+    order = np.lexsort((rows.frame, rows.track, case))
+    c, t, f = case[order], rows.track[order], rows.frame[order]
+    dup = np.flatnonzero((c[1:] == c[:-1]) & (t[1:] == t[:-1]) & (f[1:] == f[:-1])) + 1
+    if len(dup):
+        k = dup[np.argmin(rows.line[order[dup]])]
+        i, prev = order[k], order[k - 1]
+        key = AgentKey(int(c[k]) if rows.case is not None else None, int(t[k]))
+        col, name = header.column(FRAME_ID)
+        raise TrackFileError(
+            path,
+            int(rows.line[i]),
+            f"duplicate row: track {key} frame {f[k]} already on line {rows.line[prev]}",
+            col,
+            name,
+        )
+    offset = timestamp_offset_ms(rows.frame, rows.timestamp_ms, case)
+    expected = FRAME_PERIOD_MS * rows.frame + offset
+    off = np.abs(rows.timestamp_ms - expected) > TIMESTAMP_TOLERANCE_MS
+    if off.any():
+        i = int(np.argmax(off))
+        scope = f"case {case[i]}" if rows.case is not None else "the file"
+        col, name = header.column(TIMESTAMP_MS)
+        raise TrackFileError(
+            path,
+            int(rows.line[i]),
+            f"timestamp {rows.timestamp_ms[i]:g} ms does not match frame_id {rows.frame[i]} "
+            f"at 10 Hz: want {expected[i]:g} (= {FRAME_PERIOD_MS} * frame_id + offset "
+            f"{offset[i]:g} ms of {scope})",
+            col,
+            name,
+        )
+    return order
+
+
+def _agent_types(header: Header, raw: tuple[str, ...]) -> tuple[list[AgentType], list[bool]]:
+    """AgentType per raw value, and whether it was a known INTERACTION value."""
+    if not header.has_agent_type:
+        default = DEFAULT_VEHICLE_TYPE if header.format.has_box else DEFAULT_PEDESTRIAN_TYPE
+        return [default], [True]
+    known = {t.value: t for t in AgentType if t is not AgentType.OTHER}
+    types = [known.get(r.strip().lower(), AgentType.OTHER) for r in raw]
+    return types, [r.strip().lower() in known for r in raw]
+
+
+def _build(path: Path, header: Header, rows: _Rows, order: IntArray) -> tuple[Recording, list[str]]:
+    warnings: list[str] = []
+    case = rows.case[order] if rows.case is not None else None
+    track = rows.track[order]
+    key_change = track[1:] != track[:-1]
+    if case is not None:
+        key_change |= case[1:] != case[:-1]
+    starts = np.flatnonzero(np.r_[True, key_change])
+    ends = np.r_[starts[1:], len(order)]
+    lengths = ends - starts
+
+    def frozen(a: np.ndarray) -> np.ndarray:
+        a = np.ascontiguousarray(a)
+        a.flags.writeable = False
+        return a
+
+    frame = frozen(rows.frame[order])
+    stamp = frozen(np.rint(rows.timestamp_ms[order]).astype(np.int64))
+    v = {k: a[order] for k, a in rows.values.items()}
+    xy = frozen(np.stack([v["x"], v["y"]], axis=1))
+    vel = frozen(np.stack([v["vx"], v["vy"]], axis=1))
+    psi = frozen(v["psi_rad"]) if header.format.has_box else None
+
+    group = np.repeat(np.arange(len(starts)), lengths)
+    types, known = _agent_types(header, rows.agent_raw)
+    code = rows.agent_code[order]
+    if header.has_agent_type:
+        for raw_code in np.flatnonzero(~np.array(known)):
+            hit = code == raw_code
+            n_tracks = len(np.unique(group[hit]))
+            warnings.append(
+                f"{int(hit.sum())} rows ({n_tracks} tracks) have agent_type "
+                f"{rows.agent_raw[raw_code].strip()!r}, not an INTERACTION type: read as 'other'"
+            )
+    else:
+        warnings.append(
+            f"no agent_type column: every track read as {types[0].value!r} "
+            f"(the {header.format.value}-format default)"
+        )
+    all_types = list(AgentType)
+    type_of = np.array([all_types.index(t) for t in types], dtype=np.int64)[code]
+    changed_type = np.unique(group[type_of != type_of[starts][group]])
+    if len(changed_type):
+        warnings.append(
+            f"{len(changed_type)} tracks change agent_type between rows (first: line "
+            f"{rows.line[order[starts[changed_type[0]]]]}); each keeps its first frame's type"
+        )
+    if header.format.has_box:
+        lw = np.stack([v["length"], v["width"]], axis=1)
+        changed_box = np.unique(group[np.any(lw != lw[starts][group], axis=1)])
+        if len(changed_box):
+            warnings.append(
+                f"{len(changed_box)} tracks change length/width between rows (first: line "
+                f"{rows.line[order[starts[changed_box[0]]]]}); each keeps its first frame's box"
+            )
+    tracks = []
+    for a, b in zip(starts.tolist(), ends.tolist()):
+        tracks.append(
+            Track(
+                key=AgentKey(int(case[a]) if case is not None else None, int(track[a])),
+                agent_type=types[code[a]],
+                frame_ids=frame[a:b],
+                timestamp_ms=stamp[a:b],
+                xy_m=xy[a:b],
+                velocity_mps=vel[a:b],
+                heading_rad=psi[a:b] if psi is not None else None,
+                length_m=float(v["length"][a]) if header.format.has_box else None,
+                width_m=float(v["width"][a]) if header.format.has_box else None,
+            )
+        )
+    recording = Recording(
+        source=str(path),
+        format=header.format,
+        tracks=tuple(tracks),
+        extra_columns=header.extra_columns,
+        defaulted_agent_type=not header.has_agent_type,
+    )
+    return recording, warnings
+
+
+def _split(path: Path, text: str) -> tuple[Header, list[str]]:
+    lines = text.split("\n")
+    while lines and not lines[-1].strip():
+        lines.pop()
+    if not lines:
+        raise TrackFileError(path, 1, "empty file")
+    header = parse_header(lines[0], path)
+    if len(lines) == 1:
+        raise TrackFileError(path, 2, "no data rows after the header")
+    return header, lines[1:]
+
+
+def read_recording_with_warnings(path: str | os.PathLike[str]) -> tuple[Recording, tuple[str, ...]]:
+    """Read a track file; also return what was accepted but worth knowing (unknown
+    agent types, defaulted agent types, boxes or types changing within a track).
+    Raises TrackFileError for a malformed file, OSError if it cannot be read."""
+    path = Path(path)
+    text = _decode(path, path.read_bytes())
+    header, body = _split(path, text)
+    rest = text[text.index("\n") + 1 :] if "\n" in text else ""
+    strict_chars = "_" in rest or not rest.isascii()
+    rows = _parse_rows(path, header, body, quoted='"' in rest, strict_chars=strict_chars)
+    order = _check_keys_and_time(path, header, rows)
+    recording, warnings = _build(path, header, rows, order)
+    return recording, tuple(warnings)
+
+
+def read_recording(path: str | os.PathLike[str]) -> Recording:
+    """Read a track file (see the module docstring for what is accepted); warnings are logged."""
+    recording, warnings = read_recording_with_warnings(path)
+    for w in warnings:
+        log.warning("%s: %s", path, w)
+    return recording
+
+
+# ---------------------------------------------------------------------------- writing
+
+
+def _check_writable(recording: Recording) -> list[Track]:
+    """Tracks in file order, after the checks that keep the writer from producing
+    a file the reader would reject."""
+    fmt = recording.format
+    if not recording.tracks:
+        raise ValueError(
+            "write_recording: no tracks (a file with a header only is not a track file)"
+        )
+    tracks = sorted(recording.tracks, key=lambda t: (t.key.case_id or 0, t.key.track_id))
+    seen: set[AgentKey] = set()
+    for t in tracks:
+        where = f"write_recording: track {t.key}"
+        if t.key in seen:
+            raise ValueError(f"{where}: duplicate key")
+        seen.add(t.key)
+        if (t.key.case_id is not None) != fmt.has_case:
+            raise ValueError(
+                f"{where}: case_id must be {'set' if fmt.has_case else 'None'} for {fmt.value}"
+            )
+        if min(t.key.track_id, t.key.case_id or 0, int(t.frame_ids[0])) < 0:
+            raise ValueError(f"{where}: ids and frame ids must be >= 0")
+        boxed = (t.heading_rad is not None, t.length_m is not None, t.width_m is not None)
+        if fmt.has_box and not all(boxed):
+            raise ValueError(f"{where}: a {fmt.value} file needs heading_rad, length_m and width_m")
+        if not fmt.has_box and any(boxed):
+            raise ValueError(
+                f"{where}: a {fmt.value} file has no heading or box; they would be lost"
+            )
+        arrays = [t.xy_m, t.velocity_mps] + ([t.heading_rad] if t.heading_rad is not None else [])
+        if not all(np.isfinite(a).all() for a in arrays):
+            raise ValueError(f"{where}: non-finite position, velocity or heading")
+        if fmt.has_box and not (t.length_m > 0 and t.width_m > 0):  # type: ignore[operator]
+            raise ValueError(f"{where}: length_m and width_m must be > 0 (and finite)")
+        if fmt.has_box and not (math.isfinite(t.length_m) and math.isfinite(t.width_m)):  # type: ignore[arg-type]
+            raise ValueError(f"{where}: length_m and width_m must be finite")
+    frames = np.concatenate([t.frame_ids for t in tracks])
+    stamps = np.concatenate([t.timestamp_ms for t in tracks]).astype(np.float64)
+    case = np.concatenate([np.full(len(t), t.key.case_id or 0) for t in tracks])
+    offset = timestamp_offset_ms(frames, stamps, case)
+    bad = np.abs(stamps - FRAME_PERIOD_MS * frames - offset) > TIMESTAMP_TOLERANCE_MS
+    if bad.any():
+        owner = np.repeat(np.arange(len(tracks)), [len(t) for t in tracks])[int(np.argmax(bad))]
+        raise ValueError(
+            f"write_recording: track {tracks[owner].key}: timestamps disagree with frame ids "
+            "at 10 Hz"
+        )
+    return tracks
+
+
+def iter_csv_chunks(recording: Recording, chunk_rows: int = _CHUNK_ROWS) -> Iterator[str]:
+    """The file `write_recording` writes, as consecutive pieces of text (header first).
+    Raises ValueError for a recording the format cannot represent."""
+    fmt = recording.format
+    tracks = _check_writable(recording)
+    names = columns_of(fmt)
+    yield ",".join(names) + "\n"
+    row_format = ",".join(_FIELD_FORMATS.get(n, f"%.{XY_DECIMALS}f") for n in names)
+    counts = [len(t) for t in tracks]
+
+    def per_row(values: Sequence[Any]) -> np.ndarray:
+        return np.repeat(np.array(values, dtype=object), counts)
+
+    xy = np.concatenate([t.xy_m for t in tracks])
+    vel = np.concatenate([t.velocity_mps for t in tracks])
+    columns: dict[str, np.ndarray] = {
+        CASE_ID: per_row([t.key.case_id for t in tracks]),
+        TRACK_ID: per_row([t.key.track_id for t in tracks]),
+        FRAME_ID: np.concatenate([t.frame_ids for t in tracks]),
+        TIMESTAMP_MS: np.concatenate([t.timestamp_ms for t in tracks]),
+        AGENT_TYPE: per_row([t.agent_type.value for t in tracks]),
+        "x": xy[:, 0],
+        "y": xy[:, 1],
+        "vx": vel[:, 0],
+        "vy": vel[:, 1],
+    }
+    if fmt.has_box:
+        columns["psi_rad"] = np.concatenate([t.heading_rad for t in tracks])
+        columns["length"] = per_row([t.length_m for t in tracks]).astype(np.float64)
+        columns["width"] = per_row([t.width_m for t in tracks]).astype(np.float64)
+    n = len(xy)
+    for a in range(0, n, chunk_rows):
+        b = min(a + chunk_rows, n)
+        pieces = [columns[name][a:b].tolist() for name in names]
+        yield "\n".join(row_format % row for row in zip(*pieces)) + "\n"
+
+
+def _atomic_write_chunks(path: Path, chunks: Iterable[str]) -> None:
+    """Stream text to a temporary file beside `path`, then rename it into place, so
+    that a partial file never stands under the final name. The temporary file is
+    created by open() (mode 0o666 less the umask, like any file the user writes;
+    mkstemp would leave it 0o600)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.part")
+    try:
+        with open(tmp, "x", encoding="utf-8", newline="") as fh:
+            for chunk in chunks:
+                fh.write(chunk)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_recording(recording: Recording, path: str | os.PathLike[str]) -> None:
+    """Write a recording as an INTERACTION file of its format (module docstring),
+    atomically. Raises ValueError, leaving any existing file untouched, for a
+    recording the reader would reject (duplicate keys, missing boxes, NaN, ...)."""
+    _atomic_write_chunks(Path(path), iter_csv_chunks(recording))
+
+
+def format_recording(recording: Recording) -> str:
+    """The exact text `write_recording` writes."""
+    return "".join(iter_csv_chunks(recording))
+
+
+# ---------------------------------------------------------------------------- inspecting
+
+
+def summarise(recording: Recording) -> dict[str, Any]:
+    """Counts for `data inspect`: cases (None outside challenge files), tracks, rows,
+    agent_types {value: tracks}, frames (distinct frame ids, summed over cases),
+    duration_s (first to last timestamp, summed over cases), samples (windows
+    `replay.samples.count_windows` cuts)."""
+    from replay.samples import count_windows
+
+    agent_types: dict[str, int] = {}
+    for t in recording.tracks:
+        agent_types[t.agent_type.value] = agent_types.get(t.agent_type.value, 0) + 1
+    frames = 0
+    duration_ms = 0
+    for case_id in recording.case_ids:
+        tracks = recording.tracks_of_case(case_id)
+        frames += len(np.unique(np.concatenate([t.frame_ids for t in tracks])))
+        duration_ms += max(int(t.timestamp_ms[-1]) for t in tracks) - min(
+            int(t.timestamp_ms[0]) for t in tracks
+        )
+    return {
+        "cases": len(recording.case_ids) if recording.format.has_case else None,
+        "tracks": len(recording.tracks),
+        "rows": sum(len(t) for t in recording.tracks),
+        "agent_types": dict(sorted(agent_types.items())),
+        "frames": frames,
+        "duration_s": round(duration_ms / 1000.0, 3),
+        "samples": count_windows(recording),
+    }
+
+
+def inspect_file(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """What `data inspect` prints for one file. Never raises for a bad or unreadable
+    file: the reason goes into "errors" and the counts are None (format too, unless
+    the header could be read)."""
+    out: dict[str, Any] = {
+        "file": str(path),
+        "format": None,
+        "cases": None,
+        "tracks": None,
+        "rows": None,
+        "agent_types": None,
+        "frames": None,
+        "duration_s": None,
+        "samples": None,
+        "frame_period_s": FRAME_PERIOD_S,
+        "extra_columns": [],
+        "defaulted_agent_type": None,
+        "warnings": [],
+        "errors": [],
+    }
+    try:
+        recording, warnings = read_recording_with_warnings(path)
+    except TrackFileError as exc:
+        out["errors"].append(str(exc))
+        try:  # the header may still tell the format
+            with open(path, encoding="utf-8-sig", newline="") as fh:
+                header = parse_header(fh.readline().rstrip("\r\n"), path)
+            out["format"] = header.format.value
+            out["extra_columns"] = list(header.extra_columns)
+            out["defaulted_agent_type"] = not header.has_agent_type
+        except (TrackFileError, OSError, UnicodeDecodeError):
+            pass
+        return out
+    except OSError as exc:
+        out["errors"].append(f"{path}: {exc.strerror or exc}")
+        return out
+    out.update(summarise(recording))
+    out["format"] = recording.format.value
+    out["extra_columns"] = list(recording.extra_columns)
+    out["defaulted_agent_type"] = recording.defaulted_agent_type
+    out["warnings"] = list(warnings)
+    return out
