@@ -63,7 +63,6 @@ import numpy as np
 from replay.arrays import FloatArray, IntArray
 from replay.types import (
     FRAME_PERIOD_MS,
-    FRAME_PERIOD_S,
     AgentKey,
     AgentType,
     Recording,
@@ -754,7 +753,6 @@ def inspect_file(path: str | os.PathLike[str]) -> dict[str, Any]:
         "frames": None,
         "duration_s": None,
         "samples": None,
-        "frame_period_s": FRAME_PERIOD_S,
         "extra_columns": [],
         "defaulted_agent_type": None,
         "warnings": [],
