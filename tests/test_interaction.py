@@ -1,0 +1,647 @@
+"""INTERACTION track files: every variant read, every fault named, round trips exact."""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from replay.interaction import (
+    TrackFileError,
+    columns_of,
+    format_recording,
+    inspect_file,
+    read_recording,
+    read_recording_with_warnings,
+    write_recording,
+)
+from replay.types import AgentKey, AgentType, Recording, Track, TrackFormat
+
+
+def lines(*rows: str) -> str:
+    return "\n".join(rows) + "\n"
+
+
+V = "track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,psi_rad,length,width"
+P = "track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy"
+
+# Canonical files, exactly as write_recording formats them.
+VEHICLE = lines(
+    V,
+    "1,1,100,car,1018.160,958.990,1.610,-6.170,-1.316,4.92,2.03",
+    "1,2,200,car,1018.321,958.373,1.605,-6.168,-1.315,4.92,2.03",
+    "2,2,200,truck,1000.000,950.000,0.000,-0.000,3.142,12.00,2.50",
+    "2,3,300,truck,1000.000,950.000,0.000,0.000,3.142,12.00,2.50",
+)
+PEDESTRIAN = lines(
+    P,
+    "1,5,500,pedestrian/bicycle,990.500,1001.250,0.500,1.000",
+    "1,6,600,pedestrian/bicycle,990.550,1001.350,0.500,1.000",
+    "3,6,600,pedestrian/bicycle,980.000,1000.000,-1.200,0.000",
+)
+CHALLENGE_VEHICLE = lines(
+    "case_id," + V,
+    "1,1,1,100,car,10.000,20.000,1.000,0.000,0.000,4.50,1.80",
+    "1,1,2,200,car,10.100,20.000,1.000,0.000,0.000,4.50,1.80",
+    "1,2,1,100,car,30.000,20.000,-1.000,0.000,3.142,4.60,1.90",
+    "2,1,1,100,car,50.000,60.000,0.000,2.000,1.571,5.00,2.00",
+)
+CHALLENGE_PEDESTRIAN = lines(
+    "case_id," + P,
+    "7,1,1,100,pedestrian/bicycle,1.000,2.000,0.300,0.400",
+    "7,1,2,200,pedestrian/bicycle,1.030,2.040,0.300,0.400",
+    "8,1,1,100,pedestrian/bicycle,5.000,6.000,0.000,0.000",
+)
+CANONICAL = {
+    "vehicle": VEHICLE,
+    "pedestrian": PEDESTRIAN,
+    "challenge_vehicle": CHALLENGE_VEHICLE,
+    "challenge_pedestrian": CHALLENGE_PEDESTRIAN,
+}
+
+# Variants that must read as the same recording as a canonical file.
+VEHICLE_EXTRA_COLUMNS = lines(
+    V + ",acc_long,acc_lat",
+    "1,1,100,car,1018.160,958.990,1.610,-6.170,-1.316,4.92,2.03,0.1,nan",
+    "1,2,200,car,1018.321,958.373,1.605,-6.168,-1.315,4.92,2.03,0.1,",
+    "2,2,200,truck,1000.000,950.000,0.000,-0.000,3.142,12.00,2.50,x,0",
+    "2,3,300,truck,1000.000,950.000,0.000,0.000,3.142,12.00,2.50,0,0",
+)
+VEHICLE_REORDERED = lines(
+    "x,y,frame_id,track_id,width,length,psi_rad,vy,vx,agent_type,timestamp_ms",
+    "1000.000,950.000,3,2,2.50,12.00,3.142,0.000,0.000,truck,300",
+    "1018.160,958.990,1,1,2.03,4.92,-1.316,-6.170,1.610,car,100",
+    "1000.000,950.000,2,2,2.50,12.00,3.142,-0.000,0.000,truck,200",
+    "1018.321,958.373,2,1,2.03,4.92,-1.315,-6.168,1.605,car,200",
+)
+VEHICLE_BOM_CRLF_SPACES = (
+    "\ufeff"
+    + " Track_ID , frame_id ,timestamp_ms,agent_type,x,y,vx,vy,psi_rad,length,width\r\n"
+    + " 1 , 1 ,100, car ,1018.16 ,958.99,1.61,-6.17,-1.316,4.92,2.03\r\n"
+    + "1,2,200,car,1018.321,958.373,1.605,-6.168,-1.315,4.92,2.03\r\n"
+    + "2,2,200,truck,1000,950,0,-0,3.142,12,2.5\r\n"
+    + "2,3,300,truck,1000,950,0,0,3.142,12,2.5\r\n"
+    + "\r\n  \r\n\r\n"
+)
+VEHICLE_FLOAT_IDS_UNSORTED = lines(
+    V,
+    "2.0,3.0,300.0,truck,1000.000,950.000,0.000,0.000,3.142,12.00,2.50",
+    "1.0,2.0,200.0,car,1018.321,958.373,1.605,-6.168,-1.315,4.92,2.03",
+    "2.0,2.0,200.0,truck,1000.000,950.000,0.000,-0.000,3.142,12.00,2.50",
+    "1.0,1.0,100.0,car,1018.160,958.990,1.610,-6.170,-1.316,4.92,2.03",
+)
+CHALLENGE_VEHICLE_FLOAT_IDS = lines(  # as the prediction-challenge files write them
+    "case_id," + V,
+    "1.0,1.0,1.0,100,car,10.000,20.000,1.000,0.000,0.000,4.50,1.80",
+    "1.0,1.0,2.0,200,car,10.100,20.000,1.000,0.000,0.000,4.50,1.80",
+    "1.0,2.0,1.0,100,car,30.000,20.000,-1.000,0.000,3.142,4.60,1.90",
+    "2.0,1.0,1.0,100,car,50.000,60.000,0.000,2.000,1.571,5.00,2.00",
+)
+CHALLENGE_PEDESTRIAN_CASES_OFFSET = lines(  # timestamps offset per case, 1 ms jitter
+    "case_id," + P,
+    "7,1,1,100,pedestrian/bicycle,1.000,2.000,0.300,0.400",
+    "7,1,2,201,pedestrian/bicycle,1.030,2.040,0.300,0.400",
+    "8,1,1,90100,pedestrian/bicycle,5.000,6.000,0.000,0.000",
+)
+
+SAME_AS_CANONICAL = {
+    "extra-columns": (VEHICLE_EXTRA_COLUMNS, "vehicle", ("acc_long", "acc_lat")),
+    "reordered-columns": (VEHICLE_REORDERED, "vehicle", ()),
+    "bom-crlf-spaces-upper-case": (VEHICLE_BOM_CRLF_SPACES, "vehicle", ()),
+    "float-ids-unsorted-rows": (VEHICLE_FLOAT_IDS_UNSORTED, "vehicle", ()),
+    "challenge-float-ids": (CHALLENGE_VEHICLE_FLOAT_IDS, "challenge_vehicle", ()),
+}
+
+VEHICLE_NO_AGENT_TYPE = lines(
+    "track_id,frame_id,timestamp_ms,x,y,vx,vy,psi_rad,length,width",
+    "1,1,100,1018.160,958.990,1.610,-6.170,-1.316,4.92,2.03",
+    "4,1,100,1000.000,950.000,0.000,0.000,3.142,12.00,2.50",
+)
+PEDESTRIAN_NO_AGENT_TYPE = lines(
+    "track_id,frame_id,timestamp_ms,x,y,vx,vy",
+    "1,1,100,1.000,2.000,0.300,0.400",
+)
+CHALLENGE_PEDESTRIAN_NO_AGENT_TYPE = lines(
+    "case_id,track_id,frame_id,timestamp_ms,x,y,vx,vy",
+    "3,1,1,100,1.000,2.000,0.300,0.400",
+)
+
+
+def write(tmp_path: Path, text: str | bytes, name: str = "tracks.csv") -> Path:
+    path = tmp_path / name
+    if isinstance(text, str):
+        path.write_bytes(text.encode("utf-8"))
+    else:
+        path.write_bytes(text)
+    return path
+
+
+# ---------------------------------------------------------------------------- variants
+
+
+def test_vehicle_file_values_land_in_the_right_fields(tmp_path: Path) -> None:
+    rec = read_recording(write(tmp_path, VEHICLE))
+    assert rec.format is TrackFormat.VEHICLE
+    assert [t.key for t in rec.tracks] == [AgentKey(None, 1), AgentKey(None, 2)]
+    car, truck = rec.tracks
+    assert car.agent_type is AgentType.CAR and truck.agent_type is AgentType.TRUCK
+    np.testing.assert_array_equal(car.frame_ids, [1, 2])
+    np.testing.assert_array_equal(car.timestamp_ms, [100, 200])
+    np.testing.assert_array_equal(car.xy_m, [[1018.160, 958.990], [1018.321, 958.373]])
+    np.testing.assert_array_equal(car.velocity_mps, [[1.610, -6.170], [1.605, -6.168]])
+    assert car.heading_rad is not None
+    np.testing.assert_array_equal(car.heading_rad, [-1.316, -1.315])
+    assert (car.length_m, car.width_m) == (4.92, 2.03)
+    assert (truck.length_m, truck.width_m) == (12.0, 2.5)
+    assert rec.extra_columns == () and not rec.defaulted_agent_type
+
+
+def test_pedestrian_file_has_no_heading_or_box(tmp_path: Path) -> None:
+    rec = read_recording(write(tmp_path, PEDESTRIAN))
+    assert rec.format is TrackFormat.PEDESTRIAN
+    assert [(t.key.track_id, len(t)) for t in rec.tracks] == [(1, 2), (3, 1)]
+    assert all(t.heading_rad is None and t.length_m is None for t in rec.tracks)
+    assert {t.agent_type for t in rec.tracks} == {AgentType.PEDESTRIAN_BICYCLE}
+    np.testing.assert_array_equal(rec.tracks[0].xy_m[1], [990.55, 1001.35])
+
+
+@pytest.mark.parametrize(
+    ("text", "fmt", "keys"),
+    [
+        (
+            CHALLENGE_VEHICLE,
+            TrackFormat.CHALLENGE_VEHICLE,
+            [AgentKey(1, 1), AgentKey(1, 2), AgentKey(2, 1)],
+        ),
+        (CHALLENGE_PEDESTRIAN, TrackFormat.CHALLENGE_PEDESTRIAN, [AgentKey(7, 1), AgentKey(8, 1)]),
+    ],
+    ids=["challenge-vehicle", "challenge-pedestrian"],
+)
+def test_challenge_track_ids_are_per_case(
+    tmp_path: Path, text: str, fmt: TrackFormat, keys: list[AgentKey]
+) -> None:
+    rec = read_recording(write(tmp_path, text))
+    assert rec.format is fmt
+    assert [t.key for t in rec.tracks] == keys
+    assert rec.case_ids == tuple(dict.fromkeys(k.case_id for k in keys))
+
+
+@pytest.mark.parametrize(
+    ("text", "canonical", "extra"),
+    list(SAME_AS_CANONICAL.values()),
+    ids=list(SAME_AS_CANONICAL),
+)
+def test_variant_reads_as_the_canonical_recording(
+    tmp_path: Path, text: str, canonical: str, extra: tuple[str, ...]
+) -> None:
+    want = read_recording(write(tmp_path, CANONICAL[canonical], "canonical.csv"))
+    got = read_recording(write(tmp_path, text))
+    assert got == want
+    assert got.extra_columns == extra
+    assert format_recording(got) == CANONICAL[canonical]
+
+
+@pytest.mark.parametrize(
+    ("text", "fmt", "agent_type"),
+    [
+        (VEHICLE_NO_AGENT_TYPE, TrackFormat.VEHICLE, AgentType.CAR),
+        (PEDESTRIAN_NO_AGENT_TYPE, TrackFormat.PEDESTRIAN, AgentType.PEDESTRIAN_BICYCLE),
+        (
+            CHALLENGE_PEDESTRIAN_NO_AGENT_TYPE,
+            TrackFormat.CHALLENGE_PEDESTRIAN,
+            AgentType.PEDESTRIAN_BICYCLE,
+        ),
+    ],
+    ids=["vehicle", "pedestrian", "challenge-pedestrian"],
+)
+def test_missing_agent_type_defaults_per_format(
+    tmp_path: Path, text: str, fmt: TrackFormat, agent_type: AgentType
+) -> None:
+    rec, warnings = read_recording_with_warnings(write(tmp_path, text))
+    assert rec.format is fmt and rec.defaulted_agent_type
+    assert {t.agent_type for t in rec.tracks} == {agent_type}
+    assert any("no agent_type column" in w for w in warnings)
+    # Written back, the column is there and holds the default.
+    assert f",{agent_type.value}," in format_recording(rec).splitlines()[1]
+
+
+def test_timestamp_offset_is_per_case_with_1ms_tolerance(tmp_path: Path) -> None:
+    rec = read_recording(write(tmp_path, CHALLENGE_PEDESTRIAN_CASES_OFFSET))
+    np.testing.assert_array_equal(rec.tracks[0].timestamp_ms, [100, 201])
+    np.testing.assert_array_equal(rec.tracks[1].timestamp_ms, [90100])
+
+
+UNKNOWN_TYPES = lines(
+    P,
+    "1,1,100,bus,0,0,0,0",
+    "1,2,200,bus,0,0,0,0",
+    "2,1,100,Pedestrian/Bicycle,0,0,0,0",
+    "3,1,100,wheelchair,0,0,0,0",
+)
+
+
+def test_unknown_agent_types_are_other_counted_in_warnings(tmp_path: Path) -> None:
+    rec, warnings = read_recording_with_warnings(write(tmp_path, UNKNOWN_TYPES))
+    assert [t.agent_type for t in rec.tracks] == [
+        AgentType.OTHER,
+        AgentType.PEDESTRIAN_BICYCLE,
+        AgentType.OTHER,
+    ]
+    assert sorted(warnings) == [
+        "1 rows (1 tracks) have agent_type 'wheelchair', not an INTERACTION type: read as 'other'",
+        "2 rows (1 tracks) have agent_type 'bus', not an INTERACTION type: read as 'other'",
+    ]
+
+
+BOX_AND_TYPE_CHANGE = lines(  # rows out of order: "first" means first frame, not first line
+    V,
+    "1,2,200,truck,0,0,0,0,0,5.00,2.10",
+    "1,1,100,car,0,0,0,0,0,4.00,2.00",
+    "2,1,100,car,0,0,0,0,0,4.00,2.00",
+    "2,2,200,car,0,0,0,0,0,4.00,2.00",
+)
+
+
+def test_box_and_type_changes_keep_the_first_frame_with_a_warning(tmp_path: Path) -> None:
+    rec, warnings = read_recording_with_warnings(write(tmp_path, BOX_AND_TYPE_CHANGE))
+    first = rec.tracks[0]
+    assert (first.agent_type, first.length_m, first.width_m) == (AgentType.CAR, 4.0, 2.0)
+    assert len(warnings) == 2
+    assert "1 tracks change agent_type" in warnings[0] and "line 3" in warnings[0]
+    assert "1 tracks change length/width" in warnings[1]
+
+
+def test_read_arrays_are_read_only(tmp_path: Path) -> None:
+    track = read_recording(write(tmp_path, VEHICLE)).tracks[0]
+    with pytest.raises(ValueError, match="read-only"):
+        track.xy_m[0, 0] = 0.0
+
+
+# ---------------------------------------------------------------------------- faults
+
+
+@dataclass(frozen=True)
+class Bad:
+    text: str | bytes
+    line: int
+    column_name: str | None
+    reason: str  # a fragment of the message
+
+
+PED_HEAD = "track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy"
+ROW1 = "1,1,100,car,1.0,2.0,0.5,0.0"
+ROW2 = "1,2,200,car,1.1,2.0,0.5,0.0"
+
+MALFORMED = {
+    "empty-file": Bad("", 1, None, "empty file"),
+    "blank-lines-only": Bad("\n \r\n\n", 1, None, "empty file"),
+    "header-only": Bad(lines(PED_HEAD), 2, None, "no data rows"),
+    "missing-columns": Bad(
+        lines("track_id,frame_id,timestamp_ms,vx,vy", "1,1,100,0,0"),
+        1,
+        None,
+        "missing required columns: x, y",
+    ),
+    "partial-box": Bad(
+        lines(PED_HEAD + ",psi_rad", ROW1 + ",0.0"),
+        1,
+        None,
+        "missing required columns: length, width (psi_rad present",
+    ),
+    "duplicate-column": Bad(lines(PED_HEAD + ",x", ROW1 + ",1"), 1, "x", "duplicate column"),
+    "empty-column-name": Bad(lines(PED_HEAD + ",", ROW1 + ","), 1, None, "empty column name"),
+    "too-few-fields": Bad(lines(PED_HEAD, ROW1, "1,2,200,car,1.1,2.0,0.5"), 3, None, "7 fields"),
+    "too-many-fields": Bad(lines(PED_HEAD, ROW1 + ",9", ROW2), 2, None, "9 fields, the header"),
+    "blank-line-between-rows": Bad(lines(PED_HEAD, ROW1, "", ROW2), 3, None, "empty line"),
+    "not-a-number": Bad(lines(PED_HEAD, ROW1, "1,2,200,car,1.1,abc,0.5,0"), 3, "y", "'abc'"),
+    "empty-value": Bad(lines(PED_HEAD, "1,1,100,car,,2.0,0.5,0.0"), 2, "x", "empty value"),
+    "nan": Bad(lines(PED_HEAD, ROW1, "1,2,200,car,1.1,2.0,NaN,0"), 3, "vx", "not a finite"),
+    "inf": Bad(lines(PED_HEAD, "1,1,100,car,1.0,2.0,0.5,-inf", ROW2), 2, "vy", "not a finite"),
+    "underscore-digits": Bad(lines(PED_HEAD, "1,1,100,car,1_0,2.0,0.5,0.0"), 2, "x", "1_0"),
+    "non-ascii-digit": Bad(lines(PED_HEAD, "1,1,100,car,\uff11,2.0,0.5,0.0"), 2, "x", "not a"),
+    "fractional-track-id": Bad(
+        lines(PED_HEAD, ROW1, "1.5,2,200,car,1,2,0,0"), 3, "track_id", "'1.5' is not an integer"
+    ),  # noqa: E501
+    "fractional-frame-id": Bad(
+        lines(PED_HEAD, "1,1.5,150,car,1,2,0,0"), 2, "frame_id", "not an integer"
+    ),  # noqa: E501
+    "negative-frame-id": Bad(lines(PED_HEAD, "1,-1,-100,car,1,2,0,0"), 2, "frame_id", "negative"),
+    "fractional-case-id": Bad(
+        lines("case_id," + PED_HEAD, "1.0," + ROW1, "1.5," + ROW2), 3, "case_id", "not an integer"
+    ),
+    "zero-length": Bad(
+        lines(V, "1,1,100,car,0,0,0,0,0,4.9,2.0", "1,2,200,car,0,0,0,0,0,0,2.0"), 3, "length", "> 0"
+    ),
+    "negative-width": Bad(lines(V, "1,1,100,car,0,0,0,0,0,4.9,-2.0"), 2, "width", "not > 0"),
+    "nan-width": Bad(lines(V, "1,1,100,car,0,0,0,0,0,4.9,nan"), 2, "width", "not a finite"),
+    "nan-heading": Bad(lines(V, "1,1,100,car,0,0,0,0,nan,4.9,2.0"), 2, "psi_rad", "not a finite"),
+    "empty-agent-type": Bad(
+        lines(PED_HEAD, ROW1, "1,2,200, ,1.1,2.0,0.5,0.0"), 3, "agent_type", "empty agent_type"
+    ),  # noqa: E501
+    "duplicate-frame": Bad(
+        lines(PED_HEAD, ROW1, ROW2, "2,1,100,car,0,0,0,0", "1,2.0,200,car,0,0,0,0"),
+        5,
+        "frame_id",
+        "track 1 frame 2 already on line 3",
+    ),
+    "duplicate-frame-in-case": Bad(
+        lines("case_id," + PED_HEAD, "4," + ROW1, "5," + ROW1, "4," + ROW1),
+        4,
+        "frame_id",
+        "track 4:1 frame 1 already on line 2",
+    ),
+    "timestamp-disagrees": Bad(
+        lines(PED_HEAD, ROW1, "1,2,250,car,1.1,2.0,0.5,0.0", "1,3,300,car,1.2,2.0,0.5,0.0"),
+        3,
+        "timestamp_ms",
+        "want 200",
+    ),
+    "timestamp-2ms-off": Bad(
+        lines(PED_HEAD, ROW1, "1,2,202,car,1.1,2.0,0.5,0.0", "1,3,300,car,1.2,2.0,0.5,0.0"),
+        3,
+        "timestamp_ms",
+        "does not match frame_id 2",
+    ),
+    "timestamp-offset-changes-within-case": Bad(
+        lines(
+            "case_id," + PED_HEAD,
+            "1," + ROW1,
+            "1," + ROW2,
+            "2,1,1,5100,car,0,0,0,0",
+            "2,1,2,5200,car,0,0,0,0",
+            "2,1,3,300,car,0,0,0,0",
+        ),
+        6,
+        "timestamp_ms",
+        "offset 5000 ms of case 2",
+    ),
+    "not-utf8": Bad(
+        lines(PED_HEAD, ROW1).encode() + b"1,2,200,c\xe9r,1.1,2.0,0.5,0.0\n", 3, None, "UTF-8"
+    ),
+    "quoted-field-spans-lines": Bad(
+        lines(PED_HEAD, ROW1, '1,2,200,"car', '",1.1,2.0,0.5,0.0'), 3, None, "spans lines"
+    ),
+    "earliest-line-wins-across-columns": Bad(
+        lines(PED_HEAD, "1,1,100,car,1.0,oops,0.5,0.0", "1,2,200,car,bad,2.0,0.5,0.0"),
+        2,
+        "y",
+        "'oops'",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(MALFORMED.values()), ids=list(MALFORMED))
+def test_malformed_file_is_rejected_naming_line_and_column(tmp_path: Path, case: Bad) -> None:
+    path = write(tmp_path, case.text)
+    with pytest.raises(TrackFileError) as caught:
+        read_recording(path)
+    err = caught.value
+    assert (err.line, err.column_name) == (case.line, case.column_name), str(err)
+    assert case.reason in str(err)
+    assert str(err).startswith(f"{path}: line {case.line}")
+    if case.column_name is not None:
+        assert err.column is not None
+        header = case.text if isinstance(case.text, str) else case.text.decode("latin-1")
+        names = [n.strip() for n in header.splitlines()[0].split(",")]
+        assert names[err.column - 1] == case.column_name
+        assert f"column {err.column} ({case.column_name})" in str(err)
+
+
+def test_not_utf8_names_the_field(tmp_path: Path) -> None:
+    err = pytest.raises(TrackFileError, read_recording, write(tmp_path, MALFORMED["not-utf8"].text))
+    assert err.value.column == 4  # the agent_type field holds the bad byte
+
+
+def test_track_file_error_is_a_value_error() -> None:
+    assert issubclass(TrackFileError, ValueError)
+
+
+# ---------------------------------------------------------------------------- round trips
+
+
+@pytest.mark.parametrize("text", list(CANONICAL.values()), ids=list(CANONICAL))
+def test_csv_to_types_to_csv_is_byte_identical(tmp_path: Path, text: str) -> None:
+    rec = read_recording(write(tmp_path, text, "in.csv"))
+    out = tmp_path / "out.csv"
+    write_recording(rec, out)
+    assert out.read_bytes() == text.encode()
+    assert read_recording(out) == rec
+
+
+@pytest.mark.parametrize("fmt", list(TrackFormat), ids=[f.value for f in TrackFormat])
+def test_writer_emits_the_dataset_column_order(tmp_path: Path, fmt: TrackFormat) -> None:
+    want = {
+        TrackFormat.VEHICLE: V,
+        TrackFormat.PEDESTRIAN: P,
+        TrackFormat.CHALLENGE_VEHICLE: "case_id," + V,
+        TrackFormat.CHALLENGE_PEDESTRIAN: "case_id," + P,
+    }[fmt]
+    assert ",".join(columns_of(fmt)) == want
+    rec = read_recording(write(tmp_path, CANONICAL[fmt.value]))
+    assert format_recording(rec).splitlines()[0] == want
+
+
+# Values on the file's grid (mm, mrad, cm) survive the decimal text exactly.
+_milli = st.integers(-2_000_000, 2_000_000).map(lambda k: k / 1000)
+_centi_pos = st.integers(1, 3000).map(lambda k: k / 100)
+
+
+@st.composite
+def recordings(draw: st.DrawFn) -> Recording:
+    fmt = draw(st.sampled_from(list(TrackFormat)))
+    n_tracks = draw(st.integers(1, 4))
+    keys = draw(
+        st.lists(
+            st.tuples(st.integers(0, 3) if fmt.has_case else st.none(), st.integers(0, 10**6)),
+            min_size=n_tracks,
+            max_size=n_tracks,
+            unique=True,
+        )
+    )
+    offsets = {case: draw(st.integers(-(10**6), 10**6)) for case, _ in keys}
+    tracks = []
+    for case, track_id in keys:
+        frames = np.array(
+            sorted(draw(st.sets(st.integers(0, 200), min_size=1, max_size=12))), dtype=np.int64
+        )
+        n = len(frames)
+        jitter = np.array(draw(st.lists(st.integers(-1, 1), min_size=n, max_size=n)))
+        # the median offset of the case is what the reader measures against
+        stamps = 100 * frames + offsets[case] + (jitter if n >= 3 and case is None else 0)
+        grid = st.lists(_milli, min_size=2 * n, max_size=2 * n)
+        tracks.append(
+            Track(
+                key=AgentKey(case, track_id),
+                agent_type=draw(st.sampled_from(list(AgentType))),
+                frame_ids=frames,
+                timestamp_ms=stamps.astype(np.int64),
+                xy_m=np.array(draw(grid)).reshape(n, 2),
+                velocity_mps=np.array(draw(grid)).reshape(n, 2),
+                heading_rad=np.array(draw(grid)[:n]) if fmt.has_box else None,
+                length_m=draw(_centi_pos) if fmt.has_box else None,
+                width_m=draw(_centi_pos) if fmt.has_box else None,
+            )
+        )
+    tracks.sort(key=lambda t: (t.key.case_id or 0, t.key.track_id))
+    return Recording("generated", fmt, tuple(tracks))
+
+
+@settings(
+    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(rec=recordings(), seed=st.integers(0, 2**32 - 1))
+def test_types_to_csv_to_types_is_equal_and_order_free(
+    tmp_path: Path, rec: Recording, seed: int
+) -> None:
+    path = tmp_path / "generated.csv"
+    try:
+        write_recording(rec, path)
+    except ValueError as exc:
+        # only the jittered timestamps may be refused, and only when they drift > 1 ms
+        assert "timestamps disagree" in str(exc)
+        return
+    assert read_recording(path) == rec
+    shuffled = list(rec.tracks)
+    np.random.default_rng(seed).shuffle(shuffled)
+    again = Recording("other name", rec.format, tuple(shuffled))
+    assert format_recording(again) == path.read_text()
+
+
+@settings(
+    max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    row=st.integers(1, 4),
+    field=st.integers(0, 10),
+    value=st.text(alphabet=st.sampled_from('0123456789.-+eE,"nainf _ \t\x00é'), max_size=6),
+)
+def test_any_corrupted_field_reads_or_fails_as_track_file_error(
+    tmp_path: Path, row: int, field: int, value: str
+) -> None:
+    rows = VEHICLE.splitlines()
+    fields = rows[row].split(",")
+    fields[field] = value
+    rows[row] = ",".join(fields)
+    path = write(tmp_path, "\n".join(rows) + "\n", "fuzz.csv")
+    try:
+        rec = read_recording(path)
+    except TrackFileError as err:
+        assert 1 <= err.line <= len(rows)
+        assert err.column is None or 1 <= err.column <= 11
+        return
+    for t in rec.tracks:
+        assert np.isfinite(t.xy_m).all() and np.isfinite(t.velocity_mps).all()
+        assert t.heading_rad is not None and np.isfinite(t.heading_rad).all()
+        assert t.length_m is not None and t.length_m > 0 and math.isfinite(t.length_m)
+
+
+# ---------------------------------------------------------------------------- writer
+
+
+def _track(**overrides: object) -> Track:
+    fields: dict[str, object] = dict(
+        key=AgentKey(None, 1),
+        agent_type=AgentType.CAR,
+        frame_ids=np.array([1, 2]),
+        timestamp_ms=np.array([100, 200]),
+        xy_m=np.zeros((2, 2)),
+        velocity_mps=np.zeros((2, 2)),
+        heading_rad=np.zeros(2),
+        length_m=4.5,
+        width_m=1.8,
+    )
+    fields.update(overrides)
+    return Track(**fields)  # type: ignore[arg-type]
+
+
+UNWRITABLE = {
+    "no-tracks": (TrackFormat.VEHICLE, (), "no tracks"),
+    "vehicle-without-box": (TrackFormat.VEHICLE, (_track(length_m=None),), "needs heading_rad"),
+    "pedestrian-with-heading": (TrackFormat.PEDESTRIAN, (_track(),), "would be lost"),
+    "nan-position": (
+        TrackFormat.VEHICLE,
+        (_track(xy_m=np.array([[0.0, np.nan], [0.0, 0.0]])),),
+        "non-finite",
+    ),
+    "zero-width": (TrackFormat.VEHICLE, (_track(width_m=0.0),), "> 0"),
+    "infinite-length": (TrackFormat.VEHICLE, (_track(length_m=math.inf),), "finite"),
+    "duplicate-key": (TrackFormat.VEHICLE, (_track(), _track()), "duplicate key"),
+    "case-outside-challenge": (TrackFormat.VEHICLE, (_track(key=AgentKey(1, 1)),), "case_id"),
+    "no-case-in-challenge": (TrackFormat.CHALLENGE_VEHICLE, (_track(),), "case_id"),
+    "timestamps-off-10hz": (
+        TrackFormat.VEHICLE,
+        (_track(frame_ids=np.array([1, 2, 3]), timestamp_ms=np.array([100, 200, 350]),
+                xy_m=np.zeros((3, 2)), velocity_mps=np.zeros((3, 2)), heading_rad=np.zeros(3)),),
+        "timestamps disagree",
+    ),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("fmt", "tracks", "reason"), list(UNWRITABLE.values()), ids=list(UNWRITABLE)
+)
+def test_writer_refuses_what_the_reader_would_reject_leaving_the_old_file(
+    tmp_path: Path, fmt: TrackFormat, tracks: tuple[Track, ...], reason: str
+) -> None:
+    path = write(tmp_path, VEHICLE)
+    with pytest.raises(ValueError, match=reason.replace("(", r"\(")):
+        write_recording(Recording("x", fmt, tracks), path)
+    assert path.read_text() == VEHICLE
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tracks.csv"]  # no temporary left
+
+
+def test_writer_creates_parent_folders_with_ordinary_permissions(tmp_path: Path) -> None:
+    rec = read_recording(write(tmp_path, PEDESTRIAN))
+    out = tmp_path / "a" / "b" / "tracks.csv"
+    write_recording(rec, out)
+    assert out.read_text() == PEDESTRIAN
+    umask = os.umask(0o022)
+    os.umask(umask)
+    assert out.stat().st_mode & 0o777 == 0o666 & ~umask  # as open() would make it, not 0o600
+
+
+# ---------------------------------------------------------------------------- inspect
+
+
+def _long_track_file(n_frames: int) -> str:
+    rows = [f"1,{f},{100 * f},car,{0.5 * f:.3f},0.000,5.000,0.000" for f in range(1, n_frames + 1)]
+    rows.append("2,3,300,bicycle,0,0,0,0")
+    return lines(P, *rows)
+
+
+def test_inspect_counts(tmp_path: Path) -> None:
+    info = inspect_file(write(tmp_path, _long_track_file(45)))
+    assert info["errors"] == [] and info["warnings"] == []
+    assert info["format"] == "pedestrian"
+    assert info["cases"] is None
+    assert (info["tracks"], info["rows"], info["frames"]) == (2, 46, 45)
+    assert info["agent_types"] == {"bicycle": 1, "car": 1}
+    assert info["duration_s"] == 4.4
+    assert info["samples"] == 2  # (45 - 40) // 5 + 1 windows of the car, none of the bicycle
+
+
+def test_inspect_sums_frames_and_duration_over_cases(tmp_path: Path) -> None:
+    info = inspect_file(write(tmp_path, CHALLENGE_VEHICLE_FLOAT_IDS))
+    assert (info["cases"], info["tracks"], info["frames"], info["duration_s"]) == (2, 3, 3, 0.1)
+    assert info["extra_columns"] == [] and info["defaulted_agent_type"] is False
+
+
+def test_inspect_reports_a_bad_file_without_raising(tmp_path: Path) -> None:
+    bad = MALFORMED["timestamp-disagrees"]
+    path = write(tmp_path, bad.text)
+    info = inspect_file(path)
+    assert info["format"] == "pedestrian"  # the header still told it
+    assert info["tracks"] is None and info["samples"] is None
+    assert len(info["errors"]) == 1 and f"{path}: line 3, column 3" in info["errors"][0]
+
+
+@pytest.mark.parametrize("name", ["missing.csv", "."], ids=["missing", "directory"])
+def test_inspect_reports_an_unreadable_path_without_raising(tmp_path: Path, name: str) -> None:
+    info = inspect_file(tmp_path / name)
+    assert info["format"] is None and len(info["errors"]) == 1
