@@ -18,7 +18,7 @@ Accepted variants, told apart by the header (columns in any order):
 - agent_type values that are not INTERACTION types are read as `other`, counted,
   and reported as warnings (`read_recording_with_warnings`, `inspect_file`).
 - Tolerated: a UTF-8 BOM, CRLF (or CR) line endings, whitespace around fields and
-  names, upper-case column names, trailing empty lines, ids written as floats
+  names, upper-case column names and agent types, trailing empty lines, ids written as floats
   (`1.0`, as the prediction-challenge files do), rows in any order.
 - A track's agent type and box are those of its first frame; a box or type that
   changes between rows is accepted (with a warning).
@@ -373,6 +373,8 @@ def _parse_rows(
         if name in ID_COLUMNS:
             checks = [(v != np.trunc(v), "not an integer"), (v < 0, "negative")]
             checks.append((v > MAX_ID, f"larger than {MAX_ID}"))
+        elif name == TIMESTAMP_MS:
+            checks = [(np.abs(v) > MAX_ID, f"beyond +-{MAX_ID} ms")]
         elif name in ("length", "width"):
             checks = [(~(v > 0), "not > 0")]
         for mask, reason in checks:
@@ -499,12 +501,15 @@ def _build(path: Path, header: Header, rows: _Rows, order: IntArray) -> tuple[Re
     types, known = _agent_types(header, rows.agent_raw)
     code = rows.agent_code[order]
     if header.has_agent_type:
-        for raw_code in np.flatnonzero(~np.array(known)):
-            hit = code == raw_code
+        unknown: dict[str, list[int]] = {}  # spelling (stripped, lower case) -> raw codes
+        for raw_code in np.flatnonzero(~np.array(known)).tolist():
+            unknown.setdefault(rows.agent_raw[raw_code].strip().lower(), []).append(raw_code)
+        for spelling, raw_codes in sorted(unknown.items()):
+            hit = np.isin(code, raw_codes)
             n_tracks = len(np.unique(group[hit]))
             warnings.append(
                 f"{int(hit.sum())} rows ({n_tracks} tracks) have agent_type "
-                f"{rows.agent_raw[raw_code].strip()!r}, not an INTERACTION type: read as 'other'"
+                f"{spelling!r}, not an INTERACTION type: read as 'other'"
             )
     else:
         warnings.append(
@@ -571,9 +576,10 @@ def read_recording_with_warnings(path: str | os.PathLike[str]) -> tuple[Recordin
     path = Path(path)
     text = _decode(path, path.read_bytes())
     header, body = _split(path, text)
-    rest = text[text.index("\n") + 1 :] if "\n" in text else ""
-    strict_chars = "_" in rest or not rest.isascii()
-    rows = _parse_rows(path, header, body, quoted='"' in rest, strict_chars=strict_chars)
+    body_start = text.find("\n") + 1  # scans below skip the header without copying the text
+    strict_chars = text.find("_", body_start) >= 0 or not text.isascii()
+    quoted = text.find('"', body_start) >= 0
+    rows = _parse_rows(path, header, body, quoted=quoted, strict_chars=strict_chars)
     order = _check_keys_and_time(path, header, rows)
     recording, warnings = _build(path, header, rows, order)
     return recording, tuple(warnings)
@@ -611,6 +617,11 @@ def _check_writable(recording: Recording) -> list[Track]:
             )
         if min(t.key.track_id, t.key.case_id or 0, int(t.frame_ids[0])) < 0:
             raise ValueError(f"{where}: ids and frame ids must be >= 0")
+        if not (
+            np.issubdtype(t.frame_ids.dtype, np.integer)
+            and np.issubdtype(t.timestamp_ms.dtype, np.integer)
+        ):
+            raise ValueError(f"{where}: frame_ids and timestamp_ms must be integer arrays")
         boxed = (t.heading_rad is not None, t.length_m is not None, t.width_m is not None)
         if fmt.has_box and not all(boxed):
             raise ValueError(f"{where}: a {fmt.value} file needs heading_rad, length_m and width_m")

@@ -240,7 +240,7 @@ def test_timestamp_offset_is_per_case_with_1ms_tolerance(tmp_path: Path) -> None
 UNKNOWN_TYPES = lines(
     P,
     "1,1,100,bus,0,0,0,0",
-    "1,2,200,bus,0,0,0,0",
+    "1,2,200, BUS ,0,0,0,0",
     "2,1,100,Pedestrian/Bicycle,0,0,0,0",
     "3,1,100,wheelchair,0,0,0,0",
 )
@@ -331,6 +331,7 @@ MALFORMED = {
     "fractional-frame-id": Bad(
         lines(PED_HEAD, "1,1.5,150,car,1,2,0,0"), 2, "frame_id", "not an integer"
     ),  # noqa: E501
+    "huge-timestamp": Bad(lines(PED_HEAD, "1,1,1e300,car,1,2,0,0"), 2, "timestamp_ms", "beyond"),
     "negative-frame-id": Bad(lines(PED_HEAD, "1,-1,-100,car,1,2,0,0"), 2, "frame_id", "negative"),
     "fractional-case-id": Bad(
         lines("case_id," + PED_HEAD, "1.0," + ROW1, "1.5," + ROW2), 3, "case_id", "not an integer"
@@ -574,6 +575,11 @@ UNWRITABLE = {
     "duplicate-key": (TrackFormat.VEHICLE, (_track(), _track()), "duplicate key"),
     "case-outside-challenge": (TrackFormat.VEHICLE, (_track(key=AgentKey(1, 1)),), "case_id"),
     "no-case-in-challenge": (TrackFormat.CHALLENGE_VEHICLE, (_track(),), "case_id"),
+    "float-frame-ids": (
+        TrackFormat.VEHICLE,
+        (_track(frame_ids=np.array([1.0, 2.0]), timestamp_ms=np.array([100.0, 200.0])),),
+        "integer arrays",
+    ),
     "timestamps-off-10hz": (
         TrackFormat.VEHICLE,
         (_track(frame_ids=np.array([1, 2, 3]), timestamp_ms=np.array([100, 200, 350]),
