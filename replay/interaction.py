@@ -18,20 +18,27 @@ Accepted variants, told apart by the header (columns in any order):
 - agent_type values that are not INTERACTION types are read as `other`, counted,
   and reported as warnings (`read_recording_with_warnings`, `inspect_file`).
 - Tolerated: a UTF-8 BOM, CRLF (or CR) line endings, whitespace around fields and
-  names, upper-case column names and agent types, trailing empty lines, ids written as floats
-  (`1.0`, as the prediction-challenge files do), rows in any order.
+  names, upper-case column names and agent types, trailing empty lines, ids
+  written as floats (`1.0`, as the prediction-challenge files do), rows in any
+  order, quoted fields.
 - A track's agent type and box are those of its first frame; a box or type that
   changes between rows is accepted (with a warning).
 
 Rejected with `TrackFileError` (a ValueError naming file, 1-based line with the
-header as line 1, and column): an empty file or header only, missing required
-columns (named), duplicate or empty column names, a wrong field count, an empty
-line between rows, a value that is not a plain decimal number, NaN or inf, an id
-that is not a non-negative integer (`1.5`), length or width <= 0, an empty
-agent_type, a duplicate (case, track, frame), and a timestamp that disagrees with
-its frame id at 10 Hz. Checks run in that order over the whole file and the
-earliest offending line of the first failing check is reported. Nothing is
-returned unless every row passed: the file is parsed completely, then built.
+header as line 1, and column), checked in this order, each over the whole file,
+reporting the earliest offending line (then the leftmost column) of the first
+check that fails:
+  1. text and header: not UTF-8, empty file, no data rows, missing required
+     columns (named), duplicate or empty column names;
+  2. structure: a wrong field count, an empty line between rows;
+  3. values: a field that is not a plain decimal number (empty, `abc`, `1_0`),
+     NaN or inf, an empty agent_type;
+  4. ranges: an id that is not a non-negative integer (`1.5`), length or width
+     <= 0, a timestamp beyond +-2**53 ms;
+  5. a duplicate (case, track, frame);
+  6. a timestamp that disagrees with its frame id at 10 Hz.
+Nothing is returned unless every row passed: the file is parsed completely,
+then built.
 
 Writing emits the dataset's own column order for the recording's format, rows
 sorted by (case_id,) track_id, frame_id, with fixed formatting (x, y, vx, vy,
@@ -80,18 +87,8 @@ FRAME_ID: Final = "frame_id"
 TIMESTAMP_MS: Final = "timestamp_ms"
 AGENT_TYPE: Final = "agent_type"
 VEHICLE_COLUMNS: Final = (
-    TRACK_ID,
-    FRAME_ID,
-    TIMESTAMP_MS,
-    AGENT_TYPE,
-    "x",
-    "y",
-    "vx",
-    "vy",
-    "psi_rad",
-    "length",
-    "width",
-)
+    TRACK_ID, FRAME_ID, TIMESTAMP_MS, AGENT_TYPE, "x", "y", "vx", "vy", "psi_rad", "length", "width"
+)  # fmt: skip
 # Pedestrian/bicycle files carry no yaw and no box (same source).
 PEDESTRIAN_COLUMNS: Final = VEHICLE_COLUMNS[:8]
 BOX_COLUMNS: Final = ("psi_rad", "length", "width")
@@ -100,20 +97,20 @@ BOX_COLUMNS: Final = ("psi_rad", "length", "width")
 CHALLENGE_PREFIX: Final = (CASE_ID,)
 ID_COLUMNS: Final = (CASE_ID, TRACK_ID, FRAME_ID)
 
-# The only agent types each file kind carries in the published data (dataset
-# paper, section III; vehicle_tracks_*.csv / pedestrian_tracks_*.csv): the
-# defaults for files that lack the column.
+# The agent type each kind of published file uses (vehicle_tracks_*.csv: car;
+# pedestrian_tracks_*.csv: pedestrian/bicycle): the defaults where the column is missing.
 DEFAULT_VEHICLE_TYPE: Final = AgentType.CAR
 DEFAULT_PEDESTRIAN_TYPE: Final = AgentType.PEDESTRIAN_BICYCLE
 
-# 10 Hz: timestamp_ms = 100 * frame_id in the published files (dataset paper,
-# section III); we allow any constant offset per file (per case in challenge
-# files) and 1 ms of rounding.
+# 10 Hz, timestamp_ms = 100 * frame_id in the published files (dataset paper, see
+# replay/types.py). Ours: any constant offset per file (per case in challenge
+# files) and 1 ms of rounding are accepted.
 TIMESTAMP_TOLERANCE_MS: Final = 1.0
 # Ids go through float64 (challenge files write `1.0`): exact up to 2**53.
 MAX_ID: Final = 2**53
 
-XY_DECIMALS: Final = 3  # x, y, vx, vy, psi_rad as the published files write them
+# Ours (the project's fixed precision): mm, mm/s, mrad; cm for the box.
+XY_DECIMALS: Final = 3  # x, y, vx, vy, psi_rad
 BOX_DECIMALS: Final = 2  # length, width
 _CHUNK_ROWS: Final = 65536
 _FIELD_FORMATS: Final = {
@@ -231,7 +228,7 @@ class _Rows:
     frame: IntArray
     timestamp_ms: FloatArray
     agent_code: IntArray  # (N,) index into agent_raw
-    agent_raw: tuple[str, ...]  # distinct raw agent_type values (stripped)
+    agent_raw: tuple[str, ...]  # distinct agent_type values as written
     values: dict[str, FloatArray]  # x, y, vx, vy (+ psi_rad, length, width)
 
 
@@ -427,6 +424,11 @@ def timestamp_offset_ms(
     return _group_medians(timestamp_ms - FRAME_PERIOD_MS * frame_ids.astype(np.float64), groups)
 
 
+def _ms(value: float) -> str:
+    """A millisecond value for a message: integral ones without exponent or decimals."""
+    return str(int(value)) if float(value).is_integer() else f"{value:.3f}"
+
+
 def _check_keys_and_time(path: Path, header: Header, rows: _Rows) -> IntArray:
     """Duplicate and timestamp checks; returns the (case, track, frame) sort order."""
     case = rows.case if rows.case is not None else np.zeros_like(rows.track)
@@ -455,9 +457,9 @@ def _check_keys_and_time(path: Path, header: Header, rows: _Rows) -> IntArray:
         raise TrackFileError(
             path,
             int(rows.line[i]),
-            f"timestamp {rows.timestamp_ms[i]:g} ms does not match frame_id {rows.frame[i]} "
-            f"at 10 Hz: want {expected[i]:g} (= {FRAME_PERIOD_MS} * frame_id + offset "
-            f"{offset[i]:g} ms of {scope})",
+            f"timestamp {_ms(rows.timestamp_ms[i])} ms does not match frame_id {rows.frame[i]} "
+            f"at 10 Hz: want {_ms(expected[i])} (= {FRAME_PERIOD_MS} * frame_id + offset "
+            f"{_ms(offset[i])} ms of {scope})",
             col,
             name,
         )
