@@ -142,7 +142,7 @@ class ReferencePath:
         head = pts[0] - steps * start_dir
         tail = pts[-1] + steps[::-1] * end_dir
         s_all = np.r_[-steps[:, 0], s_pts, s_pts[-1] + steps[::-1, 0]]
-        limit = np.interp(s_all, s_in * (s_pts[-1] / s_in[-1]), limit_in)
+        limit = np.asarray(np.interp(s_all, s_in * (s_pts[-1] / s_in[-1]), limit_in))
         return cls(
             path_id=path_id,
             xy_m=np.concatenate([head, pts, tail]),

@@ -158,11 +158,19 @@ class RoadMap:
         return cls(str(need(doc, "name", "top level")), tuple(boundaries), routes)
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_text(path: Path, text: str) -> None:
-    """Write a file so that a reader never sees it half written."""
+    """Write a file so that a reader never sees it half written (temp file in the
+    same folder, then rename); permissions as a plain open() would give."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
     try:
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "w", newline="") as fh:
             fh.write(text)
         os.replace(tmp, path)
