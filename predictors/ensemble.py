@@ -1,0 +1,107 @@
+"""Ensembles of social LSTMs (paper, Ensemble Disagreement).
+
+M members (5 by default) share the architecture, the training data and the
+normalisation; each has its own seed, hence its own initialisation and data
+order. Trained one after the other, they are then stacked into one SocialLstm
+with `members = M`, whose forward pass evaluates all members at once
+(predictors.stacked). `SocialLstm.predict_members` gives each member's
+prediction and, from the members' most likely final positions, the
+disagreement E = max(var x_F, var y_F) that the ensemble detector thresholds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Final, TextIO
+
+import numpy as np
+import torch
+
+from predictors.batch import batch_from_samples
+from predictors.social_lstm import LstmConfig, Normalisation, SocialLstm
+from predictors.training import (
+    DEFAULT_TRAIN,
+    TrainConfig,
+    TrainingMetrics,
+    data_fingerprint,
+    train_lstm_on_batches,
+)
+from replay.types import Sample
+
+ENSEMBLE_MEMBERS: Final = 5
+
+
+def member_seeds(seed: int, members: int) -> tuple[int, ...]:
+    """Independent per-member seeds derived from one seed (numpy SeedSequence.spawn)."""
+    children = np.random.SeedSequence(seed).spawn(members)
+    return tuple(int(c.generate_state(1)[0]) for c in children)
+
+
+def stack_members(models: Sequence[SocialLstm]) -> SocialLstm:
+    """One SocialLstm evaluating `models` (same config and normalisation) as its
+    members, in order; member j computes exactly what models[j] does."""
+    if not models:
+        raise ValueError("stack_members needs at least one model")
+    first = models[0]
+    for j, m in enumerate(models[1:], start=1):
+        if m.config != first.config or m.normalisation != first.normalisation:
+            raise ValueError(f"member {j} differs from member 0 in config or normalisation")
+    stacked = SocialLstm(first.config, first.normalisation, sum(m.members for m in models))
+    with torch.no_grad():
+        for name, param in stacked.named_parameters():
+            parts = [dict(m.named_parameters())[name] for m in models]
+            param.copy_(torch.cat(parts, dim=0))
+    stacked.eval()
+    return stacked
+
+
+def unstack_members(model: SocialLstm) -> list[SocialLstm]:
+    """The members of a stacked model as single-member models."""
+    out = []
+    for j in range(model.members):
+        single = SocialLstm(model.config, model.normalisation, 1)
+        with torch.no_grad():
+            for name, param in single.named_parameters():
+                param.copy_(dict(model.named_parameters())[name][j : j + 1])
+        single.eval()
+        out.append(single)
+    return out
+
+
+def train_ensemble(
+    train_samples: Sequence[Sample],
+    val_samples: Sequence[Sample],
+    config: LstmConfig | None = None,
+    seed: int = 0,
+    members: int = ENSEMBLE_MEMBERS,
+    train_config: TrainConfig = DEFAULT_TRAIN,
+    progress: bool | TextIO = True,
+) -> tuple[SocialLstm, list[TrainingMetrics]]:
+    """Train `members` social LSTMs with seeds member_seeds(seed, members) on the
+    same data (each early-stopped on `val_samples`) and stack them. Returns the
+    stacked model and each member's metrics."""
+    if members < 2:
+        raise ValueError(f"an ensemble needs at least 2 members, got {members}")
+    config = config or LstmConfig()
+    if not train_samples or not val_samples:
+        raise ValueError("train_ensemble needs training and validation samples")
+    train_batch = batch_from_samples(train_samples, config.inputs)
+    val_batch = batch_from_samples(val_samples, config.inputs)
+    norm = Normalisation.fit(train_batch)
+    fingerprint = data_fingerprint(train_samples)
+    trained, metrics = [], []
+    for j, member_seed in enumerate(member_seeds(seed, members)):
+        model, m = train_lstm_on_batches(
+            train_batch,
+            val_batch,
+            config,
+            member_seed,
+            train_config,
+            progress,
+            fingerprint=fingerprint,
+            normalisation=norm,
+            label=f"ensemble {j + 1}/{members}",
+        )
+        trained.append(model)
+        metrics.append(m)
+    return stack_members(trained), metrics

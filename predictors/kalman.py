@@ -1,0 +1,356 @@
+"""Constant-velocity Kalman filter: the `cv` baseline predictor, the state
+estimator for noisy histories, and an explicit-state online tracker.
+
+Model (per agent, state x = [x, y, vx, vy] in world metres and m/s, one step
+dt = FRAME_PERIOD_S):
+
+    x_{k+1} = F x_k + w,  F = [[I, dt I], [0, I]],
+    w ~ N(0, Q),          Q = accel_std^2 G G^T per axis, G = [dt^2 / 2, dt]
+                          (discrete white-noise acceleration, filterpy's
+                          Q_discrete_white_noise(dim=2, order_by_dim=False)),
+    z_k = H x_k + v,      H = [I, 0], v ~ N(0, position_std^2 I).
+
+Initialisation at the first observation z_0: x = [z_0, 0, 0], P = diag(
+position_std^2, position_std^2, initial_speed_std^2, initial_speed_std^2).
+The update uses the Joseph form, as filterpy does.
+
+Everything here is vectorised over N agents in numpy (the batched form);
+`filterpy_filter` builds the identical filter as a filterpy KalmanFilter for one
+agent, and the tests check the two agree.
+
+Uses:
+- `CvPredictor`: filter the history, predict F steps (mean and std);
+- `CvKalman.estimate`: clean current position, velocity, speed and heading of
+  noisy histories (experiment III), plus the RTS-smoothed history. For this
+  model the smoother leaves the last step's estimate unchanged (the smoothed
+  and filtered estimates agree at the end of the window), so the current
+  state is the filter's; the smoother cleans the past steps;
+- `init` / `update` / `predict` on an explicit `KalmanState` for the service's
+  track store (waymax-style: the state is a value, nothing is hidden).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from predictors.prediction import Prediction
+from replay.arrays import BoolArray, FloatArray
+from replay.types import FRAME_PERIOD_S, FUTURE_FRAMES, Sample
+
+MIN_HEADING_SPEED_MPS: Final = 0.5
+
+
+@dataclass(frozen=True)
+class KalmanConfig:
+    """Noise levels of the constant-velocity model (module docstring).
+
+    position_std_m: measurement noise (the 0.1 m jitter of experiment III);
+    accel_std_mps2: process noise, the std of the unmodelled acceleration;
+    initial_speed_std_mps: prior std of each velocity component at init.
+    """
+
+    frame_period_s: float = FRAME_PERIOD_S
+    position_std_m: float = 0.1
+    accel_std_mps2: float = 1.5
+    initial_speed_std_mps: float = 15.0
+
+    def __post_init__(self) -> None:
+        for name in ("frame_period_s", "position_std_m", "accel_std_mps2", "initial_speed_std_mps"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"KalmanConfig.{name} must be > 0, got {getattr(self, name)}")
+
+    @property
+    def transition(self) -> FloatArray:
+        """(4, 4) F."""
+        dt = self.frame_period_s
+        f = np.eye(4)
+        f[0, 2] = f[1, 3] = dt
+        return f
+
+    @property
+    def process_noise(self) -> FloatArray:
+        """(4, 4) Q."""
+        dt = self.frame_period_s
+        g = np.array([[dt**4 / 4, dt**3 / 2], [dt**3 / 2, dt**2]]) * self.accel_std_mps2**2
+        q = np.zeros((4, 4))
+        for axis in (0, 1):
+            idx = np.ix_([axis, axis + 2], [axis, axis + 2])
+            q[idx] = g
+        return q
+
+    @property
+    def observation(self) -> FloatArray:
+        """(2, 4) H."""
+        return np.eye(2, 4)
+
+    @property
+    def observation_noise(self) -> FloatArray:
+        """(2, 2) R."""
+        return np.eye(2) * self.position_std_m**2
+
+    @property
+    def initial_covariance(self) -> FloatArray:
+        """(4, 4) P at init."""
+        return np.diag([self.position_std_m**2] * 2 + [self.initial_speed_std_mps**2] * 2)
+
+
+DEFAULT_KALMAN: Final = KalmanConfig()
+
+
+@dataclass(frozen=True, eq=False)
+class KalmanState:
+    """The filter's belief about N agents. mean (N, 4) [x, y, vx, vy];
+    cov (N, 4, 4)."""
+
+    mean: FloatArray
+    cov: FloatArray
+
+    def __post_init__(self) -> None:
+        n = self.mean.shape[0]
+        if self.mean.shape != (n, 4) or self.cov.shape != (n, 4, 4):
+            raise ValueError(f"KalmanState: mean {self.mean.shape}, cov {self.cov.shape}")
+
+    def __len__(self) -> int:
+        return int(self.mean.shape[0])
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, KalmanState):
+            return NotImplemented
+        return np.array_equal(self.mean, other.mean) and np.array_equal(self.cov, other.cov)
+
+    __hash__ = None  # type: ignore[assignment]
+
+    @property
+    def xy_m(self) -> FloatArray:
+        """(N, 2)."""
+        return self.mean[:, :2]
+
+    @property
+    def velocity_mps(self) -> FloatArray:
+        """(N, 2)."""
+        return self.mean[:, 2:]
+
+    @property
+    def speed_mps(self) -> FloatArray:
+        """(N,)."""
+        return np.hypot(self.mean[:, 2], self.mean[:, 3])
+
+    @property
+    def position_std_m(self) -> FloatArray:
+        """(N, 2) marginal std of x and y."""
+        return np.sqrt(np.stack([self.cov[:, 0, 0], self.cov[:, 1, 1]], -1))
+
+    def select(self, index: slice | Sequence[int] | np.ndarray) -> KalmanState:
+        return KalmanState(self.mean[index], self.cov[index])
+
+
+@dataclass(frozen=True, eq=False)
+class StateEstimate:
+    """Clean state of N agents from H-frame histories.
+
+    xy_m (N, 2), velocity_mps (N, 2), speed_mps (N,), heading_rad (N,) at the
+    last frame (heading: velocity direction; the fallback where slower than
+    MIN_HEADING_SPEED_MPS); smoothed_xy_m / smoothed_velocity_mps (N, H, *) the
+    RTS-smoothed history, NaN before an agent's first valid frame.
+    """
+
+    xy_m: FloatArray
+    velocity_mps: FloatArray
+    speed_mps: FloatArray
+    heading_rad: FloatArray
+    smoothed_xy_m: FloatArray
+    smoothed_velocity_mps: FloatArray
+
+
+class CvKalman:
+    """The constant-velocity filter of the module docstring over N agents at once.
+    Every method is a pure function of its arguments and `config`."""
+
+    def __init__(self, config: KalmanConfig = DEFAULT_KALMAN) -> None:
+        self.config = config
+        self._f = config.transition
+        self._q = config.process_noise
+        self._h = config.observation
+        self._r = config.observation_noise
+
+    # ---- explicit-state online form ---------------------------------------------
+
+    def init(self, observation_xy_m: FloatArray) -> KalmanState:
+        """The state after a first (N, 2) observation: at rest, uncertain velocity."""
+        z = np.asarray(observation_xy_m, dtype=np.float64).reshape(-1, 2)
+        mean = np.concatenate([z, np.zeros_like(z)], axis=1)
+        cov = np.broadcast_to(self.config.initial_covariance, (len(z), 4, 4)).copy()
+        return KalmanState(mean, cov)
+
+    def advance(self, state: KalmanState, steps: int = 1) -> KalmanState:
+        """The prior `steps` frames later, without observations."""
+        mean, cov = state.mean, state.cov
+        for _ in range(steps):
+            mean = mean @ self._f.T
+            cov = self._f @ cov @ self._f.T + self._q
+        return KalmanState(mean, cov)
+
+    def correct(
+        self, state: KalmanState, observation_xy_m: FloatArray, valid: BoolArray | None = None
+    ) -> KalmanState:
+        """Fold in (N, 2) observations of the current frame where `valid` (N,)."""
+        z = np.asarray(observation_xy_m, dtype=np.float64).reshape(-1, 2)
+        h, r = self._h, self._r
+        pht = state.cov @ h.T  # (N, 4, 2)
+        s = h @ pht + r  # (N, 2, 2)
+        gain = pht @ np.linalg.inv(s)  # (N, 4, 2)
+        innovation = z - state.mean @ h.T
+        mean = state.mean + np.einsum("nij,nj->ni", gain, innovation)
+        i_kh = np.eye(4) - gain @ h
+        cov = i_kh @ state.cov @ np.swapaxes(i_kh, 1, 2) + gain @ r @ np.swapaxes(gain, 1, 2)
+        if valid is not None:
+            ok = np.asarray(valid, dtype=bool)
+            mean = np.where(ok[:, None], mean, state.mean)
+            cov = np.where(ok[:, None, None], cov, state.cov)
+        return KalmanState(mean, cov)
+
+    def update(
+        self, state: KalmanState, observation_xy_m: FloatArray, valid: BoolArray | None = None
+    ) -> KalmanState:
+        """The state one frame later given that frame's (N, 2) observations (an
+        agent whose `valid` is False is only advanced)."""
+        return self.correct(self.advance(state), observation_xy_m, valid)
+
+    def predict(
+        self, state: KalmanState, steps: int = FUTURE_FRAMES, name: str = "cv"
+    ) -> Prediction:
+        """Mean and std of the position 1..steps frames ahead, (N, steps, 2)."""
+        mean = np.empty((len(state), steps, 2))
+        std = np.empty((len(state), steps, 2))
+        m, p = state.mean, state.cov
+        for k in range(steps):
+            m = m @ self._f.T
+            p = self._f @ p @ self._f.T + self._q
+            mean[:, k] = m[:, :2]
+            std[:, k] = np.sqrt(np.stack([p[:, 0, 0], p[:, 1, 1]], -1))
+        return Prediction(mean, std, None, predictor=name)
+
+    # ---- whole histories -------------------------------------------------------
+
+    def filter_history(
+        self, history_xy_m: FloatArray, valid: BoolArray | None = None
+    ) -> tuple[FloatArray, FloatArray, BoolArray]:
+        """Filter (N, H, 2) histories, each initialised at its first valid frame and
+        only advanced through invalid ones. Returns filtered means (N, H, 4),
+        covariances (N, H, 4, 4) and `started` (N, H), False before the first
+        valid frame (the arrays hold NaN there)."""
+        xy = np.asarray(history_xy_m, dtype=np.float64)
+        n, h = xy.shape[:2]
+        ok = np.ones((n, h), bool) if valid is None else np.asarray(valid, dtype=bool)
+        if not ok.any(axis=1).all():
+            raise ValueError("every history needs at least one valid frame")
+        means = np.full((n, h, 4), np.nan)
+        covs = np.full((n, h, 4, 4), np.nan)
+        started = np.cumsum(ok, axis=1) > 0
+        z0 = np.where(ok[..., None], xy, 0.0)
+        state = self.init(z0[:, 0])
+        for t in range(h):
+            fresh = started[:, t] & ~(started[:, t - 1] if t else np.zeros(n, bool))
+            if t:
+                state = self.update(state, z0[:, t], ok[:, t])
+            if fresh.any():
+                first = self.init(z0[:, t])
+                state = KalmanState(
+                    np.where(fresh[:, None], first.mean, state.mean),
+                    np.where(fresh[:, None, None], first.cov, state.cov),
+                )
+            means[:, t] = np.where(started[:, t, None], state.mean, np.nan)
+            covs[:, t] = np.where(started[:, t, None, None], state.cov, np.nan)
+        return means, covs, started
+
+    def smooth_history(
+        self, history_xy_m: FloatArray, valid: BoolArray | None = None
+    ) -> tuple[FloatArray, FloatArray, BoolArray]:
+        """RTS-smoothed means (N, H, 4) and covariances (N, H, 4, 4) of the
+        filtered histories (see `filter_history`; NaN before the first valid frame)."""
+        means, covs, started = self.filter_history(history_xy_m, valid)
+        sm, sp = means.copy(), covs.copy()
+        f, q = self._f, self._q
+        for k in range(means.shape[1] - 2, -1, -1):
+            on = started[:, k]
+            if not on.any():
+                continue
+            mk, pk = means[on, k], covs[on, k]
+            p_pred = f @ pk @ f.T + q
+            gain = pk @ f.T @ np.linalg.inv(p_pred)
+            sm[on, k] = mk + np.einsum("nij,nj->ni", gain, sm[on, k + 1] - mk @ f.T)
+            sp[on, k] = pk + gain @ (sp[on, k + 1] - p_pred) @ np.swapaxes(gain, 1, 2)
+        return sm, sp, started
+
+    def filter_state(self, history_xy_m: FloatArray, valid: BoolArray | None = None) -> KalmanState:
+        """The filtered state at the last frame of (N, H, 2) histories."""
+        means, covs, _ = self.filter_history(history_xy_m, valid)
+        return KalmanState(means[:, -1], covs[:, -1])
+
+    def estimate(
+        self,
+        history_xy_m: FloatArray,
+        valid: BoolArray | None = None,
+        fallback_heading_rad: FloatArray | None = None,
+    ) -> StateEstimate:
+        """Clean current state and smoothed history of (N, H, 2) noisy histories
+        (see StateEstimate). fallback_heading_rad (N,), e.g. the reference path's
+        heading, is used for agents slower than MIN_HEADING_SPEED_MPS."""
+        sm, _, _ = self.smooth_history(history_xy_m, valid)
+        velocity = sm[:, -1, 2:]
+        speed = np.hypot(velocity[:, 0], velocity[:, 1])
+        heading = np.arctan2(velocity[:, 1], velocity[:, 0])
+        if fallback_heading_rad is not None:
+            slow = speed < MIN_HEADING_SPEED_MPS
+            heading = np.where(slow, np.asarray(fallback_heading_rad, dtype=np.float64), heading)
+        return StateEstimate(
+            xy_m=sm[:, -1, :2],
+            velocity_mps=velocity,
+            speed_mps=speed,
+            heading_rad=heading,
+            smoothed_xy_m=sm[..., :2],
+            smoothed_velocity_mps=sm[..., 2:],
+        )
+
+
+def filterpy_filter(config: KalmanConfig, first_xy_m: FloatArray) -> KalmanFilter:
+    """One agent's filter as a filterpy KalmanFilter, initialised at its first
+    (2,) observation; identical to CvKalman (the reference the tests compare to)."""
+    kf = KalmanFilter(dim_x=4, dim_z=2)
+    kf.F = config.transition
+    kf.Q = config.process_noise
+    kf.H = config.observation
+    kf.R = config.observation_noise
+    kf.x = np.r_[np.asarray(first_xy_m, dtype=np.float64), 0.0, 0.0]
+    kf.P = config.initial_covariance.copy()
+    return kf
+
+
+class CvPredictor:
+    """The `cv` baseline: filter each target's history, predict F steps at
+    constant velocity with the filter's growing uncertainty."""
+
+    name = "cv"
+
+    def __init__(
+        self, config: KalmanConfig = DEFAULT_KALMAN, future_frames: int = FUTURE_FRAMES
+    ) -> None:
+        self.kalman = CvKalman(config)
+        self.future_frames = future_frames
+
+    def predict_histories(
+        self, history_xy_m: FloatArray, valid: BoolArray | None = None
+    ) -> Prediction:
+        """(N, H, 2) world histories -> the prediction of each agent."""
+        state = self.kalman.filter_state(history_xy_m, valid)
+        return self.kalman.predict(state, self.future_frames, self.name)
+
+    def predict_samples(self, samples: Sequence[Sample]) -> Prediction:
+        if not samples:
+            raise ValueError("predict_samples needs at least one sample")
+        return self.predict_histories(np.stack([s.history_xy_m for s in samples]))

@@ -1,0 +1,287 @@
+"""Model files: weights only, plus JSON metadata, written atomically.
+
+One file holds a dict of plain data that torch.load(weights_only=True) reads
+without executing code (DESIGN.md section 7):
+
+    {"format": "hybrid-predict/social-lstm", "format_version": 1,
+     "metadata_json": "<JSON text>", "state_dict": {name: tensor}}
+
+The metadata names the architecture (the LstmConfig), the member count, the
+normalisation, the training data's fingerprint, the validation metrics, the
+seeds and the code version. Writing goes to a temporary file in the target's
+directory, fsync, then os.replace: a reader sees the old file or the complete
+new one, never a partial file. Loading checks the configuration against the
+code's LstmConfig (unknown or missing keys), against an expected config if one
+is given, and the weights against the architecture (missing / unexpected
+tensors, wrong shapes), and raises ModelFileError naming every difference.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import tempfile
+from dataclasses import dataclass, field, fields, is_dataclass
+from datetime import datetime, timezone
+from enum import Enum
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from typing import Any, Final
+
+import torch
+
+from predictors.batch import BatchConfig
+from predictors.social_lstm import LstmConfig, Normalisation, SocialLstm
+
+FILE_FORMAT: Final = "hybrid-predict/social-lstm"
+FORMAT_VERSION: Final = 1
+MODEL_SUFFIX: Final = ".pt"
+
+
+class ModelFileError(ValueError):
+    """A model file that cannot be used with this code; the message says why."""
+
+
+@dataclass(frozen=True)
+class ModelMetadata:
+    """What a model file says about its model (module docstring)."""
+
+    config: LstmConfig
+    normalisation: Normalisation
+    members: int = 1
+    data_fingerprint: str = ""
+    validation: tuple[dict[str, Any], ...] = ()
+    seeds: tuple[int, ...] = ()
+    code_version: str = ""
+    created_utc: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> str:
+        return json.dumps(
+            {
+                "config": _to_plain(self.config),
+                "normalisation": _to_plain(self.normalisation),
+                "members": self.members,
+                "data_fingerprint": self.data_fingerprint,
+                "validation": list(self.validation),
+                "seeds": list(self.seeds),
+                "code_version": self.code_version,
+                "created_utc": self.created_utc,
+                "extra": self.extra,
+            },
+            indent=2,
+            sort_keys=True,
+        )
+
+    @classmethod
+    def from_json(cls, text: str, source: str = "<metadata>") -> ModelMetadata:
+        try:
+            raw = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ModelFileError(f"{source}: metadata is not valid JSON: {exc}") from exc
+        if not isinstance(raw, dict):
+            raise ModelFileError(f"{source}: metadata must be a JSON object")
+        missing = [k for k in ("config", "normalisation", "members") if k not in raw]
+        if missing:
+            raise ModelFileError(f"{source}: metadata lacks {', '.join(missing)}")
+        config = _from_plain(LstmConfig, raw["config"], source, "config")
+        normalisation = _from_plain(Normalisation, raw["normalisation"], source, "normalisation")
+        return cls(
+            config=config,
+            normalisation=normalisation,
+            members=int(raw["members"]),
+            data_fingerprint=str(raw.get("data_fingerprint", "")),
+            validation=tuple(raw.get("validation", ())),
+            seeds=tuple(int(s) for s in raw.get("seeds", ())),
+            code_version=str(raw.get("code_version", "")),
+            created_utc=str(raw.get("created_utc", "")),
+            extra=dict(raw.get("extra", {})),
+        )
+
+
+def _to_plain(obj: Any) -> Any:
+    if is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: _to_plain(getattr(obj, f.name)) for f in fields(obj)}
+    if isinstance(obj, Enum):
+        return obj.value
+    return obj
+
+
+_NESTED: Final[dict[tuple[type, str], type]] = {(LstmConfig, "inputs"): BatchConfig}
+
+
+def _from_plain(cls: type, raw: Any, source: str, where: str) -> Any:
+    """Rebuild a config dataclass from JSON, strictly: every field present, no
+    unknown field, nested configs likewise; errors name the dotted field."""
+    if not isinstance(raw, dict):
+        raise ModelFileError(f"{source}: {where} must be a JSON object, got {raw!r}")
+    names = {f.name for f in fields(cls)}
+    unknown = sorted(set(raw) - names)
+    missing = sorted(names - set(raw))
+    problems = [f"unknown key {where}.{k} (this code has no such setting)" for k in unknown]
+    problems += [f"missing key {where}.{k}" for k in missing]
+    if problems:
+        raise ModelFileError(
+            f"{source}: configuration does not match the code: " + "; ".join(problems)
+        )
+    kwargs = {}
+    for f in fields(cls):
+        nested = _NESTED.get((cls, f.name))
+        value = raw[f.name]
+        kwargs[f.name] = (
+            _from_plain(nested, value, source, f"{where}.{f.name}") if nested else value
+        )
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ModelFileError(f"{source}: invalid {where}: {exc}") from exc
+
+
+def config_differences(saved: Any, expected: Any, where: str = "config") -> list[str]:
+    """'field: saved -> expected' for each differing (dotted) field of two configs."""
+    out = []
+    for f in fields(saved):
+        a, b = getattr(saved, f.name), getattr(expected, f.name)
+        if is_dataclass(a) and is_dataclass(b):
+            out += config_differences(a, b, f"{where}.{f.name}")
+        elif a != b:
+            out.append(f"{where}.{f.name}: file {_to_plain(a)!r}, expected {_to_plain(b)!r}")
+    return out
+
+
+def code_version() -> str:
+    """The package version, plus the git commit (and '-dirty') when the code is
+    a git checkout; the package version alone otherwise."""
+    try:
+        version = importlib_metadata.version("hybrid-predict")
+    except importlib_metadata.PackageNotFoundError:
+        version = "unknown"
+    here = Path(__file__).resolve().parent
+    try:
+        sha = subprocess.run(
+            ["git", "rev-parse", "--short=12", "HEAD"],
+            cwd=here,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=here,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return version
+    return f"{version}+g{sha}{'-dirty' if dirty else ''}" if sha else version
+
+
+def save_model(
+    path: Path | str,
+    model: SocialLstm,
+    *,
+    data_fingerprint: str = "",
+    validation: tuple[dict[str, Any], ...] | list[dict[str, Any]] = (),
+    seeds: tuple[int, ...] | list[int] = (),
+    extra: dict[str, Any] | None = None,
+) -> ModelMetadata:
+    """Write `model` (weights and metadata) to `path` atomically; returns the
+    metadata written. `validation` holds one JSON-ready dict per member (e.g.
+    TrainingMetrics.as_dict())."""
+    meta = ModelMetadata(
+        config=model.config,
+        normalisation=model.normalisation,
+        members=model.members,
+        data_fingerprint=data_fingerprint,
+        validation=tuple(validation),
+        seeds=tuple(int(s) for s in seeds),
+        code_version=code_version(),
+        created_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        extra=dict(extra or {}),
+    )
+    payload = {
+        "format": FILE_FORMAT,
+        "format_version": FORMAT_VERSION,
+        "metadata_json": meta.to_json(),
+        "state_dict": {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
+    }
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            torch.save(payload, handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp_name, target)
+    except BaseException:
+        Path(tmp_name).unlink(missing_ok=True)
+        raise
+    return meta
+
+
+def _read_payload(path: Path) -> dict[str, Any]:
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as exc:  # torch raises several types for corrupt / foreign files
+        raise ModelFileError(f"{path}: not a readable weights-only model file: {exc}") from exc
+    if not isinstance(payload, dict) or payload.get("format") != FILE_FORMAT:
+        raise ModelFileError(f"{path}: not a {FILE_FORMAT} file")
+    version = payload.get("format_version")
+    if version != FORMAT_VERSION:
+        raise ModelFileError(
+            f"{path}: file format version {version!r}, this code reads {FORMAT_VERSION}"
+        )
+    for key in ("metadata_json", "state_dict"):
+        if key not in payload:
+            raise ModelFileError(f"{path}: file lacks {key}")
+    return payload
+
+
+def read_metadata(path: Path | str) -> ModelMetadata:
+    """The metadata of a model file (the weights are read but not checked)."""
+    p = Path(path)
+    return ModelMetadata.from_json(_read_payload(p)["metadata_json"], str(p))
+
+
+def load_model(
+    path: Path | str, expected_config: LstmConfig | None = None
+) -> tuple[SocialLstm, ModelMetadata]:
+    """Read a model file into a SocialLstm (eval mode) built from the file's
+    configuration. With `expected_config`, a file whose configuration differs
+    from it is refused. ModelFileError names every difference found."""
+    p = Path(path)
+    payload = _read_payload(p)
+    meta = ModelMetadata.from_json(payload["metadata_json"], str(p))
+    if expected_config is not None:
+        diffs = config_differences(meta.config, expected_config)
+        if diffs:
+            raise ModelFileError(
+                f"{p}: configuration differs from the expected one: " + "; ".join(diffs)
+            )
+    model = SocialLstm(meta.config, meta.normalisation, members=meta.members)
+    state = payload["state_dict"]
+    wanted = model.state_dict()
+    problems = [f"missing tensor {k}" for k in wanted if k not in state]
+    problems += [f"unexpected tensor {k}" for k in state if k not in wanted]
+    problems += [
+        f"tensor {k} has shape {tuple(state[k].shape)}, the configuration needs {tuple(v.shape)}"
+        for k, v in wanted.items()
+        if k in state and tuple(state[k].shape) != tuple(v.shape)
+    ]
+    if problems:
+        raise ModelFileError(f"{p}: weights do not match the configuration: " + "; ".join(problems))
+    model.load_state_dict(state)
+    model.eval()
+    return model, meta
+
+
+def metadata_dict(meta: ModelMetadata) -> dict[str, Any]:
+    """The metadata as plain JSON-ready data (for `hybrid-predict` to print)."""
+    return json.loads(meta.to_json())

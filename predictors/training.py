@@ -1,0 +1,316 @@
+"""Training the social LSTM by negative log-likelihood (paper, Appendix B).
+
+Adam on minibatches in a seeded order, gradient-norm clipping, per-epoch
+validation (NLL and ADE / FDE of the mean, metres), early stopping on the
+validation ADE with patience; the returned model holds the weights of the best
+validation epoch. For a fixed seed the result is deterministic on CPU (same
+machine, same torch thread count): the seed fixes the initialisation and the
+data order, torch's global RNG is restored afterwards, and no other randomness
+is used.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from typing import Any, Final, TextIO
+
+import numpy as np
+import torch
+
+from predictors.batch import AgentBatch, batch_from_samples
+from predictors.social_lstm import LstmConfig, Normalisation, SocialLstm
+from replay.types import Sample
+
+EVAL_CHUNK: Final = 2048
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings. `QUICK_TRAIN` is the --quick preset."""
+
+    max_epochs: int = 40
+    patience_epochs: int = 6
+    batch_size: int = 64
+    learning_rate: float = 2e-3
+    weight_decay: float = 0.0
+    grad_clip_norm: float = 5.0
+    min_improvement_m: float = 1e-3
+    lr_decay_per_epoch: float = 0.95
+
+    def __post_init__(self) -> None:
+        for name in ("max_epochs", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.patience_epochs < 1:
+            raise ValueError(
+                f"TrainConfig.patience_epochs must be >= 1, got {self.patience_epochs}"
+            )
+        for name in ("learning_rate", "grad_clip_norm"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.weight_decay < 0 or self.min_improvement_m < 0:
+            raise ValueError("TrainConfig.weight_decay and min_improvement_m must be >= 0")
+        if not 0 < self.lr_decay_per_epoch <= 1:
+            raise ValueError(
+                f"TrainConfig.lr_decay_per_epoch must be in (0, 1], got {self.lr_decay_per_epoch}"
+            )
+
+
+DEFAULT_TRAIN: Final = TrainConfig()
+QUICK_TRAIN: Final = TrainConfig(max_epochs=12, patience_epochs=3, batch_size=128)
+
+
+@dataclass(frozen=True)
+class EpochMetrics:
+    """One epoch: mean training NLL per sample (nats, summed over the F steps),
+    validation NLL, ADE and FDE of the mean (metres), wall time."""
+
+    epoch: int
+    train_nll: float
+    val_nll: float
+    val_ade_m: float
+    val_fde_m: float
+    seconds: float
+
+
+@dataclass(frozen=True)
+class TrainingMetrics:
+    """The outcome of one training run; the `best_*` values are those of the
+    epoch whose weights the model holds."""
+
+    seed: int
+    train_samples: int
+    val_samples: int
+    data_fingerprint: str
+    epochs: tuple[EpochMetrics, ...]
+    best_epoch: int
+    stopped_early: bool
+    seconds: float
+
+    @property
+    def best(self) -> EpochMetrics:
+        return self.epochs[self.best_epoch]
+
+    @property
+    def best_val_ade_m(self) -> float:
+        return self.best.val_ade_m
+
+    @property
+    def best_val_fde_m(self) -> float:
+        return self.best.val_fde_m
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready, with the best epoch's validation metrics at the top level."""
+        out = asdict(self)
+        out["epochs"] = [asdict(e) for e in self.epochs]
+        out.update(
+            best_val_ade_m=self.best_val_ade_m,
+            best_val_fde_m=self.best_val_fde_m,
+            best_val_nll=self.best.val_nll,
+        )
+        return out
+
+
+def data_fingerprint(samples: Sequence[Sample]) -> str:
+    """sha256 (hex, first 16 digits) of the samples' identities, histories,
+    futures and neighbour histories, in order."""
+    digest = hashlib.sha256()
+    for s in samples:
+        digest.update(f"{s.source}|{s.target}|{s.frame_id}|{s.reference_path.path_id}".encode())
+        for arr in (s.history_xy_m, s.future_xy_m, s.neighbour_history_xy_m):
+            digest.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+        digest.update(np.ascontiguousarray(s.neighbour_history_valid).tobytes())
+    return digest.hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    nll: float
+    ade_m: float
+    fde_m: float
+
+
+def evaluate(model: SocialLstm, batch: AgentBatch) -> Evaluation:
+    """Mean NLL per sample and ADE / FDE of the mean on a labelled batch (member 0
+    for M = 1, the mixture mean for M > 1)."""
+    if batch.future_m is None:
+        raise ValueError("evaluate needs a batch with labels")
+    nll_sum = ade_sum = fde_sum = 0.0
+    with torch.inference_mode():
+        for start in range(0, len(batch), EVAL_CHUNK):
+            part = batch.select(slice(start, start + EVAL_CHUNK))
+            assert part.future_m is not None
+            out = model(part)
+            nll_sum += float(out.nll(part.future_m).mean(0).sum())
+            err = torch.linalg.vector_norm(out.mean_m.mean(0) - part.future_m, dim=-1)
+            ade_sum += float(err.mean(1).sum())
+            fde_sum += float(err[:, -1].sum())
+    n = len(batch)
+    return Evaluation(nll_sum / n, ade_sum / n, fde_sum / n)
+
+
+class Progress:
+    """A progress bar on a text stream (stderr by default): redrawn in place on a
+    terminal, one line per epoch otherwise; silent when disabled."""
+
+    def __init__(self, stream: TextIO | None, label: str, total_epochs: int) -> None:
+        self.stream, self.label, self.total = stream, label, total_epochs
+        self.tty = bool(stream is not None and getattr(stream, "isatty", lambda: False)())
+        self._last = 0.0
+
+    def batch(self, epoch: int, done: int, total: int, loss: float) -> None:
+        if self.stream is None or not self.tty:
+            return
+        now = time.perf_counter()
+        if now - self._last < 0.1 and done < total:
+            return
+        self._last = now
+        width = 24
+        filled = int(width * done / max(total, 1))
+        self.stream.write(
+            f"\r{self.label} epoch {epoch + 1}/{self.total} "
+            f"[{'#' * filled}{'.' * (width - filled)}] {done}/{total} nll {loss:8.2f}"
+        )
+        self.stream.flush()
+
+    def epoch(self, m: EpochMetrics, best: bool) -> None:
+        if self.stream is None:
+            return
+        prefix = "\r" if self.tty else ""
+        self.stream.write(
+            f"{prefix}{self.label} epoch {m.epoch + 1}/{self.total} train nll {m.train_nll:8.2f} "
+            f"val nll {m.val_nll:8.2f} ade {m.val_ade_m:.3f} m fde {m.val_fde_m:.3f} m "
+            f"({m.seconds:.1f} s){' *' if best else ''}\x1b[K\n"
+            if self.tty
+            else f"{self.label} epoch {m.epoch + 1}/{self.total} train nll {m.train_nll:.2f} "
+            f"val nll {m.val_nll:.2f} ade {m.val_ade_m:.3f} m fde {m.val_fde_m:.3f} m "
+            f"({m.seconds:.1f} s){' *' if best else ''}\n"
+        )
+        self.stream.flush()
+
+
+def _stream(progress: bool | TextIO) -> TextIO | None:
+    if progress is True:
+        return sys.stderr
+    if progress is False:
+        return None
+    return progress
+
+
+def train_lstm(
+    train_samples: Sequence[Sample],
+    val_samples: Sequence[Sample],
+    config: LstmConfig | None = None,
+    seed: int = 0,
+    train_config: TrainConfig = DEFAULT_TRAIN,
+    progress: bool | TextIO = True,
+) -> tuple[SocialLstm, TrainingMetrics]:
+    """Train one social LSTM on `train_samples`, early-stopped on `val_samples`.
+
+    progress: True for a bar on stderr, False for none, or a text stream.
+    Returns the model (best validation epoch's weights, eval mode) and metrics.
+    """
+    config = config or LstmConfig()
+    if not train_samples or not val_samples:
+        raise ValueError("train_lstm needs training and validation samples")
+    train_batch = batch_from_samples(train_samples, config.inputs)
+    val_batch = batch_from_samples(val_samples, config.inputs)
+    return train_lstm_on_batches(
+        train_batch,
+        val_batch,
+        config,
+        seed,
+        train_config,
+        progress,
+        fingerprint=data_fingerprint(train_samples),
+    )
+
+
+def train_lstm_on_batches(
+    train_batch: AgentBatch,
+    val_batch: AgentBatch,
+    config: LstmConfig,
+    seed: int,
+    train_config: TrainConfig = DEFAULT_TRAIN,
+    progress: bool | TextIO = True,
+    fingerprint: str = "",
+    normalisation: Normalisation | None = None,
+    label: str = "lstm",
+) -> tuple[SocialLstm, TrainingMetrics]:
+    """`train_lstm` on prebuilt labelled batches (built with config.inputs), so
+    that several runs (an ensemble's members) build them once. The
+    normalisation is fitted on `train_batch` unless given."""
+    if train_batch.future_m is None or val_batch.future_m is None:
+        raise ValueError("training and validation batches need labels")
+    if train_batch.future_m.shape[1] != config.future_frames:
+        raise ValueError(
+            f"labels have {train_batch.future_m.shape[1]} steps, config.future_frames is "
+            f"{config.future_frames}"
+        )
+    tc = train_config
+    norm = normalisation or Normalisation.fit(train_batch)
+    stream = _stream(progress)
+    bar = Progress(stream, label, tc.max_epochs)
+    start_time = time.perf_counter()
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = SocialLstm(config, norm)
+        generator = torch.Generator().manual_seed(seed)
+        optimiser = torch.optim.Adam(
+            model.parameters(), lr=tc.learning_rate, weight_decay=tc.weight_decay
+        )
+        scheduler = torch.optim.lr_scheduler.ExponentialLR(optimiser, tc.lr_decay_per_epoch)
+        epochs: list[EpochMetrics] = []
+        best_state = {k: v.clone() for k, v in model.state_dict().items()}
+        best_ade, best_epoch, stale = math.inf, 0, 0
+        n = len(train_batch)
+        n_batches = math.ceil(n / tc.batch_size)
+        for epoch in range(tc.max_epochs):
+            t0 = time.perf_counter()
+            model.train()
+            order = torch.randperm(n, generator=generator).numpy()
+            total = 0.0
+            for j in range(n_batches):
+                part = train_batch.select(order[j * tc.batch_size : (j + 1) * tc.batch_size])
+                assert part.future_m is not None
+                loss = model(part).nll(part.future_m).mean()
+                optimiser.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip_norm)
+                optimiser.step()
+                total += float(loss.detach()) * len(part)
+                bar.batch(epoch, j + 1, n_batches, total / min((j + 1) * tc.batch_size, n))
+            scheduler.step()
+            model.eval()
+            val = evaluate(model, val_batch)
+            metrics = EpochMetrics(
+                epoch, total / n, val.nll, val.ade_m, val.fde_m, time.perf_counter() - t0
+            )
+            epochs.append(metrics)
+            improved = val.ade_m < best_ade - tc.min_improvement_m
+            if improved or not math.isfinite(best_ade):
+                best_ade, best_epoch, stale = val.ade_m, epoch, 0
+                best_state = {k: v.clone() for k, v in model.state_dict().items()}
+            else:
+                stale += 1
+            bar.epoch(metrics, improved)
+            if stale >= tc.patience_epochs:
+                break
+        model.load_state_dict(best_state)
+        model.eval()
+    result = TrainingMetrics(
+        seed=seed,
+        train_samples=len(train_batch),
+        val_samples=len(val_batch),
+        data_fingerprint=fingerprint,
+        epochs=tuple(epochs),
+        best_epoch=best_epoch,
+        stopped_early=len(epochs) < tc.max_epochs,
+        seconds=time.perf_counter() - start_time,
+    )
+    return model, result
