@@ -21,6 +21,12 @@ Accepted variants, told apart by the header (columns in any order):
   names, upper-case column names and agent types, trailing empty lines, ids
   written as floats (`1.0`, as the prediction-challenge files do), rows in any
   order, quoted fields.
+- Track ids written with a letter prefix (`P1`, `P12`: INTERACTION pedestrian/
+  bicycle tracks) are accepted in any file: ASCII letters then digits, kept in
+  `AgentKey.prefix` (`P12` and `12` are different tracks).
+- Vehicle-format rows of a non-vehicle agent_type (pedestrian/bicycle, ..., other)
+  may leave psi_rad, length and width all three empty (prediction-challenge
+  files do): that track has heading_rad, length_m and width_m None.
 - A track's agent type and box are those of its first frame; a box or type that
   changes between rows is accepted (with a warning).
 
@@ -32,19 +38,24 @@ check that fails:
      columns (named), duplicate or empty column names;
   2. structure: a wrong field count, an empty line between rows;
   3. values: a field that is not a plain decimal number (empty, `abc`, `1_0`),
-     NaN or inf, an empty agent_type;
+     NaN or inf, a track_id that is neither that nor letters then digits
+     (`P1.5`, `1P`), an empty agent_type; empty box fields that are not all three
+     of a row, or on a car/truck row (also where agent_type defaults to car);
   4. ranges: an id that is not a non-negative integer (`1.5`), length or width
      <= 0, a timestamp beyond +-2**53 ms;
   5. a duplicate (case, track, frame);
-  6. a timestamp that disagrees with its frame id at 10 Hz.
+  6. a track with box fields on some rows and empty ones on others (reported on
+     the earliest row that differs from the track's first frame);
+  7. a timestamp that disagrees with its frame id at 10 Hz.
 Nothing is returned unless every row passed: the file is parsed completely,
 then built.
 
 Writing emits the dataset's own column order for the recording's format, rows
-sorted by (case_id,) track_id, frame_id, with fixed formatting (x, y, vx, vy,
-psi_rad to 3 decimals, i.e. millimetres and milliradians; length, width to 2;
-ids and timestamps as integers, `\\n` line ends), so the bytes are a pure
-function of the data (of the float values: as with printf, a value that rounds
+sorted by (case_id,) track id prefix, track_id, frame_id, with fixed formatting
+(x, y, vx, vy, psi_rad to 3 decimals, i.e. millimetres and milliradians; length,
+width to 2; ids and timestamps as integers, a track id after its prefix; empty
+psi_rad, length, width for a track without a box; `\\n` line ends), so the bytes
+are a pure function of the data (of the float values: as with printf, a value that rounds
 to zero from below is written `-0.000`, so a file that has such fields keeps
 them through a read and a write). Extra columns are not written; a file read
 without agent_type is written with it.
@@ -58,6 +69,7 @@ import logging
 import math
 import operator
 import os
+import re
 import secrets
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -67,7 +79,7 @@ from typing import Any, Final
 
 import numpy as np
 
-from replay.arrays import FloatArray, IntArray
+from replay.arrays import BoolArray, FloatArray, IntArray
 from replay.types import (
     FRAME_PERIOD_MS,
     AgentKey,
@@ -109,13 +121,19 @@ TIMESTAMP_TOLERANCE_MS: Final = 1.0
 # Ids go through float64 (challenge files write `1.0`): exact up to 2**53.
 MAX_ID: Final = 2**53
 
+# INTERACTION pedestrian/bicycle files write track ids with a letter prefix (`P1`,
+# `P12`; the dataset's python/utils/dataset_reader.py keeps them as strings). Ours:
+# ASCII letters then ASCII digits, accepted in the track_id column of any file.
+_PREFIXED_ID: Final = re.compile(r"\s*([A-Za-z]+)([0-9]+)\s*")
+_LETTER: Final = re.compile(r"[A-Za-z]")
+
 # Ours (the project's fixed precision): mm, mm/s, mrad; cm for the box.
 XY_DECIMALS: Final = 3  # x, y, vx, vy, psi_rad
 BOX_DECIMALS: Final = 2  # length, width
 _CHUNK_ROWS: Final = 65536
 _FIELD_FORMATS: Final = {
     CASE_ID: "%d",
-    TRACK_ID: "%d",
+    TRACK_ID: "%s",  # prefix and number, formatted per track
     FRAME_ID: "%d",
     TIMESTAMP_MS: "%d",
     AGENT_TYPE: "%s",
@@ -224,12 +242,22 @@ class _Rows:
 
     line: IntArray  # (N,) 1-based line numbers
     case: IntArray | None
-    track: IntArray
+    track: IntArray  # (N,) the number of the track id
+    prefix: IntArray  # (N,) index into prefixes; index order is string order
+    prefixes: tuple[str, ...]  # distinct track id prefixes, sorted ("" for plain numbers)
     frame: IntArray
     timestamp_ms: FloatArray
     agent_code: IntArray  # (N,) index into agent_raw
     agent_raw: tuple[str, ...]  # distinct agent_type values as written
-    values: dict[str, FloatArray]  # x, y, vx, vy (+ psi_rad, length, width)
+    values: dict[str, FloatArray]  # x, y, vx, vy (+ psi_rad, length, width: NaN where empty)
+    box_empty: BoolArray | None  # (N,) psi_rad, length and width all empty; None: no such row
+
+
+_KNOWN_TYPES: Final = {t.value: t for t in AgentType if t is not AgentType.OTHER}
+
+
+def _agent_type_of(raw: str) -> AgentType:
+    return _KNOWN_TYPES.get(raw.strip().lower(), AgentType.OTHER)
 
 
 def _value_problem(text: str) -> str | None:
@@ -324,25 +352,76 @@ def _body_fields(
             yield a, ",".join(body[a:b]).split(",")
 
 
+def _track_id_problem(text: str) -> str | None:
+    """`_value_problem` for the track_id column, which also takes `P12`-style ids."""
+    if _PREFIXED_ID.fullmatch(text):
+        return None
+    if _LETTER.search(text):
+        try:
+            float(text.strip())
+        except ValueError:
+            return f"not a track id: {text!r} (want a number, or letters then digits like P12)"
+    return _value_problem(text)
+
+
+def _split_prefixes(values: list[str]) -> tuple[list[str], list[str]]:
+    """(prefix per value, the value without it): `P12` gives ("P", "12"); a value
+    that is not letters then digits is left whole, with prefix ""."""
+    prefixes: list[str] = []
+    numbers: list[str] = []
+    for v in values:
+        m = _PREFIXED_ID.fullmatch(v)
+        prefixes.append(m[1] if m else "")
+        numbers.append(m[2] if m else v)
+    return prefixes, numbers
+
+
 def _parse_rows(
     path: Path, header: Header, body: list[str], quoted: bool, strict_chars: bool
 ) -> _Rows:
     n_fields = len(header.names)
     numeric = [c for c in header.index if c != AGENT_TYPE]
+    box = BOX_COLUMNS if header.format.has_box else ()
     parts: dict[str, list[FloatArray]] = {c: [] for c in numeric}
     agent_index: dict[str, int] = {}  # raw value as written -> code
     agent_parts: list[IntArray] = []
+    prefix_index: dict[str, int] = {"": 0}  # track id prefix -> code
+    prefix_parts: list[IntArray] = []
+    empty_parts: list[BoolArray] = []  # per chunk: rows whose box fields are all empty
     for start, flat in _body_fields(path, body, n_fields, quoted):
-        first_bad: tuple[int, int, str] | None = None  # (row, field index, reason)
+        n_chunk = len(flat) // n_fields
+        faults: list[tuple[int, int, str]] = []  # (row, field index, reason)
+        blank: dict[str, BoolArray] = {}  # box column -> rows where it is empty
         for name in numeric:
             j = header.index[name]
-            arr, bad = _convert_floats(flat[j::n_fields], strict_chars)
+            column = flat[j::n_fields]
+            problem = _value_problem
+            if name == TRACK_ID:
+                problem = _track_id_problem
+                prefix_codes = np.zeros(n_chunk, np.int64)
+                if _LETTER.search("".join(column)):  # letters only in `1e3`, `nan`, `P12`
+                    prefixes, column = _split_prefixes(column)
+                    for p in set(prefixes) - prefix_index.keys():
+                        prefix_index[p] = len(prefix_index)
+                    prefix_codes = np.fromiter(
+                        map(prefix_index.__getitem__, prefixes), np.int64, n_chunk
+                    )
+                prefix_parts.append(prefix_codes)
+            arr, bad = _convert_floats(column, strict_chars)
+            if arr is None and name in box:  # empty box fields: allowed together, see below
+                empty = np.fromiter((not v.strip() for v in column), bool, n_chunk)
+                if empty.any():
+                    blank[name] = empty
+                    filled = ["0" if e else v for v, e in zip(column, empty.tolist())]
+                    arr, bad = _convert_floats(filled, strict_chars)
+                    if arr is not None:
+                        arr[empty] = np.nan
             if arr is None:
                 value = flat[bad * n_fields + j]
-                cand = (start + bad, j, _value_problem(value) or f"bad value {value!r}")
-                first_bad = cand if first_bad is None else min(first_bad, cand)
+                faults.append((start + bad, j, problem(value) or f"bad value {value!r}"))
             else:
                 parts[name].append(arr)
+        codes = np.zeros(n_chunk, np.int64)  # agent_type codes of the chunk
         if header.has_agent_type:
             j = header.index[AGENT_TYPE]
             column = flat[j::n_fields]
@@ -350,21 +429,29 @@ def _parse_rows(
                 agent_index[raw] = len(agent_index)
             codes = np.fromiter(map(agent_index.__getitem__, column), np.int64, len(column))
             agent_parts.append(codes)
-            empty = [code for raw, code in agent_index.items() if not raw.strip()]
-            if empty:
-                hit = np.flatnonzero(np.isin(codes, empty))
+            empty_type = [code for raw, code in agent_index.items() if not raw.strip()]
+            if empty_type:
+                hit = np.flatnonzero(np.isin(codes, empty_type))
                 if len(hit):
-                    cand = (start + int(hit[0]), j, "empty agent_type")
-                    first_bad = cand if first_bad is None else min(first_bad, cand)
-        if first_bad is not None:
-            row, j, reason = first_bad
+                    faults.append((start + int(hit[0]), j, "empty agent_type"))
+        if box:
+            all_empty = np.zeros(n_chunk, bool)
+            if blank:
+                faults += _box_faults(header, flat, start, blank, codes, agent_index)
+                all_empty = np.logical_and.reduce([blank.get(c, all_empty) for c in box])
+            empty_parts.append(all_empty)
+        if faults:
+            row, j, reason = min(faults)
             raise TrackFileError(path, row + 2, reason, j + 1, header.names[j])
 
     n = len(body)
     cols = {c: np.concatenate(p) for c, p in parts.items()}
+    box_empty = np.concatenate(empty_parts) if empty_parts else None
+    if box_empty is not None and not box_empty.any():
+        box_empty = None
     line = np.arange(2, n + 2, dtype=np.int64)
     # Range checks, all columns at once: the earliest offending line is reported.
-    faults: list[tuple[int, int, str]] = []  # (row, field index, reason)
+    faults = []
     for name, v in cols.items():
         checks: list[tuple[np.ndarray, str]] = []
         if name in ID_COLUMNS:
@@ -373,7 +460,8 @@ def _parse_rows(
         elif name == TIMESTAMP_MS:
             checks = [(np.abs(v) > MAX_ID, f"beyond +-{MAX_ID} ms")]
         elif name in ("length", "width"):
-            checks = [(~(v > 0), "not > 0")]
+            not_positive = ~(v > 0) if box_empty is None else ~(v > 0) & ~box_empty
+            checks = [(not_positive, "not > 0")]
         for mask, reason in checks:
             if mask.any():
                 faults.append((int(np.argmax(mask)), header.index[name], reason))
@@ -390,17 +478,74 @@ def _parse_rows(
     else:
         agent_code = np.zeros(n, np.int64)
         agent_raw = ("",)
-    value_names = ("x", "y", "vx", "vy") + (BOX_COLUMNS if header.format.has_box else ())
+    prefix_names = tuple(sorted(prefix_index))
+    rank = np.empty(len(prefix_index), np.int64)
+    for p, code in prefix_index.items():
+        rank[code] = prefix_names.index(p)
+    value_names = ("x", "y", "vx", "vy") + box
     return _Rows(
         line=line,
         case=ids.get(CASE_ID),
         track=ids[TRACK_ID],
+        prefix=rank[np.concatenate(prefix_parts)],
+        prefixes=prefix_names,
         frame=ids[FRAME_ID],
         timestamp_ms=cols[TIMESTAMP_MS],
         agent_code=agent_code,
         agent_raw=agent_raw,
         values={c: cols[c] for c in value_names},
+        box_empty=box_empty,
     )
+
+
+def _box_faults(
+    header: Header,
+    flat: list[str],
+    start: int,
+    blank: dict[str, BoolArray],
+    agent_codes: IntArray,
+    agent_index: dict[str, int],
+) -> list[tuple[int, int, str]]:
+    """Faults of a chunk's empty box fields: allowed only all three together, on a
+    row of a non-vehicle agent_type. (row, field index, reason), the first of each kind."""
+    n_fields = len(header.names)
+    n_chunk = len(flat) // n_fields
+    none = np.zeros(n_chunk, bool)
+    masks = {c: blank.get(c, none) for c in BOX_COLUMNS}
+    any_empty = np.logical_or.reduce(list(masks.values()))
+    all_empty = np.logical_and.reduce(list(masks.values()))
+    faults = []
+    partial = any_empty & ~all_empty
+    if partial.any():
+        r = int(np.argmax(partial))
+        empty = [c for c in BOX_COLUMNS if masks[c][r]]
+        given = [c for c in BOX_COLUMNS if not masks[c][r]]
+        j = min(header.index[c] for c in empty)
+        faults.append((
+            start + r,
+            j,
+            f"empty {' and '.join(empty)} but {' and '.join(given)} given: "
+            "psi_rad, length and width are all given or all empty",
+        ))  # fmt: skip
+    if header.has_agent_type:
+        raw_of_code = sorted(agent_index, key=agent_index.__getitem__)
+        is_vehicle = np.array([_agent_type_of(r).is_vehicle for r in raw_of_code])[agent_codes]
+    else:
+        is_vehicle = np.full(n_chunk, DEFAULT_VEHICLE_TYPE.is_vehicle)
+    boxless_vehicle = all_empty & is_vehicle
+    if boxless_vehicle.any():
+        r = int(np.argmax(boxless_vehicle))
+        if header.has_agent_type:
+            kind = repr(flat[r * n_fields + header.index[AGENT_TYPE]].strip())
+        else:
+            kind = f"{DEFAULT_VEHICLE_TYPE.value!r} (the default: no agent_type column)"
+        faults.append((
+            start + r,
+            min(header.index[c] for c in BOX_COLUMNS),
+            f"empty psi_rad, length and width on a row of agent_type {kind}: only "
+            "non-vehicle agents may leave the box empty",
+        ))  # fmt: skip
+    return faults
 
 
 def _group_medians(values: FloatArray, groups: IntArray) -> FloatArray:
@@ -429,24 +574,51 @@ def _ms(value: float) -> str:
     return str(int(value)) if float(value).is_integer() else f"{value:.3f}"
 
 
+def _key_at(rows: _Rows, i: int) -> AgentKey:
+    """The key of row i (file order)."""
+    case = int(rows.case[i]) if rows.case is not None else None
+    return AgentKey(case, int(rows.track[i]), rows.prefixes[rows.prefix[i]])
+
+
 def _check_keys_and_time(path: Path, header: Header, rows: _Rows) -> IntArray:
-    """Duplicate and timestamp checks; returns the (case, track, frame) sort order."""
+    """Duplicate, box-consistency and timestamp checks; returns the (case, prefix,
+    track, frame) sort order."""
     case = rows.case if rows.case is not None else np.zeros_like(rows.track)
-    order = np.lexsort((rows.frame, rows.track, case))
-    c, t, f = case[order], rows.track[order], rows.frame[order]
-    dup = np.flatnonzero((c[1:] == c[:-1]) & (t[1:] == t[:-1]) & (f[1:] == f[:-1])) + 1
+    order = np.lexsort((rows.frame, rows.track, rows.prefix, case))
+    c, p, t, f = case[order], rows.prefix[order], rows.track[order], rows.frame[order]
+    same_key = (c[1:] == c[:-1]) & (p[1:] == p[:-1]) & (t[1:] == t[:-1])
+    dup = np.flatnonzero(same_key & (f[1:] == f[:-1])) + 1
     if len(dup):
         k = dup[np.argmin(rows.line[order[dup]])]
         i, prev = order[k], order[k - 1]
-        key = AgentKey(int(c[k]) if rows.case is not None else None, int(t[k]))
         col, name = header.column(FRAME_ID)
         raise TrackFileError(
             path,
             int(rows.line[i]),
-            f"duplicate row: track {key} frame {f[k]} already on line {rows.line[prev]}",
+            f"duplicate row: track {_key_at(rows, i)} frame {f[k]} already on line "
+            f"{rows.line[prev]}",
             col,
             name,
         )
+    if rows.box_empty is not None:  # a track has its box on every row or on none
+        starts = np.flatnonzero(np.r_[True, ~same_key])
+        group = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(order)]))
+        empty = rows.box_empty[order]
+        mixed = np.flatnonzero(empty != empty[starts][group])
+        if len(mixed):
+            k = mixed[np.argmin(rows.line[order[mixed]])]
+            i, first = order[k], order[starts[group[k]]]
+            given, blank = "psi_rad, length and width", "empty psi_rad, length and width"
+            here, there = (given, blank) if empty[starts[group[k]]] else (blank, given)
+            col = min(header.index[c] for c in BOX_COLUMNS) + 1
+            raise TrackFileError(
+                path,
+                int(rows.line[i]),
+                f"track {_key_at(rows, i)} has {here} here but {there} on line "
+                f"{rows.line[first]} (its first frame): a track's box is on every row or on none",
+                col,
+                header.names[col - 1],
+            )
     offset = timestamp_offset_ms(rows.frame, rows.timestamp_ms, case)
     expected = FRAME_PERIOD_MS * rows.frame + offset
     off = np.abs(rows.timestamp_ms - expected) > TIMESTAMP_TOLERANCE_MS
@@ -471,16 +643,15 @@ def _agent_types(header: Header, raw: tuple[str, ...]) -> tuple[list[AgentType],
     if not header.has_agent_type:
         default = DEFAULT_VEHICLE_TYPE if header.format.has_box else DEFAULT_PEDESTRIAN_TYPE
         return [default], [True]
-    known = {t.value: t for t in AgentType if t is not AgentType.OTHER}
-    types = [known.get(r.strip().lower(), AgentType.OTHER) for r in raw]
-    return types, [r.strip().lower() in known for r in raw]
+    return [_agent_type_of(r) for r in raw], [r.strip().lower() in _KNOWN_TYPES for r in raw]
 
 
 def _build(path: Path, header: Header, rows: _Rows, order: IntArray) -> tuple[Recording, list[str]]:
     warnings: list[str] = []
     case = rows.case[order] if rows.case is not None else None
     track = rows.track[order]
-    key_change = track[1:] != track[:-1]
+    prefix = rows.prefix[order]
+    key_change = (track[1:] != track[:-1]) | (prefix[1:] != prefix[:-1])
     if case is not None:
         key_change |= case[1:] != case[:-1]
     starts = np.flatnonzero(np.r_[True, key_change])
@@ -498,6 +669,10 @@ def _build(path: Path, header: Header, rows: _Rows, order: IntArray) -> tuple[Re
     xy = frozen(np.stack([v["x"], v["y"]], axis=1))
     vel = frozen(np.stack([v["vx"], v["vy"]], axis=1))
     psi = frozen(v["psi_rad"]) if header.format.has_box else None
+    # per row: whether its track has a box (every row of a track agrees, checked)
+    boxed = np.full(len(order), header.format.has_box)
+    if rows.box_empty is not None:
+        boxed = ~rows.box_empty[order]
 
     group = np.repeat(np.arange(len(starts)), lengths)
     types, known = _agent_types(header, rows.agent_raw)
@@ -528,7 +703,8 @@ def _build(path: Path, header: Header, rows: _Rows, order: IntArray) -> tuple[Re
         )
     if header.format.has_box:
         lw = np.stack([v["length"], v["width"]], axis=1)
-        changed_box = np.unique(group[np.any(lw != lw[starts][group], axis=1)])
+        changed = np.any(lw != lw[starts][group], axis=1) & boxed
+        changed_box = np.unique(group[changed])
         if len(changed_box):
             warnings.append(
                 f"{len(changed_box)} tracks change length/width between rows (first: line "
@@ -536,17 +712,22 @@ def _build(path: Path, header: Header, rows: _Rows, order: IntArray) -> tuple[Re
             )
     tracks = []
     for a, b in zip(starts.tolist(), ends.tolist()):
+        box = psi is not None and bool(boxed[a])
         tracks.append(
             Track(
-                key=AgentKey(int(case[a]) if case is not None else None, int(track[a])),
+                key=AgentKey(
+                    int(case[a]) if case is not None else None,
+                    int(track[a]),
+                    rows.prefixes[prefix[a]],
+                ),
                 agent_type=types[code[a]],
                 frame_ids=frame[a:b],
                 timestamp_ms=stamp[a:b],
                 xy_m=xy[a:b],
                 velocity_mps=vel[a:b],
-                heading_rad=psi[a:b] if psi is not None else None,
-                length_m=float(v["length"][a]) if header.format.has_box else None,
-                width_m=float(v["width"][a]) if header.format.has_box else None,
+                heading_rad=psi[a:b] if box else None,  # type: ignore[index]
+                length_m=float(v["length"][a]) if box else None,
+                width_m=float(v["width"][a]) if box else None,
             )
         )
     recording = Recording(
@@ -606,7 +787,7 @@ def _check_writable(recording: Recording) -> list[Track]:
         raise ValueError(
             "write_recording: no tracks (a file with a header only is not a track file)"
         )
-    tracks = sorted(recording.tracks, key=lambda t: (t.key.case_id or 0, t.key.track_id))
+    tracks = sorted(recording.tracks, key=lambda t: t.key.sort_key)
     seen: set[AgentKey] = set()
     for t in tracks:
         where = f"write_recording: track {t.key}"
@@ -625,19 +806,20 @@ def _check_writable(recording: Recording) -> list[Track]:
         ):
             raise ValueError(f"{where}: frame_ids and timestamp_ms must be integer arrays")
         boxed = (t.heading_rad is not None, t.length_m is not None, t.width_m is not None)
-        if fmt.has_box and not all(boxed):
-            raise ValueError(f"{where}: a {fmt.value} file needs heading_rad, length_m and width_m")
+        boxless_ok = not any(boxed) and not t.agent_type.is_vehicle  # written as empty fields
+        if fmt.has_box and not all(boxed) and not boxless_ok:
+            raise ValueError(
+                f"{where}: a {fmt.value} file needs heading_rad, length_m and width_m "
+                "(a non-vehicle track may have none of the three)"
+            )
         if not fmt.has_box and any(boxed):
             raise ValueError(
                 f"{where}: a {fmt.value} file has no heading or box; they would be lost"
             )
+        # Track checks these when it is made; its arrays may have been changed since.
         arrays = [t.xy_m, t.velocity_mps] + ([t.heading_rad] if t.heading_rad is not None else [])
         if not all(np.isfinite(a).all() for a in arrays):
             raise ValueError(f"{where}: non-finite position, velocity or heading")
-        if fmt.has_box and not (t.length_m > 0 and t.width_m > 0):  # type: ignore[operator]
-            raise ValueError(f"{where}: length_m and width_m must be > 0 (and finite)")
-        if fmt.has_box and not (math.isfinite(t.length_m) and math.isfinite(t.width_m)):  # type: ignore[arg-type]
-            raise ValueError(f"{where}: length_m and width_m must be finite")
     frames = np.concatenate([t.frame_ids for t in tracks])
     stamps = np.concatenate([t.timestamp_ms for t in tracks]).astype(np.float64)
     case = np.concatenate([np.full(len(t), t.key.case_id or 0) for t in tracks])
@@ -669,7 +851,7 @@ def iter_csv_chunks(recording: Recording, chunk_rows: int = _CHUNK_ROWS) -> Iter
     vel = np.concatenate([t.velocity_mps for t in tracks])
     columns: dict[str, np.ndarray] = {
         CASE_ID: per_row([t.key.case_id for t in tracks]),
-        TRACK_ID: per_row([t.key.track_id for t in tracks]),
+        TRACK_ID: per_row([f"{t.key.prefix}{int(t.key.track_id)}" for t in tracks]),
         FRAME_ID: np.concatenate([t.frame_ids for t in tracks]),
         TIMESTAMP_MS: np.concatenate([t.timestamp_ms for t in tracks]),
         AGENT_TYPE: per_row([t.agent_type.value for t in tracks]),
@@ -678,15 +860,37 @@ def iter_csv_chunks(recording: Recording, chunk_rows: int = _CHUNK_ROWS) -> Iter
         "vx": vel[:, 0],
         "vy": vel[:, 1],
     }
+    boxless = np.zeros(len(xy), bool)  # rows written with empty psi_rad, length, width
     if fmt.has_box:
-        columns["psi_rad"] = np.concatenate([t.heading_rad for t in tracks])
-        columns["length"] = per_row([t.length_m for t in tracks]).astype(np.float64)
-        columns["width"] = per_row([t.width_m for t in tracks]).astype(np.float64)
+        boxless = per_row([t.length_m is None for t in tracks]).astype(bool)
+        nan = [np.full(len(t), np.nan) for t in tracks]
+        columns["psi_rad"] = np.concatenate(
+            [t.heading_rad if t.heading_rad is not None else e for t, e in zip(tracks, nan)]
+        )
+        sizes = [(t.length_m, t.width_m) if t.length_m is not None else (0, 0) for t in tracks]
+        columns["length"] = per_row([s[0] for s in sizes]).astype(np.float64)
+        columns["width"] = per_row([s[1] for s in sizes]).astype(np.float64)
+    box_at = [names.index(c) for c in BOX_COLUMNS if c in names]
+    blank_format = ",".join(
+        "%s" if n in BOX_COLUMNS else _FIELD_FORMATS.get(n, f"%.{XY_DECIMALS}f") for n in names
+    )
     n = len(xy)
     for a in range(0, n, chunk_rows):
         b = min(a + chunk_rows, n)
         pieces = [columns[name][a:b].tolist() for name in names]
-        yield "\n".join(row_format % row for row in zip(*pieces)) + "\n"
+        if not boxless[a:b].any():
+            yield "\n".join(row_format % row for row in zip(*pieces)) + "\n"
+            continue
+        if boxless[a:b].all():
+            for k in box_at:
+                pieces[k] = [""] * (b - a)
+            yield "\n".join(blank_format % row for row in zip(*pieces)) + "\n"
+            continue
+        blank = boxless[a:b].tolist()
+        for k in box_at:
+            pieces[k] = ["" if e else x for x, e in zip(pieces[k], blank)]
+        rows = zip(zip(*pieces), blank)
+        yield "\n".join((blank_format if e else row_format) % row for row, e in rows) + "\n"
 
 
 def _atomic_write_chunks(path: Path, chunks: Iterable[str]) -> None:

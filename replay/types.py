@@ -8,6 +8,7 @@ Validity is an explicit boolean mask, never a magic value.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Final
@@ -62,13 +63,50 @@ class TrackFormat(str, Enum):
 @dataclass(frozen=True)
 class AgentKey:
     """Identifies a track within a recording: prediction-challenge files reuse
-    track ids across cases, so the case is part of the key (None elsewhere)."""
+    track ids across cases, so the case is part of the key (None elsewhere).
+
+    `prefix` holds the ASCII letters some files put before the number (INTERACTION
+    pedestrian/bicycle tracks are written `P1`, `P12`): `str(key)` is the id as
+    written, e.g. `P12`, or `3:P12` within case 3. Keys order by (case, prefix,
+    track_id), a case of None before any case."""
 
     case_id: int | None
     track_id: int
+    prefix: str = ""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.prefix, str) or not (
+            self.prefix == "" or (self.prefix.isascii() and self.prefix.isalpha())
+        ):
+            raise ValueError(f"AgentKey: prefix must be ASCII letters or '', not {self.prefix!r}")
 
     def __str__(self) -> str:
-        return str(self.track_id) if self.case_id is None else f"{self.case_id}:{self.track_id}"
+        track = f"{self.prefix}{self.track_id}"
+        return track if self.case_id is None else f"{self.case_id}:{track}"
+
+    @property
+    def sort_key(self) -> tuple[bool, int, str, int]:
+        return (self.case_id is not None, self.case_id or 0, self.prefix, self.track_id)
+
+    def __lt__(self, other: object) -> bool:
+        if not isinstance(other, AgentKey):
+            return NotImplemented
+        return self.sort_key < other.sort_key
+
+    def __le__(self, other: object) -> bool:
+        if not isinstance(other, AgentKey):
+            return NotImplemented
+        return self.sort_key <= other.sort_key
+
+    def __gt__(self, other: object) -> bool:
+        if not isinstance(other, AgentKey):
+            return NotImplemented
+        return self.sort_key > other.sort_key
+
+    def __ge__(self, other: object) -> bool:
+        if not isinstance(other, AgentKey):
+            return NotImplemented
+        return self.sort_key >= other.sort_key
 
 
 def _same_arrays(a: object, b: object) -> bool:
@@ -84,7 +122,9 @@ class Track:
 
     frame_ids (T,) int64; timestamp_ms (T,) int64; xy_m (T, 2) world position;
     velocity_mps (T, 2) world velocity; heading_rad (T,) yaw, or None where the
-    file has no psi_rad (pedestrian files); length_m / width_m the box, or None.
+    file has no psi_rad (pedestrian files, boxless rows of vehicle files);
+    length_m / width_m the box (both finite and > 0), or both None. Positions,
+    velocities and headings are finite.
     """
 
     key: AgentKey
@@ -110,6 +150,18 @@ class Track:
                 )
         if self.heading_rad is not None and self.heading_rad.shape != (n,):
             raise ValueError(f"track {self.key}: heading_rad has shape {self.heading_rad.shape}")
+        for name in ("xy_m", "velocity_mps", "heading_rad"):
+            values = getattr(self, name)
+            if values is not None and not np.isfinite(values).all():
+                raise ValueError(f"track {self.key}: {name} has NaN or infinite values")
+        if (self.length_m is None) != (self.width_m is None):
+            raise ValueError(
+                f"track {self.key}: length_m and width_m must be both set or both None"
+            )
+        for name in ("length_m", "width_m"):
+            size = getattr(self, name)
+            if size is not None and not (0.0 < size < math.inf):
+                raise ValueError(f"track {self.key}: {name} must be finite and > 0, not {size!r}")
 
     def __len__(self) -> int:
         return int(self.frame_ids.shape[0])

@@ -24,6 +24,21 @@ BAD = (
     "1,2,200,pedestrian/bicycle,0,nan,0,0\n"
 )
 
+# A prediction-challenge vehicle file with `P`-prefixed pedestrian tracks whose
+# psi_rad, length and width are empty: read and reported like any other file.
+CHALLENGE_WITH_PEDESTRIANS = (
+    "case_id,track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,psi_rad,length,width\n"
+    + "".join(
+        f"1,1,{f},{100 * f},car,{1.0 * f:.3f},0.000,10.000,0.000,0.000,4.50,1.80\n"
+        for f in range(1, 41)
+    )
+    + "".join(
+        f"1,P1,{f},{100 * f},pedestrian/bicycle,5.000,{0.1 * f:.3f},0.000,1.000,,,\n"
+        for f in range(1, 41)
+    )
+    + "2,P1,1,100,pedestrian/bicycle,0.000,0.000,0.000,0.000,,,\n"
+)
+
 
 @pytest.fixture(autouse=True)
 def only_data_commands(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -56,6 +71,34 @@ def test_inspect_prints_one_json_object_per_line(
     assert info["agent_types"] == {"car": 1, "other": 1}
     assert info["duration_s"] == 4.4
     assert info["errors"] == [] and len(info["warnings"]) == 1 and "'bus'" in info["warnings"][0]
+
+
+def test_inspect_reports_prefixed_boxless_tracks_normally(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "challenge.csv"
+    path.write_text(CHALLENGE_WITH_PEDESTRIANS)
+    assert main(["data", "inspect", str(path)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["errors"] == [] and info["warnings"] == []
+    assert (info["format"], info["cases"], info["tracks"], info["rows"]) == (
+        "challenge_vehicle",
+        2,
+        3,
+        81,
+    )
+    assert info["agent_types"] == {"car": 1, "pedestrian/bicycle": 2}
+    assert (info["frames"], info["duration_s"], info["samples"]) == (41, 3.9, 2)
+
+
+def test_stats_reads_prefixed_boxless_tracks(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "challenge.csv"
+    path.write_text(CHALLENGE_WITH_PEDESTRIANS)
+    assert main(["data", "stats", "--json", str(path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["tracks"] == 3 and out["quantiles"]["speed_mps"]["n"] > 0
 
 
 def test_inspect_exits_1_when_any_file_has_errors_but_reports_all(

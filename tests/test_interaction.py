@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +18,7 @@ from replay.interaction import (
     columns_of,
     format_recording,
     inspect_file,
+    iter_csv_chunks,
     read_recording,
     read_recording_with_warnings,
     write_recording,
@@ -65,6 +67,69 @@ CANONICAL = {
     "challenge_pedestrian": CHALLENGE_PEDESTRIAN,
 }
 
+# Real pedestrian/bicycle files write `P<n>` track ids; rows sort by (case,) prefix, number.
+PEDESTRIAN_PREFIXED = lines(
+    P,
+    "P1,5,500,pedestrian/bicycle,990.500,1001.250,0.500,1.000",
+    "P1,6,600,pedestrian/bicycle,990.550,1001.350,0.500,1.000",
+    "P12,6,600,pedestrian/bicycle,980.000,1000.000,-1.200,0.000",
+)
+PEDESTRIAN_PREFIXED_KEYS = [AgentKey(None, 1, "P"), AgentKey(None, 12, "P")]
+CHALLENGE_PEDESTRIAN_PREFIXED = lines(
+    "case_id," + P,
+    "7,P1,1,100,pedestrian/bicycle,1.000,2.000,0.300,0.400",
+    "7,P1,2,200,pedestrian/bicycle,1.030,2.040,0.300,0.400",
+    "8,P1,1,100,pedestrian/bicycle,5.000,6.000,0.000,0.000",
+)
+CHALLENGE_PEDESTRIAN_PREFIXED_KEYS = [AgentKey(7, 1, "P"), AgentKey(8, 1, "P")]
+# Plain and prefixed ids side by side are different tracks: "" < "B" < "P".
+PEDESTRIAN_MIXED_PREFIXES = lines(
+    P,
+    "1,1,100,pedestrian/bicycle,0.000,0.000,0.000,0.000",
+    "2,1,100,pedestrian/bicycle,1.000,0.000,0.000,0.000",
+    "B1,1,100,bicycle,2.000,0.000,0.000,0.000",
+    "P1,1,100,pedestrian,3.000,0.000,0.000,0.000",
+    "P2,1,100,pedestrian,4.000,0.000,0.000,0.000",
+)
+PEDESTRIAN_MIXED_PREFIXES_KEYS = [
+    AgentKey(None, 1),
+    AgentKey(None, 2),
+    AgentKey(None, 1, "B"),
+    AgentKey(None, 1, "P"),
+    AgentKey(None, 2, "P"),
+]
+# Prediction-challenge vehicle files carry pedestrian/bicycle rows with empty
+# psi_rad, length and width: those tracks have no heading and no box.
+CHALLENGE_VEHICLE_BOXLESS = lines(
+    "case_id," + V,
+    "1,1,1,100,car,10.000,20.000,1.000,0.000,0.000,4.50,1.80",
+    "1,1,2,200,car,10.100,20.000,1.000,0.000,0.000,4.50,1.80",
+    "1,3,1,100,bicycle,15.000,22.000,3.000,0.000,,,",
+    "1,P2,1,100,pedestrian/bicycle,12.000,25.000,0.500,0.000,,,",
+    "1,P2,2,200,pedestrian/bicycle,12.050,25.000,0.500,0.000,,,",
+    "2,P2,1,100,pedestrian/bicycle,50.000,60.000,0.000,1.000,,,",
+)
+CHALLENGE_VEHICLE_BOXLESS_KEYS = [
+    AgentKey(1, 1),
+    AgentKey(1, 3),
+    AgentKey(1, 2, "P"),
+    AgentKey(2, 2, "P"),
+]
+VEHICLE_BOXLESS = lines(
+    V,
+    "1,1,100,car,1018.160,958.990,1.610,-6.170,-1.316,4.92,2.03",
+    "2,1,100,bicycle,1000.000,950.000,2.000,0.000,,,",
+    "2,2,200,bicycle,1000.200,950.000,2.000,0.000,,,",
+)
+ROUND_TRIP = {
+    **CANONICAL,
+    "pedestrian-prefixed-ids": PEDESTRIAN_PREFIXED,
+    "challenge-pedestrian-prefixed-ids": CHALLENGE_PEDESTRIAN_PREFIXED,
+    "pedestrian-mixed-prefixes": PEDESTRIAN_MIXED_PREFIXES,
+    "challenge-vehicle-boxless-pedestrians": CHALLENGE_VEHICLE_BOXLESS,
+    "vehicle-boxless-bicycle": VEHICLE_BOXLESS,
+}
+
 # Variants that must read as the same recording as a canonical file.
 VEHICLE_EXTRA_COLUMNS = lines(
     V + ",acc_long,acc_lat",
@@ -110,8 +175,34 @@ CHALLENGE_PEDESTRIAN_CASES_OFFSET = lines(  # timestamps offset per case, 1 ms j
     "8,1,1,90100,pedestrian/bicycle,5.000,6.000,0.000,0.000",
 )
 
+PEDESTRIAN_PREFIXED_SPACES_FLOATS_UNSORTED = lines(  # float frame ids, padded track ids
+    P,
+    " P12 ,6.0,600,pedestrian/bicycle,980.000,1000.000,-1.200,0.000",
+    "P1,6.0,600,pedestrian/bicycle,990.550,1001.350,0.500,1.000",
+    "P01,5.0,500,pedestrian/bicycle,990.500,1001.250,0.500,1.000",
+)
+CHALLENGE_VEHICLE_BOXLESS_BLANKS_REORDERED = lines(  # whitespace-only box fields are empty too
+    "width,length,psi_rad," + "case_id," + V.removesuffix(",psi_rad,length,width"),
+    " , , ,2,P2,1,100,pedestrian/bicycle,50.000,60.000,0.000,1.000",
+    ",,,1,P2,2,200,pedestrian/bicycle,12.050,25.000,0.500,0.000",
+    "1.80,4.50,0.000,1,1,1,100,car,10.000,20.000,1.000,0.000",
+    ",,,1,3.0,1,100,bicycle,15.000,22.000,3.000,0.000",
+    ",,,1,P2,1,100,pedestrian/bicycle,12.000,25.000,0.500,0.000",
+    "1.80,4.50,0.000,1,1,2,200,car,10.100,20.000,1.000,0.000",
+)
+
 SAME_AS_CANONICAL = {
     "extra-columns": (VEHICLE_EXTRA_COLUMNS, "vehicle", ("acc_long", "acc_lat")),
+    "prefixed-ids-spaces-leading-zero-unsorted": (
+        PEDESTRIAN_PREFIXED_SPACES_FLOATS_UNSORTED,
+        "pedestrian-prefixed-ids",
+        (),
+    ),
+    "boxless-blank-fields-reordered-columns": (
+        CHALLENGE_VEHICLE_BOXLESS_BLANKS_REORDERED,
+        "challenge-vehicle-boxless-pedestrians",
+        (),
+    ),
     "reordered-columns": (VEHICLE_REORDERED, "vehicle", ()),
     "bom-crlf-spaces-upper-case": (VEHICLE_BOM_CRLF_SPACES, "vehicle", ()),
     "float-ids-unsorted-rows": (VEHICLE_FLOAT_IDS_UNSORTED, "vehicle", ()),
@@ -131,6 +222,11 @@ CHALLENGE_PEDESTRIAN_NO_AGENT_TYPE = lines(
     "case_id,track_id,frame_id,timestamp_ms,x,y,vx,vy",
     "3,1,1,100,1.000,2.000,0.300,0.400",
 )
+
+
+def read_recording_from_text(text: str) -> Recording:
+    with tempfile.TemporaryDirectory() as folder:
+        return read_recording(write(Path(folder), text))
 
 
 def write(tmp_path: Path, text: str | bytes, name: str = "tracks.csv") -> Path:
@@ -193,6 +289,74 @@ def test_challenge_track_ids_are_per_case(
 
 
 @pytest.mark.parametrize(
+    ("text", "keys", "names"),
+    [
+        (PEDESTRIAN_PREFIXED, PEDESTRIAN_PREFIXED_KEYS, ["P1", "P12"]),
+        (CHALLENGE_PEDESTRIAN_PREFIXED, CHALLENGE_PEDESTRIAN_PREFIXED_KEYS, ["7:P1", "8:P1"]),
+        (
+            PEDESTRIAN_MIXED_PREFIXES,
+            PEDESTRIAN_MIXED_PREFIXES_KEYS,
+            ["1", "2", "B1", "P1", "P2"],
+        ),
+        (
+            CHALLENGE_VEHICLE_BOXLESS,
+            CHALLENGE_VEHICLE_BOXLESS_KEYS,
+            ["1:1", "1:3", "1:P2", "2:P2"],
+        ),
+    ],
+    ids=["pedestrian", "challenge-pedestrian", "mixed-prefixes", "challenge-vehicle"],
+)
+def test_prefixed_track_ids_are_kept_in_the_key(
+    tmp_path: Path, text: str, keys: list[AgentKey], names: list[str]
+) -> None:
+    rec, warnings = read_recording_with_warnings(write(tmp_path, text))
+    assert [t.key for t in rec.tracks] == keys == sorted(keys)
+    assert [str(t.key) for t in rec.tracks] == names
+    assert warnings == ()
+
+
+def test_mixed_prefix_tracks_keep_their_own_rows(tmp_path: Path) -> None:
+    rec = read_recording(write(tmp_path, PEDESTRIAN_MIXED_PREFIXES))
+    assert [float(t.xy_m[0, 0]) for t in rec.tracks] == [0.0, 1.0, 2.0, 3.0, 4.0]
+    assert [t.agent_type for t in rec.tracks][2:4] == [AgentType.BICYCLE, AgentType.PEDESTRIAN]
+
+
+@pytest.mark.parametrize(
+    ("text", "boxless"),
+    [
+        (CHALLENGE_VEHICLE_BOXLESS, [False, True, True, True]),
+        (VEHICLE_BOXLESS, [False, True]),
+    ],
+    ids=["challenge-vehicle", "vehicle"],
+)
+def test_empty_box_fields_give_a_track_without_heading_or_box(
+    tmp_path: Path, text: str, boxless: list[bool]
+) -> None:
+    rec, warnings = read_recording_with_warnings(write(tmp_path, text))
+    assert rec.format.has_box
+    assert [t.heading_rad is None for t in rec.tracks] == boxless
+    assert [t.length_m is None and t.width_m is None for t in rec.tracks] == boxless
+    for t in rec.tracks:
+        if t.length_m is not None:
+            assert t.heading_rad is not None and np.isfinite(t.heading_rad).all()
+        else:
+            assert not t.agent_type.is_vehicle
+            # no heading recorded: the velocity direction stands in
+            np.testing.assert_array_equal(
+                t.yaw_rad, np.arctan2(t.velocity_mps[:, 1], t.velocity_mps[:, 0])
+            )
+    assert warnings == ()  # NaN placeholders are no "box change"
+
+
+def test_empty_box_on_an_unknown_agent_type_is_accepted(tmp_path: Path) -> None:
+    text = lines(V, "1,1,100,scooter,0.000,0.000,1.000,0.000,,,")
+    rec, warnings = read_recording_with_warnings(write(tmp_path, text))
+    assert rec.tracks[0].agent_type is AgentType.OTHER and rec.tracks[0].length_m is None
+    assert len(warnings) == 1 and "'scooter'" in warnings[0]
+    assert format_recording(rec) == lines(V, "1,1,100,other,0.000,0.000,1.000,0.000,,,")
+
+
+@pytest.mark.parametrize(
     ("text", "canonical", "extra"),
     list(SAME_AS_CANONICAL.values()),
     ids=list(SAME_AS_CANONICAL),
@@ -200,11 +364,11 @@ def test_challenge_track_ids_are_per_case(
 def test_variant_reads_as_the_canonical_recording(
     tmp_path: Path, text: str, canonical: str, extra: tuple[str, ...]
 ) -> None:
-    want = read_recording(write(tmp_path, CANONICAL[canonical], "canonical.csv"))
+    want = read_recording(write(tmp_path, ROUND_TRIP[canonical], "canonical.csv"))
     got = read_recording(write(tmp_path, text))
     assert got == want
     assert got.extra_columns == extra
-    assert format_recording(got) == CANONICAL[canonical]
+    assert format_recording(got) == ROUND_TRIP[canonical]
 
 
 @pytest.mark.parametrize(
@@ -281,6 +445,119 @@ def test_read_arrays_are_read_only(tmp_path: Path) -> None:
     track = read_recording(write(tmp_path, VEHICLE)).tracks[0]
     with pytest.raises(ValueError, match="read-only"):
         track.xy_m[0, 0] = 0.0
+
+
+# ---------------------------------------------------------------------------- types
+
+
+@pytest.mark.parametrize(
+    ("key", "text"),
+    [
+        (AgentKey(None, 12), "12"),
+        (AgentKey(None, 12, "P"), "P12"),
+        (AgentKey(3, 12, "P"), "3:P12"),
+        (AgentKey(3, 12), "3:12"),
+        (AgentKey(0, 0, "Ped"), "0:Ped0"),
+    ],
+    ids=["plain", "prefixed", "case-prefixed", "case", "long-prefix"],
+)
+def test_agent_key_str_is_the_id_as_written(key: AgentKey, text: str) -> None:
+    assert str(key) == text
+
+
+def test_agent_key_keeps_its_positional_fields() -> None:
+    key = AgentKey(3, 12)
+    assert (key.case_id, key.track_id, key.prefix) == (3, 12, "")
+    assert key == AgentKey(3, 12, "") != AgentKey(3, 12, "P")
+    assert len({AgentKey(3, 12), AgentKey(3, 12, ""), AgentKey(3, 12, "P")}) == 2
+
+
+UNSORTED_KEYS = [
+    AgentKey(2, 1),
+    AgentKey(1, 5, "P"),
+    AgentKey(None, 9),
+    AgentKey(1, 10),
+    AgentKey(1, 2, "P"),
+    AgentKey(1, 3, "B"),
+    AgentKey(None, 1, "P"),
+    AgentKey(0, 7),
+]
+SORTED_KEYS = [  # case (None first), then prefix ("" first), then number (not text)
+    AgentKey(None, 9),
+    AgentKey(None, 1, "P"),
+    AgentKey(0, 7),
+    AgentKey(1, 10),
+    AgentKey(1, 3, "B"),
+    AgentKey(1, 2, "P"),
+    AgentKey(1, 5, "P"),
+    AgentKey(2, 1),
+]
+
+
+def test_agent_keys_sort_by_case_prefix_number() -> None:
+    assert sorted(UNSORTED_KEYS) == SORTED_KEYS
+    assert AgentKey(1, 2, "P") < AgentKey(1, 5, "P") <= AgentKey(1, 5, "P")
+    assert AgentKey(1, 10) > AgentKey(1, 9) and AgentKey(1, 10) >= AgentKey(1, 10)
+    assert AgentKey(None, 10**6) < AgentKey(0, 0)
+    with pytest.raises(TypeError):
+        _ = AgentKey(1, 1) < (1, 1)
+
+
+@pytest.mark.parametrize(
+    "prefix",
+    ["P1", "1", " P", "P ", "P-", "\u00c9", "_"],
+    ids=[
+        "digit-inside",
+        "digit",
+        "leading-space",
+        "trailing-space",
+        "dash",
+        "non-ascii",
+        "underscore",
+    ],
+)
+def test_agent_key_prefix_must_be_letters(prefix: str) -> None:
+    with pytest.raises(ValueError, match="prefix must be ASCII letters"):
+        AgentKey(None, 1, prefix)
+
+
+def test_agent_key_prefix_must_be_a_string() -> None:
+    with pytest.raises(ValueError, match="prefix"):
+        AgentKey(None, 1, 5)  # type: ignore[arg-type]
+
+
+_NAN_2x2 = np.array([[0.0, np.nan], [0.0, 0.0]])
+_INF_2x2 = np.array([[0.0, 0.0], [-np.inf, 0.0]])
+
+INVALID_TRACKS = {
+    "nan-position": (dict(xy_m=_NAN_2x2), "xy_m"),
+    "inf-position": (dict(xy_m=_INF_2x2), "xy_m"),
+    "nan-velocity": (dict(velocity_mps=_NAN_2x2), "velocity_mps"),
+    "inf-velocity": (dict(velocity_mps=_INF_2x2), "velocity_mps"),
+    "nan-heading": (dict(heading_rad=np.array([0.0, np.nan])), "heading_rad"),
+    "inf-heading": (dict(heading_rad=np.array([np.inf, 0.0])), "heading_rad"),
+    "zero-width": (dict(width_m=0.0), "width_m"),
+    "negative-length": (dict(length_m=-4.5), "length_m"),
+    "nan-length": (dict(length_m=math.nan), "length_m"),
+    "infinite-length": (dict(length_m=math.inf), "length_m"),
+    "length-without-width": (dict(width_m=None), "length_m and width_m"),
+    "width-without-length": (dict(length_m=None), "length_m and width_m"),
+}
+
+
+@pytest.mark.parametrize(
+    ("overrides", "field"), list(INVALID_TRACKS.values()), ids=list(INVALID_TRACKS)
+)
+def test_track_rejects_non_finite_values_and_bad_boxes(
+    overrides: dict[str, object], field: str
+) -> None:
+    with pytest.raises(ValueError, match=f"^track 4:P7: {field} "):
+        _track(key=AgentKey(4, 7, "P"), **overrides)
+
+
+def test_track_without_any_box_or_heading_is_valid() -> None:
+    track = _track(agent_type=AgentType.PEDESTRIAN, **BOXLESS)
+    assert track.heading_rad is None and track.length_m is None and track.width_m is None
 
 
 # ---------------------------------------------------------------------------- faults
@@ -388,6 +665,103 @@ MALFORMED = {
     "quoted-field-spans-lines": Bad(
         lines(PED_HEAD, ROW1, '1,2,200,"car', '",1.1,2.0,0.5,0.0'), 3, None, "spans lines"
     ),
+    "prefixed-fractional-track-id": Bad(
+        lines(PED_HEAD, ROW1, "P1.5,2,200,car,1,2,0,0"), 3, "track_id", "not a track id: 'P1.5'"
+    ),
+    "prefixed-float-track-id": Bad(
+        lines(PED_HEAD, "P1.0,1,100,car,1,2,0,0"), 2, "track_id", "not a track id: 'P1.0'"
+    ),
+    "letter-after-digits-track-id": Bad(
+        lines(PED_HEAD, ROW1, ROW2, "1P,3,300,car,1,2,0,0"), 4, "track_id", "not a track id: '1P'"
+    ),
+    "letters-only-track-id": Bad(
+        lines(PED_HEAD, "P,1,100,car,1,2,0,0"), 2, "track_id", "not a track id: 'P'"
+    ),
+    "space-inside-prefixed-track-id": Bad(
+        lines(PED_HEAD, "P 1,1,100,car,1,2,0,0"), 2, "track_id", "not a track id: 'P 1'"
+    ),
+    "non-ascii-prefix": Bad(lines(PED_HEAD, "\u00c91,1,100,car,1,2,0,0"), 2, "track_id", "not a"),
+    "prefixed-track-id-too-large": Bad(
+        lines(PED_HEAD, f"P{2**53 + 2},1,100,car,1,2,0,0"), 2, "track_id", "larger than"
+    ),
+    "prefixed-case-id": Bad(
+        lines("case_id," + PED_HEAD, "C1," + ROW1), 2, "case_id", "not a number: 'C1'"
+    ),
+    "prefixed-frame-id": Bad(lines(PED_HEAD, "1,F1,100,car,1,2,0,0"), 2, "frame_id", "'F1'"),
+    "duplicate-frame-prefixed": Bad(
+        lines(PED_HEAD, "P1,1,100,car,0,0,0,0", "1,1,100,car,0,0,0,0", "P1,1.0,100,car,0,0,0,0"),
+        4,
+        "frame_id",
+        "track P1 frame 1 already on line 2",
+    ),
+    "empty-box-on-car": Bad(
+        lines(V, "2,1,100,bicycle,0,0,0,0,,,", "1,1,100,car,0,0,0,0,,,"),
+        3,
+        "psi_rad",
+        "agent_type 'car': only non-vehicle agents may leave the box empty",
+    ),
+    "empty-box-on-truck-challenge": Bad(
+        lines("case_id," + V, "1,1,1,100,Truck,0,0,0,0,,,"), 2, "psi_rad", "agent_type 'Truck'"
+    ),
+    "empty-box-without-agent-type-column": Bad(
+        lines(
+            "track_id,frame_id,timestamp_ms,x,y,vx,vy,psi_rad,length,width", "1,1,100,0,0,0,0,,,"
+        ),
+        2,
+        "psi_rad",
+        "agent_type 'car' (the default: no agent_type column)",
+    ),
+    "empty-length-only": Bad(
+        lines(V, "1,1,100,bicycle,0,0,0,0,0.5,,0.6"),
+        2,
+        "length",
+        "empty length but psi_rad and width given",
+    ),
+    "empty-psi-only": Bad(
+        lines(V, "1,1,100,pedestrian/bicycle,0,0,0,0,,1.00,0.60"), 2, "psi_rad", "empty psi_rad"
+    ),
+    "empty-length-and-width": Bad(
+        lines(V, "1,1,100,bicycle,0,0,0,0,0.5,,"),
+        2,
+        "length",
+        "empty length and width but psi_rad given",
+    ),
+    "empty-box-field-leftmost-column-reported": Bad(
+        lines("width,length,psi_rad," + P, ",1.0,,1,1,100,bicycle,0,0,0,0"),
+        2,
+        "width",
+        "empty psi_rad and width but length given",
+    ),
+    "track-box-then-empty": Bad(
+        lines(V, "1,1,100,bicycle,0,0,0,0,0,2.00,0.80", "1,2,200,bicycle,0,0,0,0,,,"),
+        3,
+        "psi_rad",
+        "track 1 has empty psi_rad, length and width here but psi_rad, length and width on "
+        "line 2 (its first frame)",
+    ),
+    "track-empty-then-box-rows-unsorted": Bad(
+        lines(
+            "case_id," + V,
+            "1,P3,2,200,bicycle,0,0,0,0,0,2.00,0.80",
+            "1,P3,1,100,bicycle,0,0,0,0,,,",
+        ),
+        2,
+        "psi_rad",
+        "track 1:P3 has psi_rad, length and width here but empty psi_rad, length and width on "
+        "line 3 (its first frame)",
+    ),
+    "empty-box-earliest-line-wins": Bad(
+        lines(V, "1,1,100,car,0,0,0,0,,,", "1,2,200,car,oops,0,0,0,0,4.0,2.0"),
+        2,
+        "psi_rad",
+        "agent_type 'car'",
+    ),
+    "bad-box-value-before-empty-box": Bad(
+        lines(V, "1,1,100,bicycle,0,0,0,0,0,abc,2.0", "2,1,100,car,0,0,0,0,,,"),
+        2,
+        "length",
+        "not a number: 'abc'",
+    ),
     "earliest-line-wins-across-columns": Bad(
         lines(PED_HEAD, "1,1,100,car,1.0,oops,0.5,0.0", "1,2,200,car,bad,2.0,0.5,0.0"),
         2,
@@ -426,7 +800,7 @@ def test_track_file_error_is_a_value_error() -> None:
 # ---------------------------------------------------------------------------- round trips
 
 
-@pytest.mark.parametrize("text", list(CANONICAL.values()), ids=list(CANONICAL))
+@pytest.mark.parametrize("text", list(ROUND_TRIP.values()), ids=list(ROUND_TRIP))
 def test_csv_to_types_to_csv_is_byte_identical(tmp_path: Path, text: str) -> None:
     rec = read_recording(write(tmp_path, text, "in.csv"))
     out = tmp_path / "out.csv"
@@ -459,15 +833,19 @@ def recordings(draw: st.DrawFn) -> Recording:
     n_tracks = draw(st.integers(1, 4))
     keys = draw(
         st.lists(
-            st.tuples(st.integers(0, 3) if fmt.has_case else st.none(), st.integers(0, 10**6)),
+            st.tuples(
+                st.integers(0, 3) if fmt.has_case else st.none(),
+                st.integers(0, 10**6),
+                st.sampled_from(["", "", "P", "B", "Ped"]),
+            ),
             min_size=n_tracks,
             max_size=n_tracks,
             unique=True,
         )
     )
-    offsets = {case: draw(st.integers(-(10**6), 10**6)) for case, _ in keys}
+    offsets = {case: draw(st.integers(-(10**6), 10**6)) for case, _, _ in keys}
     tracks = []
-    for case, track_id in keys:
+    for case, track_id, prefix in keys:
         frames = np.array(
             sorted(draw(st.sets(st.integers(0, 200), min_size=1, max_size=12))), dtype=np.int64
         )
@@ -476,20 +854,23 @@ def recordings(draw: st.DrawFn) -> Recording:
         # the median offset of the case is what the reader measures against
         stamps = 100 * frames + offsets[case] + (jitter if n >= 3 and case is None else 0)
         grid = st.lists(_milli, min_size=2 * n, max_size=2 * n)
+        agent_type = draw(st.sampled_from(list(AgentType)))
+        # vehicle formats: a non-vehicle track may have no heading and no box
+        boxed = fmt.has_box and (agent_type.is_vehicle or draw(st.booleans()))
         tracks.append(
             Track(
-                key=AgentKey(case, track_id),
-                agent_type=draw(st.sampled_from(list(AgentType))),
+                key=AgentKey(case, track_id, prefix),
+                agent_type=agent_type,
                 frame_ids=frames,
                 timestamp_ms=stamps.astype(np.int64),
                 xy_m=np.array(draw(grid)).reshape(n, 2),
                 velocity_mps=np.array(draw(grid)).reshape(n, 2),
-                heading_rad=np.array(draw(grid)[:n]) if fmt.has_box else None,
-                length_m=draw(_centi_pos) if fmt.has_box else None,
-                width_m=draw(_centi_pos) if fmt.has_box else None,
+                heading_rad=np.array(draw(grid)[:n]) if boxed else None,
+                length_m=draw(_centi_pos) if boxed else None,
+                width_m=draw(_centi_pos) if boxed else None,
             )
         )
-    tracks.sort(key=lambda t: (t.key.case_id or 0, t.key.track_id))
+    tracks.sort(key=lambda t: t.key)
     return Recording("generated", fmt, tuple(tracks))
 
 
@@ -561,17 +942,30 @@ def _track(**overrides: object) -> Track:
     return Track(**fields)  # type: ignore[arg-type]
 
 
+def _made_nan_after_construction() -> Track:
+    track = _track()
+    track.xy_m[0, 1] = np.nan  # Track checked it when made; its arrays stay the caller's
+    return track
+
+
+BOXLESS = dict(heading_rad=None, length_m=None, width_m=None)
+
 UNWRITABLE = {
     "no-tracks": (TrackFormat.VEHICLE, (), "no tracks"),
-    "vehicle-without-box": (TrackFormat.VEHICLE, (_track(length_m=None),), "needs heading_rad"),
-    "pedestrian-with-heading": (TrackFormat.PEDESTRIAN, (_track(),), "would be lost"),
-    "nan-position": (
-        TrackFormat.VEHICLE,
-        (_track(xy_m=np.array([[0.0, np.nan], [0.0, 0.0]])),),
-        "non-finite",
+    "vehicle-without-heading": (TrackFormat.VEHICLE, (_track(heading_rad=None),), "needs heading"),
+    "boxless-car": (TrackFormat.VEHICLE, (_track(**BOXLESS),), "needs heading_rad"),
+    "boxless-truck-challenge": (
+        TrackFormat.CHALLENGE_VEHICLE,
+        (_track(key=AgentKey(1, 1), agent_type=AgentType.TRUCK, **BOXLESS),),
+        "needs heading_rad",
     ),
-    "zero-width": (TrackFormat.VEHICLE, (_track(width_m=0.0),), "> 0"),
-    "infinite-length": (TrackFormat.VEHICLE, (_track(length_m=math.inf),), "finite"),
+    "pedestrian-heading-without-box": (
+        TrackFormat.VEHICLE,
+        (_track(agent_type=AgentType.PEDESTRIAN, length_m=None, width_m=None),),
+        "needs heading_rad",
+    ),
+    "pedestrian-with-heading": (TrackFormat.PEDESTRIAN, (_track(),), "would be lost"),
+    "nan-position": (TrackFormat.VEHICLE, (_made_nan_after_construction(),), "non-finite"),
     "duplicate-key": (TrackFormat.VEHICLE, (_track(), _track()), "duplicate key"),
     "case-outside-challenge": (TrackFormat.VEHICLE, (_track(key=AgentKey(1, 1)),), "case_id"),
     "no-case-in-challenge": (TrackFormat.CHALLENGE_VEHICLE, (_track(),), "case_id"),
@@ -600,6 +994,28 @@ def test_writer_refuses_what_the_reader_would_reject_leaving_the_old_file(
         write_recording(Recording("x", fmt, tracks), path)
     assert path.read_text() == VEHICLE
     assert sorted(p.name for p in tmp_path.iterdir()) == ["tracks.csv"]  # no temporary left
+
+
+def test_writer_writes_empty_box_fields_for_a_boxless_non_vehicle_track(tmp_path: Path) -> None:
+    tracks = (
+        _track(key=AgentKey(None, 4, "P"), agent_type=AgentType.PEDESTRIAN_BICYCLE, **BOXLESS),
+        _track(),
+    )
+    text = format_recording(Recording("x", TrackFormat.VEHICLE, tracks))
+    assert text == lines(
+        V,
+        "1,1,100,car,0.000,0.000,0.000,0.000,0.000,4.50,1.80",
+        "1,2,200,car,0.000,0.000,0.000,0.000,0.000,4.50,1.80",
+        "P4,1,100,pedestrian/bicycle,0.000,0.000,0.000,0.000,,,",
+        "P4,2,200,pedestrian/bicycle,0.000,0.000,0.000,0.000,,,",
+    )
+    assert read_recording(write(tmp_path, text)).tracks == tuple(reversed(tracks))
+
+
+def test_writer_chunks_mixing_boxed_and_boxless_rows_match_one_chunk() -> None:
+    rec = read_recording_from_text(CHALLENGE_VEHICLE_BOXLESS)
+    for chunk_rows in (1, 2, 3, 100):
+        assert "".join(iter_csv_chunks(rec, chunk_rows)) == CHALLENGE_VEHICLE_BOXLESS
 
 
 def test_writer_creates_parent_folders_with_ordinary_permissions(tmp_path: Path) -> None:
