@@ -3,22 +3,25 @@
 `bench_lstm` measures, in one run on one torch thread, a frame of N agents
 (default 50) whose neighbours are the other agents within 30 m: building the
 batch from track-store arrays, one batched `predict` over all agents, N
-single-agent `predict` calls, the 5-member ensemble's one batched pass, and the
-Kalman `cv` baseline. The weights are untrained (timing does not depend on
-them). Times are medians (and 90th percentiles) over repeats, milliseconds.
+single-agent `predict` calls, the 5-member ensemble's one batched pass against
+its members one by one, the path-aligned option (one motion row per (target,
+neighbour) pair instead of per agent), and the Kalman `cv` baseline. The weights
+are untrained (timing does not depend on them). Times are medians (and 90th
+percentiles) over repeats, milliseconds.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 import torch
 
-from predictors.batch import batch_from_scene
-from predictors.ensemble import ENSEMBLE_MEMBERS
+from predictors.batch import Frame, batch_from_scene
+from predictors.ensemble import ENSEMBLE_MEMBERS, unstack_members
 from predictors.kalman import CvPredictor
 from predictors.social_lstm import LstmConfig, SocialLstm, parameter_count
 from replay.geometry import ReferencePath
@@ -83,6 +86,12 @@ def bench_lstm(
             torch.manual_seed(0)
             model = SocialLstm(config).eval()
             ensemble = SocialLstm(config, members=ENSEMBLE_MEMBERS).eval()
+            aligned_config = replace(
+                config, inputs=replace(config.inputs, frame=Frame.PATH_ALIGNED)
+            )
+            aligned = SocialLstm(aligned_config).eval()
+        aligned_batch, _ = batch_from_scene(hist, valid, paths, aligned_config.inputs)
+        members = unstack_members(ensemble)
         singles = [batch.select([i]) for i in range(len(batch))]
         s_hints = batch.path_s_m.copy()
         build = _times_ms(lambda: batch_from_scene(hist, valid, paths, config.inputs), repeats)
@@ -99,6 +108,8 @@ def bench_lstm(
         batched = _times_ms(lambda: model.predict(batch), repeats)
         single = _times_ms(lambda: [model.predict(b) for b in singles], max(repeats // 5, 5))
         ens = _times_ms(lambda: ensemble.predict_members(batch), repeats)
+        ens_seq = _times_ms(lambda: [m.predict(batch) for m in members], repeats)
+        aligned_times = _times_ms(lambda: aligned.predict(aligned_batch), repeats)
         cv = CvPredictor()
         kalman = _times_ms(lambda: cv.predict_histories(hist, valid), repeats)
         neighbours = batch.neighbour_valid.any(dim=2).sum(dim=1).double()
@@ -118,6 +129,10 @@ def bench_lstm(
             "speedup_batched_vs_single": float(np.median(single) / np.median(batched)),
             "ensemble_members": ENSEMBLE_MEMBERS,
             "ensemble_batched_ms_p50": float(np.median(ens)),
+            "ensemble_one_by_one_ms_p50": float(np.median(ens_seq)),
+            "path_aligned_batched_predict_ms_p50": float(np.median(aligned_times)),
+            "path_aligned_motion_rows": int(aligned_batch.motion_m.shape[0]),
+            "centred_motion_rows": int(batch.motion_m.shape[0]),
             "kalman_cv_ms_p50": float(np.median(kalman)),
         }
     finally:

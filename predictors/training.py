@@ -33,8 +33,8 @@ EVAL_CHUNK: Final = 2048
 class TrainConfig:
     """Optimisation settings. `QUICK_TRAIN` is the --quick preset."""
 
-    max_epochs: int = 40
-    patience_epochs: int = 6
+    max_epochs: int = 60
+    patience_epochs: int = 8
     batch_size: int = 64
     learning_rate: float = 2e-3
     weight_decay: float = 0.0
@@ -62,7 +62,8 @@ class TrainConfig:
 
 
 DEFAULT_TRAIN: Final = TrainConfig()
-QUICK_TRAIN: Final = TrainConfig(max_epochs=12, patience_epochs=3, batch_size=128)
+# About 2-3 s per epoch on 10k samples on 2 cores: a usable model in about a minute.
+QUICK_TRAIN: Final = TrainConfig(max_epochs=25, patience_epochs=4, batch_size=128)
 
 
 @dataclass(frozen=True)
