@@ -190,7 +190,8 @@ def _last_valid(xy_m: FloatArray, valid: BoolArray) -> FloatArray:
     h = valid.shape[-1]
     last = h - 1 - np.argmax(valid[:, ::-1], axis=-1)
     out = xy_m[np.arange(len(xy_m)), last]
-    return np.where(valid.any(axis=1)[:, None], out, 0.0)
+    has_valid = np.asarray(valid.any(axis=1))
+    return np.where(has_valid[:, None], out, 0.0)
 
 
 def path_s_now_m(
@@ -435,7 +436,7 @@ def batch_from_scene(
         valid,
         idx,
         candidates,
-        [paths[i] for i in idx],  # type: ignore[misc]
+        [paths[i] for i in idx],
         config,
         path_s_hint_m=hints,
     )

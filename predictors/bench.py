@@ -54,7 +54,7 @@ def bench_scene(
         path = roads[i % len(roads)]
         s_now = 5.0 + (i // len(roads)) * rng.uniform(8.0, 12.0)
         speed = rng.uniform(4.0, 14.0)
-        s = s_now - speed * FRAME_PERIOD_S * np.arange(HISTORY_FRAMES - 1, -1, -1)
+        s = s_now - speed * FRAME_PERIOD_S * np.arange(HISTORY_FRAMES - 1, -1, -1.0)
         hist[i] = path.point(s)
         paths.append(path)
     return hist, np.ones((agents, HISTORY_FRAMES), dtype=bool), paths

@@ -49,7 +49,7 @@ def stack_members(models: Sequence[SocialLstm]) -> SocialLstm:
     stacked = SocialLstm(first.config, first.normalisation, sum(m.members for m in models))
     with torch.no_grad():
         for name, param in stacked.named_parameters():
-            parts = [dict(m.named_parameters())[name] for m in models]
+            parts: list[torch.Tensor] = [dict(m.named_parameters())[name] for m in models]
             param.copy_(torch.cat(parts, dim=0))
     stacked.eval()
     return stacked

@@ -22,6 +22,7 @@ import json
 import os
 import subprocess
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, is_dataclass
 from datetime import datetime, timezone
 from enum import Enum
@@ -33,6 +34,7 @@ import torch
 
 from predictors.batch import BatchConfig
 from predictors.social_lstm import LstmConfig, Normalisation, SocialLstm
+from predictors.training import TrainingMetrics
 
 FILE_FORMAT: Final = "hybrid-predict/social-lstm"
 FORMAT_VERSION: Final = 1
@@ -222,6 +224,27 @@ def save_model(
         Path(tmp_name).unlink(missing_ok=True)
         raise
     return meta
+
+
+def save_trained(
+    path: Path | str,
+    model: SocialLstm,
+    metrics: TrainingMetrics | Sequence[TrainingMetrics],
+    extra: dict[str, Any] | None = None,
+) -> ModelMetadata:
+    """`save_model` with what training reported: one TrainingMetrics for a single
+    model (train_lstm), one per member for an ensemble (train_ensemble)."""
+    runs = [metrics] if isinstance(metrics, TrainingMetrics) else list(metrics)
+    if len(runs) != model.members:
+        raise ValueError(f"{len(runs)} training records for a model of {model.members} members")
+    return save_model(
+        path,
+        model,
+        data_fingerprint=runs[0].data_fingerprint,
+        validation=[r.as_dict() for r in runs],
+        seeds=[r.seed for r in runs],
+        extra=extra,
+    )
 
 
 def _read_payload(path: Path) -> dict[str, Any]:

@@ -269,15 +269,28 @@ class SocialLstm(nn.Module):
         members = self.predict_members(batch)
         return members.member(0) if self.members == 1 else members.mixture()
 
-    def predict_samples(self, samples: Sequence[Sample]) -> Prediction:
-        """`predict` of each sample's target (row i = samples[i]), in chunks."""
-        parts = [
-            self.predict(
-                batch_from_samples(samples[i : i + PREDICT_CHUNK], self.config.inputs, False)
-            )
+    def _sample_batches(self, samples: Sequence[Sample]) -> list[AgentBatch]:
+        if not samples:
+            raise ValueError("no samples to predict")
+        return [
+            batch_from_samples(samples[i : i + PREDICT_CHUNK], self.config.inputs, False)
             for i in range(0, len(samples), PREDICT_CHUNK)
         ]
-        return concat_predictions(parts)
+
+    def predict_samples(self, samples: Sequence[Sample]) -> Prediction:
+        """`predict` of each sample's target (row i = samples[i]), in chunks."""
+        return concat_predictions([self.predict(b) for b in self._sample_batches(samples)])
+
+    def predict_members_samples(self, samples: Sequence[Sample]) -> EnsemblePrediction:
+        """`predict_members` of each sample's target (agent i = samples[i])."""
+        parts = [self.predict_members(b) for b in self._sample_batches(samples)]
+        rho = None if parts[0].rho is None else np.concatenate([p.rho for p in parts], axis=1)
+        return EnsemblePrediction(
+            np.concatenate([p.mean_xy_m for p in parts], axis=1),
+            np.concatenate([p.std_xy_m for p in parts], axis=1),
+            rho,
+            self.name,
+        )
 
 
 def _covariance(std: np.ndarray, rho: np.ndarray | None) -> np.ndarray:

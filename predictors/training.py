@@ -31,7 +31,13 @@ EVAL_CHUNK: Final = 2048
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Optimisation settings. `QUICK_TRAIN` is the --quick preset."""
+    """Optimisation settings. `QUICK_TRAIN` is the --quick preset.
+
+    torch_threads: torch's intra-op threads while training (restored afterwards),
+    0 to leave torch's setting. One by default: this model's tensors are small,
+    and on a busy 2-core machine two threads ran 4-6x slower than one.
+    Determinism holds for a fixed seed and thread count.
+    """
 
     max_epochs: int = 60
     patience_epochs: int = 8
@@ -41,6 +47,7 @@ class TrainConfig:
     grad_clip_norm: float = 5.0
     min_improvement_m: float = 1e-3
     lr_decay_per_epoch: float = 0.95
+    torch_threads: int = 1
 
     def __post_init__(self) -> None:
         for name in ("max_epochs", "batch_size"):
@@ -55,6 +62,8 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.weight_decay < 0 or self.min_improvement_m < 0:
             raise ValueError("TrainConfig.weight_decay and min_improvement_m must be >= 0")
+        if self.torch_threads < 0:
+            raise ValueError(f"TrainConfig.torch_threads must be >= 0, got {self.torch_threads}")
         if not 0 < self.lr_decay_per_epoch <= 1:
             raise ValueError(
                 f"TrainConfig.lr_decay_per_epoch must be in (0, 1], got {self.lr_decay_per_epoch}"
@@ -92,6 +101,7 @@ class TrainingMetrics:
     best_epoch: int
     stopped_early: bool
     seconds: float
+    train_config: TrainConfig = DEFAULT_TRAIN
 
     @property
     def best(self) -> EpochMetrics:
@@ -258,52 +268,14 @@ def train_lstm_on_batches(
     stream = _stream(progress)
     bar = Progress(stream, label, tc.max_epochs)
     start_time = time.perf_counter()
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        model = SocialLstm(config, norm)
-        generator = torch.Generator().manual_seed(seed)
-        optimiser = torch.optim.Adam(
-            model.parameters(), lr=tc.learning_rate, weight_decay=tc.weight_decay
-        )
-        scheduler = torch.optim.lr_scheduler.ExponentialLR(optimiser, tc.lr_decay_per_epoch)
-        epochs: list[EpochMetrics] = []
-        best_state = {k: v.clone() for k, v in model.state_dict().items()}
-        best_ade, best_epoch, stale = math.inf, 0, 0
-        n = len(train_batch)
-        n_batches = math.ceil(n / tc.batch_size)
-        for epoch in range(tc.max_epochs):
-            t0 = time.perf_counter()
-            model.train()
-            order = torch.randperm(n, generator=generator).numpy()
-            total = 0.0
-            for j in range(n_batches):
-                part = train_batch.select(order[j * tc.batch_size : (j + 1) * tc.batch_size])
-                assert part.future_m is not None
-                loss = model(part).nll(part.future_m).mean()
-                optimiser.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip_norm)
-                optimiser.step()
-                total += float(loss.detach()) * len(part)
-                bar.batch(epoch, j + 1, n_batches, total / min((j + 1) * tc.batch_size, n))
-            scheduler.step()
-            model.eval()
-            val = evaluate(model, val_batch)
-            metrics = EpochMetrics(
-                epoch, total / n, val.nll, val.ade_m, val.fde_m, time.perf_counter() - t0
-            )
-            epochs.append(metrics)
-            improved = val.ade_m < best_ade - tc.min_improvement_m
-            if improved or not math.isfinite(best_ade):
-                best_ade, best_epoch, stale = val.ade_m, epoch, 0
-                best_state = {k: v.clone() for k, v in model.state_dict().items()}
-            else:
-                stale += 1
-            bar.epoch(metrics, improved)
-            if stale >= tc.patience_epochs:
-                break
-        model.load_state_dict(best_state)
-        model.eval()
+    previous_threads = torch.get_num_threads()
+    if tc.torch_threads:
+        torch.set_num_threads(tc.torch_threads)
+    try:
+        with torch.random.fork_rng(devices=[]):
+            model, epochs, best_epoch = _fit(train_batch, val_batch, config, norm, seed, tc, bar)
+    finally:
+        torch.set_num_threads(previous_threads)
     result = TrainingMetrics(
         seed=seed,
         train_samples=len(train_batch),
@@ -313,5 +285,65 @@ def train_lstm_on_batches(
         best_epoch=best_epoch,
         stopped_early=len(epochs) < tc.max_epochs,
         seconds=time.perf_counter() - start_time,
+        train_config=tc,
     )
     return model, result
+
+
+def _fit(
+    train_batch: AgentBatch,
+    val_batch: AgentBatch,
+    config: LstmConfig,
+    norm: Normalisation,
+    seed: int,
+    tc: TrainConfig,
+    bar: Progress,
+) -> tuple[SocialLstm, list[EpochMetrics], int]:
+    """The training loop (inside the caller's forked RNG): returns the model with
+    the best epoch's weights, every epoch's metrics and the best epoch."""
+    torch.manual_seed(seed)
+    model = SocialLstm(config, norm)
+    generator = torch.Generator().manual_seed(seed)
+    optimiser = torch.optim.Adam(
+        model.parameters(), lr=tc.learning_rate, weight_decay=tc.weight_decay
+    )
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimiser, tc.lr_decay_per_epoch)
+    epochs: list[EpochMetrics] = []
+    best_state = {k: v.clone() for k, v in model.state_dict().items()}
+    best_ade, best_epoch, stale = math.inf, 0, 0
+    n = len(train_batch)
+    n_batches = math.ceil(n / tc.batch_size)
+    for epoch in range(tc.max_epochs):
+        t0 = time.perf_counter()
+        model.train()
+        order = torch.randperm(n, generator=generator).numpy()
+        total = 0.0
+        for j in range(n_batches):
+            part = train_batch.select(order[j * tc.batch_size : (j + 1) * tc.batch_size])
+            assert part.future_m is not None
+            loss = model(part).nll(part.future_m).mean()
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip_norm)
+            optimiser.step()
+            total += float(loss.detach()) * len(part)
+            bar.batch(epoch, j + 1, n_batches, total / min((j + 1) * tc.batch_size, n))
+        scheduler.step()
+        model.eval()
+        val = evaluate(model, val_batch)
+        metrics = EpochMetrics(
+            epoch, total / n, val.nll, val.ade_m, val.fde_m, time.perf_counter() - t0
+        )
+        epochs.append(metrics)
+        improved = val.ade_m < best_ade - tc.min_improvement_m
+        if improved or not math.isfinite(best_ade):
+            best_ade, best_epoch, stale = val.ade_m, epoch, 0
+            best_state = {k: v.clone() for k, v in model.state_dict().items()}
+        else:
+            stale += 1
+        bar.epoch(metrics, improved)
+        if stale >= tc.patience_epochs:
+            break
+    model.load_state_dict(best_state)
+    model.eval()
+    return model, epochs, best_epoch

@@ -18,8 +18,10 @@ from predictors.model_io import (
     load_model,
     read_metadata,
     save_model,
+    save_trained,
 )
 from predictors.social_lstm import LstmConfig, Normalisation, SocialLstm
+from predictors.training import TrainConfig, train_lstm
 
 CONFIG = LstmConfig(embedding_size=8, hidden_size=16, pooling_size=16, path_size=16, head_size=32)
 NORM = Normalisation(position_scale_m=11.5, step_scale_m=0.7)
@@ -177,3 +179,20 @@ def test_truncated_and_foreign_files_are_refused(tmp_path: Path) -> None:
     torch.save({"format": FILE_FORMAT, "thing": np.random.default_rng(0)}, pickled)
     with pytest.raises(ModelFileError, match="weights-only"):  # arbitrary objects never load
         load_model(pickled)
+
+
+def test_save_trained_records_what_training_reported(tmp_path: Path) -> None:
+    train, val = make_samples(20, seed=1), make_samples(5, seed=2)
+    model, metrics = train_lstm(
+        train, val, CONFIG, seed=4, train_config=TrainConfig(max_epochs=2), progress=False
+    )
+    path = tmp_path / "trained.pt"
+    save_trained(path, model, metrics, extra={"experiment": "I"})
+    loaded, meta = load_model(path)
+    assert meta.seeds == (4,) and meta.data_fingerprint == metrics.data_fingerprint
+    assert meta.validation[0]["best_val_ade_m"] == metrics.best_val_ade_m
+    assert meta.validation[0]["train_config"]["max_epochs"] == 2
+    assert meta.normalisation == model.normalisation and meta.extra == {"experiment": "I"}
+    assert loaded.predict_samples(val) == model.predict_samples(val)
+    with pytest.raises(ValueError, match="2 training records"):
+        save_trained(path, model, [metrics, metrics])

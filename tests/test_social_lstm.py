@@ -278,6 +278,7 @@ def test_nll_decreases_and_the_model_learns(samples: list, val_samples: list) ->
 def test_training_is_deterministic_for_a_seed(samples: list, val_samples: list) -> None:
     torch.manual_seed(123)
     before = torch.rand(1)
+    threads = torch.get_num_threads()
     runs = [
         train_lstm(samples, val_samples, SMALL, seed=s, train_config=FAST_TRAIN, progress=False)
         for s in (7, 7, 8)
@@ -289,6 +290,7 @@ def test_training_is_deterministic_for_a_seed(samples: list, val_samples: list) 
     assert not torch.equal(m1.state_dict()["head_out.weight"], m3.state_dict()["head_out.weight"])
     torch.manual_seed(123)
     assert torch.equal(torch.rand(1), before)  # global RNG left as it was
+    assert torch.get_num_threads() == threads  # and torch's thread count
     assert r1.data_fingerprint and r1.train_samples == len(samples)
 
 
@@ -346,6 +348,8 @@ def test_ensemble_members_differ_and_run_in_one_pass(samples: list, val_samples:
         alone = single.predict(batch)
         np.testing.assert_allclose(alone.mean_xy_m, members.mean_xy_m[j], atol=1e-4)
         np.testing.assert_allclose(alone.std_xy_m, members.std_xy_m[j], atol=1e-4)
+    by_samples = ensemble.predict_members_samples(val_samples)
+    np.testing.assert_array_equal(by_samples.mean_xy_m, members.mean_xy_m)
     restacked = stack_members(unstack_members(ensemble))
     assert restacked.predict_members(batch).mean_xy_m == pytest.approx(members.mean_xy_m)
     mixture = ensemble.predict(batch)
