@@ -7,8 +7,13 @@ target's current position, world axes, as the paper):
    agent's H-step history as per-step features (position relative to the
    agent's own last position / position_scale_m, step displacement /
    step_scale_m) -> Linear + ReLU -> LSTM; the hidden state after the last
-   step encodes the agent's motion. (For the target, "relative to its own last
-   position" is exactly the paper's target-centred coordinates.)
+   step encodes the agent's motion; a step that is not valid (a neighbour that
+   entered late) leaves the LSTM state unchanged. For the target, "relative to
+   its own last position" is exactly the paper's target-centred coordinates;
+   for a neighbour its position relative to the target enters at pooling. In
+   the default centred frame these features do not depend on the target, so
+   the batch encodes each agent of a frame once (predictors.batch), which is
+   what makes a 50-agent frame one small forward pass.
 2. social pooling: for each neighbour, an MLP of (its current position
    relative to the target, its last step, its hidden state) -> ReLU, then a
    max over the neighbours (the Social-GAN form of social pooling: no grid,
@@ -59,7 +64,10 @@ LOG_2PI: Final = math.log(2.0 * math.pi)
 @dataclass(frozen=True)
 class LstmConfig:
     """Architecture and inputs of the social LSTM. Defaults run and are the
-    paper's form: centred world-axes frame, independent per-axis Gaussians."""
+    paper's form: the centred frame with world axes (not rotation invariant: the
+    model sees absolute headings, as the paper's did; inputs.frame =
+    Frame.PATH_ALIGNED is the rotation-invariant option) and independent
+    per-axis Gaussians (correlated=True adds rho)."""
 
     inputs: BatchConfig = field(default_factory=BatchConfig)
     history_frames: int = HISTORY_FRAMES

@@ -152,6 +152,10 @@ def test_scene_arrays_give_the_same_batch_as_samples() -> None:
     a, b = model.predict(scene_batch), model.predict(sample_batch)
     np.testing.assert_allclose(a.mean_xy_m, b.mean_xy_m, atol=1e-4)
     np.testing.assert_allclose(a.std_xy_m, b.std_xy_m, atol=1e-4)
+    # Selecting targets out of a scene batch keeps the rows they share.
+    sub = scene_batch.select([2, 0])
+    assert sub.motion_m.shape[0] <= 4
+    np.testing.assert_allclose(model.predict(sub).mean_xy_m, a.mean_xy_m[[2, 0]], atol=1e-5)
 
 
 def test_scene_hints_reproduce_the_projected_arc_length() -> None:
