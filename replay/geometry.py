@@ -20,6 +20,7 @@ far part of the path.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Final
 
 import numpy as np
@@ -185,9 +186,9 @@ class ReferencePath:
     def end_s_m(self) -> float:
         return float(self.s_m[-1])
 
-    @property
+    @cached_property
     def _segment_tangent(self) -> FloatArray:
-        """(P-1, 2) unit tangents of the segments."""
+        """(P-1, 2) unit tangents of the segments (computed once per path)."""
         seg = np.diff(self.xy_m, axis=0)
         return seg / np.hypot(seg[:, 0], seg[:, 1])[:, None]
 
