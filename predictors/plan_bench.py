@@ -1,0 +1,141 @@
+"""Planner benchmarks (DESIGN.md section 6): parametrised vs rebuilt cvxpy problem,
+the stacked solve, and the IRL fit, measured in one run on this machine.
+
+The agents are constructed in the run itself (seeded): a mix of free-road agents,
+followers of a slower leader and agents approaching a stop line, on a curved
+path. The IRL demonstrations are drawn from the max-ent Gaussian about the
+max-ent distribution for known weights, as in tests/test_irl.py.
+"""
+
+from __future__ import annotations
+
+import time
+from statistics import median
+
+import numpy as np
+
+from predictors.irl import Demonstrations, IrlConfig, fit_demonstrations, sample_max_ent
+from predictors.plan_config import CostWeights, PlannerConfig, QpSolver, default_weights
+from predictors.plan_features import FeatureTerms, PlanRequest, feature_terms
+from predictors.plan_qp import PlanQp
+from predictors.planner import PlanningPredictor
+from replay.geometry import ReferencePath
+
+_PATH = ReferencePath.from_polyline(
+    "bench",
+    np.array([[0.0, 0.0], [120.0, 0.0], [200.0, 40.0], [240.0, 120.0]]),
+    12.0,
+    stop_s_m=(260.0,),
+)
+
+
+def bench_requests(count: int, seed: int = 0) -> list[PlanRequest]:
+    """`count` agents: free road, behind a slower leader, or before the stop line."""
+    rng = np.random.default_rng(seed)
+    steps = np.arange(31) * 0.1
+    out = []
+    for i in range(count):
+        v0 = float(rng.uniform(3.0, 13.0))
+        if i % 3 == 0:
+            out.append(PlanRequest(_PATH, float(rng.uniform(20, 150)), 0.0, v0, 0.0, 4.5))
+        elif i % 3 == 1:
+            s0, lead_v = float(rng.uniform(20, 150)), max(v0 - float(rng.uniform(0, 4)), 0.0)
+            lead = s0 + 4.5 + float(rng.uniform(2, 14)) + lead_v * steps
+            out.append(
+                PlanRequest(
+                    _PATH,
+                    s0,
+                    0.0,
+                    v0,
+                    0.0,
+                    4.5,
+                    ahead_s_m=lead[None],
+                    ahead_valid=np.ones((1, 31), bool),
+                    ahead_length_m=np.array([4.5]),
+                )
+            )
+        else:
+            s0 = 260.0 - float(rng.uniform(8, 40))
+            out.append(PlanRequest(_PATH, s0, 0.0, v0, 0.0, 4.5, stop_s_m=260.0))
+    return out
+
+
+def _per_agent_s(qp_for: object, terms: FeatureTerms, weights: CostWeights, repeats: int) -> float:
+    """Median over repeats of the mean wall time of one-agent solves."""
+    rounds = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for i in range(len(terms)):
+            qp = qp_for() if callable(qp_for) else qp_for
+            qp.solve(terms.subset(np.arange(i, i + 1)), weights.effective_theta)
+        rounds.append((time.perf_counter() - start) / len(terms))
+    return median(rounds)
+
+
+def demonstrations_from_planner(
+    requests: list[PlanRequest], weights: CostWeights, config: PlannerConfig, seed: int = 0
+) -> Demonstrations:
+    """Futures drawn exactly from the max-ent distribution exp(-C) of the requests
+    (irl.sample_max_ent), keeping the agents whose planner optimum binds no
+    constraint and whose draw honours the constraints (the IRL likelihood leaves
+    constraints out)."""
+    out = PlanningPredictor(config, weights).plan(requests)
+    terms = feature_terms(requests, config)
+    x_opt = out.s_m - np.array([r.s0_m for r in requests])[:, None]
+    x = sample_max_ent(terms, weights.effective_theta, np.random.default_rng(seed))
+    feasible = np.all(np.diff(x, axis=1, prepend=0.0) >= 0, axis=1) & np.all(
+        x < terms.stop_bound_m, 1
+    )
+    keep = np.flatnonzero(np.all(x_opt < terms.stop_bound_m - 1e-3, 1) & feasible)
+    return Demonstrations(terms.subset(keep), x[keep], np.zeros_like(x[keep]))
+
+
+def bench_planner(
+    agents: int = 20, repeats: int = 10, irl_samples: int = 600, seed: int = 0
+) -> dict[str, float]:
+    """Seconds (and ratios) measured in one run:
+
+    per_agent_parametrised_s   one agent, the DPP problem built once, re-solved
+    per_agent_rebuilt_s        one agent, a new problem built (and compiled) per solve
+    rebuild_speedup            their ratio
+    per_agent_stacked_s        `agents` agents in one stacked solve, per agent (OSQP)
+    per_agent_stacked_clarabel_s   the same with Clarabel
+    irl_fit_s                  fit_demonstrations on irl_samples demonstrations
+    irl_max_rel_error          max_k |theta_k fitted / true - 1| on those
+    """
+    config = PlannerConfig()
+    weights = default_weights(config)
+    requests = bench_requests(agents, seed)
+    terms = feature_terms(requests, config)
+    single = PlanQp(1, config)
+    single.solve(terms.subset(np.arange(1)), weights.effective_theta)  # compile once
+    parametrised = _per_agent_s(single, terms, weights, repeats)
+    rebuilt = _per_agent_s(lambda: PlanQp(1, config), terms, weights, max(repeats // 5, 1))
+    report = {
+        "agents": float(agents),
+        "per_agent_parametrised_s": parametrised,
+        "per_agent_rebuilt_s": rebuilt,
+        "rebuild_speedup": rebuilt / parametrised,
+    }
+    # a new batch of agents per stacked solve, so that warm starts are not flattered
+    theta = weights.effective_theta
+    batches = feature_terms(bench_requests(agents * (repeats + 1), seed + 2), config)
+    for name, solver in (("", QpSolver.OSQP), ("_clarabel", QpSolver.CLARABEL)):
+        stacked = PlanQp(agents, PlannerConfig(slots=agents, solver=solver))
+        times = [
+            stacked.solve(
+                batches.subset(np.arange(i * agents, (i + 1) * agents)), theta
+            ).solve_time_s
+            for i in range(repeats + 1)
+        ]
+        report[f"per_agent_stacked{name}_s"] = median(times[1:]) / agents  # [0] compiles
+    demos = demonstrations_from_planner(
+        bench_requests(irl_samples, seed + 1), weights, config, seed
+    )
+    fit = fit_demonstrations(demos, IrlConfig(planner=config))
+    report["irl_samples"] = float(len(demos))
+    report["irl_fit_s"] = fit.fit_time_s
+    report["irl_max_rel_error"] = float(
+        np.max(np.abs(fit.weights.effective_theta / weights.effective_theta - 1.0))
+    )
+    return report

@@ -1,0 +1,223 @@
+"""The planning-based predictor (paper Appendix A; DESIGN.md section 3).
+
+Each agent's future is planned along its reference path: the decision variable
+is x (T,), the arc length travelled at steps 1..T, and the prediction minimises
+C(x) = sum_k w_k f_k(x) over the features of predictors/plan_features.py
+(speed vs limit, IDM headway, acceleration^2, jerk^2, a squared-hinge safety
+surrogate, goal) subject to v >= 0 and not passing a stop line the agent must
+still stop at, by the parametrised cvxpy QP of predictors/plan_qp.py.
+
+Outputs. Positions are path.point(s0 + x_t, d_t) with the lateral offset decaying
+back to the path, d_t = d0 exp(-t / lateral_decay_s). Uncertainty is the max-ent
+distribution P(x) ~ exp(-C(x)) (beta folded into theta): for the quadratic cost
+(the hinge's active set fixed at the plan: a Laplace approximation) a Gaussian
+with precision Lambda = Hessian of C; the std along the path is
+sqrt(diag(Lambda^-1)) (the truncation by the constraints is ignored, so it is
+conservative near a stop line); the lateral std is CostWeights.lateral_std_m
+(fitted on training residuals of d by predictors/irl.py). Both are rotated into
+x/y by the path heading at each predicted point; the x/y correlation is dropped
+(the wire carries per-axis stds).
+
+Fallback. Where the solver fails (infeasible, numerical trouble, iteration or
+time limit, or a solution that breaks a constraint) the agent's prediction is
+its IDM roll-out along the path behind the nearest agent ahead and the stop
+line, flagged PlanStatus.FALLBACK_IDM; `predict` and `plan` never raise for a
+solver failure. A stacked solve that fails is retried agent by agent so that one
+bad agent does not take its 19 slot-mates down with it.
+
+Entry points: `predict(samples)` (neighbours predicted first, predictors/plan_scene.py)
+and `plan(requests)`, which takes PlanRequests (raw Frenet state, path, agents
+ahead, stop line) from a caller that has no Samples (the streaming service).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+from predictors.plan_config import (
+    FEATURE_NAMES,
+    CostWeights,
+    PlannerConfig,
+    QpSolver,
+    default_weights,
+)
+from predictors.plan_features import (
+    FeatureTerms,
+    PlanRequest,
+    feature_terms,
+    lateral_offsets_m,
+)
+from predictors.plan_qp import PlanQp, QpResult
+from predictors.plan_scene import target_requests
+from replay.arrays import FloatArray
+from replay.types import Sample
+
+__all__ = [
+    "FEATURE_NAMES",
+    "CostWeights",
+    "PlanPrediction",
+    "PlanRequest",
+    "PlanStatus",
+    "PlannerConfig",
+    "PlanningPredictor",
+    "QpSolver",
+    "default_weights",
+]
+
+
+class PlanStatus(str, Enum):
+    """How an agent's prediction was made."""
+
+    OPTIMAL = "optimal"
+    OPTIMAL_INACCURATE = (
+        "optimal_inaccurate"  # solver stopped short of its tolerance; constraints hold
+    )
+    FALLBACK_IDM = "fallback_idm"  # solver failed: IDM roll-out along the path
+
+
+@dataclass(frozen=True, eq=False)
+class PlanPrediction:
+    """Predictions of B agents over T steps.
+
+    mean_xy_m (B, T, 2) world positions; std_xy_m (B, T, 2) per-axis stds; s_m (B, T)
+    arc length on each agent's path; std_s_m (B, T) its std; status (B,);
+    solver_status (B,) the solver's own word per agent (cvxpy status, or the
+    error); solve_time_s the time spent in QP solves; total_time_s the whole call.
+    """
+
+    mean_xy_m: FloatArray
+    std_xy_m: FloatArray
+    s_m: FloatArray
+    std_s_m: FloatArray
+    status: tuple[PlanStatus, ...]
+    solver_status: tuple[str, ...]
+    solve_time_s: float
+    total_time_s: float
+
+    def __len__(self) -> int:
+        return int(self.mean_xy_m.shape[0])
+
+
+class PlanningPredictor:
+    """Plans agents' futures with the learned cost (module docstring). The QPs (one
+    of `config.slots` agents, one of a single agent) are built once here."""
+
+    def __init__(
+        self, config: PlannerConfig | None = None, weights: CostWeights | None = None
+    ) -> None:
+        config = PlannerConfig() if config is None else config
+        self.config = config
+        self.weights = default_weights(config) if weights is None else weights
+        if self.weights.lateral_std_m.shape != (config.horizon_steps,):
+            raise ValueError(
+                f"weights.lateral_std_m is {self.weights.lateral_std_m.shape}, "
+                f"want ({config.horizon_steps},)"
+            )
+        self.single_qp = PlanQp(1, config)
+        self.stacked_qp = PlanQp(config.slots, config) if config.slots > 1 else self.single_qp
+
+    # ---- public ---------------------------------------------------------------
+
+    def predict(self, samples: Sequence[Sample]) -> PlanPrediction:
+        """Predict each sample's target, its neighbours predicted first."""
+        start = time.perf_counter()
+        requests = self.requests(samples)
+        out = self.plan(requests)
+        return dataclasses.replace(out, total_time_s=time.perf_counter() - start)
+
+    def requests(self, samples: Sequence[Sample]) -> list[PlanRequest]:
+        """The targets' PlanRequests, neighbours predicted (predictors/plan_scene.py)."""
+        return target_requests(
+            samples, self.config, lambda reqs: self.solve(feature_terms(reqs, self.config))[0]
+        )
+
+    def plan(self, requests: Sequence[PlanRequest]) -> PlanPrediction:
+        """Plan each request (raw Frenet state on its path)."""
+        start = time.perf_counter()
+        terms = feature_terms(list(requests), self.config)
+        x, status, solver_status, solve_time = self.solve(terms)
+        std_s = self.std_along_path_m(terms, x)
+        xy, std_xy = self._to_world(list(requests), x, std_s)
+        s = np.array([r.s0_m for r in requests]).reshape(-1, 1) + x
+        return PlanPrediction(
+            mean_xy_m=xy,
+            std_xy_m=std_xy,
+            s_m=s,
+            std_s_m=std_s,
+            status=status,
+            solver_status=solver_status,
+            solve_time_s=solve_time,
+            total_time_s=time.perf_counter() - start,
+        )
+
+    def solve(
+        self, terms: FeatureTerms
+    ) -> tuple[FloatArray, tuple[PlanStatus, ...], tuple[str, ...], float]:
+        """Arc lengths travelled x (B, T), statuses, solver statuses and solve time for
+        B agents' terms: chunks of `slots` solved stacked (or one by one when small),
+        a failed stack retried one by one, failures replaced by the IDM roll-out."""
+        b, steps = len(terms), self.config.horizon_steps
+        x = np.full((b, steps), np.nan)
+        solver_status = [""] * b
+        solve_time = 0.0
+        for lo in range(0, b, self.config.slots):
+            rows = np.arange(lo, min(lo + self.config.slots, b))
+            if len(rows) >= self.config.stack_min_agents and self.stacked_qp is not self.single_qp:
+                res = self._solve_rows(self.stacked_qp, rows, terms)
+                solve_time += res.solve_time_s
+                if res.solved.all():
+                    x[rows] = res.x_m
+                    for i in rows:
+                        solver_status[i] = res.status
+                    continue
+            for i in rows:
+                res = self._solve_rows(self.single_qp, np.array([i]), terms)
+                solve_time += res.solve_time_s
+                x[i], solver_status[i] = res.x_m[0], res.status
+        failed = ~np.all(np.isfinite(x), axis=1)
+        x[failed] = terms.idm_s_m[failed]
+        status = tuple(
+            PlanStatus.FALLBACK_IDM
+            if failed[i]
+            else PlanStatus.OPTIMAL
+            if solver_status[i] == "optimal"
+            else PlanStatus.OPTIMAL_INACCURATE
+            for i in range(b)
+        )
+        return x, status, tuple(solver_status), solve_time
+
+    def std_along_path_m(self, terms: FeatureTerms, x_m: FloatArray) -> FloatArray:
+        """(B, T) marginal std of the max-ent Gaussian along the path at plans x_m (B, T)."""
+        if len(terms) == 0:
+            return np.zeros((0, self.config.horizon_steps))
+        precision = terms.precision(self.weights.effective_theta, x_m)
+        cov = np.linalg.inv(precision)
+        return np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
+
+    # ---- internals ------------------------------------------------------------
+
+    def _solve_rows(self, qp: PlanQp, rows: np.ndarray, terms: FeatureTerms) -> QpResult:
+        return qp.solve(terms.subset(rows), self.weights.effective_theta)
+
+    def _to_world(
+        self, requests: list[PlanRequest], x_m: FloatArray, std_s_m: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        b, steps = x_m.shape
+        xy = np.empty((b, steps, 2))
+        std = np.empty((b, steps, 2))
+        sd2 = self.weights.lateral_std_m**2
+        for i, r in enumerate(requests):
+            s = r.s0_m + x_m[i]
+            xy[i] = r.path.point(s, lateral_offsets_m(r.d0_m, self.config))
+            heading = r.path.heading_rad(s)
+            c2, s2 = np.cos(heading) ** 2, np.sin(heading) ** 2
+            ss2 = std_s_m[i] ** 2
+            std[i, :, 0] = np.sqrt(c2 * ss2 + s2 * sd2)
+            std[i, :, 1] = np.sqrt(s2 * ss2 + c2 * sd2)
+        return xy, std

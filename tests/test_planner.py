@@ -1,0 +1,266 @@
+"""The planning-based predictor: constructed cases, DPP, fallback, shapes."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from plan_cases import (
+    CAR_LENGTH_M,
+    CURVED,
+    LIMIT_MPS,
+    PARALLEL,
+    STRAIGHT,
+    Mover,
+    make_sample,
+    speeds_mps,
+)
+
+from predictors.idm import IdmConfig, desired_gap_m
+from predictors.plan_bench import bench_planner
+from predictors.plan_config import SAFETY, CostWeights, PlannerConfig, default_weights
+from predictors.plan_features import PlanRequest, feature_terms
+from predictors.plan_qp import PlanQp
+from predictors.plan_scene import NeighbourModel, neighbour_models
+from predictors.planner import PlanningPredictor, PlanStatus
+from replay.geometry import ReferencePath
+
+STOP_S_M = 108.0
+STOP_PATH = ReferencePath.from_polyline(
+    "stop", np.array([[0.0, 0.0], [400.0, 0.0]]), LIMIT_MPS, stop_s_m=(STOP_S_M,)
+)
+DT = 0.1
+
+
+@pytest.fixture(scope="module")
+def predictor() -> PlanningPredictor:
+    return PlanningPredictor()
+
+
+# ---- the problem -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("slots", [1, 20])
+def test_problem_is_dpp_and_names_its_objects(slots: int) -> None:
+    qp = PlanQp(slots, PlannerConfig())
+    assert qp.problem.is_dpp()
+    assert all(p.name().endswith("_param") for p in qp.problem.parameters())
+    assert {v.name() for v in qp.problem.variables()} == {"s_var", "v_var", "a_var", "j_var"}
+    assert qp.s_var.shape == (slots, 30)
+
+
+def test_qp_optimum_is_the_mean_of_the_max_ent_gaussian(predictor: PlanningPredictor) -> None:
+    """With no constraint binding, the QP's optimum solves the Gaussian's normal
+    equations Q x = q built independently from the feature terms."""
+    lead = 30.0 + 5.0 * DT * np.arange(31)
+    requests = [
+        PlanRequest(STRAIGHT, 10.0, 0.0, 6.0, 0.5),
+        PlanRequest(
+            STRAIGHT,
+            10.0,
+            0.0,
+            8.0,
+            0.0,
+            CAR_LENGTH_M,
+            ahead_s_m=lead[None],
+            ahead_valid=np.ones((1, 31), bool),
+            ahead_length_m=np.array([CAR_LENGTH_M]),
+        ),
+    ]
+    out = predictor.plan(requests)
+    assert out.status == (PlanStatus.OPTIMAL, PlanStatus.OPTIMAL)
+    terms = feature_terms(requests, predictor.config)
+    x = out.s_m - 10.0
+    w = predictor.weights.effective_theta[None, :, None] * terms.laplace_mask(x)
+    ops = terms.full_operators()
+    q_mat = np.einsum("bkti,bkt,bktj->bij", ops, w, ops)
+    q_vec = np.einsum("bkti,bkt->bi", ops, w * terms.target_m)
+    assert terms.mask[1, SAFETY].any()  # the follower's hinge is in play
+    np.testing.assert_allclose(x, np.linalg.solve(q_mat, q_vec[..., None])[..., 0], atol=0.03)
+
+
+# ---- constructed cases ---------------------------------------------------------------
+
+FREE_ROAD = {"below_limit": 6.0, "above_limit": 13.5, "at_rest": 0.0}
+
+
+@pytest.mark.parametrize("v0", FREE_ROAD.values(), ids=list(FREE_ROAD))
+def test_free_road_agent_converges_to_the_speed_limit(
+    predictor: PlanningPredictor, v0: float
+) -> None:
+    out = predictor.predict([make_sample(Mover(STRAIGHT, 50.0, v0))])
+    assert out.status == (PlanStatus.OPTIMAL,)
+    v = speeds_mps(50.0, out.s_m[0])
+    gap = np.abs(v - LIMIT_MPS)
+    assert gap[-1] < 0.5 * abs(v0 - LIMIT_MPS)
+    assert np.all(np.diff(gap[: len(gap) // 2]) < 0)  # closes in steadily at first
+    assert gap[-1] < 2.0 if v0 == 0.0 else gap[-1] < 0.6
+
+
+def test_stop_line_within_reach_is_never_passed(predictor: PlanningPredictor) -> None:
+    out = predictor.predict([make_sample(Mover(STOP_PATH, 100.0, 5.0))])
+    assert out.status == (PlanStatus.OPTIMAL,)
+    s = out.s_m[0]
+    v = speeds_mps(100.0, s)
+    assert np.all(s <= STOP_S_M + 1e-3)
+    assert STOP_S_M - s[-1] < 0.5  # it reaches the line ...
+    assert v[-1] < 1.5 and np.all(np.diff(v) < 0)  # ... braking all the way
+    assert np.all(v >= -1e-3)
+
+
+def test_agent_already_stopped_at_the_line_goes_on(predictor: PlanningPredictor) -> None:
+    """The documented rule: an agent seen at rest within stop_zone_m before the line has
+    made its stop and may pass it."""
+    out = predictor.predict([make_sample(Mover(STOP_PATH, STOP_S_M - 1.0, 0.0))])
+    assert out.s_m[0, -1] > STOP_S_M + 5.0
+    moving = predictor.predict([make_sample(Mover(STOP_PATH, STOP_S_M - 1.0, 3.0))])
+    assert np.all(moving.s_m[0] <= STOP_S_M + 1e-3)  # still rolling: it must stop
+
+
+def test_follower_keeps_its_distance_behind_a_slow_leader(predictor: PlanningPredictor) -> None:
+    leader = Mover(STRAIGHT, 75.0, 5.0)
+    follower = Mover(STRAIGHT, 50.0, 9.0)
+    out = predictor.predict([make_sample(follower, (leader,)), make_sample(follower)])
+    s, s_free = out.s_m
+    v = speeds_mps(50.0, s)
+    lead_s = leader.s_at(DT * np.arange(1, 31))
+    gap = lead_s - CAR_LENGTH_M - s
+    wanted = desired_gap_m(v, v - leader.v0_mps, IdmConfig())
+    assert np.all(gap >= 0.8 * wanted)
+    assert v[-1] < 7.0 and np.all(np.diff(v) < 0)  # slows towards the leader's speed
+    assert s_free[-1] - s[-1] > 5.0
+
+
+def test_prediction_follows_a_curved_path_with_decaying_offset(
+    predictor: PlanningPredictor,
+) -> None:
+    d0 = 0.6
+    out = predictor.predict([make_sample(Mover(CURVED, 40.0, 8.0, d0_m=d0))])
+    s, d = CURVED.project(out.mean_xy_m[0], out.s_m[0])
+    np.testing.assert_allclose(s, out.s_m[0], atol=1e-6)
+    times = DT * np.arange(1, 31)
+    np.testing.assert_allclose(d, d0 * np.exp(-times / PlannerConfig().lateral_decay_s), atol=1e-6)
+
+
+# ---- neighbours ---------------------------------------------------------------------
+
+
+def test_neighbours_are_predicted_by_distance_and_relation(predictor: PlanningPredictor) -> None:
+    target = Mover(STRAIGHT, 50.0, 8.0)
+    far = Mover(STRAIGHT, 140.0, 8.0)  # the farthest: constant speed
+    leader = Mover(STRAIGHT, 65.0, 6.0)  # directly ahead of the target: IDM
+    alone = Mover(PARALLEL, 90.0, 8.0)  # another lane, nobody near: the learned cost
+    sample = make_sample(target, (far, leader, alone))
+    models = neighbour_models(sample, predictor.config)
+    assert list(models.values()) == [
+        NeighbourModel.CONSTANT_SPEED,
+        NeighbourModel.IDM,
+        NeighbourModel.COST,
+    ]
+    with_leader = predictor.requests([sample])[0]
+    assert with_leader.ahead_s_m.shape[0] == 2  # far and leader share the corridor
+    np.testing.assert_allclose(with_leader.ahead_s_m[:, 0], [140.0, 65.0], atol=1e-6)
+
+
+# ---- fallback -----------------------------------------------------------------------
+
+
+def _free(s0: float, v0: float) -> PlanRequest:
+    return PlanRequest(STRAIGHT, s0, 0.0, v0)
+
+
+def test_infeasible_agent_falls_back_to_idm_alone(predictor: PlanningPredictor) -> None:
+    """A stop line behind the agent (a stale line from a caller) makes x_1 <= stop - s0 < 0
+    and v >= 0 contradict: the solver says infeasible. In a stacked batch only that
+    agent falls back; its prediction is its IDM roll-out (which holds it there)."""
+    good = [_free(10.0 + 10 * i, 5.0 + i) for i in range(6)]
+    bad = PlanRequest(STRAIGHT, 50.0, 0.0, 5.0, stop_s_m=40.0)
+    requests = good[:3] + [bad] + good[3:]
+    out = predictor.plan(requests)
+    assert out.status[3] == PlanStatus.FALLBACK_IDM and out.solver_status[3] == "infeasible"
+    assert all(st == PlanStatus.OPTIMAL for i, st in enumerate(out.status) if i != 3)
+    idm = feature_terms([bad], predictor.config).idm_s_m[0]
+    np.testing.assert_allclose(out.s_m[3], 50.0 + idm)
+    assert np.all(np.isfinite(out.mean_xy_m)) and np.all(out.std_xy_m > 0)
+
+
+def test_iteration_limit_gives_the_idm_fallback() -> None:
+    limited = PlanningPredictor(PlannerConfig(max_iter=1))
+    requests = [_free(10.0, 6.0), _free(30.0, 12.0)]
+    out = limited.plan(requests)
+    assert out.status == (PlanStatus.FALLBACK_IDM, PlanStatus.FALLBACK_IDM)
+    assert out.solver_status == ("user_limit", "user_limit")
+    idm = feature_terms(requests, limited.config).idm_s_m
+    np.testing.assert_allclose(out.s_m, np.array([[10.0], [30.0]]) + idm)
+    assert np.all(np.diff(out.s_m, axis=1) >= 0)
+
+
+# ---- outputs ------------------------------------------------------------------------
+
+
+def test_prediction_shapes_and_uncertainty(predictor: PlanningPredictor) -> None:
+    samples = [
+        make_sample(Mover(STRAIGHT, 50.0, 6.0)),
+        make_sample(Mover(CURVED, 30.0, 8.0)),
+        make_sample(Mover(STRAIGHT, 20.0, 9.0), (Mover(STRAIGHT, 40.0, 6.0),)),
+    ]
+    out = predictor.predict(samples)
+    assert len(out) == 3
+    assert out.mean_xy_m.shape == out.std_xy_m.shape == (3, 30, 2)
+    assert out.s_m.shape == out.std_s_m.shape == (3, 30)
+    assert all(isinstance(st, PlanStatus) for st in out.status)
+    assert out.total_time_s >= out.solve_time_s > 0
+    assert np.all(np.diff(out.std_s_m, axis=1) > 0)  # uncertainty grows along the path
+    lateral = predictor.weights.lateral_std_m
+    # on the straight path the x std is the path std and the y std the lateral one
+    np.testing.assert_allclose(out.std_xy_m[0, :, 0], out.std_s_m[0], rtol=1e-6)
+    np.testing.assert_allclose(out.std_xy_m[0, :, 1], lateral, rtol=1e-6)
+    total = np.hypot(out.std_xy_m[1, :, 0], out.std_xy_m[1, :, 1])
+    np.testing.assert_allclose(total, np.hypot(out.std_s_m[1], lateral), rtol=1e-6)
+    assert predictor.predict([]).mean_xy_m.shape == (0, 30, 2)
+
+
+def test_heavier_weights_mean_a_narrower_distribution() -> None:
+    base = default_weights()
+    sharp = dataclasses.replace(base, theta=4.0 * base.theta)
+    requests = [_free(10.0, 6.0)]
+    std = PlanningPredictor(weights=base).plan(requests).std_s_m
+    std_sharp = PlanningPredictor(weights=sharp).plan(requests).std_s_m
+    np.testing.assert_allclose(std_sharp, 0.5 * std, rtol=1e-6)  # precision scales with theta
+
+
+# ---- configuration -------------------------------------------------------------------
+
+BAD_CONFIGS = {
+    "slots": dict(slots=0),
+    "dt_s": dict(dt_s=0.0),
+    "corridor_half_width_m": dict(corridor_half_width_m=-1.0),
+    "history_fit_frames": dict(history_fit_frames=1),
+}
+
+
+@pytest.mark.parametrize("field,kwargs", BAD_CONFIGS.items(), ids=list(BAD_CONFIGS))
+def test_config_rejects_bad_values_by_name(field: str, kwargs: dict) -> None:
+    with pytest.raises(ValueError, match=field):
+        PlannerConfig(**kwargs)
+
+
+def test_weights_reject_negative_theta_and_a_flat_cost() -> None:
+    base = default_weights()
+    with pytest.raises(ValueError, match="theta"):
+        dataclasses.replace(base, theta=-base.theta)
+    with pytest.raises(ValueError, match="strictly convex|one of"):
+        CostWeights(np.array([0, 1.0, 0, 0, 1.0, 0]), np.ones(6), base.lateral_std_m)
+
+
+def test_bench_planner_reports_its_measurements() -> None:
+    report = bench_planner(agents=20, repeats=2, irl_samples=30)
+    for key in (
+        "per_agent_parametrised_s",
+        "per_agent_rebuilt_s",
+        "rebuild_speedup",
+        "per_agent_stacked_s",
+        "irl_fit_s",
+        "irl_samples",
+    ):
+        assert key in report
+    assert report["per_agent_rebuilt_s"] > report["per_agent_parametrised_s"] > 0
