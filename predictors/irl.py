@@ -14,9 +14,14 @@ P(x) = exp(-C(x)) / int exp(-C) is exactly N(x; mu = Q^-1 q, (2Q)^-1):
 
     log P(x) = -(x - mu)' Q (x - mu) + 1/2 log det(2Q) - T/2 log(2 pi).
 
-The safety hinge is the one non-quadratic term: its active set is fixed at the
-demonstration (a Laplace approximation about it), so its quadratic counts where
-the demonstration is within the safety distance. The constraints (v >= 0, stop
+The safety hinge is the one non-quadratic term. Its active set is fixed at the
+mode x*(theta) of the cost, the planner's own optimum (found here by active-set
+iteration on the hinge), which is the Laplace approximation about the mode:
+P(x) ~ N(x*, Lambda(x*)^-1), the very Gaussian the planner publishes as its
+predictive distribution, so fitting theta fits that distribution to the data.
+(Fixing the active set at each demonstration instead, the other common choice,
+mixes two quadratics in one likelihood and recovered the safety weight poorly in
+tests/test_irl.py's recovery case.) The constraints (v >= 0, stop
 line) are left out of the integral. theta = exp(phi) stays positive; phi is
 fitted by L-BFGS-B (scipy; value and gradient by torch float64 autodiff) on the
 mean log-likelihood plus a weak Gaussian prior on phi (std log_theta_prior_std
@@ -182,30 +187,65 @@ def demonstrations(
 class GaussianTerms:
     """The demonstrations' quadratic pieces, independent of theta, in torch float64,
     feature axis last so that theta enters by one matrix product: gram (N, T, T, K)
-    A_k' diag(m_k) A_k, linear (N, T, K) A_k' diag(m_k) b_k, x (N, T), scale (K,)."""
+    A_k' diag(m_k) A_k and linear (N, T, K) A_k' diag(m_k) b_k with the safety
+    column left zero; safety_target (N, T) its b, safety_mask (N, T) where the hinge
+    can act; x (N, T) the demonstrations; scale (K,)."""
 
     gram: torch.Tensor
     linear: torch.Tensor
+    safety_target: torch.Tensor
+    safety_mask: torch.Tensor
     x: torch.Tensor
     scale: torch.Tensor
 
     @classmethod
     def from_demonstrations(cls, demos: Demonstrations, scale: FloatArray) -> GaussianTerms:
         terms = demos.terms
-        mask = terms.laplace_mask(demos.x_m).astype(np.float64)
+        mask = terms.mask.astype(np.float64)
+        mask[:, SAFETY] = 0.0
         ops = terms.full_operators()
         gram = np.einsum("nkti,nkt,nktj->nijk", ops, mask, ops, optimize=True)
         linear = np.einsum("nkti,nkt->nik", ops, mask * terms.target_m, optimize=True)
         t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)  # noqa: E731
-        return cls(t(gram), t(linear), t(demos.x_m), t(scale))
+        return cls(
+            t(gram),
+            t(linear),
+            t(terms.target_m[:, SAFETY]),
+            t(terms.mask[:, SAFETY]),
+            t(demos.x_m),
+            t(scale),
+        )
+
+    def quadratic(self, w: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Q (N, T, T) and q (N, T) of C for unscaled weights w (K,), hinge active
+        where `active` (N, T) is 1."""
+        on = w[SAFETY] * active
+        q_mat = self.gram @ w + torch.diag_embed(on)
+        q_vec = self.linear @ w + on * self.safety_target
+        return q_mat, q_vec
+
+    def mode_active_set(self, w: torch.Tensor, max_rounds: int = 20) -> torch.Tensor:
+        """(N, T) the hinge's active set at the minimiser of C (constraints left out):
+        solve with the current set, switch on where the solution is within the
+        safety distance, off where it is not, until nothing changes."""
+        with torch.no_grad():
+            active = torch.zeros_like(self.safety_mask)
+            for _ in range(max_rounds):
+                q_mat, q_vec = self.quadratic(w, active)
+                x = torch.linalg.solve(q_mat, q_vec)
+                new = self.safety_mask * (x > self.safety_target).to(x.dtype)
+                if torch.equal(new, active):
+                    break
+                active = new
+        return active
 
 
 def log_likelihood(log_theta: torch.Tensor, data: GaussianTerms) -> torch.Tensor:
-    """(N,) exact max-ent log-likelihood of each demonstration (module docstring) for
-    theta = exp(log_theta) (K,) on the scaled features."""
+    """(N,) max-ent log-likelihood of each demonstration (module docstring) for
+    theta = exp(log_theta) (K,) on the scaled features: exact for the quadratic
+    cost, the hinge's active set fixed at the mode."""
     w = torch.exp(log_theta) / data.scale
-    q_mat = data.gram @ w
-    q_vec = data.linear @ w
+    q_mat, q_vec = data.quadratic(w, data.mode_active_set(w.detach()))
     # solve/slogdet rather than cholesky: torch's batched cholesky backward is slow on CPU
     mu = torch.linalg.solve(q_mat, q_vec)
     r = (data.x - mu).unsqueeze(-1)
@@ -215,39 +255,15 @@ def log_likelihood(log_theta: torch.Tensor, data: GaussianTerms) -> torch.Tensor
     return -quad + half_logdet_2q - 0.5 * steps * math.log(2.0 * math.pi)
 
 
-def sample_max_ent(
-    terms: FeatureTerms,
-    effective_theta: FloatArray,
-    rng: np.random.Generator,
-    max_tries: int = 200,
+def sample_about_plan(
+    terms: FeatureTerms, x_plan_m: FloatArray, effective_theta: FloatArray, rng: np.random.Generator
 ) -> FloatArray:
-    """(N, T) exact draws from the max-ent distribution P(x) ~ exp(-C(x)) of each of
-    the N agents of `terms` (NaN rows where max_tries proposals were all rejected).
-
-    Rejection sampling: propose from the Gaussian of C without the safety hinge,
-    accept with probability exp(-w_safety * hinge), which is <= 1 and is exactly
-    the ratio of the target to the proposal. The constraints are not applied."""
-    n, steps = terms.target_m.shape[0], terms.target_m.shape[2]
-    free = terms.mask.copy()
-    free[:, SAFETY] = False
-    ops = terms.full_operators()
-    weight = effective_theta[None, :, None] * free
-    q_mat = np.einsum("nkti,nkt,nktj->nij", ops, weight, ops, optimize=True)
-    q_vec = np.einsum("nkti,nkt->ni", ops, weight * terms.target_m, optimize=True)
-    mean = np.linalg.solve(q_mat, q_vec[..., None])[..., 0]
-    chol = np.linalg.cholesky(2.0 * q_mat)  # precision = L L'
-    out = np.full((n, steps), np.nan)
-    todo = np.arange(n)
-    for _ in range(max_tries):
-        if len(todo) == 0:
-            break
-        z = rng.standard_normal((len(todo), steps))
-        x = mean[todo] + np.linalg.solve(np.swapaxes(chol[todo], 1, 2), z[..., None])[..., 0]
-        over = np.maximum(x - terms.target_m[todo, SAFETY], 0.0) * terms.mask[todo, SAFETY]
-        accept = rng.uniform(size=len(todo)) < np.exp(-effective_theta[SAFETY] * np.sum(over**2, 1))
-        out[todo[accept]] = x[accept]
-        todo = todo[~accept]
-    return out
+    """(N, T) one draw per agent from the max-ent Gaussian about its plan x_plan_m
+    (N, T): N(x*, Lambda(x*)^-1), the hinge's active set at the plan (the model
+    this module fits; tests and the benchmark make demonstrations with it)."""
+    chol = np.linalg.cholesky(terms.precision(effective_theta, x_plan_m))  # Lambda = L L'
+    z = rng.standard_normal(x_plan_m.shape)
+    return x_plan_m + np.linalg.solve(np.swapaxes(chol, 1, 2), z[..., None])[..., 0]
 
 
 # ---- fitting ---------------------------------------------------------------------

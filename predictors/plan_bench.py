@@ -14,7 +14,7 @@ from statistics import median
 
 import numpy as np
 
-from predictors.irl import Demonstrations, IrlConfig, fit_demonstrations, sample_max_ent
+from predictors.irl import Demonstrations, IrlConfig, fit_demonstrations, sample_about_plan
 from predictors.plan_config import CostWeights, PlannerConfig, QpSolver, default_weights
 from predictors.plan_features import FeatureTerms, PlanRequest, feature_terms
 from predictors.plan_qp import PlanQp
@@ -75,19 +75,14 @@ def _per_agent_s(qp_for: object, terms: FeatureTerms, weights: CostWeights, repe
 def demonstrations_from_planner(
     requests: list[PlanRequest], weights: CostWeights, config: PlannerConfig, seed: int = 0
 ) -> Demonstrations:
-    """Futures drawn exactly from the max-ent distribution exp(-C) of the requests
-    (irl.sample_max_ent), keeping the agents whose planner optimum binds no
-    constraint and whose draw honours the constraints (the IRL likelihood leaves
-    constraints out)."""
-    out = PlanningPredictor(config, weights).plan(requests)
+    """Futures drawn from the max-ent Gaussian about the planner's optimum
+    (irl.sample_about_plan), for the agents whose optimum binds no constraint."""
     terms = feature_terms(requests, config)
-    x_opt = out.s_m - np.array([r.s0_m for r in requests])[:, None]
-    x = sample_max_ent(terms, weights.effective_theta, np.random.default_rng(seed))
-    feasible = np.all(np.diff(x, axis=1, prepend=0.0) >= 0, axis=1) & np.all(
-        x < terms.stop_bound_m, 1
-    )
-    keep = np.flatnonzero(np.all(x_opt < terms.stop_bound_m - 1e-3, 1) & feasible)
-    return Demonstrations(terms.subset(keep), x[keep], np.zeros_like(x[keep]))
+    x_opt = PlanningPredictor(config, weights).solve(terms)[0]
+    keep = np.flatnonzero(np.all(x_opt < terms.stop_bound_m - 1e-3, axis=1))
+    terms, x_opt = terms.subset(keep), x_opt[keep]
+    x = sample_about_plan(terms, x_opt, weights.effective_theta, np.random.default_rng(seed))
+    return Demonstrations(terms, x, np.zeros_like(x))
 
 
 def bench_planner(
