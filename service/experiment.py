@@ -1,0 +1,258 @@
+"""The paper's experiments I-III: data splits, models (trained or reused), rows.
+
+`run_experiment` builds the experiment's train / validation / test samples
+(replay.splits), trains the social LSTM and fits the planner's cost by IRL on
+the training split only (or reuses models cached for exactly that training
+data), predicts every validation and test sample with each method and writes
+`results.json` (atomically) with one row per method:
+
+    {"experiment": 1, "quick": bool, "sizes": {...}, "rows": [
+        {"method": "e2e", "val_ade": .., "test_ade": .., "val_fde": .., "test_fde": ..,
+         "val_acc": null, "test_acc": null}, ...]}
+
+Generated data: per map, the run with the highest seed of the dataset preset is
+the test run and the others are the training runs (validation = 1 track in 5
+of them held out). Real files: `--train` and `--test` name them.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final, TextIO
+
+import numpy as np
+
+from predictors.kalman import CvPredictor
+from predictors.prediction import Prediction, ade_m, fde_m
+from replay.maps import atomic_write_text
+from replay.samples import SampleConfig
+from replay.sources import TrackSource, load_source
+from replay.splits import (
+    ExperimentData,
+    add_history_noise,
+    all_samples,
+    route_exit,
+    split_train_val,
+)
+from replay.types import Sample
+
+EXPERIMENTS: Final = {
+    1: "new exits: roundabout, train on one exit, test on all",
+    2: "new maps: train on the roundabout, test on the intersection and the merge",
+    3: "noise: train on all maps, test with N(0.5 m, 0.1 m) noise on the history",
+}
+QUICK_LIMITS: Final = {"train": 8000, "val": 1500, "test": 1500}
+FULL_LIMITS: Final = {"train": 60000, "val": 5000, "test": 5000}
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """One experiment run. `train_files`/`test_files` switch to real recordings."""
+
+    experiment: int
+    quick: bool = False
+    out_dir: Path = Path("runs/experiment")
+    work_dir: Path = Path("runs")
+    seed: int = 0
+    train_exit: str | None = None
+    train_files: tuple[Path, ...] = ()
+    test_files: tuple[Path, ...] = ()
+    sample_config: SampleConfig = field(default_factory=SampleConfig)
+
+    def __post_init__(self) -> None:
+        if self.experiment not in EXPERIMENTS:
+            raise ValueError(
+                f"experiment must be one of {sorted(EXPERIMENTS)}, got {self.experiment}"
+            )
+        if bool(self.train_files) != bool(self.test_files):
+            raise ValueError("give both --train and --test files, or neither")
+
+    @property
+    def preset(self) -> str:
+        return "quick" if self.quick else "experiments"
+
+    @property
+    def limits(self) -> dict[str, int]:
+        return QUICK_LIMITS if self.quick else FULL_LIMITS
+
+
+def _subsample(samples: list[Sample], limit: int, seed: int) -> list[Sample]:
+    """A deterministic subset of at most `limit` samples, in the original order."""
+    if len(samples) <= limit:
+        return samples
+    keep = np.sort(np.random.default_rng(seed).choice(len(samples), limit, replace=False))
+    return [samples[i] for i in keep]
+
+
+def generated_sources(work_dir: Path, preset: str) -> dict[str, list[TrackSource]]:
+    """map name -> its runs in seed order, generating the preset on first use."""
+    from replay.synth.dataset import PRESETS, RunFiles, generate
+
+    data_dir = work_dir / "data" / preset
+    by_map: dict[str, list[TrackSource]] = {}
+    for config in PRESETS[preset]:
+        files = RunFiles.of(data_dir, config.map_name, config.seed)
+        if not (files.tracks.exists() and files.road_map.exists() and files.routes.exists()):
+            print(f"generating {config.map_name} seed {config.seed} ...", file=sys.stderr)
+            generate(config, data_dir)
+        by_map.setdefault(config.map_name, []).append(load_source(files.tracks))
+    return by_map
+
+
+def build_experiment(config: ExperimentConfig) -> ExperimentData:
+    """The experiment's three sample sets (module docstring), subsampled to the limits."""
+    sc = config.sample_config
+    exp = config.experiment
+    if config.train_files:
+        train, val = split_train_val([load_source(p) for p in config.train_files], sc)
+        test = all_samples([load_source(p) for p in config.test_files], sc)
+        description = f"{EXPERIMENTS[exp]} (real files)"
+    else:
+        runs = generated_sources(config.work_dir, config.preset)
+        for name, sources in runs.items():
+            if len(sources) < 2:
+                raise ValueError(
+                    f"preset {config.preset}: map {name} needs >= 2 runs (train, test)"
+                )
+        train_runs = {name: sources[:-1] for name, sources in runs.items()}
+        test_runs = {name: sources[-1:] for name, sources in runs.items()}
+        if exp == 1:
+            roundabout = train_runs["roundabout"]
+            exits = sorted({r.exit for r in roundabout[0].road_map.routes.values()})  # type: ignore[union-attr]
+            chosen = config.train_exit or exits[0]
+            if chosen not in exits:
+                raise ValueError(f"unknown exit {chosen!r}; the roundabout's exits: {exits}")
+
+            def keep(sample: Sample) -> bool:
+                return route_exit(roundabout[0], sample.route_id) == chosen
+
+            train, val = split_train_val(roundabout, sc, keep)
+            test = all_samples(test_runs["roundabout"], sc)
+            description = f"{EXPERIMENTS[exp]} (training exit {chosen})"
+        elif exp == 2:
+            train, val = split_train_val(train_runs["roundabout"], sc)
+            test = all_samples(
+                [s for name, ss in runs.items() if name != "roundabout" for s in ss], sc
+            )
+            description = EXPERIMENTS[exp]
+        else:
+            train, val = split_train_val([s for ss in train_runs.values() for s in ss], sc)
+            test = all_samples([s for ss in test_runs.values() for s in ss], sc)
+            description = EXPERIMENTS[exp]
+    limits = config.limits
+    train = _subsample(train, limits["train"], config.seed)
+    val = _subsample(val, limits["val"], config.seed + 1)
+    test = _subsample(test, limits["test"], config.seed + 2)
+    if exp == 3:
+        test = add_history_noise(test, seed=config.seed + 3)
+    if not train or not val or not test:
+        raise ValueError(
+            f"experiment {exp}: empty split (train {len(train)}, val {len(val)}, test {len(test)})"
+        )
+    return ExperimentData(exp, description, train, val, test)
+
+
+def _log(stream: TextIO | None, text: str) -> None:
+    if stream is not None:
+        print(text, file=stream, flush=True)
+
+
+def trained_lstm(config: ExperimentConfig, data: ExperimentData, log: TextIO | None) -> Any:
+    """The experiment's social LSTM: reused when a cached file was trained on
+    exactly this training split (same data fingerprint), else trained and saved."""
+    from predictors.model_io import ModelFileError, load_model, save_trained
+    from predictors.training import DEFAULT_TRAIN, QUICK_TRAIN, data_fingerprint, train_lstm
+
+    path = model_dir(config) / "lstm.pt"
+    fingerprint = data_fingerprint(data.train)
+    if path.exists():
+        try:
+            model, meta = load_model(path)
+            if meta.data_fingerprint == fingerprint:
+                _log(log, f"reusing {path}")
+                return model
+        except ModelFileError as exc:
+            _log(log, f"retraining: {exc}")
+    _log(log, f"training the social LSTM on {len(data.train)} samples ...")
+    model, metrics = train_lstm(
+        data.train,
+        data.val,
+        seed=config.seed,
+        train_config=QUICK_TRAIN if config.quick else DEFAULT_TRAIN,
+        progress=log is not None,
+    )
+    save_trained(path, model, metrics)
+    return model
+
+
+def model_dir(config: ExperimentConfig) -> Path:
+    kind = "real" if config.train_files else config.preset
+    return config.work_dir / "models" / f"exp{config.experiment}-{kind}"
+
+
+@dataclass(frozen=True)
+class Method:
+    """A row of the table: a name and how it predicts a list of samples."""
+
+    name: str
+    predict: Callable[[Sequence[Sample]], Prediction]
+
+
+def method_rows(
+    methods: Sequence[Method], data: ExperimentData, log: TextIO | None
+) -> list[dict[str, Any]]:
+    rows = []
+    for method in methods:
+        row: dict[str, Any] = {"method": method.name}
+        for split, samples in (("val", data.val), ("test", data.test)):
+            started = time.perf_counter()
+            pred = method.predict(samples)
+            truth = np.stack([s.future_xy_m for s in samples])
+            row[f"{split}_ade"] = float(np.mean(ade_m(pred, truth)))
+            row[f"{split}_fde"] = float(np.mean(fde_m(pred, truth)))
+            row[f"{split}_acc"] = None
+            _log(log, f"{method.name} {split}: {time.perf_counter() - started:.1f} s")
+        rows.append(row)
+    return rows
+
+
+def format_table(results: dict[str, Any]) -> str:
+    """The paper's Table I layout, plus FDE."""
+    cols = ("val_acc", "test_acc", "val_ade", "test_ade", "val_fde", "test_fde")
+    heads = ("Val acc", "Test acc", "Val ADE", "Test ADE", "Val FDE", "Test FDE")
+    lines = [
+        f"Experiment {results['experiment']}: {results['description']}",
+        f"samples: {results['sizes']}",
+        f"{'Method':<12}" + "".join(f"{h:>10}" for h in heads),
+    ]
+    for row in results["rows"]:
+        cells = "".join(f"{'-':>10}" if row.get(c) is None else f"{row[c]:>10.3f}" for c in cols)
+        lines.append(f"{row['method']:<12}{cells}")
+    return "\n".join(lines)
+
+
+def run_experiment(config: ExperimentConfig, log: TextIO | None = sys.stderr) -> dict[str, Any]:
+    """Build the data, get the models, fill the rows, write results.json, return it."""
+    started = time.perf_counter()
+    data = build_experiment(config)
+    _log(log, f"experiment {config.experiment}: {data.description}; samples {data.sizes()}")
+    lstm = trained_lstm(config, data, log)
+    methods = [
+        Method("e2e", lstm.predict_samples),
+        Method("cv", CvPredictor().predict_samples),
+    ]
+    results = {
+        "experiment": config.experiment,
+        "description": data.description,
+        "quick": config.quick,
+        "sizes": data.sizes(),
+        "rows": method_rows(methods, data, log),
+    }
+    results["seconds"] = round(time.perf_counter() - started, 1)
+    atomic_write_text(config.out_dir / "results.json", json.dumps(results, indent=1) + "\n")
+    return results
