@@ -2,7 +2,7 @@
 
 An agent on its reference path is at s0 now with speed v0 and acceleration a0.
 Its future is x (T,), the arc length travelled at steps t = 1..T (x_t = s_t - s0,
-so x_0 = 0), every T = 30 steps of dt = 0.1 s. With E the (T, T) backward
+so x_0 = 0), T = 30 steps of dt = 0.1 s. With E the (T, T) backward
 difference (E x)_t = (x_t - x_{t-1}) / dt, x_0 = 0:
 
     v = E x                                  speed
@@ -11,7 +11,9 @@ difference (E x)_t = (x_t - x_{t-1}) / dt, x_0 = 0:
 
 Each feature k is f_k(x) = sum_t m_kt ((A_k x)_t - b_kt)^2 with a mask m_kt in {0, 1}:
 
-    speed        A = E,   b = v_lim,t, the limit along the speed-limit roll-out
+    speed        A = E,   b = v_ref,t, the speed of the reference motion: the speed
+                 limit along the path, capped by sqrt(2 b_comf (stop - x)) when a
+                 stop line is within reach, so that the reference comes to rest there
     idm_headway  the headway to the nearest agent in the corridor ahead (its centre
                  minus both half lengths, minus x_t) against the IDM desired gap
                  s*(v_t) (predictors/idm.py), s* linearised in v about the agent's
@@ -25,11 +27,12 @@ Each feature k is f_k(x) = sum_t m_kt ((A_k x)_t - b_kt)^2 with a mask m_kt in {
                  sum_t m_t max(0, x_t - b_t)^2, b_t = s_lead,t - safety_gap -
                  safety_headway * v_t^IDM: a penalty on closing in on the nearest
                  agent in the corridor ahead beyond a safety distance
-    goal         A = I,   b = the speed-limit point s0 + int v_lim dt, clipped at the
-                 stop line when one lies within reach of it over the horizon
+    goal         A = I,   b = the reference motion's position: the speed-limit point
+                 s0 + int v_lim dt, or, when a stop line lies within reach of it over
+                 the horizon, the approach to that line ending at the line itself
 
 A_k is the same for every agent except for the IDM row (FeatureTerms.slope_s).
-All targets come from the request (predictors/plan_features.PlanRequest), so the
+All targets come from the request (PlanRequest below), so the
 cost is sum_k w_k f_k(x), quadratic but for the hinge; the planner minimises it
 subject to x_0 = 0 with v_0, a_0 given (built into A, b), v >= 0 and x_t <= the
 stop line the agent must still stop at.
@@ -95,6 +98,13 @@ class PlanRequest:
             )
         if self.ahead_length_m.shape != (m,):
             raise ValueError(f"PlanRequest: ahead_length_m must be ({m},)")
+        state = (self.s0_m, self.d0_m, self.v0_mps, self.a0_mps2, self.length_m)
+        if not np.all(np.isfinite(state)):
+            raise ValueError(f"PlanRequest: non-finite state (s0, d0, v0, a0, length) {state}")
+        if not np.all(np.isfinite(self.ahead_s_m[self.ahead_valid])):
+            raise ValueError("PlanRequest: non-finite ahead_s_m where ahead_valid")
+        if self.stop_s_m is not None and not np.isfinite(self.stop_s_m):
+            raise ValueError(f"PlanRequest: stop_s_m must be finite or None, got {self.stop_s_m}")
 
 
 @dataclass(frozen=True)
@@ -116,7 +126,8 @@ def frenet_state(
     """State of an agent with history xy_m (H, 2) (valid (H,), the last frame valid)
     on `path`. v0 and a0 come from a least-squares quadratic in time through the
     last `history_fit_frames` valid frames (a line through 2 or 3 frames, a0 = 0;
-    v0 = 0 from a single frame); a0 is clipped to +-max_abs_accel_mps2."""
+    v0 = 0 from a single frame); v0 is floored at 0 (no reversing along the path)
+    and a0 clipped to +-max_abs_accel_mps2."""
     mask = np.ones(len(xy_m), bool) if valid is None else np.asarray(valid, bool)
     idx = np.flatnonzero(mask)
     s, d = path.project_trajectory(xy_m[idx])
@@ -163,8 +174,8 @@ class FeatureTerms:
     each agent's s0. operators (K, T, T) the A_k shared by all agents; slope_s (B, T)
     the IDM row's c (A_idm = I + diag(c) E, E = operators[SPEED]); target_m (B, K, T)
     the b_k (in each feature's own unit); mask (B, K, T); stop_bound_m (B, T) the
-    bound on x (+inf where none); idm_s_m, idm_v_mps (B, T) the IDM roll-out;
-    speed_limit_mps (B, T); v0_mps, a0_mps2 (B,) the initial state."""
+    bound on x (+inf where none); idm_s_m (B, T) the IDM roll-out (the fallback);
+    v0_mps, a0_mps2 (B,) the initial state."""
 
     operators: FloatArray
     slope_s: FloatArray
@@ -172,8 +183,6 @@ class FeatureTerms:
     mask: BoolArray
     stop_bound_m: FloatArray
     idm_s_m: FloatArray
-    idm_v_mps: FloatArray
-    speed_limit_mps: FloatArray
     v0_mps: FloatArray
     a0_mps2: FloatArray
 
@@ -218,8 +227,6 @@ class FeatureTerms:
             self.mask[rows],
             self.stop_bound_m[rows],
             self.idm_s_m[rows],
-            self.idm_v_mps[rows],
-            self.speed_limit_mps[rows],
             self.v0_mps[rows],
             self.a0_mps2[rows],
         )
@@ -249,6 +256,20 @@ def _reference_motion(
     return pos, speed
 
 
+def _track_speed_mps(s_m: FloatArray, valid: BoolArray, dt_s: float) -> FloatArray:
+    """(M, N) speeds of tracks s_m (M, N) from their valid points only: central
+    differences, one-sided at the ends of a valid run, 0 for an isolated point."""
+    s = np.where(valid, s_m, 0.0)
+    fwd = np.zeros_like(s)
+    fwd_ok = np.zeros_like(valid)
+    fwd[:, :-1], fwd_ok[:, :-1] = (s[:, 1:] - s[:, :-1]) / dt_s, valid[:, 1:] & valid[:, :-1]
+    bwd = np.zeros_like(s)
+    bwd_ok = np.zeros_like(valid)
+    bwd[:, 1:], bwd_ok[:, 1:] = fwd[:, :-1], fwd_ok[:, :-1]
+    both = fwd_ok & bwd_ok
+    return np.where(both, 0.5 * (fwd + bwd), np.where(fwd_ok, fwd, np.where(bwd_ok, bwd, 0.0)))
+
+
 def _nearest_ahead(request: PlanRequest, steps: int, dt_s: float) -> tuple[FloatArray, FloatArray]:
     """(T + 1,) relative arc length the agent's centre may reach behind the nearest
     agent ahead (+inf where none), and (T + 1,) that agent's speed."""
@@ -260,7 +281,7 @@ def _nearest_ahead(request: PlanRequest, steps: int, dt_s: float) -> tuple[Float
         )
     half = 0.5 * (request.ahead_length_m + request.length_m)
     bound = np.where(request.ahead_valid, request.ahead_s_m - half[:, None] - request.s0_m, np.inf)
-    speed = np.gradient(request.ahead_s_m, dt_s, axis=1)
+    speed = _track_speed_mps(request.ahead_s_m, request.ahead_valid, dt_s)
     nearest = np.argmin(bound, axis=0)
     cols = np.arange(steps + 1)
     return bound[nearest, cols], speed[nearest, cols]
@@ -310,8 +331,6 @@ def feature_terms(requests: list[PlanRequest], config: PlannerConfig) -> Feature
         mask=mask,
         stop_bound_m=np.broadcast_to(stop_rel[:, None], (b, steps)).copy(),
         idm_s_m=idm_s,
-        idm_v_mps=idm_v,
-        speed_limit_mps=limit,
         v0_mps=v0,
         a0_mps2=a0,
     )

@@ -152,8 +152,8 @@ class _Scene:
         self._classify()
 
     def _others(self, agent: _Agent | None) -> tuple[FloatArray, FloatArray]:
-        """(M, T + 1, 2) current predictions of everyone but `agent` (the target by
-        constant speed), and their lengths (M,)."""
+        """(M, T + 1, 2) current predictions of the neighbours but `agent` and, when
+        `agent` is a neighbour, of the target by constant speed; their lengths (M,)."""
         tracks = [a.xy_m for a in self.agents if a is not agent]
         lengths = [a.length_m for a in self.agents if a is not agent]
         if agent is not None:
@@ -199,15 +199,9 @@ class _Scene:
             self.set_prediction(a, feature_terms([request], self.config).idm_s_m[0])
 
     def target_request(self) -> PlanRequest:
-        tracks = [a.xy_m for a in self.agents]
-        shape = (0, self.config.horizon_steps + 1, 2)
-        others = (
-            np.stack(tracks) if tracks else np.zeros(shape),
-            np.array([a.length_m for a in self.agents]),
-        )
         path = self.sample.reference_path
         stop = stop_to_respect(path, self.state, self.config)
-        return self._request(path, self.state, self.sample.length_m, others, stop)
+        return self._request(path, self.state, self.sample.length_m, self._others(None), stop)
 
     def _request(
         self,

@@ -72,13 +72,14 @@ __all__ = [
 
 
 class PlanStatus(str, Enum):
-    """How an agent's prediction was made."""
+    """How an agent's prediction was made: OPTIMAL, the QP's solution;
+    OPTIMAL_INACCURATE, a solution the solver returned short of its tolerance that
+    honours the constraints; FALLBACK_IDM, the solver failed and the prediction is
+    the IDM roll-out along the path."""
 
     OPTIMAL = "optimal"
-    OPTIMAL_INACCURATE = (
-        "optimal_inaccurate"  # solver stopped short of its tolerance; constraints hold
-    )
-    FALLBACK_IDM = "fallback_idm"  # solver failed: IDM roll-out along the path
+    OPTIMAL_INACCURATE = "optimal_inaccurate"
+    FALLBACK_IDM = "fallback_idm"
 
 
 @dataclass(frozen=True, eq=False)
@@ -133,9 +134,7 @@ class PlanningPredictor:
 
     def requests(self, samples: Sequence[Sample]) -> list[PlanRequest]:
         """The targets' PlanRequests, neighbours predicted (predictors/plan_scene.py)."""
-        return target_requests(
-            samples, self.config, lambda reqs: self.solve(feature_terms(reqs, self.config))[0]
-        )
+        return target_requests(samples, self.config, self._plan_x)
 
     def plan(self, requests: Sequence[PlanRequest]) -> PlanPrediction:
         """Plan each request (raw Frenet state on its path)."""
@@ -167,16 +166,17 @@ class PlanningPredictor:
         solver_status = [""] * b
         solve_time = 0.0
         for lo in range(0, b, self.config.slots):
-            rows = np.arange(lo, min(lo + self.config.slots, b))
-            if len(rows) >= self.config.stack_min_agents and self.stacked_qp is not self.single_qp:
-                res = self._solve_rows(self.stacked_qp, rows, terms)
+            pending = np.arange(lo, min(lo + self.config.slots, b))
+            if (
+                len(pending) >= self.config.stack_min_agents
+                and self.stacked_qp is not self.single_qp
+            ):
+                res = self._solve_rows(self.stacked_qp, pending, terms)
                 solve_time += res.solve_time_s
-                if res.solved.all():
-                    x[rows] = res.x_m
-                    for i in rows:
-                        solver_status[i] = res.status
-                    continue
-            for i in rows:
+                for i, row in zip(pending, res.x_m):
+                    x[i], solver_status[i] = row, res.status
+                pending = pending[~res.solved]
+            for i in pending:
                 res = self._solve_rows(self.single_qp, np.array([i]), terms)
                 solve_time += res.solve_time_s
                 x[i], solver_status[i] = res.x_m[0], res.status
@@ -201,6 +201,9 @@ class PlanningPredictor:
         return np.sqrt(np.diagonal(cov, axis1=1, axis2=2))
 
     # ---- internals ------------------------------------------------------------
+
+    def _plan_x(self, requests: list[PlanRequest]) -> FloatArray:
+        return self.solve(feature_terms(requests, self.config))[0]
 
     def _solve_rows(self, qp: PlanQp, rows: np.ndarray, terms: FeatureTerms) -> QpResult:
         return qp.solve(terms.subset(rows), self.weights.effective_theta)

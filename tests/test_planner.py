@@ -15,7 +15,7 @@ from plan_cases import (
     speeds_mps,
 )
 
-from predictors.idm import IdmConfig, desired_gap_m
+from predictors.idm import IdmConfig, desired_gap_m, idm_rollout
 from predictors.plan_bench import bench_planner
 from predictors.plan_config import SAFETY, CostWeights, PlannerConfig, default_weights
 from predictors.plan_features import PlanRequest, feature_terms
@@ -226,6 +226,32 @@ def test_heavier_weights_mean_a_narrower_distribution() -> None:
     std = PlanningPredictor(weights=base).plan(requests).std_s_m
     std_sharp = PlanningPredictor(weights=sharp).plan(requests).std_s_m
     np.testing.assert_allclose(std_sharp, 0.5 * std, rtol=1e-6)  # precision scales with theta
+
+
+def test_idm_follower_settles_at_the_wanted_gap() -> None:
+    idm = IdmConfig()
+    steps, lead_v = 600, 6.0
+    lead = 40.0 + lead_v * DT * np.arange(steps + 1)
+    s, v = idm_rollout(
+        np.array([0.0]),
+        np.array([12.0]),
+        np.full((1, steps), 15.0),
+        lead[None],
+        np.array([np.inf]),
+        DT,
+        idm,
+    )
+    assert v[0, -1] == pytest.approx(lead_v, abs=0.05)
+    gap = lead[-1] - s[0, -1]
+    # equilibrium: 1 - (v/v0)^4 = (s*/gap)^2 with s* = s_min + v T_h
+    expected = desired_gap_m(lead_v, 0.0, idm) / np.sqrt(1.0 - (lead_v / 15.0) ** 4)
+    assert gap == pytest.approx(expected, rel=0.02)
+    assert np.all(lead[1:] - s[0] > 0)
+
+
+def test_requests_with_non_finite_state_are_refused() -> None:
+    with pytest.raises(ValueError, match="non-finite"):
+        PlanRequest(STRAIGHT, 10.0, 0.0, float("nan"))
 
 
 # ---- configuration -------------------------------------------------------------------
