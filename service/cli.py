@@ -15,6 +15,7 @@ from collections.abc import Sequence
 COMMAND_MODULES = (
     "service.commands.synth",
     "service.commands.data",
+    "service.commands.bench",
 )
 
 

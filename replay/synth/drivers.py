@@ -58,23 +58,27 @@ class DriverConfig:
     lateral acceleration limit (m/s^2) in curves. reaction delay: whole 0.1 s
     steps, uniform. lag: the time constant of the first-order response (s),
     uniform. pedal noise: OU process, std (m/s^2) and correlation time (s).
+    speed drift: the desired speed wanders as v0 (1 + x), x an OU process with
+    this std (uniform per driver) and correlation time (s): nobody holds a speed.
     wander: lateral offset along the path, a sum of sinusoids in arc length, total
     amplitude (m) uniform and wavelengths (m) uniform.
     Trucks (a `truck_share` of vehicles, 8-12 m long) scale accel, lateral
     acceleration and speed factor by the truck factors and lengthen the headway.
     """
 
-    speed_factor: tuple[float, float, float, float] = (0.93, 0.07, 0.8, 1.1)
+    speed_factor: tuple[float, float, float, float] = (0.86, 0.07, 0.72, 1.02)
     headway_s: tuple[float, float, float, float] = (1.3, 0.3, 0.8, 2.2)
     accel_mps2: tuple[float, float, float, float] = (1.5, 0.3, 0.9, 2.4)
     comfort_decel_mps2: tuple[float, float, float, float] = (1.7, 0.3, 1.1, 2.6)
     stop_decel_mps2: tuple[float, float, float, float] = (1.0, 0.25, 0.5, 1.6)
     min_gap_m: tuple[float, float, float, float] = (2.0, 0.4, 1.2, 3.0)
-    lateral_accel_mps2: tuple[float, float, float, float] = (2.4, 0.3, 1.8, 3.0)
+    lateral_accel_mps2: tuple[float, float, float, float] = (2.0, 0.3, 1.5, 2.7)
     reaction_steps: tuple[int, int] = (2, 4)
     lag_s: tuple[float, float] = (0.25, 0.5)
-    pedal_noise_mps2: tuple[float, float] = (0.08, 0.2)
-    pedal_noise_corr_s: float = 1.5
+    pedal_noise_mps2: tuple[float, float] = (0.1, 0.3)
+    pedal_noise_corr_s: float = 0.6
+    speed_drift: tuple[float, float] = (0.02, 0.06)
+    speed_drift_corr_s: float = 8.0
     wander_amplitude_m: tuple[float, float] = (0.05, 0.3)
     wander_wavelength_m: tuple[float, float] = (25.0, 90.0)
     truck_share: float = 0.05
@@ -108,10 +112,9 @@ class DriverConfig:
             raise ValueError(f"DriverConfig.lag_s must be > 0, got {self.lag_s}")
         if not 0 <= self.truck_share <= 1:
             raise ValueError(f"DriverConfig.truck_share must be in [0, 1], got {self.truck_share}")
-        if not self.pedal_noise_corr_s > 0:
-            raise ValueError(
-                f"DriverConfig.pedal_noise_corr_s must be > 0, got {self.pedal_noise_corr_s}"
-            )
+        for name in ("pedal_noise_corr_s", "speed_drift_corr_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"DriverConfig.{name} must be > 0, got {getattr(self, name)}")
 
 
 MAX_REACTION_STEPS: Final = 8
@@ -124,7 +127,7 @@ class Drivers:
 
     is_truck (bool), length_m, width_m, speed_factor, headway_s, accel_mps2,
     comfort_decel_mps2, min_gap_m, lateral_accel_mps2, reaction_steps (int),
-    lag_s, pedal_noise_mps2, wander_amp_m / wander_wavenumber_radpm /
+    lag_s, pedal_noise_mps2, speed_drift, wander_amp_m / wander_wavenumber_radpm /
     wander_phase_rad (N, WANDER_TERMS); and the scenario-specific ones filled in
     by the caller: critical_gap_s, approach_speed_mps (speed at a yield line),
     dwell_s (time stopped at a stop line).
@@ -142,6 +145,7 @@ class Drivers:
     reaction_steps: IntArray
     lag_s: FloatArray
     pedal_noise_mps2: FloatArray
+    speed_drift: FloatArray
     wander_amp_m: FloatArray
     wander_wavenumber_radpm: FloatArray
     wander_phase_rad: FloatArray
@@ -184,6 +188,7 @@ def sample_drivers(
     reaction = rng.integers(config.reaction_steps[0], config.reaction_steps[1] + 1, n)
     lag = rng.uniform(*config.lag_s, n)
     noise = rng.uniform(*config.pedal_noise_mps2, n)
+    drift = rng.uniform(*config.speed_drift, n)
     amp_total = rng.uniform(*config.wander_amplitude_m, n)
     weights = rng.dirichlet(np.ones(WANDER_TERMS), n)
     wavelength = rng.uniform(*config.wander_wavelength_m, (n, WANDER_TERMS))
@@ -195,8 +200,9 @@ def sample_drivers(
     amp = amp_total[:, None] * weights * np.where(truck, 0.6, 1.0)[:, None]
     return Drivers(
         is_truck=truck,
-        length_m=np.where(truck, truck_len, car_len),
-        width_m=np.where(truck, truck_wid, car_wid),
+        # boxes as the files write them (cm), so the simulated box is the written one
+        length_m=np.round(np.where(truck, truck_len, car_len), 2),
+        width_m=np.round(np.where(truck, truck_wid, car_wid), 2),
         speed_factor=np.where(truck, speed * config.truck_speed_factor, speed),
         headway_s=np.where(truck, headway + config.truck_headway_s, headway),
         accel_mps2=np.where(truck, accel * config.truck_accel_factor, accel),
@@ -206,6 +212,7 @@ def sample_drivers(
         reaction_steps=reaction.astype(np.int64),
         lag_s=lag,
         pedal_noise_mps2=noise,
+        speed_drift=drift,
         wander_amp_m=amp,
         wander_wavenumber_radpm=2 * np.pi / wavelength,
         wander_phase_rad=phase,
@@ -264,6 +271,27 @@ def lookahead_speed_mps(
     target_mps (N, J) speed targets at distances ahead_m (N, J) (>= 0); decel (N,)."""
     reach = target_mps**2 + 2.0 * decel_mps2[:, None] * np.maximum(ahead_m, 0.0)
     return np.sqrt(reach.min(axis=1))
+
+
+def anticipation_mps2(
+    speed_mps: FloatArray,
+    target_mps: FloatArray,
+    ahead_m: FloatArray,
+    plan_decel_mps2: FloatArray,
+    lag_s: FloatArray,
+) -> FloatArray:
+    """(N,) braking for speed targets ahead (a curve, a lower limit, the speed to
+    reach a yield line at), as drivers do it: the constant deceleration that
+    reaches the most demanding target, need = max_j (v^2 - V_j^2) / (2 ds_j),
+    with ds_j at least the distance covered while the lag passes (+ 2 m); applied
+    from need = b_plan / 2, ramping to all of it at need = b_plan (so it blends
+    with the free-road term instead of switching on). +inf (no bound) where no
+    target needs it. Shapes as `lookahead_speed_mps`; speed, plan decel and lag (N,)."""
+    v = speed_mps[:, None]
+    room = np.maximum(ahead_m, 2.0 + v * lag_s[:, None])
+    need = np.max(np.where(target_mps < v, (v**2 - target_mps**2) / (2.0 * room), 0.0), axis=1)
+    ramp = np.clip(2.0 * need / plan_decel_mps2 - 1.0, 0.0, 1.0)
+    return np.where(ramp > 0.0, -need * ramp, np.inf)
 
 
 def safe_speed_mps(

@@ -32,10 +32,10 @@ SMOOTHING_M: Final = 4.0
 
 # Roundabout: arm directions (deg, counter-clockwise from +x), circle and fillets.
 ROUNDABOUT_ARMS_DEG: Final = {"east": 0.0, "north": 88.0, "west": 180.0, "south": 268.0}
-ROUNDABOUT_RADIUS_M: Final = 22.0  # circulating lane centreline
+ROUNDABOUT_RADIUS_M: Final = 20.0  # circulating lane centreline
 ROUNDABOUT_LANE_OFFSET_M: Final = 2.75  # arm lane centre from the arm axis (splitter island)
 ROUNDABOUT_FILLET_M: Final = 22.0
-ROUNDABOUT_ARM_END_M: Final = 90.0  # distance of the map edge from the centre
+ROUNDABOUT_ARM_END_M: Final = 75.0  # distance of the map edge from the centre
 ROUNDABOUT_ARM_LIMIT_MPS: Final = 11.0
 ROUNDABOUT_CIRCLE_LIMIT_MPS: Final = 8.0
 ROUNDABOUT_YIELD_DISTANCE_M: Final = 4.0

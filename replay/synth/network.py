@@ -19,10 +19,11 @@ crossing. A vehicle has cleared the zone once its rear passes `clear_s_m` =
 zone_end for a crossing, merge point + `MERGE_CLEAR_M` for a merge (after that
 it is an ordinary leader in the shared lane).
 
-Priorities. Route i yields to route j when i has a yield point at most
-`PRIORITY_REACH_M` before its zone with j and j has none that close before its
-own side of the zone (a roundabout entry gives way to the circle, a ramp to the
-main road). Stop lines (all-way stop) are handled by arrival order instead.
+Priorities. Route i yields to route j at a zone when i has a yield point at most
+`PRIORITY_REACH_M` before it and j has none that is closer to its own side of
+the zone (a roundabout entry gives way to the circle, whose traffic passed its
+own entry further back; a ramp gives way to the main road). Stop lines
+(all-way stop) are handled by arrival order instead.
 """
 
 from __future__ import annotations
@@ -274,11 +275,11 @@ class RouteNetwork:
         yield_s = np.array([first(road_map.routes[r].yield_s_m) for r in ids])
         stop_s = np.array([first(road_map.routes[r].stop_s_m) for r in ids])
         lead = zone_start - yield_s[:, None, None]  # from i's yield point to its zone
-        close = (lead >= -GRID_STEP_M) & (lead <= PRIORITY_REACH_M)
-        # the same zone seen from j: close_other[i, j, z] = close[j, i, partner[i, j, z]]
+        lead = np.where((lead >= -GRID_STEP_M) & (lead <= PRIORITY_REACH_M), lead, np.inf)
+        # the same zone seen from j: lead_other[i, j, z] = lead[j, i, partner[i, j, z]]
         jj, ii = np.meshgrid(np.arange(n_routes), np.arange(n_routes))
-        close_other = close.transpose(1, 0, 2)[ii[..., None], jj[..., None], np.maximum(partner, 0)]
-        yields = (partner >= 0) & close & ~close_other
+        lead_other = lead.transpose(1, 0, 2)[ii[..., None], jj[..., None], np.maximum(partner, 0)]
+        yields = (partner >= 0) & np.isfinite(lead) & (lead < lead_other)
         return cls(
             road_map,
             ids,

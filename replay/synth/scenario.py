@@ -80,12 +80,12 @@ ROUNDABOUT_TRAFFIC: Final = TrafficConfig(
     approach_speed_mps=(3.5, 6.5),
 )
 INTERSECTION_TRAFFIC: Final = TrafficConfig(
-    entry_flow_vph={"east": 130.0, "north": 110.0, "west": 130.0, "south": 110.0},
+    entry_flow_vph={"east": 105.0, "north": 90.0, "west": 105.0, "south": 90.0},
     route_weights=_turn_weights(list(INTERSECTION_ARMS_DEG), {1: 0.25, 2: 0.5, 3: 0.25}),
     dwell_s=(0.5, 2.0),
 )
 MERGE_TRAFFIC: Final = TrafficConfig(
-    entry_flow_vph={"west_left": 550.0, "west_right": 450.0, "ramp": 330.0},
+    entry_flow_vph={"west_left": 550.0, "west_right": 400.0, "ramp": 220.0},
     route_weights={
         "west_left->east_left": 1.0,
         "west_right->east_right": 1.0,

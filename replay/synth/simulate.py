@@ -49,7 +49,9 @@ from replay.synth.drivers import (
     MAX_BRAKE_MPS2,
     MAX_REACTION_STEPS,
     MIN_GAP_M,
+    WANDER_TERMS,
     Drivers,
+    anticipation_mps2,
     desired_gap_m,
     idm_accel_mps2,
     lookahead_speed_mps,
@@ -86,12 +88,14 @@ YIELD_CHECK_M: Final = (
 )
 TTA_ACCEL_MPS2: Final = 1.0  # a priority vehicle is assumed to be able to speed up this much
 START_ACCEL_FACTOR: Final = 0.7  # of its max acceleration, what a merging driver counts on
+LEAD_HEADWAY_FACTOR: Final = 0.5  # behind a vehicle that merges first, this much of my headway
+LAG_DECEL_FACTOR: Final = 0.5  # of its comfortable deceleration, what I may ask of one behind me
 STOP_CAPTURE_SPEED_MPS: Final = 0.2  # slower than this, within STOP_CAPTURE_M: stopped
 STOP_CAPTURE_M: Final = 1.0
 GIPPS_MIN_GAP_M: Final = 0.5
 MAX_JERK_MPS3: Final = 10.0  # how fast a foot moves between pedals; the reflex may exceed it
 STANDSTILL_MIN_ACCEL_MPS2: Final = -1.0
-PLANNING_DECEL_FACTOR: Final = 0.5  # drivers plan curve and approach slowing at half their b
+PLANNING_DECEL_FACTOR: Final = 0.35  # drivers plan curve and approach slowing gently, early
 
 
 class SimulationError(RuntimeError):
@@ -157,6 +161,7 @@ class Simulator:
         self._v_curve_unit = 1.0 / np.sqrt(np.maximum(np.abs(net.curvature_per_m), 1e-6))
         self._look_j = int(LOOKAHEAD_M / net.step_m.min())
         self.t_step = 0
+        self._vehicles: dict[int, tuple[int, bool, float, float]] = {}  # route, truck, L, W
         self.fleet: dict[str, np.ndarray] = {}
         self._empty_fleet()
 
@@ -192,7 +197,9 @@ class Simulator:
             routes.append(
                 np.array(candidates)[rng.choice(len(candidates), len(t), p=weights / weights.sum())]
             )
-        time_s = np.concatenate(times) if times else np.zeros(0)
+        if not times:
+            return _Arrivals(np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64))
+        time_s = np.concatenate(times)
         order = np.argsort(time_s, kind="stable")
         return _Arrivals(
             time_s[order], np.concatenate(entries)[order], np.concatenate(routes)[order]
@@ -203,6 +210,7 @@ class Simulator:
         "v",
         "a",
         "noise",
+        "drift",
         "dwell_left",
         "arrival_t",
         "length",
@@ -215,6 +223,7 @@ class Simulator:
         "lateral",
         "lag",
         "noise_std",
+        "drift_std",
         "crit_gap",
         "approach",
         "dwell",
@@ -229,51 +238,87 @@ class Simulator:
             state=np.zeros(0, np.int64),
             react=np.zeros(0, np.int64),
             buf=np.zeros((0, MAX_REACTION_STEPS + 1)),
-            w_amp=np.zeros((0, 3)),
-            w_k=np.zeros((0, 3)),
-            w_phase=np.zeros((0, 3)),
+            w_amp=np.zeros((0, WANDER_TERMS)),
+            w_k=np.zeros((0, WANDER_TERMS)),
+            w_phase=np.zeros((0, WANDER_TERMS)),
         )
         self.fleet = f
 
-    def _spawn(self, arrival: int, speed_mps: float) -> None:
-        d, r = self.drivers, int(self.arrivals.route[arrival])
-        state = YIELDING if self.has_yield[r] else STOPPING if self.has_stop[r] else FREE
-        new = {
-            "s": d.length_m[arrival] / 2,
-            "v": speed_mps,
-            "a": 0.0,
-            "noise": 0.0,
-            "dwell_left": d.dwell_s[arrival],
-            "arrival_t": np.inf,
-            "length": d.length_m[arrival],
-            "width": d.width_m[arrival],
-            "speed_factor": d.speed_factor[arrival],
-            "headway": d.headway_s[arrival],
-            "accel": d.accel_mps2[arrival],
-            "decel": d.comfort_decel_mps2[arrival],
-            "min_gap": d.min_gap_m[arrival],
-            "lateral": d.lateral_accel_mps2[arrival],
-            "lag": d.lag_s[arrival],
-            "noise_std": d.pedal_noise_mps2[arrival],
-            "crit_gap": d.critical_gap_s[arrival],
-            "approach": d.approach_speed_mps[arrival],
-            "dwell": d.dwell_s[arrival],
-            "stop_decel": d.stop_decel_mps2[arrival],
-            "vid": arrival,
-            "route": r,
-            "state": state,
-            "react": d.reaction_steps[arrival],
-        }
+    def _driver_row(self, k: int) -> dict[str, object]:
+        """The parameters of pre-drawn driver k, under the fleet's field names."""
+        d = self.drivers
+        return {
+            "length": d.length_m[k], "width": d.width_m[k], "speed_factor": d.speed_factor[k],
+            "headway": d.headway_s[k], "accel": d.accel_mps2[k],
+            "decel": d.comfort_decel_mps2[k], "min_gap": d.min_gap_m[k],
+            "lateral": d.lateral_accel_mps2[k], "lag": d.lag_s[k],
+            "noise_std": d.pedal_noise_mps2[k], "drift_std": d.speed_drift[k],
+            "crit_gap": d.critical_gap_s[k],
+            "approach": d.approach_speed_mps[k], "dwell": d.dwell_s[k],
+            "stop_decel": d.stop_decel_mps2[k], "react": d.reaction_steps[k],
+            "w_amp": d.wander_amp_m[k], "w_k": d.wander_wavenumber_radpm[k],
+            "w_phase": d.wander_phase_rad[k], "is_truck": bool(d.is_truck[k]),
+        }  # fmt: skip
+
+    def _spawn(self, vid: int, route: int, speed_mps: float, params: dict[str, object]) -> None:
+        """Append a vehicle, rear at the route's start."""
+        state = YIELDING if self.has_yield[route] else STOPPING if self.has_stop[route] else FREE
+        new = {k: v for k, v in params.items() if k not in ("w_amp", "w_k", "w_phase", "is_truck")}
+        new.update(
+            s=float(params["length"]) / 2, v=speed_mps, a=0.0, noise=0.0, drift=0.0,
+            dwell_left=params["dwell"], arrival_t=np.inf, vid=vid, route=route, state=state,
+        )  # fmt: skip
         f = self.fleet
         for k, value in new.items():
             f[k] = np.r_[f[k], value]
         f["buf"] = np.concatenate([f["buf"], np.zeros((1, f["buf"].shape[1]))])
-        for k, src in (
-            ("w_amp", d.wander_amp_m),
-            ("w_k", d.wander_wavenumber_radpm),
-            ("w_phase", d.wander_phase_rad),
-        ):
-            f[k] = np.concatenate([f[k], src[arrival][None]])
+        for k in ("w_amp", "w_k", "w_phase"):
+            f[k] = np.concatenate([f[k], np.asarray(params[k], dtype=np.float64)[None]])
+        self._vehicles[vid] = (route, bool(params["is_truck"]), float(params["length"]),
+                               float(params["width"]))  # fmt: skip
+
+    def typical_driver(self) -> dict[str, object]:
+        """A car with the mean of every parameter distribution, no pedal noise and no
+        wander: the driver of scripted scenes (`place`)."""
+        cfg, traffic = self.config.driver, self.config.traffic_config
+        approach = traffic.approach_speed_mps or (1e3, 1e3)
+        return {
+            "length": cfg.car_length_m[0], "width": cfg.car_width_m[0],
+            "speed_factor": cfg.speed_factor[0], "headway": cfg.headway_s[0],
+            "accel": cfg.accel_mps2[0], "decel": cfg.comfort_decel_mps2[0],
+            "min_gap": cfg.min_gap_m[0], "lateral": cfg.lateral_accel_mps2[0],
+            "lag": float(np.mean(cfg.lag_s)), "noise_std": 0.0, "drift_std": 0.0,
+            "crit_gap": traffic.critical_gap_s[0], "approach": float(np.mean(approach)),
+            "dwell": float(np.mean(traffic.dwell_s)),
+            "stop_decel": min(cfg.stop_decel_mps2[0], cfg.comfort_decel_mps2[0]),
+            "react": int(round(np.mean(cfg.reaction_steps))),
+            "w_amp": np.zeros(WANDER_TERMS), "w_k": np.ones(WANDER_TERMS),
+            "w_phase": np.zeros(WANDER_TERMS), "is_truck": False,
+        }  # fmt: skip
+
+    def place(self, route_id: str, s_m: float, speed_mps: float, **params: object) -> int:
+        """Put a vehicle on a route now, its centre at s_m, with `typical_driver()`
+        parameters except those given (fleet field names: speed_factor, accel,
+        headway, dwell, ...). For scripted scenes and tests; returns its id."""
+        base = self.typical_driver()
+        unknown = set(params) - set(base)
+        if unknown:
+            raise ValueError(f"place: unknown driver parameters {sorted(unknown)}")
+        base.update(params)
+        vid = len(self.arrivals.time_s) + len(self._vehicles)
+        self._spawn(vid, self.net.index(route_id), speed_mps, base)
+        self.fleet["s"][-1] = s_m
+        return vid
+
+    def vehicle(self, vid: int) -> dict[str, float] | None:
+        """s_m, speed_mps, accel_mps2 and line state of a vehicle, None once it has left."""
+        f = self.fleet
+        hit = np.flatnonzero(f["vid"] == vid)
+        if len(hit) == 0:
+            return None
+        i = int(hit[0])
+        return {"s_m": float(f["s"][i]), "speed_mps": float(f["v"][i]),
+                "accel_mps2": float(f["a"][i]), "state": int(f["state"][i])}  # fmt: skip
 
     def _keep(self, mask: np.ndarray) -> None:
         for k in self.fleet:
@@ -281,8 +326,11 @@ class Simulator:
 
     # ---- per-step pieces ------------------------------------------------------
 
-    def _lookahead(self, f: dict[str, np.ndarray], s: FloatArray) -> FloatArray:
-        """(N,) the look-ahead desired speed v0 (drivers.py)."""
+    def _lookahead(self, f: dict[str, np.ndarray], s: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """(N,) the look-ahead desired speed v0 and (N,) the anticipated braking for
+        the speed targets ahead (drivers.py): the speed limit x speed factor, the
+        curve speed sqrt(a_lat / |kappa|), both x (1 + drift), and for a driver
+        before a yield point its approach speed there."""
         net, r = self.net, f["route"]
         h = net.step_m[r]
         k0 = np.floor(s / h).astype(np.int64)
@@ -293,17 +341,16 @@ class Simulator:
         target = np.minimum(
             f["speed_factor"][:, None] * net.speed_limit_mps[r[:, None], idx],
             np.sqrt(f["lateral"])[:, None] * self._v_curve_unit[r[:, None], idx],
+        ) * (1.0 + f["drift"][:, None])
+        to_line = net.yield_s_m[r] - (s + f["length"] / 2)
+        approaching = (f["state"] == YIELDING) & (to_line > -1.0)
+        target = np.concatenate([target, np.where(approaching, f["approach"], np.inf)[:, None]], 1)
+        ahead = np.concatenate(
+            [ahead, np.where(approaching, np.maximum(to_line, 0.0), 0.0)[:, None]], 1
         )
-        v0 = lookahead_speed_mps(target, ahead, PLANNING_DECEL_FACTOR * f["decel"])
-        yielding = f["state"] == YIELDING
-        if yielding.any():
-            to_line = net.yield_s_m[r] - (s + f["length"] / 2)
-            slow = np.sqrt(
-                f["approach"] ** 2
-                + 2.0 * PLANNING_DECEL_FACTOR * f["decel"] * np.maximum(to_line, 0.0)
-            )
-            v0 = np.where(yielding & (to_line > -1.0), np.minimum(v0, slow), v0)
-        return v0
+        plan = PLANNING_DECEL_FACTOR * f["decel"]
+        v0 = lookahead_speed_mps(target, ahead, plan)
+        return v0, anticipation_mps2(f["v"], target, ahead, plan, f["lag"])
 
     def pose(self) -> tuple[FloatArray, FloatArray, FloatArray]:
         """World (N, 2) box centres, (N, 2) velocities and (N,) headings of the fleet."""
@@ -416,7 +463,6 @@ class Simulator:
         # ---- IDM interaction with every leader
         gaps = np.where(phys, gap_phys, np.where(proj, gap_proj, np.inf))
         lead_v = np.where(phys, v_phys, v[None, :])
-        leader = phys | proj
         s_star = desired_gap_m(
             v[:, None],
             v[:, None] - lead_v,
@@ -425,14 +471,25 @@ class Simulator:
             f["decel"][:, None],
             f["min_gap"][:, None],
         )
-        inter = np.where(leader, (s_star / np.maximum(gaps, MIN_GAP_M)) ** 2, 0.0).max(axis=1)
+        terms = (s_star / np.maximum(gaps, MIN_GAP_M)) ** 2
+        inter = np.where(phys, terms, 0.0).max(axis=1)
+        # A projected leader is not in my lane yet: I make room for it, but at no
+        # more than my comfortable deceleration (the gap acceptance left room for that).
+        inter_proj = np.where(proj, terms, 0.0).max(axis=1)
+        inter_proj = np.minimum(inter_proj, 1.0 + f["decel"] / f["accel"])
+        inter = np.maximum(inter, inter_proj)
 
         # ---- command, delay, lag, reflex
-        v0 = np.minimum(self._lookahead(f, s), v_line)
+        v0, a_plan = self._lookahead(f, s)
+        v0 = np.minimum(v0, v_line)
+        a_line = np.minimum(a_line, a_plan)  # both anticipate fixed things: no reaction needed
         a_idm = idm_accel_mps2(v, v0, f["accel"], f["decel"], inter)
-        xi = self._rng_noise.standard_normal(n)
-        tau = self.config.driver.pedal_noise_corr_s
-        f["noise"] += -f["noise"] * DT_S / tau + f["noise_std"] * np.sqrt(2 * DT_S / tau) * xi
+        xi = self._rng_noise.standard_normal((2, n))
+        for key, std, tau, x in (
+            ("noise", f["noise_std"], self.config.driver.pedal_noise_corr_s, xi[0]),
+            ("drift", f["drift_std"], self.config.driver.speed_drift_corr_s, xi[1]),
+        ):
+            f[key] += -f[key] * DT_S / tau + std * np.sqrt(2 * DT_S / tau) * x
         # the driver's intention includes the line, so a car held at a line does
         # not store up 'go' commands that would fire once it may leave
         a_cmd = np.minimum(a_idm + f["noise"] * np.minimum(v / 2.0, 1.0), a_line)
@@ -476,6 +533,9 @@ class Simulator:
         f["a"] = np.where(held | capture, 0.0, a_state)
         f["state"] = state
         self.t_step += 1
+        gone = f["s"] + f["length"] / 2 >= net.length_m[r]
+        if gone.any():
+            self._keep(~gone)
 
     def _body_leaders(
         self, f: dict[str, np.ndarray], front: FloatArray, wander: FloatArray
@@ -492,12 +552,18 @@ class Simulator:
         net, r, s, length, width = self.net, f["route"], f["s"], f["length"], f["width"]
         ra, rb = r[:, None], r[None, :]
         h = net.step_m[r]
-        offsets = np.stack([-length / 2, np.zeros_like(length), length / 2])  # (3, N)
-        kb = np.clip(np.rint((s + offsets) / h).astype(np.int64), 0, net.n_points[r] - 1)
-        ps = net.proj_s_m[rb, ra, kb[:, None, :]]  # (3, N, N)
-        pc = net.proj_cos[rb, ra, kb[1][None, :]]
-        psn = np.abs(net.proj_sin[rb, ra, kb[1][None, :]])
-        pd = net.proj_d_m[rb, ra, kb[:, None, :]] + (wander[None, :] * pc - wander[:, None])[None]
+        points = s + np.stack([-length / 2, np.zeros_like(length), length / 2])  # (3, N)
+        kb = np.clip(np.rint(points / h).astype(np.int64), 0, net.n_points[r] - 1)
+        rest = (points - kb * h)[:, None, :]  # off the grid point, along its route
+        cos3 = net.proj_cos[rb, ra, kb[:, None, :]]  # (3, N, N)
+        sin3 = net.proj_sin[rb, ra, kb[:, None, :]]
+        ps = net.proj_s_m[rb, ra, kb[:, None, :]] + rest * cos3
+        pc, psn = cos3[1], np.abs(sin3[1])
+        pd = (
+            net.proj_d_m[rb, ra, kb[:, None, :]]
+            + rest * sin3
+            + (wander[None, :] * pc - wander[:, None])[None]
+        )
         half = (width[:, None] / 2 + LANE_MARGIN_M + np.abs(pc) * width[None, :] / 2)[None]
         d0, d1, s0, s1 = pd[:2], pd[1:], ps[:2], ps[1:]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -527,13 +593,14 @@ class Simulator:
         """(len(rows),) whether each yielding driver (rows) accepts the current gaps.
 
         Against every committed vehicle b on a route it gives way to at its next
-        zone: b is no concern once its rear has passed the zone's clearing point;
-        it leads if it is in the zone already and, at its speed, its rear clears
-        that point before I reach the zone (t_clear <= t_zone: I will follow it;
-        no racing a vehicle still to come); it lags if it reaches the merge point
-        (the zone start of a crossing) at least my critical gap after I do, with
-        me accelerating from my current speed and it possibly speeding up
-        (t_b >= t_me + t_crit). Anything else: refuse."""
+        zone, with me accelerating from my current speed (t_me to reach the merge
+        point; the zone start of a crossing): b is no concern once its rear has
+        passed the zone's clearing point; it leads if, at its speed, its rear
+        clears that point LEAD_HEADWAY_FACTOR x my headway before I get there
+        (I will follow it); it lags if it reaches the merge point my critical gap
+        after me even if it speeds up (t_b >= t_me + t_crit) and can then slow to
+        my speed within the gap at LAG_DECEL_FACTOR x its comfortable deceleration.
+        Anything else: refuse."""
         net, r, s, v, length = self.net, f["route"], f["s"], f["v"], f["length"]
         ra, rb = r[rows, None], r[None, :]
         za, pzr = z[rows], pz[rows]
@@ -549,12 +616,18 @@ class Simulator:
         meet_a = np.where(np.isnan(net.merge_m[ra, rb, za]), zone_a, net.merge_m[ra, rb, za])
         front_a = (s[rows] + length[rows] / 2)[:, None]
         v_a, accel_a = v[rows, None], START_ACCEL_FACTOR * f["accel"][rows, None]
-        t_clear = (clear_b - rear_b[None, :]) / np.maximum(v[None, :], 0.1)
-        t_zone = _kinematic_time_s(zone_a - front_a, v_a, accel_a)
-        lead_ok = (front_b[None, :] >= zone_b) & (t_clear <= t_zone)
-        t_b = _kinematic_time_s(meet_b - front_b[None, :], v[None, :], TTA_ACCEL_MPS2)
         t_me = _kinematic_time_s(meet_a - front_a, v_a, accel_a)
+        t_clear = (clear_b - rear_b[None, :]) / np.maximum(v[None, :], 0.1)
+        lead_ok = t_me - t_clear >= LEAD_HEADWAY_FACTOR * f["headway"][rows, None]
+        t_b = _kinematic_time_s(meet_b - front_b[None, :], v[None, :], TTA_ACCEL_MPS2)
         lag_ok = (t_b >= t_me + f["crit_gap"][rows, None]) & (meet_b > front_b[None, :])
+        # ... and can follow me from there braking gently: from its speed down to
+        # the one I will have at the merge, over the gap it will have then.
+        v_b = v[None, :]
+        v_me = np.minimum(np.sqrt(v_a**2 + 2.0 * accel_a * np.maximum(meet_a - front_a, 0.0)), v_b)
+        room = (t_b - t_me) * v_b - length[rows, None] - f["min_gap"][None, :]
+        need = np.maximum(v_b - v_me, 0.0) ** 2 / (2.0 * np.maximum(room, 0.1))
+        lag_ok &= need <= LAG_DECEL_FACTOR * f["decel"][None, :]
         return ~np.any(pending & ~lead_ok & ~lag_ok, axis=1)
 
     def _my_turn(
@@ -603,12 +676,12 @@ class Simulator:
             lim = d.speed_factor[k] * net.speed_limit_mps[r, 0]
             v_eq = max((gap - d.min_gap_m[k]) / d.headway_s[k], 0.0)
             speed = float(min(lim, v_eq, lead_v + 0.5 * np.sqrt(max(gap, 0.0))))
-            self._spawn(k, speed)
+            self._spawn(k, r, speed, self._driver_row(k))
             queue.pop(0)
             # the look-ahead (curves, yield approach) applies from the first step
             f = self.fleet
             last = len(f["s"]) - 1
-            v0 = self._lookahead({key: val[last:] for key, val in f.items()}, f["s"][last:])[0]
+            v0 = self._lookahead({key: val[last:] for key, val in f.items()}, f["s"][last:])[0][0]
             f["v"][last] = min(f["v"][last], v0)
         return next_arrival
 
@@ -645,11 +718,6 @@ class Simulator:
                     f"{cfg.drain_limit_s:.0f} s after the last arrival (e.g. {stuck}): deadlock"
                 )
             self.step()
-            f = self.fleet
-            if len(f["s"]):
-                gone = f["s"] + f["length"] / 2 >= self.net.length_m[f["route"]]
-                if gone.any():
-                    self._keep(~gone)
         return self._result(rec_vid, rec_frame, rec_data, n_arrivals)
 
     def _result(
@@ -670,27 +738,24 @@ class Simulator:
         vid, frame, data = vid[order], frame[order], data[order]
         starts = np.flatnonzero(np.r_[True, np.diff(vid) != 0])
         ends = np.r_[starts[1:], len(vid)]
-        d = self.drivers
         tracks, assignment = [], {}
         for track_id, (a, b) in enumerate(zip(starts, ends), start=1):
-            k = int(vid[a])
+            route, truck, length, width = self._vehicles[int(vid[a])]
             frames = frame[a:b].astype(np.int64)
             tracks.append(
                 Track(
                     key=AgentKey(None, track_id),
-                    agent_type=AgentType.TRUCK if d.is_truck[k] else AgentType.CAR,
+                    agent_type=AgentType.TRUCK if truck else AgentType.CAR,
                     frame_ids=frames,
                     timestamp_ms=frames * FRAME_PERIOD_MS,
                     xy_m=data[a:b, 0:2].copy(),
                     velocity_mps=data[a:b, 2:4].copy(),
                     heading_rad=data[a:b, 4].copy(),
-                    length_m=float(round(d.length_m[k], 2)),
-                    width_m=float(round(d.width_m[k], 2)),
+                    length_m=length,
+                    width_m=width,
                 )
             )
-            assignment[track_id] = self.road_map.routes[
-                self.net.route_ids[int(self.arrivals.route[k])]
-            ]
+            assignment[track_id] = self.road_map.routes[self.net.route_ids[route]]
         recording = Recording(
             f"synth:{self.config.map_name}:{self.config.seed}", TrackFormat.VEHICLE, tuple(tracks)
         )

@@ -1,0 +1,106 @@
+"""Generated recordings on disk, and the presets that make the default datasets.
+
+One run of (map, seed) writes, under `out_dir/<map>/`:
+
+    vehicle_tracks_<seed:03d>.csv   the tracks, INTERACTION vehicle format
+    map.json                        the map (replay.maps.save_map; the same for every seed)
+    routes_<seed:03d>.csv           track id -> route (replay.maps.save_assignment)
+
+Every file is a pure function of the scenario: the same arguments give the same
+bytes.
+
+Presets. `experiments` is the default experiment dataset: the roundabout with
+enough traffic for experiment I (train on the tracks leaving by one exit, a
+quarter of them) and II (train on the whole roundabout, about the 40 000 samples
+of the paper's experiment II), plus the intersection and the merge as the new
+maps of experiment II and the rest of experiment III. `quick` is a small one
+for trying things out and for tests.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Final
+
+from replay.interaction import write_recording
+from replay.maps import save_assignment, save_map
+from replay.samples import count_windows
+from replay.synth.scenario import ScenarioConfig
+from replay.synth.simulate import simulate
+
+
+@dataclass(frozen=True)
+class RunFiles:
+    """Where one run's files go."""
+
+    tracks: Path
+    road_map: Path
+    routes: Path
+
+    @classmethod
+    def of(cls, out_dir: Path, map_name: str, seed: int) -> RunFiles:
+        folder = Path(out_dir) / map_name
+        return cls(
+            folder / f"vehicle_tracks_{seed:03d}.csv",
+            folder / "map.json",
+            folder / f"routes_{seed:03d}.csv",
+        )
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """What one run wrote: counts and the simulated duration (warm-up, arrivals
+    and drain)."""
+
+    config: ScenarioConfig
+    files: RunFiles
+    tracks: int
+    samples: int
+    simulated_s: float
+
+
+def generate(config: ScenarioConfig, out_dir: Path) -> RunSummary:
+    """Simulate one scenario and write its three files (module docstring)."""
+    result = simulate(config)
+    files = RunFiles.of(out_dir, config.map_name, config.seed)
+    write_recording(result.recording, files.tracks)
+    save_map(result.road_map, files.road_map)
+    save_assignment(result.assignment, files.routes)
+    return RunSummary(
+        config,
+        files,
+        len(result.recording.tracks),
+        count_windows(result.recording),
+        result.simulated_s,
+    )
+
+
+def _runs(map_name: str, seeds: range, minutes: float) -> tuple[ScenarioConfig, ...]:
+    return tuple(ScenarioConfig(map_name, minutes, seed) for seed in seeds)
+
+
+PRESETS: Final[dict[str, tuple[ScenarioConfig, ...]]] = {
+    "quick": _runs("roundabout", range(1), 3.0)
+    + _runs("intersection", range(1), 3.0)
+    + _runs("merge", range(1), 3.0),
+    "experiments": _runs("roundabout", range(4), 10.0)
+    + _runs("intersection", range(2), 10.0)
+    + _runs("merge", range(2), 10.0),
+}
+
+
+def generate_preset(
+    name: str, out_dir: Path, progress: Callable[[RunSummary], None] | None = None
+) -> list[RunSummary]:
+    """Generate every run of a preset, in order; `progress` is called after each."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
+    out = []
+    for config in PRESETS[name]:
+        summary = generate(config, out_dir)
+        out.append(summary)
+        if progress is not None:
+            progress(summary)
+    return out
