@@ -14,14 +14,12 @@ P(x) = exp(-C(x)) / int exp(-C) is exactly N(x; mu = Q^-1 q, (2Q)^-1):
 
     log P(x) = -(x - mu)' Q (x - mu) + 1/2 log det(2Q) - T/2 log(2 pi).
 
-The safety hinge is the one non-quadratic term. Its active set is fixed at the
-mode x*(theta) of the cost, the planner's own optimum (found here by active-set
-iteration on the hinge), which is the Laplace approximation about the mode:
-P(x) ~ N(x*, Lambda(x*)^-1), the very Gaussian the planner publishes as its
-predictive distribution, so fitting theta fits that distribution to the data.
-(Fixing the active set at each demonstration instead, the other common choice,
-mixes two quadratics in one likelihood and recovered the safety weight poorly in
-tests/test_irl.py's recovery case.) The constraints (v >= 0, stop
+The safety hinge is the one non-quadratic term: its active set is fixed at the
+demonstration (a Laplace approximation about it), so its quadratic counts where
+the demonstration is within the safety distance. (Fixing it at the mode, the
+planner's optimum, instead gave the same recovered weights within 1 % on
+tests/test_irl.py's recovery data, at the cost of an active-set iteration per
+evaluation.) The constraints (v >= 0, stop
 line) are left out of the integral. theta = exp(phi) stays positive; phi is
 fitted by L-BFGS-B (scipy; value and gradient by torch float64 autodiff) on the
 mean log-likelihood plus a weak Gaussian prior on phi (std log_theta_prior_std
@@ -53,7 +51,7 @@ import numpy as np
 import torch
 from scipy.optimize import OptimizeResult, minimize
 
-from predictors.plan_config import FEATURE_NAMES, SAFETY, CostWeights, PlannerConfig
+from predictors.plan_config import FEATURE_NAMES, CostWeights, PlannerConfig
 from predictors.plan_features import FeatureTerms, feature_terms, lateral_offsets_m
 from predictors.planner import PlanningPredictor
 from replay.arrays import FloatArray
@@ -187,65 +185,31 @@ def demonstrations(
 class GaussianTerms:
     """The demonstrations' quadratic pieces, independent of theta, in torch float64,
     feature axis last so that theta enters by one matrix product: gram (N, T, T, K)
-    A_k' diag(m_k) A_k and linear (N, T, K) A_k' diag(m_k) b_k with the safety
-    column left zero; safety_target (N, T) its b, safety_mask (N, T) where the hinge
-    can act; x (N, T) the demonstrations; scale (K,)."""
+    A_k' diag(m_k) A_k, linear (N, T, K) A_k' diag(m_k) b_k (the hinge's mask at the
+    demonstration), x (N, T), scale (K,)."""
 
     gram: torch.Tensor
     linear: torch.Tensor
-    safety_target: torch.Tensor
-    safety_mask: torch.Tensor
     x: torch.Tensor
     scale: torch.Tensor
 
     @classmethod
     def from_demonstrations(cls, demos: Demonstrations, scale: FloatArray) -> GaussianTerms:
         terms = demos.terms
-        mask = terms.mask.astype(np.float64)
-        mask[:, SAFETY] = 0.0
+        mask = terms.laplace_mask(demos.x_m).astype(np.float64)
         ops = terms.full_operators()
         gram = np.einsum("nkti,nkt,nktj->nijk", ops, mask, ops, optimize=True)
         linear = np.einsum("nkti,nkt->nik", ops, mask * terms.target_m, optimize=True)
         t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)  # noqa: E731
-        return cls(
-            t(gram),
-            t(linear),
-            t(terms.target_m[:, SAFETY]),
-            t(terms.mask[:, SAFETY]),
-            t(demos.x_m),
-            t(scale),
-        )
-
-    def quadratic(self, w: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Q (N, T, T) and q (N, T) of C for unscaled weights w (K,), hinge active
-        where `active` (N, T) is 1."""
-        on = w[SAFETY] * active
-        q_mat = self.gram @ w + torch.diag_embed(on)
-        q_vec = self.linear @ w + on * self.safety_target
-        return q_mat, q_vec
-
-    def mode_active_set(self, w: torch.Tensor, max_rounds: int = 20) -> torch.Tensor:
-        """(N, T) the hinge's active set at the minimiser of C (constraints left out):
-        solve with the current set, switch on where the solution is within the
-        safety distance, off where it is not, until nothing changes."""
-        with torch.no_grad():
-            active = torch.zeros_like(self.safety_mask)
-            for _ in range(max_rounds):
-                q_mat, q_vec = self.quadratic(w, active)
-                x = torch.linalg.solve(q_mat, q_vec)
-                new = self.safety_mask * (x > self.safety_target).to(x.dtype)
-                if torch.equal(new, active):
-                    break
-                active = new
-        return active
+        return cls(t(gram), t(linear), t(demos.x_m), t(scale))
 
 
 def log_likelihood(log_theta: torch.Tensor, data: GaussianTerms) -> torch.Tensor:
     """(N,) max-ent log-likelihood of each demonstration (module docstring) for
-    theta = exp(log_theta) (K,) on the scaled features: exact for the quadratic
-    cost, the hinge's active set fixed at the mode."""
+    theta = exp(log_theta) (K,) on the scaled features."""
     w = torch.exp(log_theta) / data.scale
-    q_mat, q_vec = data.quadratic(w, data.mode_active_set(w.detach()))
+    q_mat = data.gram @ w
+    q_vec = data.linear @ w
     # solve/slogdet rather than cholesky: torch's batched cholesky backward is slow on CPU
     mu = torch.linalg.solve(q_mat, q_vec)
     r = (data.x - mu).unsqueeze(-1)
@@ -259,8 +223,8 @@ def sample_about_plan(
     terms: FeatureTerms, x_plan_m: FloatArray, effective_theta: FloatArray, rng: np.random.Generator
 ) -> FloatArray:
     """(N, T) one draw per agent from the max-ent Gaussian about its plan x_plan_m
-    (N, T): N(x*, Lambda(x*)^-1), the hinge's active set at the plan (the model
-    this module fits; tests and the benchmark make demonstrations with it)."""
+    (N, T): N(x*, Lambda(x*)^-1), the hinge's active set at the plan (tests and the
+    benchmark make demonstrations with it)."""
     chol = np.linalg.cholesky(terms.precision(effective_theta, x_plan_m))  # Lambda = L L'
     z = rng.standard_normal(x_plan_m.shape)
     return x_plan_m + np.linalg.solve(np.swapaxes(chol, 1, 2), z[..., None])[..., 0]

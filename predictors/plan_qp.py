@@ -29,8 +29,7 @@ noted: `{speed,acceleration,jerk,goal}_weight_param` = w,
 `stop_bound_param` = u (NO_STOP_BOUND_M where there is no line),
 `initial_speed_param`, `initial_accel_param` (S,). Every product is a parameter
 times a parameter-free expression, so the problem is DPP: cvxpy compiles it
-once and a solve only maps new parameter values into the solver's matrices
-(and OSQP, warm-started, keeps its factorisation's structure).
+once and a solve only maps new parameter values into the solver's matrices.
 """
 
 from __future__ import annotations
@@ -139,8 +138,9 @@ class PlanQp:
         if c.time_limit_s > 0:
             kw["time_limit"] = c.time_limit_s
         if c.solver is QpSolver.OSQP:
-            # warm start: the previous solution and OSQP's factorisation structure are
-            # reused (several times fewer iterations than a cold start here)
+            # warm_start: cvxpy updates the OSQP workspace in place rather than
+            # setting it up anew (about 10 % faster per stacked solve here; starting
+            # from the previous agents' solution saves no iterations)
             kw.update(
                 warm_start=True,
                 eps_abs=c.eps,

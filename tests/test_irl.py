@@ -39,7 +39,7 @@ STOP_PATH = ReferencePath.from_polyline(
 )
 # theta recovery: every fitted weight within this fraction of the true one, the scale
 # included (beta is folded into theta and the data are drawn with beta = 1); the
-# measured worst case over seeds 0-2 is about 10 % (the safety weight)
+# measured worst case over seeds 0-2 is 11 % (the safety weight)
 RECOVERY_TOLERANCE = 0.15
 
 
