@@ -107,7 +107,9 @@ class PlanPrediction:
 
 class PlanningPredictor:
     """Plans agents' futures with the learned cost (module docstring). The QPs (one
-    of `config.slots` agents, one of a single agent) are built once here."""
+    of `config.slots` agents, one of a single agent) are built once here; cvxpy
+    compiles each on its first solve (about a second for the stacked one), every
+    later solve only maps new parameter values."""
 
     def __init__(
         self, config: PlannerConfig | None = None, weights: CostWeights | None = None
