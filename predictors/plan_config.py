@@ -39,7 +39,8 @@ class PlannerConfig:
 
     horizon_steps x dt_s: the predicted future (30 x 0.1 s). slots: agents per
     stacked QP; chunks with fewer than stack_min_agents agents are solved one at a
-    time with the one-agent problem (faster there). Solver limits: max_iter,
+    time with the one-agent problem (a stacked solve costs about five single ones,
+    padded slots included, in plan_bench). Solver limits: max_iter,
     time_limit_s (per solve, 0 = none), eps (OSQP absolute and relative tolerance).
     Scene: corridor_half_width_m (|d| on a path below which another agent counts as
     in that path's lane), lead_lag_gap_m (a neighbour with an agent directly ahead
@@ -166,7 +167,7 @@ class CostWeights:
 # Hand-set weights, per unscaled feature unit, for a planner that runs before any
 # IRL fit: (m/s)^-2, m^-2, (m/s^2)^-2, (m/s^3)^-2, m^-2, m^-2. Their ratios give the
 # behaviour of the constructed cases in tests/test_planner.py; their absolute scale
-# the predictive std (about 0.9 m along the path at 3 s on a free road).
+# the predictive std (about 0.7 m along the path at 3 s on a free road).
 DEFAULT_THETA: Final = (0.1, 0.2, 0.2, 0.005, 2.0, 0.05)
 DEFAULT_LATERAL_STD_M: Final = 0.3
 
