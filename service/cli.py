@@ -16,6 +16,8 @@ COMMAND_MODULES = (
     "service.commands.synth",
     "service.commands.data",
     "service.commands.bench",
+    "service.commands.train",
+    "service.commands.experiment",
 )
 
 

@@ -28,7 +28,7 @@ from typing import Any, Final, TextIO
 import numpy as np
 
 from predictors.kalman import CvPredictor
-from predictors.prediction import Prediction, ade_m, fde_m
+from predictors.prediction import ade_m, fde_m
 from replay.maps import atomic_write_text
 from replay.samples import SampleConfig
 from replay.sources import TrackSource, load_source
@@ -48,6 +48,7 @@ EXPERIMENTS: Final = {
 }
 QUICK_LIMITS: Final = {"train": 8000, "val": 1500, "test": 1500}
 FULL_LIMITS: Final = {"train": 60000, "val": 5000, "test": 5000}
+IRL_LIMITS: Final = {True: 1500, False: 5000}  # demonstrations for the IRL fit, by --quick
 
 
 @dataclass(frozen=True)
@@ -81,7 +82,7 @@ class ExperimentConfig:
         return QUICK_LIMITS if self.quick else FULL_LIMITS
 
 
-def _subsample(samples: list[Sample], limit: int, seed: int) -> list[Sample]:
+def subsample(samples: list[Sample], limit: int, seed: int) -> list[Sample]:
     """A deterministic subset of at most `limit` samples, in the original order."""
     if len(samples) <= limit:
         return samples
@@ -145,9 +146,9 @@ def build_experiment(config: ExperimentConfig) -> ExperimentData:
             test = all_samples([s for ss in test_runs.values() for s in ss], sc)
             description = EXPERIMENTS[exp]
     limits = config.limits
-    train = _subsample(train, limits["train"], config.seed)
-    val = _subsample(val, limits["val"], config.seed + 1)
-    test = _subsample(test, limits["test"], config.seed + 2)
+    train = subsample(train, limits["train"], config.seed)
+    val = subsample(val, limits["val"], config.seed + 1)
+    test = subsample(test, limits["test"], config.seed + 2)
     if exp == 3:
         test = add_history_noise(test, seed=config.seed + 3)
     if not train or not val or not test:
@@ -190,6 +191,34 @@ def trained_lstm(config: ExperimentConfig, data: ExperimentData, log: TextIO | N
     return model
 
 
+def fitted_planner(config: ExperimentConfig, data: ExperimentData, log: TextIO | None) -> Any:
+    """The planning-based predictor with theta fitted by max-ent IRL on (a subset
+    of) the training split, reused when cached for exactly that subset."""
+    from predictors.irl import IrlConfig, data_fingerprint, fit_irl, load_weights
+    from predictors.planner import PlanningPredictor
+
+    demos = subsample(data.train, IRL_LIMITS[config.quick], config.seed + 4)
+    path = model_dir(config) / "planner_weights.json"
+    fingerprint = data_fingerprint(demos)
+    if path.exists():
+        try:
+            weights, meta = load_weights(path)
+            if meta.get("data_fingerprint") == fingerprint:
+                _log(log, f"reusing {path}")
+                return PlanningPredictor(None, weights)
+        except ValueError as exc:
+            _log(log, f"refitting: {exc}")
+    _log(log, f"fitting the planner's cost by max-ent IRL on {len(demos)} samples ...")
+    result = fit_irl(demos, IrlConfig())
+    result.save(path)
+    _log(
+        log,
+        f"IRL: {result.fit_time_s:.1f} s fit, {result.feature_time_s:.1f} s features, "
+        f"theta {np.round(result.theta, 4).tolist()}",
+    )
+    return PlanningPredictor(None, result.weights)
+
+
 def model_dir(config: ExperimentConfig) -> Path:
     kind = "real" if config.train_files else config.preset
     return config.work_dir / "models" / f"exp{config.experiment}-{kind}"
@@ -200,7 +229,7 @@ class Method:
     """A row of the table: a name and how it predicts a list of samples."""
 
     name: str
-    predict: Callable[[Sequence[Sample]], Prediction]
+    predict: Callable[[Sequence[Sample]], Any]  # -> an object with mean_xy_m (B, F, 2)
 
 
 def method_rows(
@@ -213,8 +242,8 @@ def method_rows(
             started = time.perf_counter()
             pred = method.predict(samples)
             truth = np.stack([s.future_xy_m for s in samples])
-            row[f"{split}_ade"] = float(np.mean(ade_m(pred, truth)))
-            row[f"{split}_fde"] = float(np.mean(fde_m(pred, truth)))
+            row[f"{split}_ade"] = float(np.mean(ade_m(pred.mean_xy_m, truth)))
+            row[f"{split}_fde"] = float(np.mean(fde_m(pred.mean_xy_m, truth)))
             row[f"{split}_acc"] = None
             _log(log, f"{method.name} {split}: {time.perf_counter() - started:.1f} s")
         rows.append(row)
@@ -242,8 +271,10 @@ def run_experiment(config: ExperimentConfig, log: TextIO | None = sys.stderr) ->
     data = build_experiment(config)
     _log(log, f"experiment {config.experiment}: {data.description}; samples {data.sizes()}")
     lstm = trained_lstm(config, data, log)
+    planner = fitted_planner(config, data, log)
     methods = [
         Method("e2e", lstm.predict_samples),
+        Method("plan", planner.predict),
         Method("cv", CvPredictor().predict_samples),
     ]
     results = {

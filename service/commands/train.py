@@ -1,0 +1,116 @@
+"""`hybrid-predict train {lstm,ensemble,irl}`: fit a model on track files."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from replay.sources import TrackSource
+
+DESCRIPTION = """\
+Train one model on INTERACTION track files (generated or real). The tracks are
+cut into 40-frame samples; one track in five is held out for validation. With
+no --data, the generated '{preset}' dataset (all maps) is used, made under
+WORK/data on first use.
+
+  lstm      the social LSTM (negative log-likelihood, early stopping on validation ADE)
+  ensemble  --members social LSTMs with different seeds and data order
+  irl       the planner's cost weights by maximum-entropy IRL
+
+A model file holds weights only (loaded with weights_only=True) plus JSON metadata.
+
+example:
+  hybrid-predict train {kind} --data data/roundabout/vehicle_tracks_000.csv --out {out}
+"""
+
+DEFAULT_OUT = {
+    "lstm": Path("runs/models/default/lstm.pt"),
+    "ensemble": Path("runs/models/default/ensemble.pt"),
+    "irl": Path("runs/models/default/planner_weights.json"),
+}
+IRL_MAX_SAMPLES = 5000
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from service.cli import HelpFormatter
+
+    p = sub.add_parser("train", help="train the LSTM, the ensemble or the planner's cost")
+    kinds = p.add_subparsers(dest="kind", required=True, metavar="MODEL")
+    for kind, summary in (
+        ("lstm", "train the social LSTM"),
+        ("ensemble", "train an ensemble of social LSTMs"),
+        ("irl", "fit the planner's cost weights by max-ent IRL"),
+    ):
+        k = kinds.add_parser(
+            kind,
+            help=summary,
+            description=DESCRIPTION.format(kind=kind, out=DEFAULT_OUT[kind], preset="experiments"),
+            formatter_class=HelpFormatter,
+        )
+        k.add_argument("--data", nargs="+", type=Path, default=(), help="track files")
+        k.add_argument("--out", type=Path, default=DEFAULT_OUT[kind], help="model file")
+        k.add_argument("--work", type=Path, default=Path("runs"), help="generated data cache")
+        k.add_argument("--seed", type=int, default=0, help="seed")
+        k.add_argument("--quick", action="store_true", help="the small dataset, short schedule")
+        if kind == "ensemble":
+            k.add_argument("--members", type=int, default=5, help="ensemble size (>= 2)")
+        k.set_defaults(run=run, command=f"train {kind}")
+
+
+def _sources(args: argparse.Namespace) -> list[TrackSource]:
+    from replay.sources import load_source
+    from service.cli import CliError
+    from service.experiment import generated_sources
+
+    if not args.data:
+        preset = "quick" if args.quick else "experiments"
+        return [s for runs in generated_sources(args.work, preset).values() for s in runs]
+    for path in args.data:
+        if not path.is_file():
+            raise CliError(f"no such track file: {path}")
+    return [load_source(p) for p in args.data]
+
+
+def run(args: argparse.Namespace) -> int:
+    from replay.samples import SampleConfig
+    from replay.splits import split_train_val
+    from service.cli import CliError
+
+    if args.kind == "ensemble" and args.members < 2:
+        raise CliError(f"--members must be >= 2, got {args.members}")
+    try:
+        train, val = split_train_val(_sources(args), SampleConfig())
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    if not train or not val:
+        raise CliError(f"too little data: {len(train)} training, {len(val)} validation samples")
+    print(f"{len(train)} training, {len(val)} validation samples", file=sys.stderr)
+    if args.kind == "irl":
+        from predictors.irl import IrlConfig, fit_irl
+        from service.experiment import subsample
+
+        result = fit_irl(subsample(train, IRL_MAX_SAMPLES, args.seed), IrlConfig())
+        result.save(args.out)
+        print(f"theta {result.theta.tolist()}; log-likelihood {result.training_log_likelihood:.2f}")
+    else:
+        from predictors.ensemble import train_ensemble
+        from predictors.model_io import save_trained
+        from predictors.training import DEFAULT_TRAIN, QUICK_TRAIN, train_lstm
+
+        schedule = QUICK_TRAIN if args.quick else DEFAULT_TRAIN
+        if args.kind == "lstm":
+            model, metrics = train_lstm(train, val, seed=args.seed, train_config=schedule)
+            save_trained(args.out, model, metrics)
+            print(
+                f"validation ADE {metrics.best_val_ade_m:.3f} m, FDE {metrics.best_val_fde_m:.3f} m"
+            )
+        else:
+            model, runs = train_ensemble(
+                train, val, seed=args.seed, members=args.members, train_config=schedule
+            )
+            save_trained(args.out, model, runs)
+            ades = ", ".join(f"{r.best_val_ade_m:.3f}" for r in runs)
+            print(f"validation ADE per member: {ades} m")
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
