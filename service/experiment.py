@@ -21,7 +21,7 @@ import json
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Final, TextIO
 
@@ -64,6 +64,8 @@ class ExperimentConfig:
     train_files: tuple[Path, ...] = ()
     test_files: tuple[Path, ...] = ()
     sample_config: SampleConfig = field(default_factory=SampleConfig)
+    max_samples: dict[str, int] | None = None  # overrides QUICK_LIMITS / FULL_LIMITS
+    max_epochs: int | None = None  # overrides the training schedule's
 
     def __post_init__(self) -> None:
         if self.experiment not in EXPERIMENTS:
@@ -79,7 +81,8 @@ class ExperimentConfig:
 
     @property
     def limits(self) -> dict[str, int]:
-        return QUICK_LIMITS if self.quick else FULL_LIMITS
+        base = QUICK_LIMITS if self.quick else FULL_LIMITS
+        return {**base, **(self.max_samples or {})}
 
 
 def subsample(samples: list[Sample], limit: int, seed: int) -> list[Sample]:
@@ -180,12 +183,11 @@ def trained_lstm(config: ExperimentConfig, data: ExperimentData, log: TextIO | N
         except ModelFileError as exc:
             _log(log, f"retraining: {exc}")
     _log(log, f"training the social LSTM on {len(data.train)} samples ...")
+    schedule = QUICK_TRAIN if config.quick else DEFAULT_TRAIN
+    if config.max_epochs is not None:
+        schedule = replace(schedule, max_epochs=config.max_epochs)
     model, metrics = train_lstm(
-        data.train,
-        data.val,
-        seed=config.seed,
-        train_config=QUICK_TRAIN if config.quick else DEFAULT_TRAIN,
-        progress=log is not None,
+        data.train, data.val, seed=config.seed, train_config=schedule, progress=log is not None
     )
     save_trained(path, model, metrics)
     return model
@@ -197,7 +199,9 @@ def fitted_planner(config: ExperimentConfig, data: ExperimentData, log: TextIO |
     from predictors.irl import IrlConfig, data_fingerprint, fit_irl, load_weights
     from predictors.planner import PlanningPredictor
 
-    demos = subsample(data.train, IRL_LIMITS[config.quick], config.seed + 4)
+    demos = subsample(
+        data.train, min(IRL_LIMITS[config.quick], config.limits["train"]), config.seed + 4
+    )
     path = model_dir(config) / "planner_weights.json"
     fingerprint = data_fingerprint(demos)
     if path.exists():

@@ -1,0 +1,112 @@
+"""The experiment harness on small generated data: splits, rows, model reuse."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from replay.sources import load_source
+from replay.synth import dataset
+from replay.synth.scenario import ScenarioConfig
+from service.experiment import ExperimentConfig, build_experiment, run_experiment
+
+MAPS = ("roundabout", "intersection", "merge")
+LIMITS = {"train": 400, "val": 80, "test": 120}
+
+
+@pytest.fixture(scope="module")
+def work_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A two-run-per-map 'quick' preset of short runs, generated once."""
+    return tmp_path_factory.mktemp("work")
+
+
+@pytest.fixture(autouse=True)
+def small_preset(monkeypatch: pytest.MonkeyPatch) -> None:
+    runs = tuple(ScenarioConfig(m, 1.5, seed) for m in MAPS for seed in (0, 1))
+    monkeypatch.setitem(dataset.PRESETS, "quick", runs)
+
+
+def _config(work_dir: Path, experiment: int, **kw) -> ExperimentConfig:
+    return ExperimentConfig(
+        experiment,
+        quick=True,
+        work_dir=work_dir,
+        out_dir=work_dir / f"exp{experiment}",
+        max_samples=LIMITS,
+        max_epochs=2,
+        **kw,
+    )
+
+
+def _exits(data_samples, road_map) -> set[str]:
+    return {road_map.routes[s.route_id].exit for s in data_samples}
+
+
+def test_experiment_one_trains_on_one_exit_and_tests_on_all(work_dir: Path) -> None:
+    data = build_experiment(_config(work_dir, 1))
+    road_map = load_source(work_dir / "data/quick/roundabout/vehicle_tracks_000.csv").road_map
+    assert len(_exits(data.train, road_map)) == 1
+    assert _exits(data.val, road_map) == _exits(data.train, road_map)
+    assert len(_exits(data.test, road_map)) >= 3
+    assert {s.source for s in data.test} == {
+        str(work_dir / "data/quick/roundabout/vehicle_tracks_001.csv")
+    }
+    train_targets = {(s.source, s.target) for s in data.train}
+    assert not train_targets & {(s.source, s.target) for s in data.val}
+
+
+def test_experiment_two_tests_on_the_other_maps_only(work_dir: Path) -> None:
+    data = build_experiment(_config(work_dir, 2))
+    assert all("/roundabout/" in s.source for s in data.train + data.val)
+    test_maps = {Path(s.source).parent.name for s in data.test}
+    assert test_maps == {"intersection", "merge"}
+
+
+def test_experiment_three_adds_noise_to_test_histories_only(work_dir: Path) -> None:
+    data = build_experiment(_config(work_dir, 3))
+    assert {Path(s.source).parent.name for s in data.train} == set(MAPS)
+    clean = {
+        (s.source, s.target, s.frame_id): s
+        for m in MAPS
+        for s in load_source(work_dir / f"data/quick/{m}/vehicle_tracks_001.csv").samples()
+    }
+    offset = np.concatenate(
+        [s.history_xy_m - clean[(s.source, s.target, s.frame_id)].history_xy_m for s in data.test]
+    )
+    np.testing.assert_allclose(offset.mean(axis=0), [0.5, 0.5], atol=0.02)
+    np.testing.assert_allclose(offset.std(axis=0), [0.1, 0.1], atol=0.02)
+    for s in data.test:
+        truth = clean[(s.source, s.target, s.frame_id)]
+        np.testing.assert_array_equal(s.future_xy_m, truth.future_xy_m)
+    train_keys = {(s.source, s.target, s.frame_id) for s in data.train}
+    assert not train_keys & set(clean)  # the noisy test runs are never trained on
+
+
+def test_run_writes_results_with_every_predictor_row_and_reuses_models(work_dir: Path) -> None:
+    config = _config(work_dir, 1)
+    results = run_experiment(config, log=None)
+    on_disk = json.loads((config.out_dir / "results.json").read_text())
+    assert on_disk == results
+    assert [r["method"] for r in results["rows"]] == ["e2e", "plan", "cv"]
+    for row in results["rows"]:
+        for key in ("val_ade", "test_ade", "val_fde", "test_fde"):
+            assert np.isfinite(row[key]) and row[key] > 0
+        assert row["val_fde"] > row["val_ade"]
+        assert row["val_acc"] is None and row["test_acc"] is None
+    models = sorted((work_dir / "models").rglob("*"))
+    stamps = [p.stat().st_mtime_ns for p in models if p.is_file()]
+    assert len(stamps) == 2  # lstm.pt and planner_weights.json
+    again = run_experiment(config, log=None)
+    assert [p.stat().st_mtime_ns for p in models if p.is_file()] == stamps
+    # The same models give the same rows (OSQP warm starts move the planner's within its tolerance).
+    for first, second in zip(results["rows"], again["rows"], strict=True):
+        assert second == {
+            k: v if isinstance(v, str) or v is None else pytest.approx(v, rel=1e-3)
+            for k, v in first.items()
+        }
+
+
+def test_real_files_need_both_train_and_test(work_dir: Path) -> None:
+    with pytest.raises(ValueError, match="both"):
+        ExperimentConfig(1, train_files=(work_dir / "x.csv",))
