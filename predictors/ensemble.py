@@ -23,9 +23,9 @@ from predictors.training import (
     DEFAULT_TRAIN,
     TrainConfig,
     TrainingMetrics,
-    data_fingerprint,
     train_lstm_on_batches,
 )
+from replay.samples import sample_fingerprint
 from replay.types import Sample
 
 ENSEMBLE_MEMBERS: Final = 5
@@ -88,7 +88,7 @@ def train_ensemble(
     train_batch = batch_from_samples(train_samples, config.inputs)
     val_batch = batch_from_samples(val_samples, config.inputs)
     norm = Normalisation.fit(train_batch)
-    fingerprint = data_fingerprint(train_samples)
+    fingerprint = sample_fingerprint(train_samples)
     trained, metrics = [], []
     for j, member_seed in enumerate(member_seeds(seed, members)):
         model, m = train_lstm_on_batches(

@@ -36,7 +36,6 @@ given). Weights are saved as JSON with metadata; nothing is pickled.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import time
@@ -55,6 +54,7 @@ from predictors.plan_config import FEATURE_NAMES, CostWeights, PlannerConfig
 from predictors.plan_features import FeatureTerms, feature_terms, lateral_offsets_m
 from predictors.planner import PlanningPredictor
 from replay.arrays import FloatArray
+from replay.samples import sample_fingerprint
 from replay.types import Sample
 
 WEIGHTS_FORMAT: Final = "hybrid-predict/planner-weights"
@@ -141,16 +141,6 @@ class IrlResult:
 
 
 # ---- data -----------------------------------------------------------------------
-
-
-def data_fingerprint(samples: Sequence[Sample]) -> str:
-    """sha256 (first 16 hex digits) of the samples' ids and trajectories."""
-    h = hashlib.sha256()
-    for s in samples:
-        h.update(f"{s.source}|{s.target}|{s.frame_id}|".encode())
-        h.update(np.ascontiguousarray(s.history_xy_m, dtype=np.float64).tobytes())
-        h.update(np.ascontiguousarray(s.future_xy_m, dtype=np.float64).tobytes())
-    return h.hexdigest()[:16]
 
 
 def demonstrations(
@@ -244,7 +234,7 @@ def fit_irl(
     start = time.perf_counter()
     demos = demonstrations(samples, config.planner, neighbour_weights)
     feature_time = time.perf_counter() - start
-    return fit_demonstrations(demos, config, data_fingerprint(samples), feature_time)
+    return fit_demonstrations(demos, config, sample_fingerprint(samples), feature_time)
 
 
 def fit_demonstrations(

@@ -11,7 +11,6 @@ is used.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import sys
 import time
@@ -19,11 +18,11 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Final, TextIO
 
-import numpy as np
 import torch
 
 from predictors.batch import AgentBatch, batch_from_samples
 from predictors.social_lstm import LstmConfig, Normalisation, SocialLstm
+from replay.samples import sample_fingerprint
 from replay.types import Sample
 
 EVAL_CHUNK: Final = 2048
@@ -127,18 +126,6 @@ class TrainingMetrics:
         return out
 
 
-def data_fingerprint(samples: Sequence[Sample]) -> str:
-    """sha256 (hex, first 16 digits) of the samples' identities, histories,
-    futures and neighbour histories, in order."""
-    digest = hashlib.sha256()
-    for s in samples:
-        digest.update(f"{s.source}|{s.target}|{s.frame_id}|{s.reference_path.path_id}".encode())
-        for arr in (s.history_xy_m, s.future_xy_m, s.neighbour_history_xy_m):
-            digest.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
-        digest.update(np.ascontiguousarray(s.neighbour_history_valid).tobytes())
-    return digest.hexdigest()[:16]
-
-
 @dataclass(frozen=True)
 class Evaluation:
     nll: float
@@ -238,7 +225,7 @@ def train_lstm(
         seed,
         train_config,
         progress,
-        fingerprint=data_fingerprint(train_samples),
+        fingerprint=sample_fingerprint(train_samples),
     )
 
 

@@ -3,7 +3,8 @@ neighbours and its reference path."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import hashlib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Final
 
@@ -170,3 +171,15 @@ def _sample(
         neighbour_paths=tuple(paths[key] for key in keys),
         route_id=routes.get(track.key),
     )
+
+
+def sample_fingerprint(samples: Sequence[Sample]) -> str:
+    """sha256 (hex, first 16 digits) of the samples' identities, histories,
+    futures and neighbour histories, in order."""
+    digest = hashlib.sha256()
+    for s in samples:
+        digest.update(f"{s.source}|{s.target}|{s.frame_id}|{s.reference_path.path_id}".encode())
+        for arr in (s.history_xy_m, s.future_xy_m, s.neighbour_history_xy_m):
+            digest.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+        digest.update(np.ascontiguousarray(s.neighbour_history_valid).tobytes())
+    return digest.hexdigest()[:16]

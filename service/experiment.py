@@ -30,7 +30,7 @@ import numpy as np
 from predictors.kalman import CvPredictor
 from predictors.prediction import ade_m, fde_m
 from replay.maps import atomic_write_text
-from replay.samples import SampleConfig
+from replay.samples import SampleConfig, sample_fingerprint
 from replay.sources import TrackSource, load_source
 from replay.splits import (
     ExperimentData,
@@ -170,10 +170,10 @@ def trained_lstm(config: ExperimentConfig, data: ExperimentData, log: TextIO | N
     """The experiment's social LSTM: reused when a cached file was trained on
     exactly this training split (same data fingerprint), else trained and saved."""
     from predictors.model_io import ModelFileError, load_model, save_trained
-    from predictors.training import DEFAULT_TRAIN, QUICK_TRAIN, data_fingerprint, train_lstm
+    from predictors.training import DEFAULT_TRAIN, QUICK_TRAIN, train_lstm
 
     path = model_dir(config) / "lstm.pt"
-    fingerprint = data_fingerprint(data.train)
+    fingerprint = sample_fingerprint(data.train)
     if path.exists():
         try:
             model, meta = load_model(path)
@@ -196,14 +196,14 @@ def trained_lstm(config: ExperimentConfig, data: ExperimentData, log: TextIO | N
 def fitted_planner(config: ExperimentConfig, data: ExperimentData, log: TextIO | None) -> Any:
     """The planning-based predictor with theta fitted by max-ent IRL on (a subset
     of) the training split, reused when cached for exactly that subset."""
-    from predictors.irl import IrlConfig, data_fingerprint, fit_irl, load_weights
+    from predictors.irl import IrlConfig, fit_irl, load_weights
     from predictors.planner import PlanningPredictor
 
     demos = subsample(
         data.train, min(IRL_LIMITS[config.quick], config.limits["train"]), config.seed + 4
     )
     path = model_dir(config) / "planner_weights.json"
-    fingerprint = data_fingerprint(demos)
+    fingerprint = sample_fingerprint(demos)
     if path.exists():
         try:
             weights, meta = load_weights(path)

@@ -14,7 +14,6 @@ from predictors.irl import (
     Demonstrations,
     GaussianTerms,
     IrlConfig,
-    data_fingerprint,
     demonstrations,
     fit_demonstrations,
     fit_irl,
@@ -27,6 +26,7 @@ from predictors.plan_config import FEATURE_NAMES, SAFETY, CostWeights, PlannerCo
 from predictors.plan_features import feature_terms
 from predictors.planner import PlanningPredictor
 from replay.geometry import ReferencePath
+from replay.samples import sample_fingerprint
 
 CONFIG = PlannerConfig()
 TRUE_WEIGHTS = CostWeights(
@@ -165,7 +165,7 @@ def test_weights_round_trip_through_json(tmp_path: Path, fitted, training: list)
     doc = json.loads(path.read_text())
     assert doc["feature_names"] == list(FEATURE_NAMES)
     meta = doc["metadata"]
-    assert meta["data_fingerprint"] == data_fingerprint(training)
+    assert meta["data_fingerprint"] == sample_fingerprint(training)
     assert meta["training_log_likelihood"] == fitted.training_log_likelihood
     assert meta["irl_config"]["planner"]["solver"] == "OSQP"
     weights, metadata = load_weights(path)
@@ -185,8 +185,8 @@ def test_weights_file_with_other_features_is_refused(tmp_path: Path) -> None:
 def test_fingerprint_changes_with_the_data() -> None:
     samples = _scenes(3, seed=0)
     moved = [dataclasses.replace(samples[0], future_xy_m=samples[0].future_xy_m + 0.01)]
-    assert data_fingerprint(samples) == data_fingerprint(list(samples))
-    assert data_fingerprint(samples) != data_fingerprint(moved + samples[1:])
+    assert sample_fingerprint(samples) == sample_fingerprint(list(samples))
+    assert sample_fingerprint(samples) != sample_fingerprint(moved + samples[1:])
 
 
 def test_fit_needs_samples_and_valid_config() -> None:
