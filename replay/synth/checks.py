@@ -8,8 +8,11 @@ reader gets, not just for the simulator's internal state.
 - |acceleration| <= `MAX_ACCEL_MPS2`, from 10 Hz finite differences of the
   written speed (|(vx, vy)|);
 - positions, velocities and headings agree: the central difference of positions
-  is within `VELOCITY_TOLERANCE_MPS` of the written velocity, and while faster
-  than 1 m/s the heading is within `HEADING_TOLERANCE_RAD` of the velocity's;
+  is within `VELOCITY_TOLERANCE_MPS` of the written velocity (it differs from the
+  instantaneous one by dt/4 x the change of acceleration within a frame, up to
+  7.6 m/s^2 when a driver brakes as hard as it can; 1 mm rounding adds little),
+  and while faster than 1 m/s the heading is within `HEADING_TOLERANCE_RAD` of
+  the velocity's;
 - every vehicle whose route has a stop line comes to a full stop (written speed
   < `STOP_SPEED_MPS`) with its front within [-`STOP_WINDOW_M`, +0.5 m] of it;
 - every track ends at its route's end (the vehicle left the map), and starts at
@@ -29,7 +32,7 @@ from replay.types import FRAME_PERIOD_S, Recording, Track
 
 SPEED_LIMIT_FACTOR: Final = 1.2
 MAX_ACCEL_MPS2: Final = 4.0
-VELOCITY_TOLERANCE_MPS: Final = 0.1
+VELOCITY_TOLERANCE_MPS: Final = 0.2
 HEADING_TOLERANCE_RAD: Final = 0.02
 STOP_SPEED_MPS: Final = 0.1
 STOP_WINDOW_M: Final = 2.0

@@ -172,9 +172,13 @@ def sample_drivers(
     critical_gap_s: tuple[float, float, float, float],
     approach_speed_mps: tuple[float, float],
     dwell_s: tuple[float, float],
+    truck_allowed: np.ndarray | None = None,
 ) -> Drivers:
-    """Draw n drivers (always in the same order from `rng`, so a seed fixes them)."""
+    """Draw n drivers (always in the same order from `rng`, so a seed fixes them).
+    truck_allowed (n,) bool: where False the vehicle is a car whatever the draw."""
     truck = rng.random(n) < config.truck_share
+    if truck_allowed is not None:
+        truck &= truck_allowed
     car_len = _truncnorm(rng, config.car_length_m, n)
     car_wid = _truncnorm(rng, config.car_width_m, n)
     truck_len = rng.uniform(*config.truck_length_m, n)

@@ -9,22 +9,26 @@ One step (dt = 0.1 s, the frame period of the files):
    `network.py` at its grid point: if its box overlaps my lane (lateral offset
    against half widths, its heading taken into account) and it is ahead, it is a
    leader at gap = its rear - my front along my route. Before a merge, a vehicle
-   that has committed to the merge and is closer to the merge point than I am
-   is a *projected* leader at gap = my distance to the merge - its distance -
-   half lengths (so merging traffic slots in smoothly).
+   that has committed to the merge and will reach the merge point before me is a
+   *projected* leader at gap = my distance to the merge - its distance - half
+   lengths (so merging traffic slots in smoothly; I brake for it at most at my
+   comfortable deceleration).
 2. Lines. A driver before a yield point checks gap acceptance against the
-   committed vehicles on routes it gives way to at its next zone: each such b
-   with time to reach the merge point TTA_b must either arrive before me
-   (TTA_b <= t_line - LEAD_MARGIN_S, it will be my leader) or leave me my critical
-   gap (TTA_b >= t_line + t_crit), t_line my time to reach the line. Refused, the
-   line is a standing obstacle; accepted close to the line, the driver commits.
-   At a stop line every vehicle stops (v = 0), dwells, then waits until no
-   vehicle on a conflicting route that is inside (past its line, not yet clear)
-   or that stopped before it (first come, first served; ties by id) remains.
-3. Command: IDM against the most restrictive leader, line or look-ahead speed
-   (`drivers.py`), plus OU pedal noise. It acts after the driver's reaction
-   delay through a first-order lag; a Gipps bound against physical leaders,
-   undelayed, caps it (the reflex), and |a| <= MAX_BRAKE_MPS2.
+   committed vehicles on the routes it gives way to at its next zone (`rules.py`):
+   each must either clear the merge point before I reach it (it will be my
+   leader) or reach it my critical gap after me and be able to slow to my speed
+   gently. Refused, the line is a standing obstacle; accepted where the driver
+   could no longer stop comfortably, it commits. At a stop line every vehicle
+   stops (v = 0), dwells, then waits until no vehicle on a conflicting route
+   that is inside (past its line, not yet clear) or that stopped before it
+   (first come, first served; ties by id) remains.
+3. Command: IDM against the most restrictive leader plus OU pedal noise, the
+   desired speed from the look-ahead (curves, limits, approach speed, each
+   scaled by a slowly drifting factor; `drivers.py`). It acts after the
+   driver's reaction delay through a first-order lag and a jerk limit; braking
+   for lines and for speed targets ahead needs no reaction (they do not move)
+   and skips the delay; a Gipps bound against physical leaders caps everything
+   (the reflex), and |a| <= MAX_BRAKE_MPS2.
 4. Motion: s and v advance ballistically (never backwards). The box centre is
    the centreline point at s shifted by the driver's lateral wander d(s); the
    written velocity is the time derivative of that point, v ((1 - kappa d) t +
@@ -60,6 +64,18 @@ from replay.synth.drivers import (
 )
 from replay.synth.maps_builtin import build_map
 from replay.synth.network import RouteNetwork
+from replay.synth.rules import (
+    FREE,
+    START_ACCEL_FACTOR,
+    STOPPED,
+    STOPPING,
+    WAITING,
+    YIELDING,
+    accept_gap,
+    body_leaders,
+    kinematic_time_s,
+    my_turn,
+)
 from replay.synth.scenario import ScenarioConfig
 from replay.types import (
     FRAME_PERIOD_MS,
@@ -72,24 +88,9 @@ from replay.types import (
 )
 
 DT_S: Final = FRAME_PERIOD_S
-
-# line states
-FREE: Final = 0  # no line ahead, or committed past it
-YIELDING: Final = 1  # before a yield point, not committed
-STOPPING: Final = 2  # before a stop line
-STOPPED: Final = 3  # standing at the stop line, dwelling
-WAITING: Final = 4  # standing at the stop line, dwell done, waiting for its turn
-
-LANE_MARGIN_M: Final = 0.3  # extra lateral clearance when deciding who is in my lane
-LEADER_RANGE_M: Final = 120.0
 PROJECTION_RANGE_M: Final = 40.0
-YIELD_CHECK_M: Final = (
-    8.0  # gap acceptance starts this far + 1.5 x the stopping distance before the line
-)
-TTA_ACCEL_MPS2: Final = 1.0  # a priority vehicle is assumed to be able to speed up this much
-START_ACCEL_FACTOR: Final = 0.7  # of its max acceleration, what a merging driver counts on
-LEAD_HEADWAY_FACTOR: Final = 0.5  # behind a vehicle that merges first, this much of my headway
-LAG_DECEL_FACTOR: Final = 0.5  # of its comfortable deceleration, what I may ask of one behind me
+TRUCK_MIN_RADIUS_M: Final = 15.0
+YIELD_CHECK_M: Final = 8.0  # gap acceptance starts this far + 1.5 x stopping distance ahead
 STOP_CAPTURE_SPEED_MPS: Final = 0.2  # slower than this, within STOP_CAPTURE_M: stopped
 STOP_CAPTURE_M: Final = 1.0
 GIPPS_MIN_GAP_M: Final = 0.5
@@ -115,14 +116,6 @@ class SimulationResult:
     simulated_s: float
 
 
-def _kinematic_time_s(
-    distance_m: FloatArray, speed_mps: FloatArray, accel_mps2: float
-) -> FloatArray:
-    """Time to cover `distance_m` from `speed_mps` accelerating at `accel_mps2`."""
-    d = np.maximum(distance_m, 0.0)
-    return (np.sqrt(speed_mps**2 + 2.0 * accel_mps2 * d) - speed_mps) / accel_mps2
-
-
 @dataclass
 class _Arrivals:
     """Pre-drawn arrivals in time order: time_s, entry index, route index, driver index."""
@@ -144,6 +137,10 @@ class Simulator:
         self._rng_noise = np.random.default_rng(seeds[2])
         self.arrivals = self._draw_arrivals(np.random.default_rng(seeds[0]))
         approach = traffic.approach_speed_mps or (1e3, 1e3)  # no slowing
+        # a 12 m box on a tight turn sweeps far outside its lane: trucks only take
+        # routes whose tightest radius is at least TRUCK_MIN_RADIUS_M
+        radius = 1.0 / np.maximum(np.abs(self.net.curvature_per_m).max(axis=1), 1e-9)
+        truck_ok = (radius >= TRUCK_MIN_RADIUS_M)[self.arrivals.route]
         self.drivers: Drivers = sample_drivers(
             config.driver,
             np.random.default_rng(seeds[1]),
@@ -151,6 +148,7 @@ class Simulator:
             traffic.critical_gap_s,
             approach,
             traffic.dwell_s,
+            truck_ok,
         )
         net = self.net
         self.route_entry = np.array(
@@ -306,8 +304,13 @@ class Simulator:
             raise ValueError(f"place: unknown driver parameters {sorted(unknown)}")
         base.update(params)
         vid = len(self.arrivals.time_s) + len(self._vehicles)
-        self._spawn(vid, self.net.index(route_id), speed_mps, base)
+        route = self.net.index(route_id)
+        self._spawn(vid, route, speed_mps, base)
         self.fleet["s"][-1] = s_m
+        front = s_m + float(base["length"]) / 2  # placed past its line: already through it
+        line = np.nanmin([self.net.yield_s_m[route], self.net.stop_s_m[route], np.inf])
+        if front > line:
+            self.fleet["state"][-1] = FREE
         return vid
 
     def vehicle(self, vid: int) -> dict[str, float] | None:
@@ -395,7 +398,7 @@ class Simulator:
 
         # ---- physical leaders: b (columns) seen from a (rows) on a's route
         ra, rb = r[:, None], r[None, :]
-        gap_phys, v_phys, phys = self._body_leaders(f, front, wander)
+        gap_phys, v_phys, phys = body_leaders(net, f, front, wander)
 
         # ---- zones: a's next zone with b's route that a has not cleared yet
         clear = net.clear_m[ra, rb]  # (N, N, Z)
@@ -406,19 +409,26 @@ class Simulator:
         merge_b = net.merge_m[rb, ra, pz]
         da = merge_a - s[:, None]
         db = merge_b - s[None, :]
-        # Two cars each in the other's lane ahead (side by side where lanes
-        # join): the one further from the merge point gives way, else the later one.
+        # who reaches the merge first (each speeding up as a merging driver counts on)
+        accel_est = START_ACCEL_FACTOR * f["accel"]
+        first = kinematic_time_s(db, v[None, :], accel_est[None, :]) < kinematic_time_s(
+            da, v[:, None], accel_est[:, None]
+        )
+        # Two cars each in the other's lane ahead (side by side where lanes join):
+        # the one that would reach the merge later gives way, else the later one.
         mutual = phys & phys.T
         if mutual.any():
             later = f["vid"][:, None] > f["vid"][None, :]
-            order = np.where(np.isnan(da) | np.isnan(db), later, da > db)
+            t_a = kinematic_time_s(da, v[:, None], accel_est[:, None])
+            t_b = kinematic_time_s(db, v[None, :], accel_est[None, :])
+            order = np.where(np.isnan(t_a) | np.isnan(t_b) | (t_a == t_b), later, t_b < t_a)
             phys &= ~mutual | order
         committed = state == FREE
         proj = (
             zone_ok
             & (da > 0)
             & (db > 0)
-            & (db < da)
+            & first
             & (da < PROJECTION_RANGE_M)
             & committed[:, None]
             & committed[None, :]
@@ -437,7 +447,7 @@ class Simulator:
             check = v**2 / (2 * f["decel"]) * 1.5 + YIELD_CHECK_M
             rows = np.flatnonzero(yielding & (to_line < check))
             if len(rows):
-                accept = self._accept_gap(rows, f, z, zone_ok, pz)
+                accept = accept_gap(net, rows, f, z, zone_ok, pz)
                 can_stop = v[rows] ** 2 / (2 * f["decel"][rows]) < to_line[rows] - 0.5
                 state[rows[accept & ~can_stop]] = FREE
                 blocked[rows[~accept]] = True
@@ -507,16 +517,16 @@ class Simulator:
         a_new = np.clip(a_new, -MAX_BRAKE_MPS2, f["accel"] * 1.5)
 
         # ---- stop lines: capture, dwell, turn
+        dwelling = state == STOPPED  # standing since an earlier step
+        f["dwell_left"][dwelling] -= DT_S
+        state[dwelling & (f["dwell_left"] <= 1e-9)] = WAITING
         stopping = state == STOPPING
         capture = stopping & (v < STOP_CAPTURE_SPEED_MPS) & (to_line < STOP_CAPTURE_M)
         state[capture] = STOPPED
         f["arrival_t"][capture] = now_s
-        dwelling = state == STOPPED
-        f["dwell_left"][dwelling] -= DT_S
-        state[dwelling & (f["dwell_left"] <= 0)] = WAITING
         waiting = np.flatnonzero(state == WAITING)
         if len(waiting):
-            go = self._my_turn(waiting, f, z, zone_ok, pz)
+            go = my_turn(net, waiting, f, z, zone_ok, pz)
             state[waiting[go]] = FREE
         held = (state == STOPPED) | (state == WAITING)
 
@@ -536,120 +546,6 @@ class Simulator:
         gone = f["s"] + f["length"] / 2 >= net.length_m[r]
         if gone.any():
             self._keep(~gone)
-
-    def _body_leaders(
-        self, f: dict[str, np.ndarray], front: FloatArray, wander: FloatArray
-    ) -> tuple[FloatArray, FloatArray, np.ndarray]:
-        """Who is physically in my lane ahead: (gap, speed along my route, is-leader),
-        each (N, N) for me (rows) and them (columns).
-
-        Each other vehicle's body axis (rear, centre and front points, looked up
-        in the projection tables) is a two-segment polyline in my Frenet frame;
-        the part of it within my half width + its half width + LANE_MARGIN_M of
-        my centreline (both wanders included) is in my lane, and the gap is from
-        my front to the nearest such point (less its half width where it lies
-        across my lane)."""
-        net, r, s, length, width = self.net, f["route"], f["s"], f["length"], f["width"]
-        ra, rb = r[:, None], r[None, :]
-        h = net.step_m[r]
-        points = s + np.stack([-length / 2, np.zeros_like(length), length / 2])  # (3, N)
-        kb = np.clip(np.rint(points / h).astype(np.int64), 0, net.n_points[r] - 1)
-        rest = (points - kb * h)[:, None, :]  # off the grid point, along its route
-        cos3 = net.proj_cos[rb, ra, kb[:, None, :]]  # (3, N, N)
-        sin3 = net.proj_sin[rb, ra, kb[:, None, :]]
-        ps = net.proj_s_m[rb, ra, kb[:, None, :]] + rest * cos3
-        pc, psn = cos3[1], np.abs(sin3[1])
-        pd = (
-            net.proj_d_m[rb, ra, kb[:, None, :]]
-            + rest * sin3
-            + (wander[None, :] * pc - wander[:, None])[None]
-        )
-        half = (width[:, None] / 2 + LANE_MARGIN_M + np.abs(pc) * width[None, :] / 2)[None]
-        d0, d1, s0, s1 = pd[:2], pd[1:], ps[:2], ps[1:]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            dd = d1 - d0
-            flat = np.abs(dd) < 1e-9
-            t1, t2 = (-half - d0) / dd, (half - d0) / dd
-        flat_in = np.abs(d0) <= half
-        lo = np.where(flat, np.where(flat_in, 0.0, 2.0), np.maximum(np.minimum(t1, t2), 0.0))
-        hi = np.where(flat, 1.0, np.minimum(np.maximum(t1, t2), 1.0))
-        hit = np.isfinite(d0) & np.isfinite(d1) & (lo <= hi)
-        s_lo, s_hi = s0 + lo * (s1 - s0), s0 + hi * (s1 - s0)
-        s_min = np.where(hit, np.minimum(s_lo, s_hi), np.inf).min(axis=0)
-        s_max = np.where(hit, np.maximum(s_lo, s_hi), -np.inf).max(axis=0)
-        gap = s_min - psn * width[None, :] / 2 - front[:, None]
-        leader = (s_max > s[:, None]) & (gap < LEADER_RANGE_M)
-        np.fill_diagonal(leader, False)
-        return gap, np.maximum(f["v"][None, :] * pc, 0.0), leader
-
-    def _accept_gap(
-        self,
-        rows: IntArray,
-        f: dict[str, np.ndarray],
-        z: IntArray,
-        zone_ok: np.ndarray,
-        pz: IntArray,
-    ) -> np.ndarray:
-        """(len(rows),) whether each yielding driver (rows) accepts the current gaps.
-
-        Against every committed vehicle b on a route it gives way to at its next
-        zone, with me accelerating from my current speed (t_me to reach the merge
-        point; the zone start of a crossing): b is no concern once its rear has
-        passed the zone's clearing point; it leads if, at its speed, its rear
-        clears that point LEAD_HEADWAY_FACTOR x my headway before I get there
-        (I will follow it); it lags if it reaches the merge point my critical gap
-        after me even if it speeds up (t_b >= t_me + t_crit) and can then slow to
-        my speed within the gap at LAG_DECEL_FACTOR x its comfortable deceleration.
-        Anything else: refuse."""
-        net, r, s, v, length = self.net, f["route"], f["s"], f["v"], f["length"]
-        ra, rb = r[rows, None], r[None, :]
-        za, pzr = z[rows], pz[rows]
-        prio = net.yields[ra, rb, za] & zone_ok[rows] & (f["state"] == FREE)[None, :]
-        rear_b, front_b = s - length / 2, s + length / 2
-        clear_b = net.clear_m[rb, ra, pzr]
-        pending = prio & (rear_b[None, :] < clear_b)
-        if not pending.any():
-            return np.ones(len(rows), dtype=bool)
-        zone_b = net.zone_start_m[rb, ra, pzr]
-        zone_a = net.zone_start_m[ra, rb, za]
-        meet_b = np.where(np.isnan(net.merge_m[rb, ra, pzr]), zone_b, net.merge_m[rb, ra, pzr])
-        meet_a = np.where(np.isnan(net.merge_m[ra, rb, za]), zone_a, net.merge_m[ra, rb, za])
-        front_a = (s[rows] + length[rows] / 2)[:, None]
-        v_a, accel_a = v[rows, None], START_ACCEL_FACTOR * f["accel"][rows, None]
-        t_me = _kinematic_time_s(meet_a - front_a, v_a, accel_a)
-        t_clear = (clear_b - rear_b[None, :]) / np.maximum(v[None, :], 0.1)
-        lead_ok = t_me - t_clear >= LEAD_HEADWAY_FACTOR * f["headway"][rows, None]
-        t_b = _kinematic_time_s(meet_b - front_b[None, :], v[None, :], TTA_ACCEL_MPS2)
-        lag_ok = (t_b >= t_me + f["crit_gap"][rows, None]) & (meet_b > front_b[None, :])
-        # ... and can follow me from there braking gently: from its speed down to
-        # the one I will have at the merge, over the gap it will have then.
-        v_b = v[None, :]
-        v_me = np.minimum(np.sqrt(v_a**2 + 2.0 * accel_a * np.maximum(meet_a - front_a, 0.0)), v_b)
-        room = (t_b - t_me) * v_b - length[rows, None] - f["min_gap"][None, :]
-        need = np.maximum(v_b - v_me, 0.0) ** 2 / (2.0 * np.maximum(room, 0.1))
-        lag_ok &= need <= LAG_DECEL_FACTOR * f["decel"][None, :]
-        return ~np.any(pending & ~lead_ok & ~lag_ok, axis=1)
-
-    def _my_turn(
-        self,
-        rows: IntArray,
-        f: dict[str, np.ndarray],
-        z: IntArray,
-        zone_ok: np.ndarray,
-        pz: IntArray,
-    ) -> np.ndarray:
-        """(len(rows),) whether each driver waiting at a stop line may go now."""
-        net, r, state = self.net, f["route"], f["state"]
-        conflict = zone_ok[rows]
-        rear_b = f["s"] - f["length"] / 2
-        clear_b = net.clear_m[r[None, :], r[rows, None], pz[rows]]
-        inside = (state == FREE)[None, :] & self.has_stop[r][None, :] & (rear_b[None, :] < clear_b)
-        arrival = f["arrival_t"]
-        standing = ((state == STOPPED) | (state == WAITING))[None, :]
-        earlier = (arrival[None, :] < arrival[rows, None]) | (
-            (arrival[None, :] == arrival[rows, None]) & (f["vid"][None, :] < f["vid"][rows, None])
-        )
-        return ~np.any(conflict & (inside | (standing & earlier)), axis=1)
 
     def _try_spawns(self, next_arrival: int, pending: list[list[int]]) -> int:
         """Queue the arrivals now due and let in those whose entry lane has room."""
