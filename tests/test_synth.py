@@ -177,8 +177,6 @@ def test_all_way_stop_is_first_come_first_served() -> None:
     sim = _scripted("intersection")
     first = sim.place("east->west", 30.0, 8.0, dwell=0.5)
     second = sim.place("north->south", 20.0, 8.0, dwell=0.5)  # crossing, arrives later
-    stop = sim.road_map.routes["east->west"].stop_s_m[0]
-    half = sim.typical_driver()["length"] / 2
     went: dict[int, int] = {}
     for k in range(900):
         for vid in (first, second):
@@ -189,7 +187,6 @@ def test_all_way_stop_is_first_come_first_served() -> None:
     assert went[first] < went[second]
     # and the second waited for the first to be clear of its path
     assert went[second] - went[first] > 20
-    assert stop > half  # sanity of the set-up
 
 
 def test_entering_vehicle_gives_way_to_circulating_traffic() -> None:

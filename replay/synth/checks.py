@@ -6,7 +6,8 @@ reader gets, not just for the simulator's internal state.
   rectangles);
 - speed stays below `SPEED_LIMIT_FACTOR` x the local speed limit of the route;
 - |acceleration| <= `MAX_ACCEL_MPS2`, from 10 Hz finite differences of the
-  written speed (|(vx, vy)|);
+  written speed (|(vx, vy)|), and of the speed from positions smoothed over 3
+  frames (`replay.realism.track_motion`);
 - positions, velocities and headings agree: the central difference of positions
   is within `VELOCITY_TOLERANCE_MPS` of the written velocity (it differs from the
   instantaneous one by dt/4 x the change of acceleration within a frame, up to
@@ -28,6 +29,7 @@ import numpy as np
 
 from replay.arrays import FloatArray
 from replay.maps import RoadMap
+from replay.realism import track_motion
 from replay.types import FRAME_PERIOD_S, Recording, Track
 
 SPEED_LIMIT_FACTOR: Final = 1.2
@@ -165,6 +167,8 @@ def check_recording(
             report.too_fast.append((tid, float(ratio.max())))
         if len(track) > 1:
             accel = np.abs(np.diff(speed)) / dt
+            if len(track) > 4:  # and from positions, measured as realism.py does
+                accel = np.r_[accel, np.abs(track_motion(track.xy_m)["accel_mps2"])]
             report.max_abs_accel_mps2 = max(report.max_abs_accel_mps2, float(accel.max()))
             if accel.max() > MAX_ACCEL_MPS2:
                 report.too_hard.append((tid, float(accel.max())))

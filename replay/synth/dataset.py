@@ -86,7 +86,7 @@ PRESETS: Final[dict[str, tuple[ScenarioConfig, ...]]] = {
     + _runs("intersection", range(1), 3.0)
     + _runs("merge", range(1), 3.0),
     "experiments": _runs("roundabout", range(4), 10.0)
-    + _runs("intersection", range(2), 10.0)
+    + _runs("intersection", range(3), 10.0)
     + _runs("merge", range(2), 10.0),
 }
 

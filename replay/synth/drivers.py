@@ -6,20 +6,23 @@ Longitudinal control is the Intelligent Driver Model (Treiber, Hennecke, Helbing
     s*(v, dv) = s0 + max(0, v T + v dv / (2 sqrt(a b))),   dv = v - v_l
     a_idm     = a (1 - (v / v0)^delta - (s* / s)^2),
 
-taking the most restrictive of several leaders (the largest (s*/s)^2). The
-desired speed is not a constant: the driver looks ahead along the route and
-keeps the speed from which every upcoming speed target can be reached braking at
-b,
+taking the most restrictive of several leaders (the largest (s*/s)^2); above
+its desired speed a driver slows as in the IIDM (Treiber and Kesting 2013), at
+most at b. The desired speed is not a constant: the driver looks ahead along
+the route and keeps the speed from which every upcoming speed target can be
+reached braking gently, at b_plan (a fraction of b),
 
-    v0(s) = min over s' in [s, s + LOOKAHEAD_M] of sqrt(V(s')^2 + 2 b (s' - s)),
-    V(s') = min(f v_limit(s'), sqrt(a_lat / |kappa(s')|)),
+    v0(s) = min over s' in [s, s + LOOKAHEAD_M] of sqrt(V(s')^2 + 2 b_plan (s' - s)),
+    V(s') = min(f v_limit(s'), sqrt(a_lat / |kappa(s')|)) (1 + x(t)),
 
-with f the driver's speed factor and a_lat their lateral acceleration limit.
-Humans do not apply that command at once: it reaches the car after a reaction
-delay and a first-order lag, with a slow Ornstein-Uhlenbeck error in the pedal
-(see `simulate.py`); that, not output noise, is where the jerk of real driving
-comes from. A Gipps-style bound (`safe_speed_mps`), the reflex that overrides
-all of it, keeps a follower able to stop behind a leader that brakes hard.
+with f the driver's speed factor, a_lat their lateral acceleration limit and x a
+slow drift of the speed they want; where a target ahead needs more, the driver
+brakes at the constant deceleration that reaches it (`anticipation_mps2`).
+Humans do not apply a command at once: it reaches the car after a reaction
+delay and a first-order lag, with an Ornstein-Uhlenbeck error in the pedal (see
+`simulate.py`); that, not output noise, is where the jerk of real driving comes
+from. A Gipps-style bound (`safe_speed_mps`), the reflex that overrides all of
+it, keeps a follower able to stop behind a leader that brakes hard.
 """
 
 from __future__ import annotations
@@ -62,8 +65,9 @@ class DriverConfig:
     this std (uniform per driver) and correlation time (s): nobody holds a speed.
     wander: lateral offset along the path, a sum of sinusoids in arc length, total
     amplitude (m) uniform and wavelengths (m) uniform.
-    Trucks (a `truck_share` of vehicles, 8-12 m long) scale accel, lateral
-    acceleration and speed factor by the truck factors and lengthen the headway.
+    Trucks (a `truck_share` of vehicles, 8-12 m long; the simulator keeps them
+    off routes too tight for them) scale accel, lateral acceleration and speed
+    factor by the truck factors and lengthen the headway.
     """
 
     speed_factor: tuple[float, float, float, float] = (0.86, 0.07, 0.72, 1.02)

@@ -42,8 +42,8 @@ ROUNDABOUT_YIELD_DISTANCE_M: Final = 4.0
 
 # Intersection: four perpendicular arms, one lane each way.
 INTERSECTION_ARMS_DEG: Final = {"east": 0.0, "north": 90.0, "west": 180.0, "south": 270.0}
-INTERSECTION_HALF_BOX_M: Final = 9.0  # turning arcs start here
-INTERSECTION_STOP_M: Final = 10.5  # stop line, from the centre
+INTERSECTION_HALF_BOX_M: Final = 12.0  # turning arcs start here
+INTERSECTION_STOP_M: Final = 13.5  # stop line, from the centre
 INTERSECTION_ARM_END_M: Final = 55.0
 INTERSECTION_ARM_LIMIT_MPS: Final = 11.0
 INTERSECTION_BOX_LIMIT_MPS: Final = 8.0

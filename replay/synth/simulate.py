@@ -171,6 +171,13 @@ class Simulator:
 
     def _draw_arrivals(self, rng: np.random.Generator) -> _Arrivals:
         traffic = self.config.traffic_config
+        unknown = sorted(set(traffic.entry_flow_vph) - set(self.entries)) + sorted(
+            set(traffic.route_weights) - set(self.road_map.routes)
+        )
+        if unknown:
+            raise ValueError(
+                f"traffic names entries or routes not on map {self.road_map.name!r}: {unknown}"
+            )
         horizon_s = self.config.warmup_s + 60.0 * self.config.minutes
         times, entries, routes = [], [], []
         for e, entry in enumerate(self.entries):
@@ -411,17 +418,15 @@ class Simulator:
         db = merge_b - s[None, :]
         # who reaches the merge first (each speeding up as a merging driver counts on)
         accel_est = START_ACCEL_FACTOR * f["accel"]
-        first = kinematic_time_s(db, v[None, :], accel_est[None, :]) < kinematic_time_s(
-            da, v[:, None], accel_est[:, None]
-        )
+        t_a = kinematic_time_s(da, v[:, None], accel_est[:, None])
+        t_b = kinematic_time_s(db, v[None, :], accel_est[None, :])
+        first = t_b < t_a
         # Two cars each in the other's lane ahead (side by side where lanes join):
         # the one that would reach the merge later gives way, else the later one.
         mutual = phys & phys.T
         if mutual.any():
             later = f["vid"][:, None] > f["vid"][None, :]
-            t_a = kinematic_time_s(da, v[:, None], accel_est[:, None])
-            t_b = kinematic_time_s(db, v[None, :], accel_est[None, :])
-            order = np.where(np.isnan(t_a) | np.isnan(t_b) | (t_a == t_b), later, t_b < t_a)
+            order = np.where(np.isnan(t_a) | np.isnan(t_b) | (t_a == t_b), later, first)
             phys &= ~mutual | order
         committed = state == FREE
         proj = (

@@ -24,7 +24,7 @@ Arrivals run for MINUTES after a 60 s warm-up that is not written; the file ends
 when the last vehicle has left. The same arguments always give the same bytes.
 Maps: {", ".join(MAP_NAMES)}. Presets write several runs: quick (3 minutes of each
 map) and experiments (the default experiment dataset: 40 minutes of roundabout,
-20 of intersection, 20 of merge).
+30 of intersection, 20 of merge).
 
 examples:
   hybrid-predict synth --map roundabout --minutes 10 --seed 0 --out data
