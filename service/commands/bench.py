@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 from service.cli import CliError, HelpFormatter
 
@@ -47,13 +49,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     synth.set_defaults(run=run_synth)
 
 
-def _pin_to_one_core() -> str:
-    """Restrict this process to one CPU where the OS allows it; say what was done."""
-    if hasattr(os, "sched_setaffinity"):
-        cpu = min(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {cpu})
-        return f"pinned to CPU {cpu}"
-    return "not pinned (no sched_setaffinity here)"
+@contextmanager
+def _one_core() -> Iterator[str]:
+    """Restrict this process to one CPU where the OS allows it, for the duration;
+    yields what was done."""
+    if not hasattr(os, "sched_setaffinity"):
+        yield "not pinned (no sched_setaffinity here)"
+        return
+    before = os.sched_getaffinity(0)
+    cpu = min(before)
+    os.sched_setaffinity(0, {cpu})
+    try:
+        yield f"pinned to CPU {cpu}"
+    finally:
+        os.sched_setaffinity(0, before)
 
 
 def run_synth(args: argparse.Namespace) -> int:
@@ -67,12 +76,12 @@ def run_synth(args: argparse.Namespace) -> int:
         config = ScenarioConfig(args.map, args.minutes, args.seed, density=args.density)
     except ValueError as exc:
         raise CliError(str(exc)) from None
-    pinned = _pin_to_one_core()
-    start = time.perf_counter()
-    simulator = Simulator(config)
-    built = time.perf_counter()
-    result = simulator.run()
-    wall = time.perf_counter() - start
+    with _one_core() as pinned:
+        start = time.perf_counter()
+        simulator = Simulator(config)
+        built = time.perf_counter()
+        result = simulator.run()
+        wall = time.perf_counter() - start
     rows = sum(len(t) for t in result.recording.tracks)
     frames = max(t.last_frame for t in result.recording.tracks)
     print(f"bench synth: {args.map}, density {args.density:g}, {args.minutes:g} min of arrivals, "
