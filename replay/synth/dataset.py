@@ -14,7 +14,7 @@ enough traffic for experiment I (train on the tracks leaving by one exit, a
 quarter of them) and II (train on the whole roundabout, about the 40 000 samples
 of the paper's experiment II), plus the intersection and the merge as the new
 maps of experiment II and the rest of experiment III. `quick` is a small one
-for trying things out and for tests.
+(two short runs per map) for trying things out and for tests.
 """
 
 from __future__ import annotations
@@ -82,9 +82,10 @@ def _runs(map_name: str, seeds: range, minutes: float) -> tuple[ScenarioConfig, 
 
 
 PRESETS: Final[dict[str, tuple[ScenarioConfig, ...]]] = {
-    "quick": _runs("roundabout", range(1), 3.0)
-    + _runs("intersection", range(1), 3.0)
-    + _runs("merge", range(1), 3.0),
+    # Two runs per map: the experiments take the highest seed as the test run.
+    "quick": _runs("roundabout", range(2), 3.0)
+    + _runs("intersection", range(2), 3.0)
+    + _runs("merge", range(2), 3.0),
     "experiments": _runs("roundabout", range(4), 10.0)
     + _runs("intersection", range(3), 10.0)
     + _runs("merge", range(2), 10.0),

@@ -1,6 +1,8 @@
 """`hybrid-predict bench`: the project's own benchmarks, one subcommand each.
 
-bench synth   simulated time / wall time of the scenario generator on one core
+bench synth        simulated time / wall time of the scenario generator on one core
+bench predictors   batched vs per-agent LSTM, parametrised vs rebuilt cvxpy problem,
+                   stacked planner solves, IRL fit time
 """
 
 from __future__ import annotations
@@ -16,8 +18,22 @@ from service.cli import CliError, HelpFormatter
 DESCRIPTION = """\
 Benchmarks that measure this project's components on this machine.
 
-example:
+examples:
   hybrid-predict bench synth
+  hybrid-predict bench predictors
+"""
+
+PREDICTORS_DESCRIPTION = """\
+Measure the predictors in one run on this machine (one torch thread):
+the social LSTM on a frame of --agents agents in one batched pass against one
+call per agent (and the 5-member ensemble's one pass against member by
+member); the planner's QP per agent with the parametrised (DPP) problem built
+once against a problem rebuilt each call, and per agent in a stacked solve of
+--stacked agents; the IRL fit on generated demonstrations. Prints figures and
+ratios; --json prints them as one JSON object.
+
+example:
+  hybrid-predict bench predictors --agents 50 --stacked 20
 """
 
 SYNTH_DESCRIPTION = """\
@@ -47,6 +63,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     synth.add_argument("--density", type=float, default=1.5, help="traffic, relative to default")
     synth.add_argument("--seed", type=int, default=0, help="random seed")
     synth.set_defaults(run=run_synth)
+    pred = sub.add_parser(
+        "predictors",
+        help="LSTM batching, cvxpy parametrisation and stacking, IRL fit time",
+        description=PREDICTORS_DESCRIPTION,
+        formatter_class=HelpFormatter,
+    )
+    pred.add_argument("--agents", type=int, default=50, help="agents in the LSTM frame")
+    pred.add_argument("--stacked", type=int, default=20, help="agents per stacked QP solve")
+    pred.add_argument("--repeats", type=int, default=30, help="timed repeats")
+    pred.add_argument("--json", action="store_true", help="print one JSON object")
+    pred.set_defaults(run=run_predictors)
 
 
 @contextmanager
@@ -91,4 +118,39 @@ def run_synth(args: argparse.Namespace) -> int:
     print(f"  simulated {result.simulated_s:.1f} s, wall {wall:.2f} s "
           f"(route tables {built - start:.2f} s)")  # fmt: skip
     print(f"  simulated / wall = {result.simulated_s / wall:.1f}x real time")
+    return 0
+
+
+def run_predictors(args: argparse.Namespace) -> int:
+    import json
+
+    from predictors.bench import bench_lstm
+    from predictors.plan_bench import bench_planner
+
+    if args.agents < 1 or args.stacked < 1 or args.repeats < 2:
+        raise CliError("--agents and --stacked must be >= 1, --repeats >= 2")
+    lstm = bench_lstm(agents=args.agents, repeats=args.repeats)
+    plan = bench_planner(agents=args.stacked, repeats=max(args.repeats // 3, 3))
+    if args.json:
+        print(json.dumps({"lstm": lstm, "planner": plan}, indent=1))
+        return 0
+    n = lstm["agents"]
+    print(f"bench predictors (one torch thread; {lstm['parameters']} LSTM parameters)")
+    print(f"  LSTM batch of {n}: {lstm['batched_predict_ms_p50']:.2f} ms p50 "
+          f"({lstm['batched_predict_ms_p90']:.2f} p90); {n} single calls "
+          f"{lstm['single_calls_total_ms_p50']:.1f} ms; "
+          f"batched {lstm['speedup_batched_vs_single']:.1f}x faster")  # fmt: skip
+    print(f"  batch building from track arrays: {lstm['build_batch_ms_p50']:.2f} ms, "
+          f"with arc-length hints {lstm['build_batch_hinted_ms_p50']:.2f} ms")  # fmt: skip
+    for key, value in lstm.items():
+        if key.startswith("ensemble") and key.endswith("ms_p50"):
+            print(f"  {key}: {value:.2f}")
+    print(f"  planner, one agent: parametrised {1e3 * plan['per_agent_parametrised_s']:.2f} ms, "
+          f"rebuilt {1e3 * plan['per_agent_rebuilt_s']:.2f} ms; "
+          f"parametrised {plan['rebuild_speedup']:.1f}x faster")  # fmt: skip
+    print(f"  planner, stacked solve of {args.stacked}: "
+          f"{1e3 * plan['per_agent_stacked_s']:.2f} ms per agent (OSQP), "
+          f"{1e3 * plan['per_agent_stacked_clarabel_s']:.2f} ms (Clarabel)")  # fmt: skip
+    print(f"  IRL fit: {plan['irl_fit_s']:.2f} s, max relative theta error "
+          f"{plan['irl_max_rel_error']:.3f}")  # fmt: skip
     return 0
