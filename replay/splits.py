@@ -9,14 +9,13 @@
 
 Training and test data come from different generated runs (seeds) or, for real
 files, from the files given as --train and --test. The validation set is drawn
-from the training distribution: one track in `VAL_EVERY` of the training
-sources (chosen by a hash of the track key, so it is stable and never shares a
-target with training) is held out.
+from the training distribution: of each training source's targets, one in
+`VAL_EVERY` by rank of its key is held out (stable, independent of where the
+files lie, and never sharing a target with training).
 """
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Final
@@ -25,7 +24,7 @@ import numpy as np
 
 from replay.samples import SampleConfig
 from replay.sources import TrackSource
-from replay.types import FRAME_PERIOD_S, AgentKey, Sample
+from replay.types import FRAME_PERIOD_S, Sample
 
 VAL_EVERY: Final = 5
 NOISE_MEAN_M: Final = 0.5
@@ -46,25 +45,23 @@ class ExperimentData:
         return {"train": len(self.train), "val": len(self.val), "test": len(self.test)}
 
 
-def is_validation_track(source: str, key: AgentKey) -> bool:
-    """Stable 1-in-VAL_EVERY choice of held-out tracks."""
-    digest = hashlib.blake2b(f"{source}|{key}".encode(), digest_size=4).digest()
-    return int.from_bytes(digest, "little") % VAL_EVERY == 0
-
-
 def split_train_val(
     sources: Sequence[TrackSource],
     config: SampleConfig,
     keep: Callable[[Sample], bool] = lambda s: True,
 ) -> tuple[list[Sample], list[Sample]]:
+    """Training and validation samples of the training sources: of each source's
+    targets (those with a kept sample), in key order, one in VAL_EVERY is held
+    out (ranks 2, 7, 12, ...), so any source with three or more targets gives
+    validation data and the choice does not depend on where the files lie."""
     train: list[Sample] = []
     val: list[Sample] = []
     for source in sources:
-        for sample in source.samples(config):
-            if not keep(sample):
-                continue
-            held_out = is_validation_track(source.recording.source, sample.target)
-            (val if held_out else train).append(sample)
+        kept = [s for s in source.samples(config) if keep(s)]
+        targets = sorted({s.target for s in kept})
+        held_out = set(targets[VAL_EVERY // 2 :: VAL_EVERY])
+        for sample in kept:
+            (val if sample.target in held_out else train).append(sample)
     return train, val
 
 
