@@ -86,7 +86,8 @@ def route_paths(
     paths: dict[AgentKey, ReferencePath] = {}
     routes: dict[AgentKey, str] = {}
     for track in recording.tracks:
-        route_id = assignment.get(track.key.track_id)
+        # Assignment files name plain integer ids (the generator writes no prefixes).
+        route_id = None if track.key.prefix else assignment.get(track.key.track_id)
         if route_id is None:
             raise MapFileError(f"{source}: track {track.key} has no route in the assignment file")
         paths[track.key] = by_route[route_id]
