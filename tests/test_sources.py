@@ -1,0 +1,60 @@
+"""Track files with their reference paths: generated (route centrelines) or real (own track)."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from replay.sources import companion_files, load_source
+from replay.synth.dataset import generate
+from replay.synth.scenario import ScenarioConfig
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("gen")
+    return generate(ScenarioConfig("roundabout", 1.0, 3), out).files.tracks
+
+
+def test_generated_file_tracks_follow_their_route_centrelines(generated: Path) -> None:
+    source = load_source(generated)
+    assert source.road_map is not None and source.road_map.name == "roundabout"
+    for track in source.recording.tracks:
+        path = source.paths[track.key]
+        assert path.path_id == source.routes[track.key]
+        _, d = path.project_trajectory(track.xy_m)
+        assert np.max(np.abs(d)) < 1.0  # lateral wander only
+    # one shared path object per route, not one per track
+    assert len({id(p) for p in source.paths.values()}) <= len(source.road_map.routes)
+
+
+def test_the_same_tracks_without_companion_files_get_their_own_smoothed_track(
+    generated: Path, tmp_path: Path
+) -> None:
+    real_like = tmp_path / "vehicle_tracks_003.csv"
+    real_like.write_bytes(generated.read_bytes())
+    assert companion_files(real_like) is None
+    source = load_source(real_like)
+    assert source.road_map is None and source.routes == {}
+    speeds = np.concatenate([t.speed_mps for t in source.recording.tracks])
+    for track in source.recording.tracks:
+        path = source.paths[track.key]
+        _, d = path.project_trajectory(track.xy_m)
+        assert np.max(np.abs(d)) < 0.3  # smoothed version of the track itself
+        # the stand-in speed limit is the file's 95th percentile of moving speed
+        assert path.speed_limit_mps[0] == pytest.approx(np.percentile(speeds[speeds > 0.5], 95))
+
+
+def test_an_assignment_that_misses_a_track_names_it(generated: Path, tmp_path: Path) -> None:
+    from replay.maps import MapFileError
+
+    folder = tmp_path / "roundabout"
+    folder.mkdir()
+    for f in generated.parent.iterdir():
+        (folder / f.name).write_bytes(f.read_bytes())
+    routes = folder / "routes_003.csv"
+    lines = routes.read_text().splitlines()
+    routes.write_text("\n".join(lines[:-1]) + "\n")
+    missing = lines[-1].split(",")[0]
+    with pytest.raises(MapFileError, match=f"track {missing} has no route"):
+        load_source(folder / generated.name)
