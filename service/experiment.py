@@ -10,7 +10,8 @@ data), predicts every validation and test sample with each method and writes
         {"method": "e2e", "val_ade": .., "test_ade": .., "val_fde": .., "test_fde": ..,
          "val_acc": null, "test_acc": null}, ...]}
 
-Generated data: per map, the run with the highest seed of the dataset preset is
+Generated data lives in WORK/data/<preset>-<fingerprint of the preset and the
+generator's code>, made on first use. Per map, the run with the highest seed is
 the test run and the others are the training runs (validation = 1 track in 5
 of them held out). Real files: `--train` and `--test` name them.
 """
@@ -95,9 +96,9 @@ def subsample(samples: list[Sample], limit: int, seed: int) -> list[Sample]:
 
 def generated_sources(work_dir: Path, preset: str) -> dict[str, list[TrackSource]]:
     """map name -> its runs in seed order, generating the preset on first use."""
-    from replay.synth.dataset import PRESETS, RunFiles, generate
+    from replay.synth.dataset import PRESETS, RunFiles, generate, preset_fingerprint
 
-    data_dir = work_dir / "data" / preset
+    data_dir = work_dir / "data" / f"{preset}-{preset_fingerprint(preset)}"
     by_map: dict[str, list[TrackSource]] = {}
     for config in PRESETS[preset]:
         files = RunFiles.of(data_dir, config.map_name, config.seed)

@@ -39,18 +39,22 @@ def _config(work_dir: Path, experiment: int, **kw) -> ExperimentConfig:
     )
 
 
+def _data(work_dir: Path) -> Path:
+    return work_dir / "data" / f"quick-{dataset.preset_fingerprint('quick')}"
+
+
 def _exits(data_samples, road_map) -> set[str]:
     return {road_map.routes[s.route_id].exit for s in data_samples}
 
 
 def test_experiment_one_trains_on_one_exit_and_tests_on_all(work_dir: Path) -> None:
     data = build_experiment(_config(work_dir, 1))
-    road_map = load_source(work_dir / "data/quick/roundabout/vehicle_tracks_000.csv").road_map
+    road_map = load_source(_data(work_dir) / "roundabout/vehicle_tracks_000.csv").road_map
     assert len(_exits(data.train, road_map)) == 1
     assert _exits(data.val, road_map) == _exits(data.train, road_map)
     assert len(_exits(data.test, road_map)) >= 3
     assert {s.source for s in data.test} == {
-        str(work_dir / "data/quick/roundabout/vehicle_tracks_001.csv")
+        str(_data(work_dir) / "roundabout/vehicle_tracks_001.csv")
     }
     train_targets = {(s.source, s.target) for s in data.train}
     assert not train_targets & {(s.source, s.target) for s in data.val}
@@ -69,7 +73,7 @@ def test_experiment_three_adds_noise_to_test_histories_only(work_dir: Path) -> N
     clean = {
         (s.source, s.target, s.frame_id): s
         for m in MAPS
-        for s in load_source(work_dir / f"data/quick/{m}/vehicle_tracks_001.csv").samples()
+        for s in load_source(_data(work_dir) / f"{m}/vehicle_tracks_001.csv").samples()
     }
     offset = np.concatenate(
         [s.history_xy_m - clean[(s.source, s.target, s.frame_id)].history_xy_m for s in data.test]
@@ -110,3 +114,11 @@ def test_run_writes_results_with_every_predictor_row_and_reuses_models(work_dir:
 def test_real_files_need_both_train_and_test(work_dir: Path) -> None:
     with pytest.raises(ValueError, match="both"):
         ExperimentConfig(1, train_files=(work_dir / "x.csv",))
+
+
+def test_generated_data_is_cached_per_preset_content(monkeypatch: pytest.MonkeyPatch) -> None:
+    before = dataset.preset_fingerprint("quick")
+    assert dataset.preset_fingerprint("quick") == before
+    longer = tuple(ScenarioConfig(m, 2.0, seed) for m in MAPS for seed in (0, 1))
+    monkeypatch.setitem(dataset.PRESETS, "quick", longer)
+    assert dataset.preset_fingerprint("quick") != before

@@ -19,6 +19,7 @@ maps of experiment II and the rest of experiment III. `quick` is a small one
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -82,14 +83,25 @@ def _runs(map_name: str, seeds: range, minutes: float) -> tuple[ScenarioConfig, 
 
 
 PRESETS: Final[dict[str, tuple[ScenarioConfig, ...]]] = {
-    # Two runs per map: the experiments take the highest seed as the test run.
-    "quick": _runs("roundabout", range(2), 3.0)
+    # At least two runs per map: the experiments take the highest seed as the test run;
+    # experiment I trains on one exit of the two roundabout training runs.
+    "quick": _runs("roundabout", range(3), 5.0)
     + _runs("intersection", range(2), 3.0)
     + _runs("merge", range(2), 3.0),
     "experiments": _runs("roundabout", range(4), 10.0)
     + _runs("intersection", range(3), 10.0)
     + _runs("merge", range(2), 10.0),
 }
+
+
+def preset_fingerprint(name: str) -> str:
+    """12 hex digits that change whenever the preset's scenarios or the generator's
+    code change: a cache of generated files keyed by it is never stale."""
+    digest = hashlib.sha256(repr(PRESETS[name]).encode())
+    for module in sorted(Path(__file__).parent.glob("*.py")):
+        digest.update(module.name.encode())
+        digest.update(module.read_bytes())
+    return digest.hexdigest()[:12]
 
 
 def generate_preset(
