@@ -10,6 +10,7 @@ max-ent distribution for known weights, as in tests/test_irl.py.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from statistics import median
 
 import numpy as np
@@ -32,7 +33,7 @@ _PATH = ReferencePath.from_polyline(
 def bench_requests(count: int, seed: int = 0) -> list[PlanRequest]:
     """`count` agents: free road, behind a slower leader, or before the stop line."""
     rng = np.random.default_rng(seed)
-    steps = np.arange(31) * 0.1
+    steps = np.arange(31, dtype=np.float64) * 0.1
     out = []
     for i in range(count):
         v0 = float(rng.uniform(3.0, 13.0))
@@ -60,7 +61,9 @@ def bench_requests(count: int, seed: int = 0) -> list[PlanRequest]:
     return out
 
 
-def _per_agent_s(qp_for: object, terms: FeatureTerms, weights: CostWeights, repeats: int) -> float:
+def _per_agent_s(
+    qp_for: PlanQp | Callable[[], PlanQp], terms: FeatureTerms, weights: CostWeights, repeats: int
+) -> float:
     """Median over repeats of the mean wall time of one-agent solves."""
     rounds = []
     for _ in range(repeats):

@@ -107,7 +107,7 @@ class PlannerConfig:
     @property
     def times_s(self) -> FloatArray:
         """(T,) times of the predicted steps, dt .. T dt."""
-        return self.dt_s * np.arange(1, self.horizon_steps + 1)
+        return self.dt_s * np.arange(1, self.horizon_steps + 1, dtype=np.float64)
 
 
 @dataclass(frozen=True, eq=False)

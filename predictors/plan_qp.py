@@ -54,7 +54,7 @@ from predictors.plan_config import (
     QpSolver,
 )
 from predictors.plan_features import FeatureTerms
-from replay.arrays import FloatArray
+from replay.arrays import BoolArray, FloatArray
 
 NO_STOP_BOUND_M: Final = 1e4  # finite stand-in for "no stop line": OSQP wants finite data
 SOLVED: Final = ("optimal", "optimal_inaccurate")
@@ -73,7 +73,7 @@ class QpResult:
     solve_time_s: float
 
     @property
-    def solved(self) -> FloatArray:
+    def solved(self) -> BoolArray:
         """(n,) bool: the rows that hold a solution."""
         return np.all(np.isfinite(self.x_m), axis=1)
 

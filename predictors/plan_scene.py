@@ -28,6 +28,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import Enum
+from typing import TypedDict
 
 import numpy as np
 
@@ -46,6 +47,14 @@ from replay.types import AgentKey, Sample
 
 # lead-lag is checked now and at these steps of the constant-speed futures
 _LEAD_LAG_STEPS = (0, 10, 20, 30)
+
+
+class _Ahead(TypedDict, total=False):
+    """The corridor-ahead fields of a PlanRequest (absent: its empty defaults)."""
+
+    ahead_s_m: FloatArray
+    ahead_valid: BoolArray
+    ahead_length_m: FloatArray
 
 
 class NeighbourModel(str, Enum):
@@ -211,10 +220,10 @@ class _Scene:
         others: tuple[FloatArray, FloatArray] | None,
         stop_s_m: float | None,
     ) -> PlanRequest:
-        kw = {}
+        kw: _Ahead = {}
         if others is not None:
             s, valid, lengths = corridor_ahead(path, state.s0_m, state.v0_mps, *others, self.config)
-            kw = dict(ahead_s_m=s, ahead_valid=valid, ahead_length_m=lengths)
+            kw = _Ahead(ahead_s_m=s, ahead_valid=valid, ahead_length_m=lengths)
         return PlanRequest(
             path=path,
             s0_m=state.s0_m,

@@ -206,11 +206,13 @@ def sample_drivers(
     dwell = rng.uniform(*dwell_s, n)
     stop_decel = _truncnorm(rng, config.stop_decel_mps2, n)
     amp = amp_total[:, None] * weights * np.where(truck, 0.6, 1.0)[:, None]
+    length: FloatArray = np.where(truck, truck_len, car_len)
+    width: FloatArray = np.where(truck, truck_wid, car_wid)
     return Drivers(
         is_truck=truck,
         # boxes as the files write them (cm), so the simulated box is the written one
-        length_m=np.round(np.where(truck, truck_len, car_len), 2),
-        width_m=np.round(np.where(truck, truck_wid, car_wid), 2),
+        length_m=np.round(length, 2),
+        width_m=np.round(width, 2),
         speed_factor=np.where(truck, speed * config.truck_speed_factor, speed),
         headway_s=np.where(truck, headway + config.truck_headway_s, headway),
         accel_mps2=np.where(truck, accel * config.truck_accel_factor, accel),

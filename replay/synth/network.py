@@ -84,7 +84,7 @@ class RouteGrid:
         s_in = arc_length_m(route.xy_m)
         n = max(int(np.ceil(s_in[-1] / step_m)), 2)
         h = float(s_in[-1] / n)
-        s = np.arange(n + 1) * h
+        s = np.arange(n + 1, dtype=np.float64) * h
         xy = polyline_at(route.xy_m, s)
         grad = np.gradient(xy, h, axis=0)
         tangent = grad / np.hypot(grad[:, 0], grad[:, 1])[:, None]

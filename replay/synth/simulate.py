@@ -42,7 +42,7 @@ front reaches the route's end.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Final
+from typing import Any, Final
 
 import numpy as np
 
@@ -97,6 +97,10 @@ GIPPS_MIN_GAP_M: Final = 0.5
 MAX_JERK_MPS3: Final = 10.0  # how fast a foot moves between pedals; the reflex may exceed it
 STANDSTILL_MIN_ACCEL_MPS2: Final = -1.0
 PLANNING_DECEL_FACTOR: Final = 0.35  # drivers plan curve and approach slowing gently, early
+
+# one driver's parameters under the fleet's field names: scalars (Python or numpy;
+# bool is_truck, int react) and the (WANDER_TERMS,) wander arrays
+DriverParams = dict[str, float | np.number[Any] | FloatArray]
 
 
 class SimulationError(RuntimeError):
@@ -249,7 +253,7 @@ class Simulator:
         )
         self.fleet = f
 
-    def _driver_row(self, k: int) -> dict[str, object]:
+    def _driver_row(self, k: int) -> DriverParams:
         """The parameters of pre-drawn driver k, under the fleet's field names."""
         d = self.drivers
         return {
@@ -265,7 +269,7 @@ class Simulator:
             "w_phase": d.wander_phase_rad[k], "is_truck": bool(d.is_truck[k]),
         }  # fmt: skip
 
-    def _spawn(self, vid: int, route: int, speed_mps: float, params: dict[str, object]) -> None:
+    def _spawn(self, vid: int, route: int, speed_mps: float, params: DriverParams) -> None:
         """Append a vehicle, rear at the route's start."""
         state = YIELDING if self.has_yield[route] else STOPPING if self.has_stop[route] else FREE
         new = {k: v for k, v in params.items() if k not in ("w_amp", "w_k", "w_phase", "is_truck")}
@@ -282,7 +286,7 @@ class Simulator:
         self._vehicles[vid] = (route, bool(params["is_truck"]), float(params["length"]),
                                float(params["width"]))  # fmt: skip
 
-    def typical_driver(self) -> dict[str, object]:
+    def typical_driver(self) -> DriverParams:
         """A car with the mean of every parameter distribution, no pedal noise and no
         wander: the driver of scripted scenes (`place`)."""
         cfg, traffic = self.config.driver, self.config.traffic_config
@@ -301,7 +305,9 @@ class Simulator:
             "w_phase": np.zeros(WANDER_TERMS), "is_truck": False,
         }  # fmt: skip
 
-    def place(self, route_id: str, s_m: float, speed_mps: float, **params: object) -> int:
+    def place(
+        self, route_id: str, s_m: float, speed_mps: float, **params: float | FloatArray
+    ) -> int:
         """Put a vehicle on a route now, its centre at s_m, with `typical_driver()`
         parameters except those given (fleet field names: speed_factor, accel,
         headway, dwell, ...). For scripted scenes and tests; returns its id."""
