@@ -11,8 +11,8 @@ from replay.sources import TrackSource
 DESCRIPTION = """\
 Train one model on INTERACTION track files (generated or real). The tracks are
 cut into 40-frame samples; one track in five is held out for validation. With
-no --data, the generated '{preset}' dataset (all maps) is used, made under
-WORK/data on first use.
+no --data, the generated 'experiments' dataset (all maps; 'quick' with
+--quick) is used, made under WORK/data on first use.
 
   lstm      the social LSTM (negative log-likelihood, early stopping on validation ADE)
   ensemble  --members social LSTMs with different seeds and data order
