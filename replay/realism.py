@@ -30,12 +30,6 @@ REFERENCE: Final[dict[str, tuple[tuple[float, float], ...]]] = {
 }
 
 
-def _contiguous_runs(frame_ids: np.ndarray) -> list[slice]:
-    breaks = np.flatnonzero(np.diff(frame_ids) != 1) + 1
-    edges = np.r_[0, breaks, len(frame_ids)]
-    return [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
-
-
 def track_motion(xy_m: FloatArray, dt_s: float = FRAME_PERIOD_S) -> dict[str, FloatArray]:
     """Speed, longitudinal acceleration, jerk and yaw rate of one contiguous (T, 2) run."""
     if len(xy_m) < 3:
@@ -58,7 +52,7 @@ def motion_quantiles(tracks: Iterable[Track]) -> dict[str, dict[str, float]]:
     over every contiguous run of every track."""
     pools: dict[str, list[FloatArray]] = {k: [] for k in REFERENCE}
     for track in tracks:
-        for run in _contiguous_runs(track.frame_ids):
+        for run in track.runs:
             for name, values in track_motion(track.xy_m[run]).items():
                 pools[name].append(values)
     out: dict[str, dict[str, float]] = {}

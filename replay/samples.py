@@ -52,16 +52,17 @@ class SampleConfig:
 
 
 def count_windows(recording: Recording, config: SampleConfig = SampleConfig()) -> int:
-    """How many samples `build_samples` cuts from a recording: per track, per
-    contiguous run of L frames, floor((L - window) / stride) + 1 when L >= window."""
-    total = 0
-    for track in recording.tracks:
-        breaks = np.flatnonzero(np.diff(track.frame_ids) != 1) + 1
-        edges = np.r_[0, breaks, len(track)]
-        runs = np.diff(edges)
-        long_runs = runs[runs >= config.window_frames]
-        total += int(np.sum((long_runs - config.window_frames) // config.stride_frames + 1))
-    return total
+    """How many samples `build_samples` cuts from a recording (without cutting them)."""
+    return sum(len(window_starts(track, config)) for track in recording.tracks)
+
+
+def window_starts(track: Track, config: SampleConfig) -> list[int]:
+    """First rows of the track's windows: every stride within each contiguous run
+    long enough for a whole window."""
+    starts: list[int] = []
+    for run in track.runs:
+        starts.extend(range(run.start, run.stop - config.window_frames + 1, config.stride_frames))
+    return starts
 
 
 def build_samples(
@@ -100,18 +101,13 @@ def _case_samples(
 ) -> list[Sample]:
     frames = {f.frame_id: f for f in scene_frames(tracks)}
     by_key = {t.key: t for t in tracks}
-    h, w = config.history_frames, config.window_frames
+    h = config.history_frames
     out: list[Sample] = []
     for track in tracks:
-        breaks = np.flatnonzero(np.diff(track.frame_ids) != 1) + 1
-        edges = np.r_[0, breaks, len(track)]
-        for run_start, run_end in zip(edges[:-1], edges[1:]):
-            for start in range(int(run_start), int(run_end) - w + 1, config.stride_frames):
-                current = start + h - 1
-                frame = frames[int(track.frame_ids[current])]
-                out.append(
-                    _sample(source, track, start, current, frame, by_key, paths, config, routes)
-                )
+        for start in window_starts(track, config):
+            current = start + h - 1
+            frame = frames[int(track.frame_ids[current])]
+            out.append(_sample(source, track, start, current, frame, by_key, paths, config, routes))
     return out
 
 

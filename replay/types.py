@@ -195,6 +195,13 @@ class Track:
         return np.arctan2(self.velocity_mps[:, 1], self.velocity_mps[:, 0])
 
     @property
+    def runs(self) -> list[slice]:
+        """Row slices of the track's contiguous stretches (consecutive frame ids)."""
+        breaks = np.flatnonzero(np.diff(self.frame_ids) != 1) + 1
+        edges = np.r_[0, breaks, len(self)]
+        return [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+
+    @property
     def first_frame(self) -> int:
         return int(self.frame_ids[0])
 
