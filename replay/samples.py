@@ -5,14 +5,16 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Final
 
 import numpy as np
 
-from replay.arrays import BoolArray, IntArray
+from replay.arrays import BoolArray, FloatArray, IntArray
 from replay.geometry import ReferencePath
 from replay.types import (
+    FRAME_PERIOD_MS,
+    FRAME_PERIOD_S,
     FUTURE_FRAMES,
     HISTORY_FRAMES,
     AgentKey,
@@ -166,6 +168,61 @@ def _sample(
         neighbour_width_m=width,
         neighbour_paths=tuple(paths[key] for key in keys),
         route_id=routes.get(track.key),
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class Observed:
+    """What a sensor reports in the frames after a sample's current frame: the
+    target's positions (F, 2) and the neighbours' (K, F, 2), valid where the
+    sample's neighbour_future_valid says. By default the recorded futures;
+    experiment III adds the history's noise to them (replay.splits)."""
+
+    target_xy_m: FloatArray
+    neighbour_xy_m: FloatArray
+
+    @classmethod
+    def recorded(cls, sample: Sample) -> Observed:
+        return cls(sample.future_xy_m, sample.neighbour_future_xy_m)
+
+
+def advance(sample: Sample, steps: int, observed: Observed | None = None) -> Sample:
+    """The sample as it stands `steps` frames later: its history window slides
+    over the first `steps` observed positions (target and neighbours; velocities
+    of the new frames are finite differences of the observed positions, the
+    heading their direction once moving), and its future is what is left of the
+    horizon (F - steps rows). Neighbours that entered after the current frame are
+    not added: nothing in the sample knows them. For predictions a robot would
+    make later, e.g. the planner's prediction at the step a detector fires."""
+    seen = Observed.recorded(sample) if observed is None else observed
+    f = sample.future_xy_m.shape[0]
+    if not 0 <= steps < f:
+        raise ValueError(f"advance: steps must be in 0..{f - 1}, got {steps}")
+    if steps == 0:
+        return sample
+    h = sample.history_xy_m.shape[0]
+    xy = np.concatenate([sample.history_xy_m, seen.target_xy_m[:steps]])
+    new_velocity = np.diff(xy[h - 1 :], axis=0) / FRAME_PERIOD_S
+    velocity = np.concatenate([sample.history_velocity_mps, new_velocity])
+    heading = sample.current_heading_rad
+    if np.hypot(*velocity[-1]) > 0.5:
+        heading = float(np.arctan2(velocity[-1, 1], velocity[-1, 0]))
+    n_xy = np.concatenate([sample.neighbour_history_xy_m, seen.neighbour_xy_m[:, :steps]], axis=1)
+    n_valid = np.concatenate(
+        [sample.neighbour_history_valid, sample.neighbour_future_valid[:, :steps]], axis=1
+    )
+    return replace(
+        sample,
+        frame_id=sample.frame_id + steps,
+        timestamp_ms=sample.timestamp_ms + steps * FRAME_PERIOD_MS,
+        history_xy_m=xy[-h:],
+        history_velocity_mps=velocity[-h:],
+        current_heading_rad=heading,
+        future_xy_m=sample.future_xy_m[steps:],
+        neighbour_history_xy_m=np.where(n_valid[..., None], n_xy, 0.0)[:, -h:],
+        neighbour_history_valid=n_valid[:, -h:],
+        neighbour_future_xy_m=sample.neighbour_future_xy_m[:, steps:],
+        neighbour_future_valid=sample.neighbour_future_valid[:, steps:],
     )
 
 

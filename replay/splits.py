@@ -22,7 +22,7 @@ from typing import Final
 
 import numpy as np
 
-from replay.samples import SampleConfig
+from replay.samples import Observed, SampleConfig
 from replay.sources import TrackSource
 from replay.types import FRAME_PERIOD_S, Sample
 
@@ -120,3 +120,27 @@ def add_history_noise(
             )
         )
     return out
+
+
+def noisy_observations(
+    samples: Sequence[Sample],
+    seed: int,
+    mean_m: float = NOISE_MEAN_M,
+    std_m: float = NOISE_STD_M,
+) -> list[Observed]:
+    """Experiment III's future observations: the sensor that put noise on the
+    histories keeps reporting with the same noise after the current frame, so the
+    online detectors and any later prediction see noisy positions too (the labels
+    stay the recorded futures)."""
+    rng = np.random.default_rng(seed)
+    return [
+        Observed(
+            _noisy_xy(s.future_xy_m, rng, mean_m, std_m),
+            np.where(
+                s.neighbour_future_valid[..., None],
+                _noisy_xy(s.neighbour_future_xy_m, rng, mean_m, std_m),
+                0.0,
+            ),
+        )
+        for s in samples
+    ]

@@ -1,0 +1,233 @@
+"""Online detectors: they read the observations that arrive after a prediction.
+
+Every prediction is a Gaussian per future step (predictors.prediction), so each
+new observation has a log density under the prediction made j frames earlier,
+log p_j. Three detectors use these (j = 1..F):
+
+- `BayesWindow(m)`, the paper's online Bayesian detector: once m observations
+  are in, switch when log P(xi_{t:t+m} | prediction at t) = sum_{j<=m} log p_j
+  falls below tau (m = 5 and m = 30 in the paper; m = F sees the whole future,
+  so it is a bound, not a practical detector).
+- `OnlineDetector(statistic="bayes")`, its incremental form (the form the
+  service runs): after every observation the running sum L_j is standardised
+  by the mean and std of L_j over good training predictions,
+  z_j = (mean_j - L_j) / std_j, and the detector fires at the first j where
+  z_j > tau. A decision is available from one step after a prediction on.
+- `OnlineDetector(statistic="cusum")`, *ours*: Page's CUSUM on per-step
+  log-likelihood ratios, S_j = max(0, S_{j-1} + log q_j - log p_j), where q is
+  the alternative "the e2e prediction has failed", modelled as the same
+  Gaussian with every std inflated by `cusum_inflation`. CUSUM minimises the
+  worst-case detection delay at a given false-alarm rate (Lorden 1971) and,
+  unlike a sum from the prediction on, forgets the early steps that matched
+  well, so evidence of a late failure is not diluted by them.
+
+Incremental state is explicit (`init` / `add` / `update`): an `OnlineState`
+holds the outstanding predictions of one agent (or, offline, a batch of
+independent predictions, one per sample), each with its own step count and
+statistic. `update` feeds one observation to every outstanding prediction; the
+offline `decide` runs exactly that update F times over a batch, so the service
+and the experiment tables share one implementation.
+
+Thresholds: base.false_alarm_threshold over the maximum of the statistic
+within the horizon on good training predictions (one rule for all detectors).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Final
+
+import numpy as np
+
+from detectors.base import (
+    FALSE_ALARM_TARGET,
+    NEVER,
+    Decisions,
+    DetectorInputs,
+    false_alarm_threshold,
+    first_crossing,
+)
+from predictors.prediction import Prediction
+from replay.arrays import BoolArray, FloatArray, IntArray
+from replay.types import FUTURE_FRAMES
+
+STATISTICS: Final = ("bayes", "cusum")
+
+
+class BayesWindow:
+    """The paper's m-step online Bayesian detector (module docstring)."""
+
+    def __init__(self, steps: int, false_alarm_target: float = FALSE_ALARM_TARGET) -> None:
+        if not 1 <= steps <= FUTURE_FRAMES:
+            raise ValueError(f"BayesWindow: steps must be in 1..{FUTURE_FRAMES}, got {steps}")
+        self.steps = steps
+        self.name = f"bayes{steps}"
+        self.false_alarm_target = false_alarm_target
+        self.threshold = float("nan")
+
+    def score(self, inputs: DetectorInputs) -> FloatArray:
+        """(B,) -log P(first m observations | e2e prediction)."""
+        observed = inputs.observed_future_xy_m[:, : self.steps]
+        return -inputs.e2e.log_density(observed).sum(axis=1)
+
+    def fit(self, train: DetectorInputs, switch: BoolArray) -> None:
+        self.threshold = false_alarm_threshold(self.score(train), switch, self.false_alarm_target)
+
+    def decide(self, inputs: DetectorInputs) -> Decisions:
+        score = self.score(inputs)
+        return Decisions(score, np.where(score > self.threshold, self.steps, NEVER))
+
+
+@dataclass(frozen=True)
+class OnlineConfig:
+    statistic: str = "cusum"
+    cusum_inflation: float = 3.0
+    false_alarm_target: float = FALSE_ALARM_TARGET
+
+    def __post_init__(self) -> None:
+        if self.statistic not in STATISTICS:
+            raise ValueError(f"OnlineConfig.statistic must be one of {STATISTICS}")
+        if not self.cusum_inflation > 1:
+            raise ValueError("OnlineConfig.cusum_inflation must be > 1")
+        if not 0 < self.false_alarm_target < 1:
+            raise ValueError("OnlineConfig.false_alarm_target must be in (0, 1)")
+
+
+def _empty(*shape: int) -> FloatArray:
+    return np.zeros((0, *shape))
+
+
+@dataclass(eq=False)
+class OnlineState:
+    """P outstanding predictions: mean / std (P, F, 2), rho (P, F), made_frame (P,)
+    the frame each was made at, seen (P,) observations read so far, sum_log_p
+    (P,) sum of their log densities, statistic (P,) the detector's statistic after
+    the last observation (NaN before the first)."""
+
+    mean_xy_m: FloatArray = field(default_factory=lambda: _empty(FUTURE_FRAMES, 2))
+    std_xy_m: FloatArray = field(default_factory=lambda: _empty(FUTURE_FRAMES, 2))
+    rho: FloatArray = field(default_factory=lambda: _empty(FUTURE_FRAMES))
+    made_frame: IntArray = field(default_factory=lambda: np.zeros(0, np.int64))
+    seen: IntArray = field(default_factory=lambda: np.zeros(0, np.int64))
+    sum_log_p: FloatArray = field(default_factory=lambda: np.zeros(0))
+    statistic: FloatArray = field(default_factory=lambda: np.zeros(0))
+
+    def __len__(self) -> int:
+        return int(self.made_frame.shape[0])
+
+    def keep(self, rows: BoolArray) -> OnlineState:
+        return OnlineState(
+            self.mean_xy_m[rows],
+            self.std_xy_m[rows],
+            self.rho[rows],
+            self.made_frame[rows],
+            self.seen[rows],
+            self.sum_log_p[rows],
+            self.statistic[rows],
+        )
+
+
+class OnlineDetector:
+    """Incremental Bayesian or CUSUM detector (module docstring)."""
+
+    def __init__(self, config: OnlineConfig = OnlineConfig()) -> None:
+        self.config = config
+        self.name = "bayes_inc" if config.statistic == "bayes" else "cusum"
+        self.threshold = float("nan")
+        # per-step mean / std of the running log-likelihood on good training data
+        self.sum_mean = np.zeros(FUTURE_FRAMES)
+        self.sum_std = np.ones(FUTURE_FRAMES)
+
+    # -- incremental interface (the service) -------------------------------------
+
+    def init(self) -> OnlineState:
+        return OnlineState()
+
+    def add(self, state: OnlineState, prediction: Prediction, frame: int | IntArray) -> OnlineState:
+        """Start watching the prediction(s) made at `frame` (one frame per row)."""
+        if prediction.steps != FUTURE_FRAMES:
+            raise ValueError(f"online detector: predictions must have {FUTURE_FRAMES} steps")
+        n = len(prediction)
+        made = np.broadcast_to(np.asarray(frame, dtype=np.int64), (n,))
+        return OnlineState(
+            np.concatenate([state.mean_xy_m, prediction.mean_xy_m]),
+            np.concatenate([state.std_xy_m, prediction.std_xy_m]),
+            np.concatenate([state.rho, prediction.correlation]),
+            np.concatenate([state.made_frame, made]),
+            np.concatenate([state.seen, np.zeros(n, np.int64)]),
+            np.concatenate([state.sum_log_p, np.zeros(n)]),
+            np.concatenate([state.statistic, np.full(n, np.nan)]),
+        )
+
+    def update(
+        self, state: OnlineState, observed_xy_m: FloatArray, frame: int | IntArray
+    ) -> OnlineState:
+        """Feed the observation at `frame` ((2,) for all rows, or (P, 2) one per row)
+        to every outstanding prediction made before it and at most F frames
+        before; predictions older than the horizon are dropped."""
+        step = np.asarray(frame, dtype=np.int64) - state.made_frame  # 1-based
+        live = step <= FUTURE_FRAMES
+        observed = np.broadcast_to(np.asarray(observed_xy_m, dtype=np.float64), (len(state), 2))
+        state, step, observed = state.keep(live), step[live], observed[live]
+        rows = np.flatnonzero(step >= 1)
+        if rows.size == 0:
+            return state
+        j = step[rows] - 1
+        at_step = Prediction(
+            state.mean_xy_m[rows, j][:, None],
+            state.std_xy_m[rows, j][:, None],
+            state.rho[rows, j][:, None],
+        )
+        log_p = at_step.log_density(observed[rows][:, None])[:, 0]
+        state.seen[rows] += 1
+        state.sum_log_p[rows] += log_p
+        if self.config.statistic == "bayes":
+            state.statistic[rows] = (self.sum_mean[j] - state.sum_log_p[rows]) / self.sum_std[j]
+        else:
+            # log q - log p for q = the same Gaussian with stds times lambda:
+            # -2 log(lambda) + (1 - 1/lambda^2) * Mahalanobis^2 / 2 in 2-D, where
+            # Mahalanobis^2 / 2 = log p(at the mean) - log p(observed).
+            lam = self.config.cusum_inflation
+            half_maha = at_step.log_density(at_step.mean_xy_m)[:, 0] - log_p
+            llr = -2.0 * np.log(lam) + (1.0 - lam**-2) * half_maha
+            previous = np.nan_to_num(state.statistic[rows], nan=0.0)
+            state.statistic[rows] = np.maximum(0.0, previous + llr)
+        return state
+
+    def alarm(self, state: OnlineState, made_after: int | None = None) -> float:
+        """The largest current statistic over the outstanding predictions (made
+        after frame `made_after`, if given); -inf when there is none."""
+        stat = state.statistic
+        if made_after is not None:
+            stat = stat[state.made_frame > made_after]
+        stat = stat[np.isfinite(stat)]
+        return float(stat.max()) if stat.size else float("-inf")
+
+    def fires(self, alarm: float) -> bool:
+        return alarm > self.threshold
+
+    # -- offline interface (the experiment tables) --------------------------------
+
+    def running_statistic(self, inputs: DetectorInputs) -> FloatArray:
+        """(B, F) the statistic after each of the F observations, by the same
+        update the service runs (each sample one outstanding prediction)."""
+        state = self.add(self.init(), inputs.e2e, 0)
+        out = np.empty((len(inputs), inputs.steps))
+        for j in range(inputs.steps):
+            state = self.update(state, inputs.observed_future_xy_m[:, j], j + 1)
+            out[:, j] = state.statistic
+        return out
+
+    def fit(self, train: DetectorInputs, switch: BoolArray) -> None:
+        good = ~np.asarray(switch, dtype=bool)
+        if self.config.statistic == "bayes":
+            log_p = train.e2e.log_density(train.observed_future_xy_m)[good]
+            sums = np.cumsum(log_p, axis=1)
+            self.sum_mean = sums.mean(axis=0)
+            self.sum_std = np.maximum(sums.std(axis=0), 1e-6)
+        peak = self.running_statistic(train).max(axis=1)
+        self.threshold = false_alarm_threshold(peak, switch, self.config.false_alarm_target)
+
+    def decide(self, inputs: DetectorInputs) -> Decisions:
+        stat = self.running_statistic(inputs)
+        return Decisions(stat.max(axis=1), first_crossing(stat, self.threshold))
