@@ -1,0 +1,830 @@
+"""Rerun recording of the streaming service (DESIGN.md section 5): the map, the
+agents, their histories, the e2e and planner predictions with their uncertainty,
+the ground truth when the replay knows it, detector scores, switch events and
+per-stage latency; to an `.rrd` file, a live viewer, or both, with a blueprint.
+
+Entity layout (world metres in the map's frame; `<scene>` and `<stage>` are
+escaped entity path parts):
+
+    scenes/<scene>                     Transform3D, static: y flipped (the map's y
+                                       points up, a Rerun 2D view's y points down)
+    scenes/<scene>/map/boundaries      LineStrips2D, static, shade by kind
+    scenes/<scene>/map/routes          LineStrips2D, static, labels = route ids
+    scenes/<scene>/agents/boxes        LineStrips2D: one closed oriented box per
+                                       agent with a tick from the front to the centre
+                                       (none when the yaw is unknown), labels = ids,
+                                       class ids = agent type (AnnotationContext at /)
+    scenes/<scene>/agents/history      LineStrips2D, observed positions
+    scenes/<scene>/agents/<id>/score   Scalars, the detector score (finite ones only)
+    scenes/<scene>/pred/e2e/mean       LineStrips2D, gray, one per agent with one
+    scenes/<scene>/pred/e2e/std        Ellipses2D, 1-sigma at every fifth step
+                                       (0.5 s apart; axis aligned: no rho)
+    scenes/<scene>/pred/plan/mean      LineStrips2D, orange
+    scenes/<scene>/pred/plan/std       Ellipses2D, orange
+    scenes/<scene>/truth               LineStrips2D, blue
+    scenes/<scene>/events              TextLog, one row per switch event
+    latency/<scene>/<stage>_ms         Scalars
+
+Timelines: `frame` (sequence, the data's frame id) and `data_time` (duration,
+the data's timestamp in seconds); no log_time / log_tick. A per-frame entity
+with nothing to draw in a frame after one that drew something gets a Clear, so
+the viewer never shows a stale plan or truth.
+
+Cost. Every `log` call costs tens of microseconds, so each family is one batch
+(all agents in one call), ragged strips are handed to Rerun as ready Arrow
+arrays, and the per-agent scalars (scores, latency), which would otherwise be
+one call per agent per frame, are buffered and sent every `scalar_batch_frames`
+frames as one record batch of one column per entity (null where an agent has no
+score in that frame). A live viewer therefore sees scores and latency up to that
+many frames late; `flush()` and `close()` send what is buffered. `bench_rerun`
+measures the cost per frame.
+
+Files. The recording is written to `.<name>.part` in the target folder and
+renamed to `<name>` by `close()`, after Rerun has flushed it and written its
+footer: a file under the final name is always complete. A process that dies
+without `close()` (a kill, os._exit, or an exit that skips it) leaves the
+`.part` file and no file under the final name: it has no footer, so
+`rerun rrd verify` rejects it, but `rerun.chunk.RrdReader(path).stream()` and the
+viewer read it up to its last flushed chunk. A viewer that cannot be reached
+costs about 5 s at construction and 11 s at close (Rerun's gRPC timeouts) and
+a warning at close; the file sink is unaffected.
+
+Rerun 0.41 notes: `Boxes2D` has no rotation (boxes are closed line strips);
+`Scalars` batches are series per instance index, not per agent, hence one
+entity per agent; a `Transform3D` at the origin of a view is not applied to it,
+hence the map views have origin `/scenes` and contents `/scenes/<scene>/**`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import tempfile
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Final
+
+import numpy as np
+import pyarrow as pa
+import rerun as rr
+import rerun.blueprint as rrb
+
+from replay.maps import RoadMap
+from replay.types import FUTURE_FRAMES, AgentType
+
+log = logging.getLogger(__name__)
+
+# How long close() waits for the sinks to take everything, seconds.
+FLUSH_TIMEOUT_S: Final = 10.0
+
+# -- entity paths -------------------------------------------------------------------
+
+SCENES: Final = "scenes"
+LATENCY: Final = "latency"
+MAP_BOUNDARIES: Final = "map/boundaries"
+MAP_ROUTES: Final = "map/routes"
+AGENT_BOXES: Final = "agents/boxes"
+AGENT_HISTORY: Final = "agents/history"
+E2E_MEAN: Final = "pred/e2e/mean"
+E2E_STD: Final = "pred/e2e/std"
+PLAN_MEAN: Final = "pred/plan/mean"
+PLAN_STD: Final = "pred/plan/std"
+TRUTH: Final = "truth"
+EVENTS: Final = "events"
+
+FRAME_TIMELINE: Final = "frame"
+TIME_TIMELINE: Final = "data_time"
+
+SOURCES: Final = ("e2e", "plan", "cv")
+
+# -- look -----------------------------------------------------------------------------
+
+E2E_RGBA: Final = (160, 160, 160, 255)
+E2E_STD_RGBA: Final = (160, 160, 160, 90)
+PLAN_RGBA: Final = (255, 140, 0, 255)
+PLAN_STD_RGBA: Final = (255, 140, 0, 90)
+TRUTH_RGBA: Final = (40, 110, 255, 255)
+ROUTE_RGBA: Final = (70, 100, 70, 255)
+BOUNDARY_RGBA: Final = {
+    "solid": (220, 220, 220, 255),
+    "dashed": (130, 130, 130, 255),
+    "curb": (180, 150, 110, 255),
+}
+OTHER_BOUNDARY_RGBA: Final = (200, 200, 200, 255)
+
+# The uncertainty ellipses are drawn at every fifth future step (0.5 s apart,
+# the last step included): thirty per agent hide the map.
+STD_STEPS: Final = slice(4, None, 5)
+
+# Negative radii are UI points (constant on screen whatever the zoom).
+MAP_RADIUS_UI: Final = -0.75
+ROUTE_RADIUS_UI: Final = -0.5
+BOX_RADIUS_UI: Final = -1.25
+HISTORY_RADIUS_UI: Final = -0.75
+PRED_RADIUS_UI: Final = -1.0
+STD_RADIUS_UI: Final = -0.5
+
+# Class ids and colours (AnnotationContext at the root); avoid gray, orange and
+# blue, which mean e2e, planner and truth.
+CLASS_ID: Final = {t: i for i, t in enumerate(AgentType)}
+CLASS_RGB: Final = {
+    AgentType.CAR: (80, 200, 120),
+    AgentType.TRUCK: (170, 120, 230),
+    AgentType.PEDESTRIAN_BICYCLE: (230, 90, 180),
+    AgentType.PEDESTRIAN: (250, 210, 60),
+    AgentType.BICYCLE: (60, 210, 220),
+    AgentType.OTHER: (200, 200, 80),
+}
+# Box drawn for an agent of unknown size (length, width), metres.
+DEFAULT_SIZE_M: Final = {
+    AgentType.CAR: (4.5, 1.8),
+    AgentType.TRUCK: (8.0, 2.5),
+    AgentType.PEDESTRIAN_BICYCLE: (1.2, 0.7),
+    AgentType.PEDESTRIAN: (0.7, 0.7),
+    AgentType.BICYCLE: (1.8, 0.6),
+    AgentType.OTHER: (4.0, 1.8),
+}
+
+DRAW_ORDER: Final = {"map": 0.0, "route": 1.0, "history": 10.0, "truth": 20.0}
+DRAW_ORDER.update({"e2e": 22.0, "plan": 24.0, "boxes": 30.0})
+
+_STRIP_TYPE: Final = rr.components.LineStrip2DBatch._ARROW_DATATYPE
+# Class id by AgentType value; anything else is OTHER.
+_CLASS_BY_VALUE: Final = {t.value: CLASS_ID[t] for t in AgentType}
+_TYPE_BY_VALUE: Final = {t.value: t for t in AgentType}
+
+
+def _color(rgba: tuple[int, int, int, int]) -> pa.Array:
+    """A colour as Rerun's Arrow array, built once (converting a colour costs as
+    much as a log call)."""
+    return rr.components.ColorBatch([rgba]).as_arrow_array()
+
+
+_E2E_COLOR: Final = _color(E2E_RGBA)
+_E2E_STD_COLOR: Final = _color(E2E_STD_RGBA)
+_PLAN_COLOR: Final = _color(PLAN_RGBA)
+_PLAN_STD_COLOR: Final = _color(PLAN_STD_RGBA)
+_TRUTH_COLOR: Final = _color(TRUTH_RGBA)
+_SCALARS_DESCRIPTOR: Final = next(iter(rr.Scalars.columns(scalars=[0.0]))).component_descriptor()
+
+
+@dataclass(frozen=True, eq=False)
+class FrameLog:
+    """What one scene frame shows: N agents, F future steps, H history steps.
+
+    agent_ids (N,) int; agent_types N AgentType values; xy_m (N, 2) positions;
+    yaw_rad (N,) headings (NaN = unknown: an axis-aligned box without a heading
+    tick); length_m, width_m (N,) box sizes (0 or NaN = unknown: a default box by
+    type); history_xy_m (N, H, 2) observed positions, NaN where not observed;
+    source N of "e2e" | "plan" | "cv", the predictor each agent's published
+    prediction comes from; e2e_mean_xy_m / e2e_std_xy_m (N, F, 2) or None, NaN
+    rows for agents without one; plan_mean_xy_m / plan_std_xy_m (N, F, 2) or None,
+    NaN rows where the planner did not run; score (N,) detector score, NaN where
+    none; switch_events human-readable lines; stages_ms per-stage latency of
+    this frame, milliseconds; truth_xy_m (N, F, 2) or None, NaN where unknown.
+    Positions world metres; time_s the data's timestamp, seconds.
+    """
+
+    scene: str
+    frame: int
+    time_s: float
+    agent_ids: np.ndarray
+    agent_types: tuple[str, ...]
+    xy_m: np.ndarray
+    yaw_rad: np.ndarray
+    length_m: np.ndarray
+    width_m: np.ndarray
+    history_xy_m: np.ndarray
+    source: tuple[str, ...]
+    e2e_mean_xy_m: np.ndarray | None
+    e2e_std_xy_m: np.ndarray | None
+    plan_mean_xy_m: np.ndarray | None
+    plan_std_xy_m: np.ndarray | None
+    score: np.ndarray
+    switch_events: tuple[str, ...]
+    stages_ms: dict[str, float]
+    truth_xy_m: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        n = len(self.agent_ids)
+        where = f"FrameLog(scene={self.scene!r}, frame={self.frame})"
+        if np.asarray(self.agent_ids).shape != (n,):
+            raise ValueError(f"{where}: agent_ids must be (N,), got {self.agent_ids.shape}")
+        if not math.isfinite(self.time_s):
+            raise ValueError(f"{where}: time_s must be finite, not {self.time_s!r}")
+        for name in ("agent_types", "source"):
+            if len(getattr(self, name)) != n:
+                raise ValueError(
+                    f"{where}: {name} has {len(getattr(self, name))} entries, want {n}"
+                )
+        for name, shape in (
+            ("xy_m", (n, 2)),
+            ("yaw_rad", (n,)),
+            ("length_m", (n,)),
+            ("width_m", (n,)),
+            ("score", (n,)),
+        ):
+            if np.shape(getattr(self, name)) != shape:
+                raise ValueError(
+                    f"{where}: {name} has shape {np.shape(getattr(self, name))}, want {shape}"
+                )
+        hist = np.shape(self.history_xy_m)
+        if len(hist) != 3 or hist[0] != n or hist[2] != 2:
+            raise ValueError(f"{where}: history_xy_m has shape {hist}, want (N={n}, H, 2)")
+        for mean, std in (
+            ("e2e_mean_xy_m", "e2e_std_xy_m"),
+            ("plan_mean_xy_m", "plan_std_xy_m"),
+            ("truth_xy_m", None),
+        ):
+            names = (mean,) if std is None else (mean, std)
+            shapes = [np.shape(getattr(self, a)) for a in names if getattr(self, a) is not None]
+            if std is not None and (getattr(self, mean) is None) != (getattr(self, std) is None):
+                raise ValueError(f"{where}: {mean} and {std} must be both given or both None")
+            for a, shape in zip(names, shapes):
+                if len(shape) != 3 or shape[0] != n or shape[2] != 2:
+                    raise ValueError(f"{where}: {a} has shape {shape}, want (N={n}, F, 2)")
+            if len(set(shapes)) > 1:
+                raise ValueError(f"{where}: {mean} and {std} shapes differ: {shapes}")
+        bad = sorted(set(self.source) - set(SOURCES))
+        if bad:
+            raise ValueError(f"{where}: unknown source {bad[0]!r}, want one of {SOURCES}")
+
+
+# -- geometry and Arrow helpers ---------------------------------------------------------
+
+
+def _strips(points_xy: np.ndarray, counts: np.ndarray) -> pa.Array:
+    """Ragged 2D line strips as the Arrow array Rerun wants: the (M, 2) points of
+    all strips in order, counts (S,) points per strip."""
+    flat = pa.array(np.ascontiguousarray(points_xy, dtype=np.float32).reshape(-1))
+    values = pa.FixedSizeListArray.from_arrays(flat, type=_STRIP_TYPE.value_type)
+    offsets = np.zeros(len(counts) + 1, dtype=np.int32)
+    np.cumsum(counts, out=offsets[1:])
+    return pa.ListArray.from_arrays(pa.array(offsets), values, type=_STRIP_TYPE)
+
+
+@dataclass(frozen=True)
+class _Ragged:
+    """Per-agent polylines with the non-finite points dropped: points (M, 2),
+    counts (S,), rows (S,) the agent of each strip (strips of two or more points)."""
+
+    points: np.ndarray
+    counts: np.ndarray
+    rows: np.ndarray
+
+    @property
+    def empty(self) -> bool:
+        return len(self.rows) == 0
+
+
+def _ragged(xy: np.ndarray, extra_ok: np.ndarray | None = None) -> tuple[_Ragged, np.ndarray]:
+    """The finite points of (N, T, 2) xy as strips (agents with >= 2 such points),
+    and the (N, T) mask of the points kept."""
+    ok = np.isfinite(xy).all(axis=-1)
+    if extra_ok is not None:
+        ok &= extra_ok
+    counts = ok.sum(axis=1)
+    keep = counts >= 2
+    ok &= keep[:, None]
+    return _Ragged(xy[ok], counts[keep], np.flatnonzero(keep)), ok
+
+
+def box_outlines(
+    xy_m: np.ndarray,
+    yaw_rad: np.ndarray,
+    length_m: np.ndarray,
+    width_m: np.ndarray,
+    agent_types: Iterable[str],
+) -> np.ndarray:
+    """(N, 7, 2) outline of each agent's box: front middle, front left, rear left,
+    rear right, front right, front middle, centre (the last point repeats the
+    front middle when the yaw is unknown). Unknown sizes (0, NaN) take the
+    type's default."""
+    types = [_agent_type(t) for t in agent_types]
+    default = np.array([DEFAULT_SIZE_M[t] for t in types], dtype=np.float64).reshape(-1, 2)
+    length = np.asarray(length_m, dtype=np.float64)
+    width = np.asarray(width_m, dtype=np.float64)
+    unknown = ~(np.isfinite(length) & np.isfinite(width) & (length > 0) & (width > 0))
+    length = np.where(unknown, default[:, 0], length)
+    width = np.where(unknown, default[:, 1], width)
+    yaw = np.asarray(yaw_rad, dtype=np.float64)
+    known_yaw = np.isfinite(yaw)
+    yaw = np.where(known_yaw, yaw, 0.0)
+    hl, hw = length / 2, width / 2
+    zero = np.zeros_like(hl)
+    tail_x = np.where(known_yaw, zero, hl)
+    local_x = np.stack([hl, hl, -hl, -hl, hl, hl, tail_x], axis=1)
+    local_y = np.stack([zero, hw, hw, -hw, -hw, zero, zero], axis=1)
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    xy = np.asarray(xy_m, dtype=np.float64)
+    out_x = local_x * c - local_y * s + xy[:, :1]
+    out_y = local_x * s + local_y * c + xy[:, 1:]
+    return np.stack([out_x, out_y], axis=-1)
+
+
+def _agent_type(value: str) -> AgentType:
+    return _TYPE_BY_VALUE.get(value, AgentType.OTHER)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def scene_path(scene: str) -> str:
+    """The entity path of a scene, `scenes/<escaped scene>`."""
+    return f"{SCENES}/{rr.escape_entity_path_part(scene)}"
+
+
+def _stage_path(scene: str, stage: str) -> str:
+    return f"{LATENCY}/{rr.escape_entity_path_part(scene)}/{rr.escape_entity_path_part(stage)}_ms"
+
+
+# -- blueprint ---------------------------------------------------------------------------
+
+
+def build_blueprint(
+    scene_bounds: dict[str, tuple[float, float, float, float] | None],
+) -> rrb.Blueprint:
+    """The default layout: one map view per scene (tabs), the detector scores and
+    the latency as time series, the switch events as a text log. scene_bounds:
+    scene -> (x_min, y_min, x_max, y_max) of its map in metres, or None."""
+    maps: list[rrb.Spatial2DView] = []
+    for scene, bounds in scene_bounds.items():
+        visual = None
+        if bounds is not None:
+            x0, y0, x1, y1 = bounds
+            # The view's space is y-flipped (see the Transform3D at scenes/<scene>).
+            visual = rrb.VisualBounds2D(x_range=[x0, x1], y_range=[-y1, -y0])
+        maps.append(
+            rrb.Spatial2DView(
+                name=scene,
+                origin=f"/{SCENES}",
+                contents=f"/{scene_path(scene)}/**",
+                visual_bounds=visual,
+            )
+        )
+    if not maps:
+        maps.append(rrb.Spatial2DView(name="map", origin=f"/{SCENES}"))
+    map_part: rrb.Container | rrb.Spatial2DView = maps[0] if len(maps) == 1 else rrb.Tabs(*maps)
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            map_part,
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="detector scores", origin=f"/{SCENES}"),
+                rrb.TimeSeriesView(name="latency (ms)", origin=f"/{LATENCY}"),
+                rrb.TextLogView(name="switch events", origin=f"/{SCENES}"),
+                row_shares=[2, 2, 1],
+            ),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(timeline=TIME_TIMELINE),
+        collapse_panels=False,
+    )
+
+
+# -- the log -----------------------------------------------------------------------------
+
+
+class RerunLog:
+    """The service's Rerun recording, on its own RecordingStream (several may
+    coexist). save_path: an `.rrd` file (its folder must exist); connect_url: a
+    viewer's gRPC URL (`rerun+http://127.0.0.1:9876/proxy`); one or both.
+    scalar_batch_frames: how many frames of scores and latency are sent at once."""
+
+    def __init__(
+        self,
+        app_id: str = "hybrid-predict",
+        save_path: Path | None = None,
+        connect_url: str | None = None,
+        recording_id: str | None = None,
+        *,
+        scalar_batch_frames: int = 10,
+    ) -> None:
+        if save_path is None and connect_url is None:
+            raise ValueError("RerunLog: give save_path (an .rrd file), connect_url, or both")
+        if scalar_batch_frames < 1:
+            raise ValueError(
+                f"RerunLog: scalar_batch_frames must be >= 1, not {scalar_batch_frames}"
+            )
+        self.save_path = None if save_path is None else Path(save_path)
+        self._part_path: Path | None = None
+        if self.save_path is not None:
+            folder = self.save_path.parent
+            if not folder.is_dir():
+                raise FileNotFoundError(
+                    f"Rerun recording {self.save_path}: folder {folder} does not exist"
+                )
+            if self.save_path.is_dir():
+                raise IsADirectoryError(f"Rerun recording {self.save_path} is a folder")
+            fd, part = tempfile.mkstemp(
+                dir=folder, prefix=f".{self.save_path.name}.", suffix=".part"
+            )
+            try:
+                os.fchmod(fd, 0o666 & ~_umask())  # as a plain open() would give
+            finally:
+                os.close(fd)
+            self._part_path = Path(part)
+        self.scalar_batch_frames = scalar_batch_frames
+        self._rec = rr.RecordingStream(app_id, recording_id=recording_id)
+        self._rec.set_log_tick_enabled(False)
+        self._rec.set_log_time_enabled(False)
+        sinks: list[rr.FileSink | rr.GrpcSink] = []
+        try:
+            if self._part_path is not None:
+                sinks.append(rr.FileSink(str(self._part_path)))
+            if connect_url is not None:
+                try:
+                    sinks.append(rr.GrpcSink(connect_url))
+                except RuntimeError as exc:
+                    raise ValueError(
+                        f"Rerun viewer URL {connect_url!r}: {exc} "
+                        "(e.g. rerun+http://127.0.0.1:9876/proxy)"
+                    ) from None
+            rr.set_sinks(*sinks, recording=self._rec)
+        except BaseException:
+            if self._part_path is not None:
+                self._part_path.unlink(missing_ok=True)
+            raise
+        self._scene_bounds: dict[str, tuple[float, float, float, float] | None] = {}
+        self._drawn: dict[str, set[str]] = {}  # scene -> per-frame paths drawn last frame
+        self._scalars: list[tuple[int, int, dict[str, float]]] = []  # frame, time_ns, path->v
+        self._closed = False
+        self._rec.send_blueprint(build_blueprint({}), make_active=True, make_default=True)
+        self._rec.log(
+            "/",
+            rr.AnnotationContext(
+                [
+                    rr.AnnotationInfo(id=CLASS_ID[t], label=t.value, color=CLASS_RGB[t])
+                    for t in AgentType
+                ]
+            ),
+            static=True,
+        )
+
+    # -- lifecycle
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def __enter__(self) -> RerunLog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def flush(self) -> None:
+        """Hand the buffered scores and latency to Rerun now (a live viewer sees
+        them at once). Does not wait for the sinks."""
+        self._check_open()
+        self._send_scalars()
+
+    def close(self) -> None:
+        """Send what is buffered, wait for the sinks, finish the file (footer) and
+        give it its final name. Idempotent. A viewer that cannot be reached costs
+        Rerun's connection timeouts (about 11 s) and a warning, never an error:
+        the file is complete all the same."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._send_scalars()
+            self._rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        except RuntimeError as exc:  # the gRPC sink: viewer gone or never there
+            log.warning("Rerun: %s", exc)
+        finally:
+            self._rec.disconnect()  # closes the file sink: footer written
+            if self._part_path is not None and self.save_path is not None:
+                os.replace(self._part_path, self.save_path)
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError("RerunLog is closed")
+
+    # -- scenes
+
+    def _add_scene(self, scene: str, bounds: tuple[float, float, float, float] | None) -> None:
+        new = scene not in self._scene_bounds
+        if not new and (bounds is None or self._scene_bounds[scene] == bounds):
+            return
+        self._scene_bounds[scene] = bounds
+        if new:
+            self._drawn[scene] = set()
+            self._rec.log(scene_path(scene), rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
+        self._rec.send_blueprint(
+            build_blueprint(self._scene_bounds), make_active=True, make_default=True
+        )
+
+    def log_map(self, scene: str, road_map: RoadMap) -> None:
+        """The scene's lane boundaries and route centrelines, static."""
+        self._check_open()
+        parts = [b.xy_m for b in road_map.boundaries] + [r.xy_m for r in road_map.routes.values()]
+        bounds = None
+        if parts:
+            allxy = np.concatenate(parts)
+            x0, y0 = (float(v) for v in allxy.min(axis=0))
+            x1, y1 = (float(v) for v in allxy.max(axis=0))
+            margin = 0.05 * max(x1 - x0, y1 - y0, 1.0)
+            bounds = (x0 - margin, y0 - margin, x1 + margin, y1 + margin)
+        self._add_scene(scene, bounds)
+        base = scene_path(scene)
+        if road_map.boundaries:
+            self._rec.log(
+                f"{base}/{MAP_BOUNDARIES}",
+                rr.LineStrips2D(
+                    _strips(
+                        np.concatenate([b.xy_m for b in road_map.boundaries]),
+                        np.array([len(b.xy_m) for b in road_map.boundaries]),
+                    ),
+                    colors=[
+                        BOUNDARY_RGBA.get(b.kind, OTHER_BOUNDARY_RGBA) for b in road_map.boundaries
+                    ],
+                    radii=MAP_RADIUS_UI,
+                    draw_order=DRAW_ORDER["map"],
+                ),
+                static=True,
+            )
+        routes = list(road_map.routes.values())
+        if routes:
+            self._rec.log(
+                f"{base}/{MAP_ROUTES}",
+                rr.LineStrips2D(
+                    _strips(
+                        np.concatenate([r.xy_m for r in routes]),
+                        np.array([len(r.xy_m) for r in routes]),
+                    ),
+                    colors=ROUTE_RGBA,
+                    radii=ROUTE_RADIUS_UI,
+                    labels=[r.route_id for r in routes],
+                    show_labels=False,
+                    draw_order=DRAW_ORDER["route"],
+                ),
+                static=True,
+            )
+
+    # -- frames
+
+    def log_frame(self, frame: FrameLog) -> None:
+        """Everything one scene frame shows, at the frame's data time."""
+        self._check_open()
+        self._add_scene(frame.scene, None)
+        rec = self._rec
+        rec.set_time(FRAME_TIMELINE, sequence=int(frame.frame))
+        rec.set_time(TIME_TIMELINE, duration=float(frame.time_s))
+        base = scene_path(frame.scene)
+        drawn: set[str] = set()
+        other = CLASS_ID[AgentType.OTHER]
+        class_ids = np.array(
+            [_CLASS_BY_VALUE.get(t, other) for t in frame.agent_types], dtype=np.uint16
+        )
+
+        # Agents: one closed box per finite position.
+        xy = np.asarray(frame.xy_m, dtype=np.float64)
+        at = np.flatnonzero(np.isfinite(xy).all(axis=1))
+        if len(at):
+            outlines = box_outlines(
+                xy[at],
+                np.asarray(frame.yaw_rad)[at],
+                np.asarray(frame.length_m)[at],
+                np.asarray(frame.width_m)[at],
+                [frame.agent_types[i] for i in at],
+            )
+            ids = np.asarray(frame.agent_ids)
+            labels = [
+                str(ids[i]) if frame.source[i] == "e2e" else f"{ids[i]} ({frame.source[i]})"
+                for i in at
+            ]
+            rec.log(
+                f"{base}/{AGENT_BOXES}",
+                rr.LineStrips2D(
+                    _strips(outlines.reshape(-1, 2), np.full(len(at), outlines.shape[1])),
+                    radii=BOX_RADIUS_UI,
+                    labels=labels,
+                    class_ids=class_ids[at],
+                    draw_order=DRAW_ORDER["boxes"],
+                ),
+            )
+            drawn.add(AGENT_BOXES)
+
+        history, _ = _ragged(np.asarray(frame.history_xy_m, dtype=np.float64))
+        if not history.empty:
+            rec.log(
+                f"{base}/{AGENT_HISTORY}",
+                rr.LineStrips2D(
+                    _strips(history.points, history.counts),
+                    radii=HISTORY_RADIUS_UI,
+                    class_ids=class_ids[history.rows],
+                    show_labels=False,  # the class label is the box's to show
+                    draw_order=DRAW_ORDER["history"],
+                ),
+            )
+            drawn.add(AGENT_HISTORY)
+
+        for mean, std, mean_path, std_path, rgba, std_rgba, order in (
+            (
+                frame.e2e_mean_xy_m,
+                frame.e2e_std_xy_m,
+                E2E_MEAN,
+                E2E_STD,
+                _E2E_COLOR,
+                _E2E_STD_COLOR,
+                "e2e",
+            ),
+            (
+                frame.plan_mean_xy_m,
+                frame.plan_std_xy_m,
+                PLAN_MEAN,
+                PLAN_STD,
+                _PLAN_COLOR,
+                _PLAN_STD_COLOR,
+                "plan",
+            ),
+            (frame.truth_xy_m, None, TRUTH, None, _TRUTH_COLOR, None, "truth"),
+        ):
+            if mean is None:
+                continue
+            mean = np.asarray(mean, dtype=np.float64)
+            strips, _ = _ragged(mean)
+            if strips.empty:
+                continue
+            rec.log(
+                f"{base}/{mean_path}",
+                rr.LineStrips2D(
+                    _strips(strips.points, strips.counts),
+                    colors=rgba,
+                    radii=PRED_RADIUS_UI,
+                    draw_order=DRAW_ORDER[order],
+                ),
+            )
+            drawn.add(mean_path)
+            if std is None or std_path is None:
+                continue
+            std = np.asarray(std, dtype=np.float64)
+            mean, std = mean[:, STD_STEPS], std[:, STD_STEPS]
+            ok = np.isfinite(mean).all(-1) & np.isfinite(std).all(-1) & (std > 0).all(-1)
+            if ok.any():
+                rec.log(
+                    f"{base}/{std_path}",
+                    rr.Ellipses2D(
+                        centers=mean[ok],
+                        half_sizes=std[ok],
+                        colors=std_rgba,
+                        line_radii=STD_RADIUS_UI,
+                        draw_order=DRAW_ORDER[order],
+                    ),
+                )
+                drawn.add(std_path)
+
+        # Whatever was drawn last frame and is not now: cleared, never stale.
+        for path in sorted(self._drawn[frame.scene] - drawn):
+            rec.log(f"{base}/{path}", rr.Clear(recursive=False))
+        self._drawn[frame.scene] = drawn
+
+        for line in frame.switch_events:
+            rec.log(f"{base}/{EVENTS}", rr.TextLog(line, level=rr.TextLogLevel.INFO))
+
+        values: dict[str, float] = {}
+        score = np.asarray(frame.score, dtype=np.float64)
+        for i in np.flatnonzero(np.isfinite(score)):
+            values[f"/{base}/agents/{int(frame.agent_ids[i])}/score"] = float(score[i])
+        for stage, ms in frame.stages_ms.items():
+            if math.isfinite(ms):
+                values[f"/{_stage_path(frame.scene, stage)}"] = float(ms)
+        self._scalars.append((int(frame.frame), round(float(frame.time_s) * 1e9), values))
+        if len(self._scalars) >= self.scalar_batch_frames:
+            self._send_scalars()
+
+    def _send_scalars(self) -> None:
+        """The buffered scalars as one record batch: one row per frame, one column
+        per entity, null where an entity has no value in a frame."""
+        rows, self._scalars = self._scalars, []
+        paths = list(dict.fromkeys(p for _, _, values in rows for p in values))
+        if not paths:
+            return
+        index_meta = {b"rerun:kind": b"index"}
+        fields = [
+            pa.field(
+                FRAME_TIMELINE, pa.int64(), metadata={**index_meta, b"rerun:index_name": b"frame"}
+            ),
+            pa.field(
+                TIME_TIMELINE,
+                pa.duration("ns"),
+                metadata={**index_meta, b"rerun:index_name": TIME_TIMELINE.encode()},
+            ),
+        ]
+        arrays: list[pa.Array] = [
+            pa.array([r[0] for r in rows], pa.int64()),
+            pa.array([r[1] for r in rows], pa.duration("ns")),
+        ]
+        d = _SCALARS_DESCRIPTOR
+        for path in paths:
+            column = [values.get(path, math.nan) for _, _, values in rows]
+            v = np.array(column, dtype=np.float64)
+            ok = np.isfinite(v)
+            offsets = np.zeros(len(v) + 1, dtype=np.int32)
+            np.cumsum(ok, out=offsets[1:])
+            arrays.append(
+                pa.ListArray.from_arrays(pa.array(offsets), pa.array(v[ok]), mask=pa.array(~ok))
+            )
+            fields.append(
+                pa.field(
+                    f"{path}:{d.component}",
+                    pa.list_(pa.float64()),
+                    metadata={
+                        b"rerun:kind": b"data",
+                        b"rerun:entity_path": path.encode(),
+                        b"rerun:archetype": str(d.archetype).encode(),
+                        b"rerun:component": str(d.component).encode(),
+                        b"rerun:component_type": str(d.component_type).encode(),
+                    },
+                )
+            )
+        batch = pa.RecordBatch.from_arrays(arrays, schema=pa.schema(fields))
+        rr.send_record_batch(batch, recording=self._rec, index=[FRAME_TIMELINE, TIME_TIMELINE])
+
+
+# -- benchmark ---------------------------------------------------------------------------
+
+
+def synthetic_frames(
+    agents: int = 50,
+    frames: int = 200,
+    scene: str = "bench",
+    seed: int = 0,
+    history: int = 10,
+    future: int = FUTURE_FRAMES,
+) -> list[FrameLog]:
+    """Frames of agents driving straight lines with an e2e prediction each, a plan
+    for one agent in five, truth, scores and four stages' latency (for the
+    benchmark and the tests)."""
+    rng = np.random.default_rng(seed)
+    ids = np.arange(agents) + 1
+    start = rng.uniform(-50, 50, size=(agents, 2))
+    vel = rng.uniform(-8, 8, size=(agents, 2))
+    yaw = np.arctan2(vel[:, 1], vel[:, 0])
+    types = tuple(
+        [AgentType.CAR.value, AgentType.TRUCK.value, AgentType.PEDESTRIAN.value][i % 3]
+        for i in range(agents)
+    )
+    length = np.where(np.arange(agents) % 7 == 0, 0.0, 4.5)
+    width = np.where(np.arange(agents) % 7 == 0, 0.0, 1.8)
+    steps = np.arange(1, future + 1)[None, :, None] * 0.1
+    past = np.arange(-history + 1, 1)[None, :, None] * 0.1
+    planned = np.arange(agents) % 5 == 0
+    out = []
+    for k in range(frames):
+        t = 0.1 * (k + 1)
+        xy = start + vel * t
+        hist = xy[:, None] + vel[:, None] * past
+        hist[: agents // 4, : history // 2] = np.nan
+        mean = xy[:, None] + vel[:, None] * steps
+        std = 0.2 + 0.1 * np.broadcast_to(steps * 10, mean.shape)
+        plan = np.where(planned[:, None, None], mean + 0.3, np.nan)
+        score = rng.normal(size=agents)
+        out.append(
+            FrameLog(
+                scene=scene,
+                frame=k + 1,
+                time_s=t,
+                agent_ids=ids,
+                agent_types=types,
+                xy_m=xy,
+                yaw_rad=yaw,
+                length_m=length,
+                width_m=width,
+                history_xy_m=hist,
+                source=tuple("plan" if p else "e2e" for p in planned),
+                e2e_mean_xy_m=mean,
+                e2e_std_xy_m=std,
+                plan_mean_xy_m=plan,
+                plan_std_xy_m=np.where(planned[:, None, None], std, np.nan),
+                score=score,
+                switch_events=("agent 1 -> plan (score 7.3)",) if k == frames // 2 else (),
+                stages_ms={"validate": 0.1, "tracks": 0.5, "lstm": 4.0, "planner": 9.0},
+                truth_xy_m=mean + 0.5,
+            )
+        )
+    return out
+
+
+def bench_rerun(agents: int = 50, frames: int = 200, path: Path | None = None) -> float:
+    """Milliseconds of `log_frame` per frame (scalar sends included, amortised)
+    for `agents` agents to an .rrd file (a temporary one unless path is given)."""
+    data = synthetic_frames(agents, frames)
+    with tempfile.TemporaryDirectory() as tmp:
+        target = path if path is not None else Path(tmp) / "bench.rrd"
+        log = RerunLog(save_path=target)
+        try:
+            t0 = time.perf_counter()
+            for f in data:
+                log.log_frame(f)
+            log._send_scalars()
+            elapsed = time.perf_counter() - t0
+        finally:
+            log.close()
+    return 1e3 * elapsed / frames
