@@ -102,7 +102,8 @@ class OnlineState:
     """P outstanding predictions: mean / std (P, F, 2), rho (P, F), made_frame (P,)
     the frame each was made at, seen (P,) observations read so far, sum_log_p
     (P,) sum of their log densities, statistic (P,) the detector's statistic after
-    the last observation (NaN before the first)."""
+    the last observation (NaN before the first), owner (P,) the agent (a caller's
+    index) each belongs to, so that one state can hold a whole scene."""
 
     mean_xy_m: FloatArray = field(default_factory=lambda: _empty(FUTURE_FRAMES, 2))
     std_xy_m: FloatArray = field(default_factory=lambda: _empty(FUTURE_FRAMES, 2))
@@ -111,6 +112,7 @@ class OnlineState:
     seen: IntArray = field(default_factory=lambda: np.zeros(0, np.int64))
     sum_log_p: FloatArray = field(default_factory=lambda: np.zeros(0))
     statistic: FloatArray = field(default_factory=lambda: np.zeros(0))
+    owner: IntArray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     def __len__(self) -> int:
         return int(self.made_frame.shape[0])
@@ -124,6 +126,7 @@ class OnlineState:
             self.seen[rows],
             self.sum_log_p[rows],
             self.statistic[rows],
+            self.owner[rows],
         )
 
 
@@ -143,12 +146,20 @@ class OnlineDetector:
     def init(self) -> OnlineState:
         return OnlineState()
 
-    def add(self, state: OnlineState, prediction: Prediction, frame: int | IntArray) -> OnlineState:
-        """Start watching the prediction(s) made at `frame` (one frame per row)."""
+    def add(
+        self,
+        state: OnlineState,
+        prediction: Prediction,
+        frame: int | IntArray,
+        owner: int | IntArray = 0,
+    ) -> OnlineState:
+        """Start watching the prediction(s) made at `frame` (one frame per row),
+        of the agent(s) `owner`."""
         if prediction.steps != FUTURE_FRAMES:
             raise ValueError(f"online detector: predictions must have {FUTURE_FRAMES} steps")
         n = len(prediction)
         made = np.broadcast_to(np.asarray(frame, dtype=np.int64), (n,))
+        owners = np.broadcast_to(np.asarray(owner, dtype=np.int64), (n,))
         return OnlineState(
             np.concatenate([state.mean_xy_m, prediction.mean_xy_m]),
             np.concatenate([state.std_xy_m, prediction.std_xy_m]),
@@ -157,19 +168,26 @@ class OnlineDetector:
             np.concatenate([state.seen, np.zeros(n, np.int64)]),
             np.concatenate([state.sum_log_p, np.zeros(n)]),
             np.concatenate([state.statistic, np.full(n, np.nan)]),
+            np.concatenate([state.owner, owners]),
         )
 
     def update(
-        self, state: OnlineState, observed_xy_m: FloatArray, frame: int | IntArray
+        self,
+        state: OnlineState,
+        observed_xy_m: FloatArray,
+        frame: int | IntArray,
+        present: BoolArray | None = None,
     ) -> OnlineState:
         """Feed the observation at `frame` ((2,) for all rows, or (P, 2) one per row)
         to every outstanding prediction made before it and at most F frames
-        before; predictions older than the horizon are dropped."""
+        before, except rows whose agent is not `present` (P,) this frame (they
+        wait, ageing); predictions older than the horizon are dropped."""
         step = np.asarray(frame, dtype=np.int64) - state.made_frame  # 1-based
         live = step <= FUTURE_FRAMES
         observed = np.broadcast_to(np.asarray(observed_xy_m, dtype=np.float64), (len(state), 2))
+        seen_now = np.ones(len(state), bool) if present is None else np.asarray(present, bool)
         state, step, observed = state.keep(live), step[live], observed[live]
-        rows = np.flatnonzero(step >= 1)
+        rows = np.flatnonzero((step >= 1) & seen_now[live])
         if rows.size == 0:
             return state
         j = step[rows] - 1
@@ -205,6 +223,42 @@ class OnlineDetector:
 
     def fires(self, alarm: float) -> bool:
         return alarm > self.threshold
+
+    def to_json(self) -> dict[str, object]:
+        """The fitted detector as JSON (config, threshold, standardisation)."""
+        return {
+            "statistic": self.config.statistic,
+            "cusum_inflation": self.config.cusum_inflation,
+            "false_alarm_target": self.config.false_alarm_target,
+            "threshold": self.threshold,
+            "sum_mean": self.sum_mean.tolist(),
+            "sum_std": self.sum_std.tolist(),
+        }
+
+    @classmethod
+    def from_json(cls, doc: object, source: str = "<detector>") -> OnlineDetector:
+        if not isinstance(doc, dict):
+            raise ValueError(f"{source}: an online detector document must be a JSON object")
+        try:
+            detector = cls(
+                OnlineConfig(
+                    str(doc["statistic"]),
+                    float(doc["cusum_inflation"]),
+                    float(doc["false_alarm_target"]),
+                )
+            )
+            detector.threshold = float(doc["threshold"])
+            detector.sum_mean = np.asarray(doc["sum_mean"], dtype=np.float64)
+            detector.sum_std = np.asarray(doc["sum_std"], dtype=np.float64)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{source}: not an online detector document ({exc!r})") from exc
+        if detector.sum_mean.shape != (FUTURE_FRAMES,) or detector.sum_std.shape != (
+            FUTURE_FRAMES,
+        ):
+            raise ValueError(f"{source}: sum_mean and sum_std must have {FUTURE_FRAMES} values")
+        if not np.isfinite(detector.threshold):
+            raise ValueError(f"{source}: threshold must be finite (fit the detector first)")
+        return detector
 
     # -- offline interface (the experiment tables) --------------------------------
 

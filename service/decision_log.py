@@ -1,0 +1,108 @@
+"""The decision log: what the service decided and published, per frame and agent.
+
+A file of concatenated msgpack maps (read them with `read_decision_log`):
+
+    {"kind": "header", "v": 1, "instance", "policy", "detector", "threshold",
+     "models": manifest}
+    {"kind": "frame", "scene", "frame", "t_data_ms", "t_send_ns", "t_recv_ns",
+     "t_pub_ns", "ids": [int], "source": [str], "score": f4 (N,),
+     "since_frame": [int], "mean": f4 (N, 30, 2) the published means,
+     "e2e_ids": [int], "e2e_mean": f4 (M, 30, 2) the e2e means of agents that
+     were published from another source (so e2e-only numbers can be computed),
+     "switches": [[agent, to_source, score, detector_steps]], "stages_ms": {..}}
+    {"kind": "end", "frames": int, "counters": {..}}
+
+Arrays are raw little-endian float32 bytes with their shape (as on the wire).
+The file is written as PATH.part, flushed at least every `flush_every_s`, and
+renamed to PATH by `close()` after the end record: a PATH that exists is
+complete; a crash leaves PATH.part, readable up to its last whole record.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, BinaryIO, Final
+
+import msgpack
+import numpy as np
+
+from replay.arrays import FloatArray
+
+LOG_VERSION: Final = 1
+
+
+def pack_array(a: FloatArray) -> dict[str, Any]:
+    arr = np.ascontiguousarray(a, dtype="<f4")
+    return {"shape": list(arr.shape), "data": arr.tobytes()}
+
+
+def unpack_array(doc: dict[str, Any]) -> np.ndarray:
+    return np.frombuffer(doc["data"], dtype="<f4").reshape(doc["shape"])
+
+
+class DecisionLog:
+    def __init__(self, path: Path, header: dict[str, Any], flush_every_s: float = 1.0) -> None:
+        self.path = Path(path)
+        if not self.path.parent.is_dir():
+            raise ValueError(f"decision log {self.path}: folder {self.path.parent} does not exist")
+        self.part_path = self.path.with_name(self.path.name + ".part")
+        self._file: BinaryIO | None = open(self.part_path, "wb")  # noqa: SIM115
+        self._packer = msgpack.Packer(use_bin_type=True)
+        self.frames = 0
+        self._flush_every_s = flush_every_s
+        self._last_flush = time.monotonic()
+        self._write({"kind": "header", "v": LOG_VERSION, **header})
+
+    def _write(self, record: dict[str, Any]) -> None:
+        if self._file is None:
+            raise ValueError(f"decision log {self.path} is closed")
+        self._file.write(self._packer.pack(record))
+        if time.monotonic() - self._last_flush >= self._flush_every_s:
+            self._file.flush()
+            self._last_flush = time.monotonic()
+
+    def frame(self, record: dict[str, Any]) -> None:
+        self._write({"kind": "frame", **record})
+        self.frames += 1
+
+    def close(self, counters: dict[str, Any] | None = None) -> None:
+        """Write the end record, flush, fsync, rename PATH.part -> PATH. Idempotent."""
+        if self._file is None:
+            return
+        self._write({"kind": "end", "frames": self.frames, "counters": counters or {}})
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+        self._file = None
+        os.replace(self.part_path, self.path)
+
+
+def read_decision_log(path: Path) -> Iterator[dict[str, Any]]:
+    """The records of a decision log, in order. ValueError if it is not one, or
+    (for PATH, not PATH.part) if it lacks its end record."""
+    path = Path(path)
+    with open(path, "rb") as handle:
+        unpacker = msgpack.Unpacker(handle, raw=False, max_buffer_size=64 << 20)
+        first = True
+        ended = False
+        try:
+            for record in unpacker:
+                if first:
+                    if not isinstance(record, dict) or record.get("kind") != "header":
+                        raise ValueError(f"{path}: not a decision log (no header record)")
+                    if record.get("v") != LOG_VERSION:
+                        raise ValueError(f"{path}: decision log version {record.get('v')!r}")
+                    first = False
+                ended = isinstance(record, dict) and record.get("kind") == "end"
+                yield record
+        except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError) as exc:
+            if isinstance(exc, ValueError) and str(exc).startswith(str(path)):
+                raise
+            raise ValueError(f"{path}: corrupt decision log record: {exc}") from exc
+    if first:
+        raise ValueError(f"{path}: empty decision log")
+    if not ended and not path.name.endswith(".part"):
+        raise ValueError(f"{path}: decision log has no end record (incomplete)")

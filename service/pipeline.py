@@ -1,0 +1,342 @@
+"""One frame of one scene through the service (DESIGN.md section 5), no I/O:
+
+    track store -> online detector update with the new observation -> one
+    batched LSTM pass (Kalman cv prediction for agents without a full history
+    or a route) -> switching policy -> planner (one stacked cvxpy solve) for the
+    agents on the planner -> the prediction message and what Rerun and the
+    decision log need.
+
+Switching policy: an agent starts on e2e (cv until it has a full history).
+It switches to the planner when the online detector's alarm over its
+outstanding e2e predictions crosses the threshold. It switches back once the
+e2e predictions made *after* the switch have stayed under the threshold for
+`switch_back_frames` consecutive frames (the LSTM has regained likelihood);
+predictions made before the switch keep failing until they leave the horizon,
+so they cannot hold an agent on the planner.
+
+The planner's neighbours are the other agents' e2e predictions of this very
+frame (the paper predicts them iteratively with simpler models offline; the
+service has better ones at hand for free), projected into each planned
+agent's corridor.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Final
+
+import numpy as np
+
+from detectors.online import OnlineDetector, OnlineState
+from predictors.batch import batch_from_scene
+from predictors.plan_features import PlanRequest, frenet_state, stop_to_respect
+from predictors.plan_scene import corridor_ahead
+from predictors.planner import PlanningPredictor
+from predictors.prediction import Prediction
+from predictors.social_lstm import SocialLstm
+from replay.arrays import FloatArray
+from replay.geometry import ReferencePath
+from replay.maps import RoadMap
+from replay.types import FUTURE_FRAMES
+from replay.wire import ObsFrame, PredFrame
+from service.tracks import SceneTracks, TrackConfig, TrackStore
+
+SWITCH_BACK_FRAMES: Final = 10
+
+
+class _Stages:
+    """Wall time of consecutive stages, in ms."""
+
+    def __init__(self) -> None:
+        self.stages_ms: dict[str, float] = {}
+        self._last = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.stages_ms[name] = (now - self._last) * 1e3
+        self._last = now
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    switch_back_frames: int = SWITCH_BACK_FRAMES
+    track: TrackConfig = field(default_factory=TrackConfig)
+
+
+@dataclass
+class AgentPolicy:
+    """One agent's switching state."""
+
+    source: str = "cv"
+    since_frame: int = 0
+    regained_frames: int = 0
+    detector_steps: int = 0  # observations after the prediction that fired
+
+
+@dataclass(eq=False)
+class SceneState:
+    scene: str
+    paths: dict[str, ReferencePath] = field(default_factory=dict)
+    road_map: RoadMap | None = None
+    tracks: SceneTracks = field(default_factory=SceneTracks)
+    detector: OnlineState = field(default_factory=OnlineState)
+    policies: dict[int, AgentPolicy] = field(default_factory=dict)
+    last_frame: int = -1
+
+
+@dataclass(frozen=True, eq=False)
+class Switch:
+    """An agent changing source at a frame; detector_steps: how many observations
+    after the failing prediction the detector fired (0 for a switch back)."""
+
+    agent_id: int
+    frame: int
+    to_source: str
+    score: float
+    detector_steps: int
+
+
+@dataclass(frozen=True, eq=False)
+class Observation:
+    """A frame observed: slots (N,) of its agents in the scene's tracks, the
+    stage clock and the counters so far."""
+
+    slots: np.ndarray
+    clock: _Stages
+    counters: Counter[str]
+
+
+@dataclass(frozen=True, eq=False)
+class FrameResult:
+    """What one frame produced: the prediction message (t_pub_ns still 0), the
+    e2e and planner predictions by agent row (NaN rows where none), the scene's
+    tracks after the frame, switches and per-stage times."""
+
+    pred: PredFrame
+    e2e_mean_xy_m: FloatArray
+    e2e_std_xy_m: FloatArray
+    plan_mean_xy_m: FloatArray
+    plan_std_xy_m: FloatArray
+    tracks: SceneTracks
+    rows: np.ndarray  # (N,) slot of each predicted agent in `tracks`
+    switches: tuple[Switch, ...]
+    stages_ms: dict[str, float]
+    counters: Counter[str]
+
+
+class Pipeline:
+    """The per-frame processing of every scene an instance serves."""
+
+    def __init__(
+        self,
+        lstm: SocialLstm,
+        planner: PlanningPredictor,
+        detector: OnlineDetector,
+        config: PolicyConfig = PolicyConfig(),
+    ) -> None:
+        self.lstm = lstm
+        self.planner = planner
+        self.detector = detector
+        self.config = config
+        self.track_store = TrackStore(config.track)
+        self.scenes: dict[str, SceneState] = {}
+
+    def set_map(self, scene: str, road_map: RoadMap) -> None:
+        state = self.scenes.setdefault(scene, SceneState(scene))
+        state.road_map = road_map
+        state.paths = road_map.reference_paths()
+
+    def process(self, obs: ObsFrame, t_recv_ns: int) -> FrameResult:
+        """Observe and predict one frame (its frame id later than the scene's
+        last: the caller checks order and that the scene is known)."""
+        return self.predict(obs, self.observe(obs), t_recv_ns)
+
+    def observe(self, obs: ObsFrame) -> Observation:
+        """Tracks and detector updated with the frame's observations (every frame,
+        also those that are skipped under overload)."""
+        clock = _Stages()
+        counters: Counter[str] = Counter()
+        scene = self.scenes.setdefault(obs.scene, SceneState(obs.scene))
+        ids = np.asarray(obs.ids, dtype=np.int64)
+        xy = obs.xy_m.astype(np.float64)
+        scene.tracks, update = self.track_store.update(
+            scene.tracks,
+            obs.frame,
+            ids,
+            obs.agent_types,
+            xy,
+            obs.routes,
+            obs.length_m.astype(np.float64),
+            obs.width_m.astype(np.float64),
+        )
+        counters["agents_reused"] += len(update.reused)
+        gone = set(update.dropped) | set(update.reused)
+        for agent in gone:
+            scene.policies.pop(agent, None)
+        if gone:
+            scene.detector = scene.detector.keep(~np.isin(scene.detector.owner, list(gone)))
+        for agent, new in zip(ids.tolist(), update.new.tolist()):
+            if new:
+                scene.policies[agent] = AgentPolicy(since_frame=obs.frame)
+        clock.lap("tracks")
+
+        # Detector: the new observation of every agent, to its outstanding predictions.
+        det = scene.detector
+        where = {a: i for i, a in enumerate(ids.tolist())}
+        row_of = np.array([where.get(int(o), -1) for o in det.owner], dtype=np.int64)
+        present = row_of >= 0
+        observed = xy[np.maximum(row_of, 0)] if len(det) else np.zeros((0, 2))
+        scene.detector = self.detector.update(det, observed, obs.frame, present)
+        scene.last_frame = obs.frame
+        clock.lap("detector")
+        return Observation(update.slots, clock, counters)
+
+    def predict(self, obs: ObsFrame, observation: Observation, t_recv_ns: int) -> FrameResult:
+        """Predict every agent of the frame just observed (module docstring)."""
+        scene = self.scenes[obs.scene]
+        clock, counters = observation.clock, observation.counters
+        ids = np.asarray(obs.ids, dtype=np.int64)
+        xy = obs.xy_m.astype(np.float64)
+        det = scene.detector
+
+        # One batched LSTM pass over every agent with a full history and a path.
+        tracks = scene.tracks
+        rows = observation.slots
+        paths = [scene.paths.get(r) if r is not None else None for r in tracks.routes]
+        n = len(ids)
+        e2e_mean = np.full((n, FUTURE_FRAMES, 2), np.nan)
+        e2e_std = np.full((n, FUTURE_FRAMES, 2), np.nan)
+        full = tracks.history_valid[rows].all(axis=1) & np.array(
+            [paths[k] is not None for k in rows], dtype=bool
+        )
+        targets = rows[full]
+        if len(targets):
+            batch, _ = batch_from_scene(
+                tracks.history_xy_m, tracks.history_valid, paths, self.lstm.config.inputs, targets
+            )
+            pred = self.lstm.predict(batch)
+            e2e_mean[full], e2e_std[full] = pred.mean_xy_m, pred.std_xy_m
+            det = self.detector.add(det, pred, obs.frame, ids[full])
+        clock.lap("lstm")
+        cv = self.track_store.kalman.predict(tracks.kalman.select(rows))
+        scene.detector = det
+
+        # Switching policy.
+        switches: list[Switch] = []
+        score = np.full(n, np.nan)
+        owners = det.owner
+        finite = np.isfinite(det.statistic)
+        for i, agent in enumerate(ids.tolist()):
+            policy = scene.policies.setdefault(agent, AgentPolicy(since_frame=obs.frame))
+            mine = (owners == agent) & finite
+            alarm = float(det.statistic[mine].max()) if mine.any() else float("-inf")
+            score[i] = alarm if np.isfinite(alarm) else np.nan
+            if not full[i]:
+                if policy.source != "cv":
+                    policy.source, policy.since_frame = "cv", obs.frame
+                continue
+            if policy.source == "cv":
+                policy.source, policy.since_frame = "e2e", obs.frame
+            if policy.source == "e2e" and self.detector.fires(alarm):
+                firing = np.flatnonzero(mine)[np.argmax(det.statistic[mine])]
+                policy.source, policy.since_frame, policy.regained_frames = "plan", obs.frame, 0
+                policy.detector_steps = int(det.seen[firing])
+                switches.append(Switch(agent, obs.frame, "plan", alarm, policy.detector_steps))
+            elif policy.source == "plan":
+                after = mine & (det.made_frame > policy.since_frame)
+                if after.any() and not self.detector.fires(float(det.statistic[after].max())):
+                    policy.regained_frames += 1
+                else:
+                    policy.regained_frames = 0
+                if policy.regained_frames >= self.config.switch_back_frames:
+                    policy.source, policy.since_frame = "e2e", obs.frame
+                    switches.append(Switch(agent, obs.frame, "e2e", alarm, 0))
+        clock.lap("policy")
+
+        # Planner for the agents on it, neighbours from this frame's e2e predictions.
+        sources = [scene.policies[a].source for a in ids.tolist()]
+        on_plan = np.array([s == "plan" for s in sources], dtype=bool)
+        plan_mean = np.full((n, FUTURE_FRAMES, 2), np.nan)
+        plan_std = np.full((n, FUTURE_FRAMES, 2), np.nan)
+        if on_plan.any():
+            planned = np.flatnonzero(on_plan)
+            requests = self._plan_requests(scene, rows, planned, paths, xy, e2e_mean, cv)
+            plan = self.planner.plan(requests)
+            plan_mean[planned], plan_std[planned] = plan.mean_xy_m, plan.std_xy_m
+            counters["plan_fallbacks"] += sum(s.value != "optimal" for s in plan.status)
+        clock.lap("planner")
+
+        mean = np.where(on_plan[:, None, None], plan_mean, e2e_mean)
+        std = np.where(on_plan[:, None, None], plan_std, e2e_std)
+        use_cv = np.array([s == "cv" for s in sources], dtype=bool)
+        mean[use_cv], std[use_cv] = cv.mean_xy_m[use_cv], cv.std_xy_m[use_cv]
+        pred_frame = PredFrame(
+            scene=obs.scene,
+            frame=obs.frame,
+            t_send_ns=obs.t_send_ns,
+            t_recv_ns=t_recv_ns,
+            t_pub_ns=0,
+            ids=obs.ids,
+            sources=tuple(sources),  # type: ignore[arg-type]
+            mean_xy_m=mean,
+            std_xy_m=std,
+            score=np.nan_to_num(score, nan=0.0, neginf=0.0),
+            switched=tuple(bool(v) for v in on_plan),
+            since_frame=tuple(scene.policies[a].since_frame for a in ids.tolist()),
+            stages_ms=clock.stages_ms,
+        )
+        return FrameResult(
+            pred_frame,
+            e2e_mean,
+            e2e_std,
+            plan_mean,
+            plan_std,
+            tracks,
+            rows,
+            tuple(switches),
+            clock.stages_ms,
+            counters,
+        )
+
+    def _plan_requests(
+        self,
+        scene: SceneState,
+        rows: np.ndarray,
+        planned: np.ndarray,
+        paths: list[ReferencePath | None],
+        xy: FloatArray,
+        e2e_mean: FloatArray,
+        cv: Prediction,
+    ) -> list[PlanRequest]:
+        config = self.planner.config
+        tracks = scene.tracks
+        others_future = np.where(np.isnan(e2e_mean), cv.mean_xy_m, e2e_mean)
+        others_xy = np.concatenate([xy[:, None], others_future], axis=1)  # (N, T + 1, 2)
+        lengths = np.where(tracks.length_m[rows] > 0, tracks.length_m[rows], 4.5)
+        requests = []
+        for i in planned:
+            k = rows[i]
+            path = paths[k]
+            assert path is not None  # on the planner only with a path (policy)
+            state = frenet_state(path, tracks.history_xy_m[k], tracks.history_valid[k], config)
+            others = np.arange(len(rows)) != i
+            s, valid, ahead_length = corridor_ahead(
+                path, state.s0_m, state.v0_mps, others_xy[others], lengths[others], config
+            )
+            requests.append(
+                PlanRequest(
+                    path=path,
+                    s0_m=state.s0_m,
+                    d0_m=state.d0_m,
+                    v0_mps=state.v0_mps,
+                    a0_mps2=state.a0_mps2,
+                    length_m=float(tracks.length_m[k]),
+                    ahead_s_m=s,
+                    ahead_valid=valid,
+                    ahead_length_m=ahead_length,
+                    stop_s_m=stop_to_respect(path, state, config),
+                )
+            )
+        return requests
