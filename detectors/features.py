@@ -1,0 +1,476 @@
+"""What the learned detectors (GAN, classifier) share: their inputs in the
+target's local frame, input standardisation, and their model files.
+
+Local frame. Every coordinate is relative to the target's current position (the
+last history frame), as the predictors' inputs are (predictors.batch). The axes
+are chosen by `LocalFrame`:
+
+- CENTRED: world axes (the social LSTM's default frame; absolute headings show);
+- HEADING: +x is the target's current heading (Sample.current_heading_rad), so a
+  history, the path ahead and a prediction look the same whichever way the road
+  runs: only the shape of the motion (speed, acceleration, curvature, jitter)
+  and its relation to the road remain. The detectors' default (see gan.py and
+  classifier.py for why);
+- PATH_ALIGNED: +x is the reference path's direction at the target
+  (predictors.batch.Frame.PATH_ALIGNED); needs a path projection per sample.
+
+The path ahead is the one predictors.batch gives the predictors (the same arc
+length on the path, the same points), computed here vectorised over the
+samples that share a path object: a sample-by-sample projection took most of
+a detector's inference time.
+
+Model files follow predictors.model_io: one torch file of plain data that
+torch.load(weights_only=True) reads without executing code,
+
+    {"format": "<format name>", "format_version": 1,
+     "metadata_json": "<JSON text>", "state_dict": {name: tensor}},
+
+written to a temporary file in the target's folder, fsynced, then renamed over
+the target (a reader sees the old file or the complete new one). Reading
+refuses another format or version, and configurations with unknown or missing
+keys, with model_io.ModelFileError (a ValueError) naming what is wrong.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from enum import Enum
+from pathlib import Path
+from typing import Any, Final, TextIO, TypeVar
+
+import numpy as np
+import torch
+
+from detectors.base import DetectorInputs
+from predictors.model_io import ModelFileError
+from replay.arrays import FloatArray
+from replay.geometry import HINT_WINDOW_M, ReferencePath
+from replay.types import Sample
+
+FORMAT_VERSION: Final = 1
+MIN_SCALE: Final = 1e-3
+PROJECTION_CHUNK: Final = 1024
+
+
+class LocalFrame(str, Enum):
+    """The axes of the local frame (module docstring)."""
+
+    CENTRED = "centred"
+    HEADING = "heading"
+    PATH_ALIGNED = "path_aligned"
+
+
+def parse_frame(value: LocalFrame | str, where: str) -> LocalFrame:
+    try:
+        return LocalFrame(value)
+    except ValueError:
+        raise ValueError(
+            f"{where} must be one of {[f.value for f in LocalFrame]}, got {value!r}"
+        ) from None
+
+
+def stack_histories(
+    samples: Sequence[Sample], where: str, history_frames: int | None = None
+) -> FloatArray:
+    """(B, H, 2) world histories of the samples' targets; ValueError naming what
+    is wrong where the samples are empty, disagree in H, differ from
+    `history_frames` or carry non-finite positions."""
+    if len(samples) == 0:
+        raise ValueError(f"{where}: no samples")
+    lengths = sorted({s.history_xy_m.shape[0] for s in samples})
+    if len(lengths) > 1:
+        raise ValueError(f"{where}: samples have histories of {lengths} frames, want one length")
+    if history_frames is not None and lengths[0] != history_frames:
+        raise ValueError(
+            f"{where}: histories have {lengths[0]} frames, the detector expects "
+            f"{history_frames} (history_frames)"
+        )
+    if lengths[0] < 3:
+        raise ValueError(f"{where}: histories need at least 3 frames, got {lengths[0]}")
+    xy = np.stack([s.history_xy_m for s in samples]).astype(np.float64)
+    if not np.isfinite(xy).all():
+        bad = int(np.flatnonzero(~np.isfinite(xy).all(axis=(1, 2)))[0])
+        raise ValueError(f"{where}: sample {bad} has a non-finite history position")
+    return xy
+
+
+def rotation_of(heading_rad: FloatArray) -> FloatArray:
+    """(B, 2, 2) rotations whose columns are the local axes in world coordinates
+    (+x along `heading_rad`): local = world @ rotation (predictors.batch's form)."""
+    c, s = np.cos(heading_rad), np.sin(heading_rad)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+
+def current_headings(samples: Sequence[Sample], where: str) -> FloatArray:
+    """(B,) Sample.current_heading_rad; ValueError naming a non-finite one."""
+    heading = np.array([s.current_heading_rad for s in samples], dtype=np.float64)
+    if not np.isfinite(heading).all():
+        bad = int(np.flatnonzero(~np.isfinite(heading))[0])
+        raise ValueError(f"{where}: sample {bad} has a non-finite current_heading_rad")
+    return heading
+
+
+def local_histories(
+    samples: Sequence[Sample],
+    frame: LocalFrame,
+    where: str,
+    history_frames: int | None = None,
+) -> FloatArray:
+    """(B, H, 2) each target's history in its local frame (it ends at the origin)."""
+    if frame is LocalFrame.PATH_ALIGNED:  # needs the path projection
+        return local_scene_parts(samples, frame, where, history_frames, path_points=1)[0]
+    xy = stack_histories(samples, where, history_frames)
+    centred = xy - xy[:, -1:]
+    if frame is LocalFrame.CENTRED:
+        return centred
+    return np.einsum("bti,bij->btj", centred, rotation_of(current_headings(samples, where)))
+
+
+def _first_projection_s_m(
+    path: ReferencePath, xy_m: FloatArray, heading_rad: FloatArray
+) -> FloatArray:
+    """(N,) arc length of the nearest foot point of each (N, 2) point on the path,
+    among segments running within 90 degrees of its heading (NaN: no hint; all
+    segments excluded: the nearest overall). ReferencePath.project with a heading
+    hint, vectorised over per-point hints."""
+    a = path.xy_m[:-1]
+    seg = np.diff(path.xy_m, axis=0)
+    tangent = seg / np.hypot(seg[:, 0], seg[:, 1])[:, None]
+    seg_len = np.diff(path.s_m)
+    lo, hi = np.zeros_like(seg_len), seg_len.copy()
+    lo[0], hi[-1] = -np.inf, np.inf  # end segments are rays
+    w = xy_m[:, None, :] - a[None]
+    tau = np.clip(np.einsum("nsk,sk->ns", w, tangent), lo, hi)
+    offset = w - tau[..., None] * tangent[None]
+    dist2 = np.einsum("nsk,nsk->ns", offset, offset)
+    has_hint = np.isfinite(heading_rad)
+    direction = np.stack([np.cos(heading_rad), np.sin(heading_rad)], -1)
+    excluded = (direction @ tangent.T <= 0.0) & has_hint[:, None]
+    excluded &= ~excluded.all(axis=1, keepdims=True)
+    best = np.argmin(np.where(excluded, np.inf, dist2), axis=1)
+    rows = np.arange(len(xy_m))
+    return np.asarray(path.s_m[:-1][best] + tau[rows, best])
+
+
+def current_arc_length_m(samples: Sequence[Sample], history_xy_m: FloatArray) -> FloatArray:
+    """(B,) arc length of each target's current position on its reference path,
+    equal to predictors.batch.path_s_now_m without hints (ReferencePath.
+    project_trajectory's value at the last history point: the first point
+    projected onto a segment running the way the history sets off, the last
+    searched near that plus the distance travelled), but vectorised over the
+    samples that share a path object, in chunks of PROJECTION_CHUNK."""
+    b = len(samples)
+    out = np.empty(b)
+    first = history_xy_m[:, 0]
+    moved = np.hypot(*(history_xy_m - first[:, None]).transpose(2, 0, 1))  # (B, H)
+    away = moved >= 1.0
+    k = np.argmax(away, axis=1)
+    step = history_xy_m[np.arange(b), k] - first
+    heading = np.where(away.any(axis=1), np.arctan2(step[:, 1], step[:, 0]), np.nan)
+    travelled = np.hypot(*np.diff(history_xy_m, axis=1).transpose(2, 0, 1)).sum(axis=1)
+    groups: dict[int, list[int]] = {}
+    for i, smp in enumerate(samples):
+        groups.setdefault(id(smp.reference_path), []).append(i)
+    for members in groups.values():
+        path = samples[members[0]].reference_path
+        for start in range(0, len(members), PROJECTION_CHUNK):
+            idx = np.array(members[start : start + PROJECTION_CHUNK])
+            s0 = _first_projection_s_m(path, first[idx], heading[idx])
+            s, _ = path.project(
+                history_xy_m[idx, -1], s0 + travelled[idx], HINT_WINDOW_M + 0.5 * travelled[idx]
+            )
+            out[idx] = s
+    return out
+
+
+def path_ahead_m(
+    samples: Sequence[Sample], s_m: FloatArray, points: int, step_m: float
+) -> tuple[FloatArray, FloatArray]:
+    """(B, P, 2) world points of each path every `step_m` from s, and (B,) the
+    path heading at s (predictors.batch's path points), grouped by path object."""
+    ahead = np.arange(points) * step_m
+    xy = np.empty((len(samples), points, 2))
+    heading = np.empty(len(samples))
+    groups: dict[int, list[int]] = {}
+    for i, smp in enumerate(samples):
+        groups.setdefault(id(smp.reference_path), []).append(i)
+    for members in groups.values():
+        path = samples[members[0]].reference_path
+        xy[members] = path.point(s_m[members, None] + ahead)
+        heading[members] = path.heading_rad(s_m[members])
+    return xy, heading
+
+
+def local_scene_parts(
+    samples: Sequence[Sample],
+    frame: LocalFrame,
+    where: str,
+    history_frames: int | None = None,
+    path_points: int = 20,
+    path_step_m: float = 2.0,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """History (B, H, 2), path ahead (B, P, 2) in the local frame, and the frame
+    itself: origin (B, 2) and rotation (B, 2, 2) (local = (world - origin) @ rotation)."""
+    xy = stack_histories(samples, where, history_frames)
+    origin = xy[:, -1]
+    path_world, path_heading = path_ahead_m(
+        samples, current_arc_length_m(samples, xy), path_points, path_step_m
+    )
+    if frame is LocalFrame.CENTRED:
+        heading = np.zeros(len(samples))
+    elif frame is LocalFrame.HEADING:
+        heading = current_headings(samples, where)
+    else:
+        heading = path_heading
+    rotation = rotation_of(heading)
+    history = np.einsum("bti,bij->btj", xy - origin[:, None], rotation)
+    path = np.einsum("bti,bij->btj", path_world - origin[:, None], rotation)
+    return history, path, origin, rotation
+
+
+def distance_to_polyline_m(points_m: FloatArray, polyline_m: FloatArray) -> FloatArray:
+    """(B, T) distance of each of the (B, T, 2) points to the (B, P, 2) polyline,
+    its first and last segments extended as rays (a point beyond the end of the
+    path ahead is measured to the path's continuation, not to its last vertex)."""
+    a = polyline_m[:, :-1]  # (B, S, 2)
+    seg = np.diff(polyline_m, axis=1)
+    length = np.hypot(seg[..., 0], seg[..., 1])
+    tangent = seg / np.maximum(length, 1e-9)[..., None]
+    w = points_m[:, :, None, :] - a[:, None, :, :]  # (B, T, S, 2)
+    tau = np.einsum("btsk,bsk->bts", w, tangent)
+    lo = np.zeros_like(length)
+    hi = length.copy()
+    lo[:, 0], hi[:, -1] = -np.inf, np.inf
+    tau = np.clip(tau, lo[:, None], hi[:, None])
+    offset = w - tau[..., None] * tangent[:, None]
+    return np.sqrt(np.einsum("btsk,btsk->bts", offset, offset).min(axis=2))
+
+
+@dataclass(frozen=True, eq=False)
+class LocalScene:
+    """B samples in their local frames (module docstring), float64 metres.
+
+    history_m (B, H, 2) ends at the origin; path_ahead_m (B, P, 2);
+    prediction_m (B, F, 2) the e2e prediction's mean; prediction_spread_m
+    (B, F) sqrt(sigma_x^2 + sigma_y^2) of each step (the same in every frame);
+    prediction_offset_m (B, F) each predicted point's distance from the path
+    ahead (how far the prediction leaves the road's reference path).
+    """
+
+    history_m: FloatArray
+    path_ahead_m: FloatArray
+    prediction_m: FloatArray
+    prediction_spread_m: FloatArray
+    prediction_offset_m: FloatArray
+
+
+def local_scene(
+    inputs: DetectorInputs,
+    frame: LocalFrame,
+    where: str,
+    history_frames: int | None = None,
+    future_frames: int | None = None,
+    path_points: int = 20,
+    path_step_m: float = 2.0,
+) -> LocalScene:
+    """Everything an offline detector looks at, in each target's local frame."""
+    if future_frames is not None and inputs.steps != future_frames:
+        raise ValueError(
+            f"{where}: the e2e prediction has {inputs.steps} steps, the detector expects "
+            f"{future_frames} (future_frames)"
+        )
+    history, path, origin, rotation = local_scene_parts(
+        inputs.samples, frame, where, history_frames, path_points, path_step_m
+    )
+    mean = inputs.e2e.mean_xy_m
+    if not np.isfinite(mean).all():
+        raise ValueError(f"{where}: the e2e prediction has non-finite means")
+    prediction = np.einsum("bti,bij->btj", mean - origin[:, None], rotation)
+    spread = np.hypot(inputs.e2e.std_xy_m[..., 0], inputs.e2e.std_xy_m[..., 1])
+    return LocalScene(history, path, prediction, spread, distance_to_polyline_m(prediction, path))
+
+
+def fit_scale(x: FloatArray, floor: float = MIN_SCALE) -> tuple[FloatArray, FloatArray]:
+    """Per-column mean and std (at least `floor`) of a (N, D) training matrix."""
+    mean = x.mean(axis=0)
+    std = np.maximum(x.std(axis=0), floor)
+    return mean, std
+
+
+def stratified_holdout(
+    labels: np.ndarray, fraction: float, generator: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """(fit, held-out) index arrays: `fraction` of each class held out (at least
+    one of a class with two or more members), both sorted."""
+    held: list[np.ndarray] = []
+    for value in np.unique(labels):
+        idx = np.flatnonzero(labels == value)
+        n = len(idx)
+        k = int(round(fraction * n))
+        if n >= 2:
+            k = min(max(k, 1), n - 1)
+        else:
+            k = 0
+        held.append(generator.permutation(idx)[:k])
+    out = np.sort(np.concatenate(held)) if held else np.zeros(0, dtype=np.int64)
+    keep = np.setdiff1d(np.arange(len(labels)), out)
+    return keep, out
+
+
+class TorchThreads:
+    """Set torch's intra-op thread count for a block (0 = leave it), restoring
+    the previous count afterwards."""
+
+    def __init__(self, n: int) -> None:
+        self.n, self.previous = n, torch.get_num_threads()
+
+    def __enter__(self) -> None:
+        self.previous = torch.get_num_threads()
+        if self.n:
+            torch.set_num_threads(self.n)
+
+    def __exit__(self, *exc: object) -> None:
+        torch.set_num_threads(self.previous)
+
+
+# ---- progress lines ---------------------------------------------------------
+
+
+def progress_stream(progress: bool | TextIO) -> TextIO | None:
+    """stderr for True, nothing for False, else the given stream."""
+    if progress is True:
+        return sys.stderr
+    if progress is False:
+        return None
+    return progress
+
+
+def progress_line(stream: TextIO | None, text: str) -> None:
+    if stream is not None:
+        stream.write(text + "\n")
+        stream.flush()
+
+
+# ---- model files ------------------------------------------------------------
+
+
+def write_model_file(
+    path: Path | str, file_format: str, metadata: dict[str, Any], state: dict[str, torch.Tensor]
+) -> None:
+    """Write weights and JSON metadata atomically (module docstring)."""
+    payload = {
+        "format": file_format,
+        "format_version": FORMAT_VERSION,
+        "metadata_json": json.dumps(metadata, indent=2, sort_keys=True),
+        "state_dict": {k: v.detach().cpu().contiguous() for k, v in state.items()},
+    }
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            torch.save(payload, handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp_name, target)
+    except BaseException:
+        Path(tmp_name).unlink(missing_ok=True)
+        raise
+
+
+def read_model_file(
+    path: Path | str, file_format: str
+) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """(metadata, state_dict) of a file written by `write_model_file`."""
+    p = Path(path)
+    try:
+        payload = torch.load(p, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as exc:  # torch raises several types for corrupt / foreign files
+        raise ModelFileError(f"{p}: not a readable weights-only model file: {exc}") from exc
+    if not isinstance(payload, dict) or payload.get("format") != file_format:
+        raise ModelFileError(f"{p}: not a {file_format} file")
+    version = payload.get("format_version")
+    if version != FORMAT_VERSION:
+        raise ModelFileError(
+            f"{p}: file format version {version!r}, this code reads {FORMAT_VERSION}"
+        )
+    for key in ("metadata_json", "state_dict"):
+        if key not in payload:
+            raise ModelFileError(f"{p}: file lacks {key}")
+    try:
+        meta = json.loads(payload["metadata_json"])
+    except (TypeError, json.JSONDecodeError) as exc:
+        raise ModelFileError(f"{p}: metadata is not valid JSON: {exc}") from exc
+    if not isinstance(meta, dict):
+        raise ModelFileError(f"{p}: metadata must be a JSON object")
+    return meta, payload["state_dict"]
+
+
+def config_to_json(config: Any) -> dict[str, Any]:
+    """A flat config dataclass as JSON-ready data (enums by value)."""
+    return {
+        f.name: (
+            getattr(config, f.name).value
+            if isinstance(getattr(config, f.name), Enum)
+            else getattr(config, f.name)
+        )
+        for f in fields(config)
+    }
+
+
+C = TypeVar("C")
+
+
+def config_from_json(cls: type[C], raw: Any, source: str) -> C:
+    """Rebuild a flat config dataclass strictly: every field present, none
+    unknown; ModelFileError naming each difference."""
+    if not isinstance(raw, dict):
+        raise ModelFileError(f"{source}: config must be a JSON object, got {raw!r}")
+    names = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+    problems = [
+        f"unknown key config.{k} (this code has no such setting)" for k in raw if k not in names
+    ]
+    problems += [f"missing key config.{k}" for k in sorted(names - set(raw))]
+    if problems:
+        raise ModelFileError(
+            f"{source}: configuration does not match the code: " + "; ".join(problems)
+        )
+    try:
+        return cls(**raw)
+    except (TypeError, ValueError) as exc:
+        raise ModelFileError(f"{source}: invalid config: {exc}") from exc
+
+
+def check_state(
+    source: str, state: dict[str, torch.Tensor], wanted: dict[str, torch.Tensor]
+) -> None:
+    """ModelFileError naming missing, unexpected and wrong-shaped tensors."""
+    problems = [f"missing tensor {k}" for k in wanted if k not in state]
+    problems += [f"unexpected tensor {k}" for k in state if k not in wanted]
+    problems += [
+        f"tensor {k} has shape {tuple(state[k].shape)}, the configuration needs {tuple(v.shape)}"
+        for k, v in wanted.items()
+        if k in state and tuple(state[k].shape) != tuple(v.shape)
+    ]
+    if problems:
+        raise ModelFileError(
+            f"{source}: weights do not match the configuration: " + "; ".join(problems)
+        )
+
+
+def finite_float(value: Any, source: str, name: str) -> float:
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        raise ModelFileError(f"{source}: metadata {name} must be a number, got {value!r}") from None
+    if not math.isfinite(out):
+        raise ModelFileError(f"{source}: metadata {name} must be finite, got {out}")
+    return out
