@@ -18,6 +18,7 @@ COMMAND_MODULES = (
     "service.commands.bench",
     "service.commands.train",
     "service.commands.experiment",
+    "service.commands.replay",
 )
 
 
