@@ -117,8 +117,8 @@ class ReplayScene:
         shifts = [0] * n if shifts is None else list(shifts)
         if not len(ids) == len(routes) == len(shifts) == n:
             raise ValueError(f"scene {name}: one id, route and shift per track")
-        if len(set(ids)) != n:
-            raise ValueError(f"scene {name}: wire ids must be unique")
+        if len(set(ids)) != n or min(ids) < 0:
+            raise ValueError(f"scene {name}: wire ids must be unique and >= 0")
         for route in routes:
             if route not in road_map.routes:
                 raise ValueError(f"scene {name}: route {route!r} is not in the map")
@@ -412,7 +412,7 @@ class ReplayPublisher:
         schedule until the end (with `loop`: until `stop_event` is set)."""
         stop = stop_event if stop_event is not None else threading.Event()
         block = zenoh.CongestionControl.BLOCK
-        congestion = block if self.speed == 0 else zenoh.CongestionControl.DROP
+        congestion = block if self.stats.period_ns == 0 else zenoh.CongestionControl.DROP
         reliable = zenoh.Reliability.RELIABLE
         session = self.session
         matched = threading.Event()

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -202,6 +203,28 @@ def test_frames_follow_the_absolute_schedule(net) -> None:
     assert stats.max_lateness_ms < 1000 and 0.4 < stats.duration_s < 5.0
 
 
+def test_a_late_frame_goes_out_at_once_and_the_schedule_holds(net, monkeypatch) -> None:
+    sub, pub, prefix, _ = net
+    scene = lines_scene()
+    obs = Collector(sub, keys(prefix, scene.name).obs, decode_obs)
+    publisher = ReplayPublisher(pub, scene, prefix=prefix, speed=10)
+    prepare = publisher._noisy_obs
+
+    def slow_at_frame_5(loop: int, index: int):  # frame 5 takes 6 periods to prepare
+        if index == 4:
+            time.sleep(0.06)
+        return prepare(loop, index)
+
+    monkeypatch.setattr(publisher, "_noisy_obs", slow_at_frame_5)
+    stats = publisher.run(None, TIMEOUT_S)
+    got = obs.take(len(scene))
+    late = [(o.t_send_ns - stats.t0_ns - (o.frame - 1) * stats.period_ns) / 1e6 for o in got]
+    assert late[4] > 40 and stats.max_lateness_ms > 40 and stats.late_frames >= 1
+    # frames 6-10 were due while frame 5 was prepared: sent at once, back to back
+    assert all(b.t_send_ns >= a.t_send_ns for a, b in zip(got, got[1:]))
+    assert np.median(late[15:]) < 5.0, late  # then on the original schedule again
+
+
 def test_loops_keep_frames_increasing_and_ids_fresh(net) -> None:
     sub, pub, prefix, _ = net
     scene = lines_scene()
@@ -233,7 +256,7 @@ def test_noise_is_gaussian_and_velocity_follows_the_noisy_positions(net) -> None
     clean = scene_frames(scene.tracks)
     offsets = np.concatenate([o.xy_m - f.xy_m for o, f in zip(got, clean)])
     assert abs(offsets.mean() - 0.5) < 0.03 and abs(offsets.std() - 0.1) < 0.02
-    previous = {}
+    previous: dict[int, tuple[int, np.ndarray]] = {}
     for o in got:
         for i, agent in enumerate(o.ids):
             if agent in previous and previous[agent][0] == o.frame - 1:

@@ -454,7 +454,7 @@ def test_construction_validates_too() -> None:
         ObsFrame(**{**obs.__dict__, "yaw_rad": np.array([0.0, 1e39, 0.0])})  # inf in float32
     assert err.value.reason == "non_finite" and "agents.yaw[1]" in err.value.detail
     with pytest.raises(WireError) as err:
-        TruthFrame("s", 1, (1,), np.zeros((1, 30, 2)), np.ones((1, 30), np.uint8))
+        TruthFrame("s", 1, (1,), np.zeros((1, 30, 2), np.float32), np.ones((1, 30), np.uint8))
     assert err.value.reason == "schema"
     with pytest.raises(WireError):
         encode_obs(obs, t_send_ns=-1)
