@@ -18,7 +18,10 @@ COMMAND_MODULES = (
     "service.commands.bench",
     "service.commands.train",
     "service.commands.experiment",
+    "service.commands.serve",
     "service.commands.replay",
+    "service.commands.latency",
+    "service.commands.evaluate",
 )
 
 

@@ -237,58 +237,103 @@ class Method:
     predict: Callable[[Sequence[Sample]], Any]  # -> an object with mean_xy_m (B, F, 2)
 
 
-def method_rows(
+def method_means(
     methods: Sequence[Method], data: ExperimentData, log: TextIO | None
-) -> list[dict[str, Any]]:
-    rows = []
+) -> dict[str, dict[str, np.ndarray]]:
+    """method -> split ("val", "test") -> predicted means (B, F, 2)."""
+    means: dict[str, dict[str, np.ndarray]] = {}
     for method in methods:
-        row: dict[str, Any] = {"method": method.name}
         for split, samples in (("val", data.val), ("test", data.test)):
             started = time.perf_counter()
-            pred = method.predict(samples)
-            truth = np.stack([s.future_xy_m for s in samples])
-            row[f"{split}_ade"] = float(np.mean(ade_m(pred.mean_xy_m, truth)))
-            row[f"{split}_fde"] = float(np.mean(fde_m(pred.mean_xy_m, truth)))
-            row[f"{split}_acc"] = None
+            means.setdefault(method.name, {})[split] = np.asarray(method.predict(samples).mean_xy_m)
             _log(log, f"{method.name} {split}: {time.perf_counter() - started:.1f} s")
+    return means
+
+
+def method_rows(
+    means: dict[str, dict[str, np.ndarray]], data: ExperimentData
+) -> list[dict[str, Any]]:
+    rows = []
+    for name, per_split in means.items():
+        row: dict[str, Any] = {"method": name}
+        for split, samples in (("val", data.val), ("test", data.test)):
+            truth = np.stack([s.future_xy_m for s in samples])
+            row[f"{split}_ade"] = float(np.mean(ade_m(per_split[split], truth)))
+            row[f"{split}_fde"] = float(np.mean(fde_m(per_split[split], truth)))
+            row[f"{split}_acc"] = None
         rows.append(row)
     return rows
 
 
+TABLE_COLUMNS: Final = (
+    ("val_acc", "Val acc", "{:.3f}"),
+    ("test_acc", "Test acc", "{:.3f}"),
+    ("val_ade", "Val ADE", "{:.3f}"),
+    ("test_ade", "Test ADE", "{:.3f}"),
+    ("val_ade_delayed", "Val ADE*", "{:.3f}"),
+    ("test_ade_delayed", "Test ADE*", "{:.3f}"),
+    ("test_delay_frames", "Delay", "{:.1f}"),
+    ("test_detection_rate", "Caught", "{:.1%}"),
+    ("test_false_alarm_rate", "False al", "{:.1%}"),
+    ("val_false_alarm_rate", "Val FA", "{:.1%}"),
+)
+
+
 def format_table(results: dict[str, Any]) -> str:
-    """The paper's Table I layout, plus FDE."""
-    cols = ("val_acc", "test_acc", "val_ade", "test_ade", "val_fde", "test_fde")
-    heads = ("Val acc", "Test acc", "Val ADE", "Test ADE", "Val FDE", "Test FDE")
+    """The paper's Table I layout (Val acc, Test acc, Val ADE, Test ADE), then
+    ours: the delay-aware hybrid ADE (*: what a robot had, the planner from the
+    step the detector fired), the test switch delay in frames over the switch
+    cases caught, the share caught, and the false-alarm rates."""
     lines = [
         f"Experiment {results['experiment']}: {results['description']}",
-        f"samples: {results['sizes']}",
-        f"{'Method':<12}" + "".join(f"{h:>10}" for h in heads),
+        f"samples: {results['sizes']}; switch case: e2e ADE > "
+        f"{results.get('switch_threshold_m', float('nan')):.3f} m",
+        f"{'Method':<18}" + "".join(f"{head:>10}" for _, head, _ in TABLE_COLUMNS),
     ]
     for row in results["rows"]:
-        cells = "".join(f"{'-':>10}" if row.get(c) is None else f"{row[c]:>10.3f}" for c in cols)
-        lines.append(f"{row['method']:<12}{cells}")
+        cells = "".join(
+            f"{'-':>10}" if row.get(key) is None else f"{fmt.format(row[key]):>10}"
+            for key, _, fmt in TABLE_COLUMNS
+        )
+        lines.append(f"{row['method']:<18}{cells}")
+    lines.append(
+        "* delay-aware: e2e until the detector fires, then the planner's prediction made then"
+    )
     return "\n".join(lines)
 
 
 def run_experiment(config: ExperimentConfig, log: TextIO | None = sys.stderr) -> dict[str, Any]:
-    """Build the data, get the models, fill the rows, write results.json, return it."""
+    """Build the data, get the models, fill the predictor and detector rows,
+    draw the figures, write results.json; return it."""
+    from service.experiment_detectors import detector_results, trained_ensemble
+    from service.figures import write_figures
+
     started = time.perf_counter()
     data = build_experiment(config)
     _log(log, f"experiment {config.experiment}: {data.description}; samples {data.sizes()}")
     lstm = trained_lstm(config, data, log)
     planner = fitted_planner(config, data, log)
+    ensemble = trained_ensemble(
+        model_dir(config) / "ensemble.pt", data, lstm, config.quick, config.seed, log
+    )
     methods = [
         Method("e2e", lstm.predict_samples),
         Method("plan", planner.predict),
         Method("cv", CvPredictor().predict_samples),
     ]
+    means = method_means(methods, data, log)
+    detected = detector_results(
+        data, lstm, ensemble, planner, model_dir(config), config.seed, log, means["plan"]
+    )
     results = {
         "experiment": config.experiment,
         "description": data.description,
         "quick": config.quick,
         "sizes": data.sizes(),
-        "rows": method_rows(methods, data, log),
+        "switch_threshold_m": detected.label_threshold_m,
+        "rows": method_rows(means, data) + detected.rows,
     }
+    results["figures"] = write_figures(config.out_dir, detected)
     results["seconds"] = round(time.perf_counter() - started, 1)
     atomic_write_text(config.out_dir / "results.json", json.dumps(results, indent=1) + "\n")
     return results

@@ -44,6 +44,8 @@ from replay.wire import ObsFrame, PredFrame
 from service.tracks import SceneTracks, TrackConfig, TrackStore
 
 SWITCH_BACK_FRAMES: Final = 10
+REPLAN_EVERY_FRAMES: Final = 5
+PLAN_REACH_M: Final = 30.0  # plus 3 s at the agent's speed: neighbours beyond cannot matter
 
 
 class _Stages:
@@ -61,8 +63,20 @@ class _Stages:
 
 @dataclass(frozen=True)
 class PolicyConfig:
+    """switch_back_frames: frames the post-switch e2e predictions must stay under
+    the threshold before an agent returns to e2e. replan_every_frames: an agent
+    on the planner is re-planned at its switch and then every this many frames;
+    in between its last plan is published advanced in time (its first steps
+    dropped, the end extended at its final velocity), which bounds the solver's
+    share of a frame (planners re-plan at a few hertz for the same reason)."""
+
     switch_back_frames: int = SWITCH_BACK_FRAMES
+    replan_every_frames: int = REPLAN_EVERY_FRAMES
     track: TrackConfig = field(default_factory=TrackConfig)
+
+    def __post_init__(self) -> None:
+        if self.switch_back_frames < 1 or self.replan_every_frames < 1:
+            raise ValueError("switch_back_frames and replan_every_frames must be >= 1")
 
 
 @dataclass
@@ -83,6 +97,7 @@ class SceneState:
     tracks: SceneTracks = field(default_factory=SceneTracks)
     detector: OnlineState = field(default_factory=OnlineState)
     policies: dict[int, AgentPolicy] = field(default_factory=dict)
+    plans: dict[int, tuple[int, FloatArray, FloatArray]] = field(default_factory=dict)
     last_frame: int = -1
 
 
@@ -260,12 +275,27 @@ class Pipeline:
         on_plan = np.array([s == "plan" for s in sources], dtype=bool)
         plan_mean = np.full((n, FUTURE_FRAMES, 2), np.nan)
         plan_std = np.full((n, FUTURE_FRAMES, 2), np.nan)
-        if on_plan.any():
-            planned = np.flatnonzero(on_plan)
+        stale = []
+        for i in np.flatnonzero(on_plan).tolist():
+            agent = int(ids[i])
+            cached = scene.plans.get(agent)
+            since = scene.policies[agent].since_frame
+            age = obs.frame - cached[0] if cached is not None else 0
+            if cached is None or cached[0] < since or age >= self.config.replan_every_frames:
+                stale.append(i)
+            else:
+                plan_mean[i], plan_std[i] = _advanced(cached[1], age), _advanced(cached[2], age)
+        if stale:
+            planned = np.array(stale)
             requests = self._plan_requests(scene, rows, planned, paths, xy, e2e_mean, cv)
             plan = self.planner.plan(requests)
             plan_mean[planned], plan_std[planned] = plan.mean_xy_m, plan.std_xy_m
+            for i, mean, std in zip(planned, plan.mean_xy_m, plan.std_xy_m):
+                scene.plans[int(ids[i])] = (obs.frame, mean, std)
+            counters["plans_solved"] += len(planned)
             counters["plan_fallbacks"] += sum(s.value != "optimal" for s in plan.status)
+        for agent in [a for a in scene.plans if scene.policies.get(a, _E2E).source != "plan"]:
+            del scene.plans[agent]
         clock.lap("planner")
 
         mean = np.where(on_plan[:, None, None], plan_mean, e2e_mean)
@@ -321,7 +351,9 @@ class Pipeline:
             path = paths[k]
             assert path is not None  # on the planner only with a path (policy)
             state = frenet_state(path, tracks.history_xy_m[k], tracks.history_valid[k], config)
-            others = np.arange(len(rows)) != i
+            reach = PLAN_REACH_M + 3.0 * state.v0_mps
+            near = np.hypot(*(others_xy - xy[i]).transpose(2, 0, 1)).min(axis=1) <= reach
+            others = near & (np.arange(len(rows)) != i)
             s, valid, ahead_length = corridor_ahead(
                 path, state.s0_m, state.v0_mps, others_xy[others], lengths[others], config
             )
@@ -340,3 +372,16 @@ class Pipeline:
                 )
             )
         return requests
+
+
+_E2E: Final = AgentPolicy(source="e2e")
+
+
+def _advanced(plan: FloatArray, steps: int) -> FloatArray:
+    """A (F, 2) plan made `steps` frames ago as of now: its first `steps` rows
+    dropped, the end extended by its last step (constant velocity)."""
+    if steps == 0:
+        return plan
+    last_step = plan[-1] - plan[-2]
+    tail = plan[-1] + last_step * np.arange(1, steps + 1)[:, None]
+    return np.concatenate([plan[steps:], tail])

@@ -24,7 +24,7 @@ from predictors.prediction import EnsemblePrediction, Prediction
 from replay.samples import Observed, advance
 from replay.splits import noisy_observations
 from replay.types import FUTURE_FRAMES
-from tests.motion_samples import make_sample, make_samples, straight_path
+from motion_samples import make_sample, make_samples, straight_path
 
 F = FUTURE_FRAMES
 

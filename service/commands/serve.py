@@ -1,0 +1,124 @@
+"""`hybrid-predict serve`: the long-running prediction daemon (service.daemon)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+from service.cli import CliError, HelpFormatter
+from service.zenoh_session import add_zenoh_arguments, open_session
+
+DESCRIPTION = """\
+Serve predictions for every scene whose observations arrive on PREFIX/SCENE/obs
+(the replay command publishes them; schema in the README and replay/wire.py).
+Per frame: validate -> track store (Kalman per agent) -> online failure
+detector with the new observation -> one batched social-LSTM pass -> the cvxpy
+planner for agents whose detector fired -> PREFIX/SCENE/pred -> Rerun -> the
+decision log. Status every second on PREFIX/status/INSTANCE (msgpack: frames
+in / predicted / skipped, rejections by reason, agents per source, switches,
+latency percentiles per stage), with a liveliness token on the same key while
+alive. SIGINT/SIGTERM: finish the frame in hand, flush the recording and the
+decision log, exit 0.
+
+Models: --models DIR (default runs/service-models). When DIR does not exist the
+default models are trained on generated data first (two to three minutes on
+two cores, once); later starts load them in seconds.
+
+--config FILE is a JSON object of settings (keys: prefix, instance, scenes,
+detector, policy, switch_back_frames, status_period_s, map_query_timeout_s,
+log_every_s); command-line options override it. --scenes is a key expression
+for the scene name, e.g. 'junction-*': instances with disjoint --scenes split
+the scenes between them through Zenoh's routing (e.g. all joined to a router).
+--policy e2e (never switch) and plan (always the planner) give the baselines
+that `hybrid-predict evaluate` compares with.
+
+examples:
+  hybrid-predict serve --rerun-save demo.rrd --decision-log decisions.msgpack
+  hybrid-predict serve --models runs/service-models --scenes 'roundabout-*' \\
+      --mode client --connect tcp/10.0.0.5:7447 --instance east-1
+  hybrid-predict serve --config serve.json --zenoh-config zenoh.json5 \\
+      --rerun-connect rerun+http://127.0.0.1:9876/proxy
+"""
+
+SETTINGS = ("prefix", "instance", "scenes", "detector", "policy", "switch_back_frames")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "serve",
+        help="run the prediction daemon on Zenoh",
+        description=DESCRIPTION,
+        formatter_class=HelpFormatter,
+    )
+    p.add_argument("--config", type=Path, default=None, help="JSON settings file")
+    p.add_argument("--models", type=Path, default=Path("runs/service-models"), help="models folder")
+    p.add_argument("--work", type=Path, default=Path("runs"), help="generated data for training")
+    out = p.add_mutually_exclusive_group()
+    out.add_argument("--rerun-save", type=Path, default=None, help="write a Rerun .rrd file")
+    out.add_argument("--rerun-connect", default=None, metavar="URL", help="stream to a viewer")
+    p.add_argument("--decision-log", type=Path, default=None, help="write the decision log")
+    p.add_argument("--prefix", default=None, help="key prefix (default hp)")
+    p.add_argument("--instance", default=None, help="instance name (default HOST-PID)")
+    p.add_argument("--scenes", default=None, metavar="KEYEXPR", help="scenes to serve (default *)")
+    p.add_argument("--detector", choices=("cusum", "bayes"), default=None, help="online detector")
+    p.add_argument("--policy", choices=("hybrid", "e2e", "plan"), default=None, help="switching")
+    p.add_argument("--switch-back-frames", type=int, default=None, help="frames to regain e2e")
+    add_zenoh_arguments(p)
+    p.set_defaults(run=run)
+
+
+def serve_config(args: argparse.Namespace):  # noqa: ANN201 (ServeConfig, imported lazily)
+    from service.daemon import ServeConfig
+
+    try:
+        config = ServeConfig()
+        if args.config is not None:
+            try:
+                doc = json.loads(args.config.read_text())
+            except OSError as exc:
+                raise CliError(f"--config {args.config}: {exc.strerror}") from None
+            except json.JSONDecodeError as exc:
+                raise CliError(f"--config {args.config}: not JSON: {exc}") from None
+            config = ServeConfig.from_json(doc, str(args.config))
+        overrides = {k: getattr(args, k) for k in SETTINGS if getattr(args, k) is not None}
+        return replace(config, **overrides)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+def run(args: argparse.Namespace) -> int:
+    from service.daemon import Service
+    from service.models import ensure_models
+
+    config = serve_config(args)
+    for path in (args.rerun_save, args.decision_log):
+        if path is not None and not path.parent.is_dir():
+            raise CliError(f"{path}: folder {path.parent} does not exist")
+    try:
+        models = ensure_models(args.models, args.work)
+    except (ValueError, OSError) as exc:
+        raise CliError(f"--models {args.models}: {exc}") from None
+    rerun = None
+    if args.rerun_save is not None or args.rerun_connect is not None:
+        from service.rerun_log import RerunLog
+
+        try:
+            rerun = RerunLog(save_path=args.rerun_save, connect_url=args.rerun_connect)
+        except (ValueError, OSError) as exc:
+            raise CliError(str(exc)) from None
+    session = open_session(args)
+    try:
+        service = Service(session, models, config, rerun, args.decision_log).start()
+        status = service.run_until_signal()
+    finally:
+        session.close()
+    print(
+        f"serve: {status['frames_in']} frames in, {status['frames_predicted']} predicted, "
+        f"{status['frames_skipped']} skipped, rejected {status['rejected'] or 'none'}, "
+        f"{status['switches']} switches to the planner",
+        file=sys.stderr,
+    )
+    return 0

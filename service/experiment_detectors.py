@@ -1,0 +1,231 @@
+"""The detector rows of the paper's tables (issue 4), added to run_experiment's.
+
+Every detector is fitted on the training split only: its inputs are the social
+LSTM's predictions of the training samples, the ensemble's member predictions
+and the observed futures, and the labels are the training switch cases (e2e
+ADE > training mean + 2 std). The same label threshold marks the validation
+and test switch cases. Rows (detectors.evaluation): accuracy, hybrid ADE/FDE,
+delay-aware hybrid ADE/FDE, switch delay, detection and false-alarm rates.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from detectors.base import (
+    Decisions,
+    Detector,
+    DetectorInputs,
+    combine_first,
+    switch_labels,
+    switch_threshold_m,
+)
+from detectors.ensemble import EnsembleDetector
+from detectors.evaluation import SplitOutcome, detector_row, oracle_decisions
+from detectors.online import BayesWindow, OnlineConfig, OnlineDetector
+from predictors.prediction import ade_m
+from replay.samples import Observed, sample_fingerprint
+from replay.splits import ExperimentData, noisy_observations
+from replay.types import Sample
+
+ENSEMBLE_MEMBERS = 5
+COMBINATION = ("classifier", "cusum")  # fire at the first of these
+
+
+def _log(stream: TextIO | None, text: str) -> None:
+    if stream is not None:
+        print(text, file=stream, flush=True)
+
+
+def trained_ensemble(
+    path: Path, data: ExperimentData, lstm: Any, quick: bool, seed: int, log: TextIO | None
+) -> Any:
+    """The e2e LSTM plus ENSEMBLE_MEMBERS - 1 more members trained on the same
+    split with their own seeds, stacked; cached like the LSTM."""
+    from predictors.batch import batch_from_samples
+    from predictors.ensemble import member_seeds, stack_members
+    from predictors.model_io import ModelFileError, load_model, save_model
+    from predictors.training import DEFAULT_TRAIN, QUICK_TRAIN, train_lstm_on_batches
+
+    fingerprint = sample_fingerprint(data.train)
+    if path.exists():
+        try:
+            model, meta = load_model(path)
+            if meta.data_fingerprint == fingerprint and model.members == ENSEMBLE_MEMBERS:
+                _log(log, f"reusing {path}")
+                return model
+        except ModelFileError as exc:
+            _log(log, f"retraining the ensemble: {exc}")
+    schedule = replace(QUICK_TRAIN, max_epochs=10) if quick else DEFAULT_TRAIN
+    _log(log, f"training {ENSEMBLE_MEMBERS - 1} more ensemble members ...")
+    train_batch = batch_from_samples(data.train, lstm.config.inputs)
+    val_batch = batch_from_samples(data.val, lstm.config.inputs)
+    seeds = member_seeds(seed, ENSEMBLE_MEMBERS)[1:]
+    members = [lstm]
+    for j, member_seed in enumerate(seeds):
+        model, _ = train_lstm_on_batches(
+            train_batch,
+            val_batch,
+            lstm.config,
+            member_seed,
+            schedule,
+            log if log is not None else False,
+            fingerprint=fingerprint,
+            normalisation=lstm.normalisation,
+            label=f"ensemble {j + 2}/{ENSEMBLE_MEMBERS}",
+        )
+        members.append(model)
+    stacked = stack_members(members)
+    save_model(path, stacked, data_fingerprint=fingerprint, seeds=[seed, *seeds])
+    return stacked
+
+
+@dataclass(frozen=True)
+class DetectorSpec:
+    """A row: its name and how to make the fitted detector (from training inputs,
+    labels and the model cache folder)."""
+
+    name: str
+    make: Callable[[DetectorInputs, np.ndarray, Path], Detector]
+
+
+def _fitted(detector: Detector) -> Callable[[DetectorInputs, np.ndarray, Path], Detector]:
+    def make(train: DetectorInputs, switch: np.ndarray, cache: Path) -> Detector:
+        detector.fit(train, switch)
+        return detector
+
+    return make
+
+
+def _cached(kind: str, seed: int) -> Callable[[DetectorInputs, np.ndarray, Path], Detector]:
+    """The GAN or the classifier, fitted once per training split and e2e model
+    (the key hashes the samples and the e2e predictions of them) and cached."""
+
+    def make(train: DetectorInputs, switch: np.ndarray, cache: Path) -> Detector:
+        from detectors.classifier import ClassifierDetector
+        from detectors.gan import GanDetector
+
+        cls: type[GanDetector] | type[ClassifierDetector] = (
+            GanDetector if kind == "gan" else ClassifierDetector
+        )
+        path = cache / f"{kind}.pt"
+        digest = hashlib.sha256(np.ascontiguousarray(train.e2e.mean_xy_m).tobytes())
+        fingerprint = f"{sample_fingerprint(train.samples)}-{digest.hexdigest()[:16]}"
+        if path.exists():
+            try:
+                cached = cls.load(path)
+                if cached.data_fingerprint == fingerprint:
+                    return cached
+            except ValueError:
+                pass
+        detector = cls(seed=seed)
+        detector.fit(train, switch)
+        detector.save(path, data_fingerprint=fingerprint)
+        return detector
+
+    return make
+
+
+def detector_specs(seed: int) -> list[DetectorSpec]:
+    return [
+        DetectorSpec("ensemble", _fitted(EnsembleDetector())),
+        DetectorSpec("gan", _cached("gan", seed)),
+        DetectorSpec("classifier", _cached("classifier", seed)),
+        DetectorSpec("bayes30", _fitted(BayesWindow(30))),
+        DetectorSpec("bayes5", _fitted(BayesWindow(5))),
+        DetectorSpec("bayes_inc", _fitted(OnlineDetector(OnlineConfig(statistic="bayes")))),
+        DetectorSpec("cusum", _fitted(OnlineDetector(OnlineConfig(statistic="cusum")))),
+    ]
+
+
+def observations(samples: Sequence[Sample], noisy: bool, seed: int) -> list[Observed]:
+    """What the online detectors and later predictions see after each sample's
+    current frame: noisy in experiment III's test split, recorded otherwise."""
+    if noisy:
+        return noisy_observations(samples, seed)
+    return [Observed.recorded(s) for s in samples]
+
+
+@dataclass(frozen=True, eq=False)
+class DetectorResults:
+    rows: list[dict[str, Any]]
+    decisions: dict[str, dict[str, Decisions]]  # method -> split -> decisions
+    splits: dict[str, SplitOutcome]
+    label_threshold_m: float
+
+
+def detector_results(
+    data: ExperimentData,
+    lstm: Any,
+    ensemble: Any,
+    planner: Any,
+    cache: Path,
+    seed: int,
+    log: TextIO | None = sys.stderr,
+    plan_means: dict[str, np.ndarray] | None = None,
+) -> DetectorResults:
+    """Fit every detector on the training split, decide on validation and test,
+    and score them (module docstring). `plan_means` reuses the planner's
+    predictions of the validation and test samples where already made."""
+    noisy_test = data.experiment == 3
+    inputs: dict[str, DetectorInputs] = {}
+    observed: dict[str, list[Observed]] = {}
+    for split, samples in (("train", data.train), ("val", data.val), ("test", data.test)):
+        observed[split] = observations(samples, noisy_test and split == "test", seed + 5)
+        inputs[split] = DetectorInputs(
+            samples,
+            lstm.predict_samples(samples),
+            np.stack([o.target_xy_m for o in observed[split]]),
+            ensemble.predict_members_samples(samples),
+        )
+    train_truth = np.stack([s.future_xy_m for s in data.train])
+    threshold = switch_threshold_m(ade_m(inputs["train"].e2e, train_truth))
+    train_switch = switch_labels(inputs["train"], threshold)
+    splits: dict[str, SplitOutcome] = {}
+    for split in ("val", "test"):
+        split_samples = inputs[split].samples
+        plan = (plan_means or {}).get(split)
+        if plan is None:
+            plan = np.asarray(planner.predict(split_samples).mean_xy_m)
+        splits[split] = SplitOutcome(
+            split_samples,
+            observed[split],
+            np.stack([s.future_xy_m for s in split_samples]),
+            inputs[split].e2e.mean_xy_m,
+            plan,
+            switch_labels(inputs[split], threshold),
+            planner,
+        )
+    _log(
+        log,
+        f"switch cases: ADE > {threshold:.3f} m; train {train_switch.mean():.1%}, "
+        + ", ".join(f"{k} {v.switch.mean():.1%}" for k, v in splits.items()),
+    )
+    decisions: dict[str, dict[str, Decisions]] = {}
+    for spec in detector_specs(seed):
+        started = time.perf_counter()
+        detector = spec.make(inputs["train"], train_switch, cache)
+        decisions[spec.name] = {split: detector.decide(inputs[split]) for split in splits}
+        _log(log, f"{spec.name}: {time.perf_counter() - started:.1f} s")
+    combined = "+".join(COMBINATION)
+    decisions[combined] = {
+        split: combine_first([decisions[name][split] for name in COMBINATION]) for split in splits
+    }
+    decisions["oracle"] = {split: oracle_decisions(outcome) for split, outcome in splits.items()}
+    rows = []
+    for name, per_split in decisions.items():
+        started = time.perf_counter()
+        row = detector_row(name, per_split, splits)
+        if name == "oracle":
+            row.update({k: None for k in row if k.endswith("_acc")})
+        rows.append(row)
+        _log(log, f"{name} rows: {time.perf_counter() - started:.1f} s")
+    return DetectorResults(rows, decisions, splits, threshold)

@@ -1,0 +1,282 @@
+"""The prediction service over real Zenoh sessions on loopback (multicast
+scouting off, a free port per test): end to end, forced failures switching to
+the planner, bad input, status, and SIGTERM flushing (the CLI in a subprocess)."""
+
+from __future__ import annotations
+
+import dataclasses
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from replay.publisher import ReplayPublisher, ReplayScene, synthetic_scene
+from replay.wire import decode_pred, encode_obs, keys, status_key
+from service.daemon import ServeConfig, Service
+from service.decision_log import read_decision_log, unpack_array
+from service.models import load_models
+from service.zenoh_session import free_port, loopback_config
+
+TIMEOUT_S = 20.0
+
+
+@pytest.fixture(scope="module")
+def scene() -> ReplayScene:
+    return synthetic_scene("merge", 0.4, seed=3, warmup_s=40.0)
+
+
+@pytest.fixture()
+def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+    port = free_port()
+    server = zenoh.open(loopback_config(port, listen=True))
+    client = zenoh.open(loopback_config(port, listen=False))
+    yield server, client
+    client.close()
+    server.close()
+
+
+class Probe:
+    """Collects the prediction and status messages a client session receives."""
+
+    def __init__(self, session: zenoh.Session, instance: str) -> None:
+        self.preds: queue.Queue = queue.Queue()
+        self.status: queue.Queue = queue.Queue()
+        self._subs = [
+            session.declare_subscriber(
+                "hp/*/pred", lambda s: self.preds.put(decode_pred(s.payload.to_bytes()))
+            ),
+            session.declare_subscriber(
+                status_key("hp", instance),
+                lambda s: self.status.put(msgpack.unpackb(s.payload.to_bytes())),
+            ),
+        ]
+
+    def pred(self) -> object:
+        return self.preds.get(timeout=TIMEOUT_S)
+
+    def all_preds(self) -> list:
+        out = []
+        while not self.preds.empty():
+            out.append(self.preds.get_nowait())
+        return out
+
+
+def _service(session: zenoh.Session, models_dir: Path) -> Service:
+    config = ServeConfig(instance="test-1", status_period_s=0.2)
+    return Service(session, load_models(models_dir), config, log=None)
+
+
+def test_a_replay_is_predicted_end_to_end(
+    sessions: tuple[zenoh.Session, zenoh.Session],
+    scene: ReplayScene,
+    service_models_dir: Path,
+    tmp_path: Path,
+) -> None:
+    server, client = sessions
+    log_path = tmp_path / "decisions.msgpack"
+    service = Service(
+        server,
+        load_models(service_models_dir),
+        ServeConfig(instance="test-1", status_period_s=0.2),
+        decision_log_path=log_path,
+        log=None,
+    ).start()
+    probe = Probe(client, "test-1")
+    alive: queue.Queue = queue.Queue()
+    token_sub = client.liveliness().declare_subscriber(
+        status_key("hp", "test-1"), lambda s: alive.put((str(s.key_expr), s.kind)), history=True
+    )
+    assert alive.get(timeout=TIMEOUT_S) == (status_key("hp", "test-1"), zenoh.SampleKind.PUT)
+    stats = ReplayPublisher(client, scene, speed=4.0).run(wait_for_subscriber_s=5.0)
+    first = probe.pred()
+    deadline = time.monotonic() + TIMEOUT_S
+    while service.status()["frames_in"] < stats.frames_sent and time.monotonic() < deadline:
+        time.sleep(0.05)
+    status = service.stop()
+    assert alive.get(timeout=TIMEOUT_S)[1] == zenoh.SampleKind.DELETE  # the token is withdrawn
+    token_sub.undeclare()
+    preds = [first, *probe.all_preds()]
+    assert status["frames_in"] == stats.frames_sent  # nothing lost
+    assert status["frames_predicted"] + status["frames_skipped"] == stats.frames_sent
+    assert status["rejected"] == {}
+    assert len(preds) == status["frames_predicted"] > stats.frames_sent // 2
+    frames = [p.frame for p in preds]
+    assert frames == sorted(frames) and len(set(frames)) == len(frames)
+    for pred in preds:
+        assert pred.t_send_ns <= pred.t_recv_ns <= pred.t_pub_ns
+        assert set(pred.sources) <= {"e2e", "plan", "cv"}
+        assert np.all(np.isfinite(pred.mean_xy_m)) and np.all(pred.std_xy_m > 0)
+        assert {"tracks", "detector", "lstm", "planner", "queue"} <= set(pred.stages_ms)
+    sources = [s for p in preds for s in p.sources]
+    assert sources.count("e2e") > sources.count("cv") > 0  # new agents start on cv
+    # Every agent's published mean starts where it is now: within a few metres.
+    index = {scene.frame_id(0, i): i for i in range(len(scene))}
+    for pred in preds[::10]:
+        obs = scene.obs(0, index[pred.frame])
+        where = {a: i for i, a in enumerate(obs.ids)}
+        now = np.stack([obs.xy_m[where[a]] for a in pred.ids])
+        assert np.all(np.hypot(*(pred.mean_xy_m[:, 0] - now).T) < 3.0)
+    statuses = []
+    while not probe.status.empty():
+        statuses.append(probe.status.get_nowait())
+    assert statuses and statuses[-1]["frames_in"] == stats.frames_sent
+    assert statuses[-1]["latency_ms"]["lstm"]["p50"] > 0
+    records = list(read_decision_log(log_path))
+    assert records[0]["kind"] == "header" and records[-1]["kind"] == "end"
+    logged = [r for r in records if r["kind"] == "frame"]
+    assert [r["frame"] for r in logged] == frames
+    np.testing.assert_allclose(unpack_array(logged[-1]["mean"]), preds[-1].mean_xy_m)
+
+
+def _veering(scene: ReplayScene, track_index: int, start_row: int) -> ReplayScene:
+    """The scene with one agent leaving its route sideways at 4 m/s from a row on."""
+    tracks = list(scene.tracks)
+    t = tracks[track_index]
+    heading = t.velocity_mps[start_row] / max(np.hypot(*t.velocity_mps[start_row]), 1e-6)
+    side = np.array([-heading[1], heading[0]])
+    drift = np.clip(np.arange(len(t)) - start_row, 0, None)[:, None] * 0.4 * side
+    tracks[track_index] = dataclasses.replace(t, xy_m=t.xy_m + drift)
+    return ReplayScene(scene.name, scene.road_map, tracks, scene.ids, scene.routes)
+
+
+def test_a_failing_prediction_switches_that_agent_to_the_planner(
+    sessions: tuple[zenoh.Session, zenoh.Session], scene: ReplayScene, service_models_dir: Path
+) -> None:
+    server, client = sessions
+    longest = int(np.argmax([len(t) for t in scene.tracks]))
+    veer_row = 25
+    veering = _veering(scene, longest, veer_row)
+    agent = int(scene.ids[longest])
+    veer_frame = int(scene.tracks[longest].frame_ids[veer_row])
+    service = _service(server, service_models_dir).start()
+    probe = Probe(client, "test-1")
+    ReplayPublisher(client, veering, speed=3.0).run(wait_for_subscriber_s=5.0)
+    probe.pred()
+    time.sleep(0.5)
+    status = service.stop()
+    preds = probe.all_preds()
+    mine = [(p.frame, p.sources[p.ids.index(agent)], p) for p in preds if agent in p.ids]
+    on_plan = [(f, p) for f, src, p in mine if src == "plan"]
+    assert status["switches"] >= 1 and on_plan, "the veering agent never reached the planner"
+    first_plan_frame = on_plan[0][0]
+    assert veer_frame < first_plan_frame <= veer_frame + 15  # caught within 1.5 s
+    before = [src for f, src, _ in mine if f < veer_frame]
+    assert before.count("plan") <= len(before) // 10  # hardly ever on the planner before
+    _, pred = on_plan[0]
+    i = pred.ids.index(agent)
+    assert pred.switched[i] and pred.since_frame[i] == first_plan_frame
+    assert np.all(np.isfinite(pred.mean_xy_m[i])) and np.all(pred.std_xy_m[i] > 0)
+
+
+def test_bad_input_is_rejected_by_reason_and_the_service_goes_on(
+    sessions: tuple[zenoh.Session, zenoh.Session], scene: ReplayScene, service_models_dir: Path
+) -> None:
+    server, client = sessions
+    service = _service(server, service_models_dir).start()
+    probe = Probe(client, "test-1")
+    k = keys("hp", scene.name)
+    map_pub = client.declare_queryable(
+        k.map, lambda q: q.reply(k.map, _map_payload(scene)), complete=True
+    )
+    obs_pub = client.declare_publisher(k.obs, reliability=zenoh.Reliability.RELIABLE)
+    deadline = time.monotonic() + TIMEOUT_S
+    while not obs_pub.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.02)
+    good = [scene.obs(0, i) for i in range(12)]
+    payloads = [
+        encode_obs(good[0]),
+        b"\xc1 not msgpack",
+        msgpack.packb({"v": 1, "kind": "obs"}),
+        msgpack.packb({"v": 99, "kind": "obs", "scene": scene.name, "frame": 1}),
+        b"\x00" * (9 << 20),  # over the size limit
+        encode_obs(good[0]),  # duplicate frame
+        encode_obs(good[1]),
+        encode_obs(dataclasses.replace(good[1], frame=good[1].frame)),
+    ]
+    for payload in payloads:
+        obs_pub.put(payload)
+    other = client.declare_publisher(keys("hp", "nowhere").obs)
+    other.put(encode_obs(dataclasses.replace(good[2], scene="nowhere")))
+    time.sleep(0.3)
+    obs_pub.put(encode_obs(good[0]))  # out of order now
+    obs_pub.put(encode_obs(good[3]))  # valid again
+    probe.pred()
+    while service.status()["frames_predicted"] < 3 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    status = service.stop()
+    map_pub.undeclare()
+    assert status["rejected"].get("malformed", 0) == 1
+    assert status["rejected"].get("schema", 0) + status["rejected"].get("version", 0) == 2
+    assert status["rejected"].get("too_large", 0) == 1
+    assert status["rejected"].get("duplicate_frame", 0) == 2
+    assert status["rejected"].get("out_of_order", 0) == 1
+    assert status["rejected"].get("unknown_scene", 0) == 1
+    assert status["frames_predicted"] >= 3  # frames 0, 1 and 3 of the scene
+
+
+def _map_payload(scene: ReplayScene) -> bytes:
+    from replay.wire import encode_map
+
+    return encode_map(scene.map_frame())
+
+
+def test_sigterm_flushes_the_recording_and_the_decision_log(
+    scene: ReplayScene, service_models_dir: Path, tmp_path: Path
+) -> None:
+    port = free_port()
+    rrd, log_path = tmp_path / "serve.rrd", tmp_path / "decisions.msgpack"
+    serve = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "serve",
+            "--models",
+            str(service_models_dir),
+            "--rerun-save",
+            str(rrd),
+            "--decision-log",
+            str(log_path),
+            "--instance",
+            "sig-1",
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+        ],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        client = zenoh.open(loopback_config(port, listen=False))
+        got_pred = threading.Event()
+        sub = client.declare_subscriber("hp/*/pred", lambda s: got_pred.set())
+        publisher = ReplayPublisher(client, scene, speed=3.0)
+        stop = threading.Event()
+        thread = threading.Thread(target=publisher.run, args=(stop, 15.0))
+        thread.start()
+        assert got_pred.wait(60.0), "no prediction from the serve process"
+        serve.send_signal(signal.SIGTERM)
+        _, err = serve.communicate(timeout=60)
+        stop.set()
+        thread.join()
+        sub.undeclare()
+        client.close()
+    finally:
+        if serve.poll() is None:
+            serve.kill()
+    assert serve.returncode == 0, err
+    assert rrd.exists() and not list(tmp_path.glob(".*part"))
+    rerun = Path(sys.executable).with_name("rerun")
+    verify = subprocess.run([str(rerun), "rrd", "verify", str(rrd)], capture_output=True)
+    assert verify.returncode == 0, verify.stderr
+    records = list(read_decision_log(log_path))
+    assert records[-1]["kind"] == "end" and records[-1]["frames"] >= 1
+    assert "predicted" in err
