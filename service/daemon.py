@@ -53,7 +53,7 @@ from replay.wire import (
     scene_of,
     status_key,
 )
-from service.decision_log import DecisionLog, pack_array
+from service.decision_log import DecisionLog, frame_record
 from service.models import ServiceModels
 from service.pipeline import FrameResult, Pipeline, PolicyConfig
 
@@ -377,30 +377,7 @@ class Service:
         if self.rerun is not None:
             self._log_rerun(obs, result, events)
         if self.decisions is not None:
-            other = np.array([src != "e2e" for src in pred.sources], dtype=bool)
-            other &= np.isfinite(result.e2e_mean_xy_m[:, 0, 0])
-            self.decisions.frame(
-                {
-                    "scene": obs.scene,
-                    "frame": obs.frame,
-                    "t_data_ms": obs.t_data_ms,
-                    "t_send_ns": obs.t_send_ns,
-                    "t_recv_ns": pred.t_recv_ns,
-                    "t_pub_ns": t_pub,
-                    "ids": list(obs.ids),
-                    "source": list(pred.sources),
-                    "score": pack_array(pred.score),
-                    "since_frame": list(pred.since_frame),
-                    "mean": pack_array(pred.mean_xy_m),
-                    "e2e_ids": [obs.ids[i] for i in np.flatnonzero(other)],
-                    "e2e_mean": pack_array(result.e2e_mean_xy_m[other]),
-                    "switches": [
-                        [s.agent_id, s.to_source, s.score, s.detector_steps]
-                        for s in result.switches
-                    ],
-                    "stages_ms": dict(pred.stages_ms),
-                }
-            )
+            self.decisions.frame(frame_record(obs, result, pred, t_pub))
 
     def _log_rerun(self, obs: ObsFrame, result: FrameResult, events: tuple[str, ...]) -> None:
         from service.rerun_log import FrameLog

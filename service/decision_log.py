@@ -24,23 +24,51 @@ import os
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, BinaryIO, Final
+from typing import TYPE_CHECKING, Any, BinaryIO, Final
 
 import msgpack
 import numpy as np
 
-from replay.arrays import FloatArray
+if TYPE_CHECKING:
+    from replay.wire import ObsFrame, PredFrame
+    from service.pipeline import FrameResult
 
 LOG_VERSION: Final = 1
 
 
-def pack_array(a: FloatArray) -> dict[str, Any]:
+def pack_array(a: np.ndarray) -> dict[str, Any]:
     arr = np.ascontiguousarray(a, dtype="<f4")
     return {"shape": list(arr.shape), "data": arr.tobytes()}
 
 
 def unpack_array(doc: dict[str, Any]) -> np.ndarray:
     return np.frombuffer(doc["data"], dtype="<f4").reshape(doc["shape"])
+
+
+def frame_record(
+    obs: ObsFrame, result: FrameResult, pred: PredFrame, t_pub_ns: int
+) -> dict[str, Any]:
+    """The frame record (module docstring) of one processed frame: `pred` is the
+    message as published (its stages_ms complete), `t_pub_ns` its publish time."""
+    other = np.array([src != "e2e" for src in pred.sources], dtype=bool)
+    other &= np.isfinite(result.e2e_mean_xy_m[:, 0, 0])
+    return {
+        "scene": obs.scene,
+        "frame": obs.frame,
+        "t_data_ms": obs.t_data_ms,
+        "t_send_ns": obs.t_send_ns,
+        "t_recv_ns": pred.t_recv_ns,
+        "t_pub_ns": t_pub_ns,
+        "ids": list(obs.ids),
+        "source": list(pred.sources),
+        "score": pack_array(pred.score),
+        "since_frame": list(pred.since_frame),
+        "mean": pack_array(pred.mean_xy_m),
+        "e2e_ids": [obs.ids[i] for i in np.flatnonzero(other)],
+        "e2e_mean": pack_array(result.e2e_mean_xy_m[other]),
+        "switches": [[s.agent_id, s.to_source, s.score, s.detector_steps] for s in result.switches],
+        "stages_ms": dict(pred.stages_ms),
+    }
 
 
 class DecisionLog:
