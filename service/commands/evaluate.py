@@ -1,0 +1,119 @@
+"""`hybrid-predict evaluate`: decision logs of the service joined with the
+recordings that were replayed to it (service.evaluate)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from service.cli import CliError, HelpFormatter
+
+DESCRIPTION = """\
+Join decision logs (serve --decisions LOG) with the track files that were
+replayed to the service and report, per log: ADE / FDE of what was published,
+overall and by source (e2e, plan, cv); the share of agent-frames on each
+source; the e2e ADE and how many e2e predictions were bad; the switch delay
+distribution (frames and ms from an agent's first bad e2e prediction to its
+switch to the planner), missed episodes and false switches. Give the logs of a
+hybrid, an e2e-only and a plan-only run of the same file for one table.
+
+Ids and frames are matched as `hybrid-predict replay FILE` publishes them
+(scene = the file's stem; a single FILE and a single-scene log are paired
+whatever the names; --loop passes map back to the recording). Only
+agent-frames whose 30 future positions are all recorded are scored; the others
+are counted as excluded.
+
+Definitions (service/evaluate.py):
+  bad           e2e ADE > --bad-ade-m, by default the models' switch threshold
+                in the log header (training mean + 2 std)
+  episode       opens at an agent's first bad e2e prediction while it is
+                published from e2e (frame f0); later bad ones extend it
+  delay         switch frame - f0 (>= 1 frame; x 100 ms), if the switch comes
+                within 30 frames of the episode's last bad prediction; else the
+                episode is missed (open: the log ended first)
+  false switch  a switch to the planner with none of the agent's judged e2e
+                predictions of the 30 frames before it bad
+
+A LOG.part (the service did not close it) is evaluated up to its last whole
+record, with a warning. --json prints the whole report; --out DIR also writes
+DIR/evaluation.json.
+
+examples:
+  hybrid-predict evaluate --decisions runs/hybrid.log --tracks data/merge/vehicle_tracks_000.csv
+  hybrid-predict evaluate --decisions hybrid.log e2e.log plan.log \\
+      --tracks data/merge/vehicle_tracks_000.csv --out runs/eval
+  hybrid-predict evaluate --decisions run.log --tracks a.csv b.csv --bad-ade-m 2.0 --json
+"""
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "evaluate",
+        help="ADE/FDE, source shares, switch delays and false switches of decision logs",
+        description=DESCRIPTION,
+        formatter_class=HelpFormatter,
+    )
+    parser.add_argument(
+        "--decisions",
+        nargs="+",
+        type=Path,
+        required=True,
+        metavar="LOG",
+        help="decision logs (serve --decisions), one table row each",
+    )
+    parser.add_argument(
+        "--tracks",
+        nargs="+",
+        type=Path,
+        required=True,
+        metavar="FILE",
+        help="the INTERACTION track files that were replayed",
+    )
+    parser.add_argument(
+        "--bad-ade-m",
+        type=float,
+        default=None,
+        metavar="M",
+        help="an e2e prediction is bad above this ADE (default: the log header's threshold)",
+    )
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    parser.add_argument(
+        "--out", type=Path, default=None, metavar="DIR", help="write DIR/evaluation.json"
+    )
+    parser.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.bad_ade_m is not None and not 0 < args.bad_ade_m < float("inf"):
+        raise CliError(f"--bad-ade-m must be > 0, got {args.bad_ade_m:g}")
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        raise CliError(f"--out {args.out}: exists and is not a folder")
+    for path in args.tracks:
+        if not path.is_file():
+            raise CliError(f"--tracks {path}: no such file")
+
+    from replay.maps import atomic_write_text
+    from service.commands.replay import _file_scene_names
+    from service.evaluate import EvaluationError, evaluate, format_table, load_track_scene
+
+    names = _file_scene_names(list(args.tracks))
+    try:
+        tracks = [load_track_scene(p, n) for p, n in zip(args.tracks, names)]
+        report = evaluate(args.decisions, tracks, args.bad_ade_m)
+    except EvaluationError as exc:
+        raise CliError(str(exc)) from None
+    for log in report["logs"]:
+        for warning in log["warnings"]:
+            print(f"hybrid-predict evaluate: warning: {warning}", file=sys.stderr)
+    text = json.dumps(report, indent=1)
+    if args.out is not None:
+        target = args.out / "evaluation.json"
+        try:
+            atomic_write_text(target, text + "\n")
+        except OSError as exc:
+            raise CliError(f"--out {args.out}: cannot write {target.name} ({exc})") from None
+        print(f"wrote {target}", file=sys.stderr)
+    print(text if args.json else format_table(report))
+    return 0

@@ -1,0 +1,617 @@
+"""Offline evaluation of decision logs (service.decision_log) against the
+recordings that were replayed to the service (`hybrid-predict evaluate`).
+
+Join. A frame record (scene, frame, wire ids) is placed in a track file's
+ReplayScene (replay.publisher: the same wire ids, case shifts and --loop
+offsets as `hybrid-predict replay FILE`): pass p = (frame - first) // span,
+the first pass's frame = frame - p * span and its agent id = id - p * L (L the
+scene's id stride). The agent-frame's ground truth is `ReplayScene.truth`, the
+next FUTURE_FRAMES recorded positions of that pass. An agent-frame is
+- *joined* when its frame and agent are in the recording;
+- *evaluated* when, moreover, its whole future is recorded (30 consecutive
+  frames after it); only evaluated agent-frames enter ADE / FDE, the others are
+  counted as excluded.
+Log scenes are matched to track files by name (the file's stem, as `replay`
+names scenes); with a single track file and a log of a single scene they are
+paired whatever the names (a replay run with --scene). A log scene without a
+track file is skipped with a warning; a log of which nothing joins is an
+error, and so is one whose published predictions are, one step ahead, a median
+MISMATCH_STEP_M or more from the recorded positions (the wrong file with
+colliding ids and frames).
+
+Per log:
+- ADE / FDE of what was published, overall and by source (e2e, plan, cv), over
+  the evaluated agent-frames; the share of each source among the joined ones.
+- The e2e prediction of an agent-frame: the published mean where the source is
+  e2e, else the log's e2e_mean row (absent for cv agents). It is *bad* when its
+  ADE exceeds the threshold: the models' switch_threshold_m in the log header
+  (the training mean + 2 std, detectors.base.switch_threshold_m) unless one is
+  given. Predictions without a whole recorded future are not judged.
+- Episodes, per agent (scene, wire id): an episode opens at a frame f0 where the
+  agent is published from e2e and its e2e prediction is bad; later bad e2e
+  predictions while on e2e extend it (last bad frame fl). It ends
+  - *switched* at the agent's first switch to the planner at fs > f0 with
+    fs <= fl + H (H = FUTURE_FRAMES: until then some bad prediction is still
+    outstanding); delay = fs - f0 frames, x 100 ms (so at least 1 frame: the
+    first observation after f0 is at f0 + 1);
+  - *missed* once a logged frame of the agent passes fl + H without a switch
+    (a later bad prediction on e2e then opens a new episode);
+  - *missed* too when the agent's last logged frame is fl + H or later;
+  - *open* when the agent's log ends before fl + H (the log ended, or frames
+    were skipped; counted apart from missed).
+- Switches to the planner (switch records, plus any e2e -> plan turn of the
+  published source without one): *true* when at least one of the agent's judged
+  e2e predictions made in [fs - H, fs - 1] (those still outstanding, on which
+  the detector could have had evidence) is bad, *false* when some were judged
+  and none is bad, *unjudged* when none could be judged. Under the plan policy
+  every agent switches at once, so its switches are mostly "false" by design.
+
+A log named *.part (the service did not close it: still running or crashed) is
+evaluated up to its last whole record, with a warning and "complete": false.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+
+from predictors.prediction import ade_m, fde_m
+from replay.publisher import ReplayScene, scene_from_source
+from replay.sources import load_source
+from replay.types import FRAME_PERIOD_MS, FUTURE_FRAMES
+from service.decision_log import read_decision_log, unpack_array
+
+REPORT_VERSION: Final = 1
+HORIZON: Final = FUTURE_FRAMES
+MISMATCH_STEP_M: Final = 10.0
+SOURCES: Final = ("e2e", "plan", "cv")
+VERDICTS: Final = ("true", "false", "unjudged")
+
+
+class EvaluationError(ValueError):
+    """An input that cannot be evaluated; the message names the file."""
+
+
+@dataclass(frozen=True, eq=False)
+class TrackScene:
+    """A track file as the replay publishes it, and where its frames lie."""
+
+    path: Path
+    name: str
+    scene: ReplayScene
+    index_of_offset: dict[int, int] = field(repr=False)
+
+    def locate(self, frame: int) -> tuple[int, int] | None:
+        """(pass, frame index) of a wire frame id, or None if not in the recording."""
+        offset = frame - self.scene.first_frame
+        if offset < 0:
+            return None
+        loop, offset = divmod(offset, self.scene.span)
+        index = self.index_of_offset.get(offset)
+        return None if index is None else (loop, index)
+
+
+def load_track_scene(path: Path, name: str) -> TrackScene:
+    """The scene `hybrid-predict replay PATH` publishes (scene name `name`)."""
+    from replay.interaction import TrackFileError
+    from replay.maps import MapFileError
+
+    try:
+        scene = scene_from_source(load_source(path), name)
+    except (TrackFileError, MapFileError) as exc:
+        raise EvaluationError(str(exc)) from None
+    except OSError as exc:
+        raise EvaluationError(f"{path}: cannot read it ({exc.strerror or exc})") from None
+    except ValueError as exc:
+        raise EvaluationError(f"{path}: {exc}") from None
+    return TrackScene(Path(path), name, scene, {o: i for i, o in enumerate(scene.offsets)})
+
+
+# ------------------------------------------------------------------ reading a log
+
+
+@dataclass
+class _Joined:
+    """Per joined agent-frame scalars of one log (lists while reading)."""
+
+    scene: list[int] = field(default_factory=list)
+    agent: list[np.ndarray] = field(default_factory=list)
+    frame: list[np.ndarray] = field(default_factory=list)
+    source: list[np.ndarray] = field(default_factory=list)  # index into SOURCES, 3 other
+    ade: list[np.ndarray] = field(default_factory=list)  # published, NaN unless evaluated
+    fde: list[np.ndarray] = field(default_factory=list)
+    e2e_ade: list[np.ndarray] = field(default_factory=list)  # NaN: no e2e or not evaluated
+    e2e_fde: list[np.ndarray] = field(default_factory=list)
+    step1_m: list[np.ndarray] = field(default_factory=list)  # NaN where unknown
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        sizes = [len(a) for a in self.agent]
+        out: dict[str, np.ndarray] = {
+            "scene": np.repeat(np.asarray(self.scene, dtype=np.int64), sizes)
+        }
+        for name in ("agent", "frame", "source", "ade", "fde", "e2e_ade", "e2e_fde", "step1_m"):
+            parts = getattr(self, name)
+            out[name] = np.concatenate(parts) if parts else np.zeros(0)
+        for name in ("agent", "frame", "source"):
+            out[name] = out[name].astype(np.int64)
+        return out
+
+
+def _source_codes(sources: Sequence[str]) -> np.ndarray:
+    return np.array([SOURCES.index(s) if s in SOURCES else 3 for s in sources], dtype=np.int64)
+
+
+def _join_record(
+    rec: dict[str, Any], where: str, track: TrackScene, scene_index: int, out: _Joined
+) -> tuple[int, int]:
+    """Add one frame record's joined agent-frames to `out`; (logged, joined)."""
+    try:
+        ids = np.asarray(rec["ids"], dtype=np.int64)
+        sources = list(rec["source"])
+        mean = unpack_array(rec["mean"]).astype(np.float64)
+        e2e_ids = list(rec["e2e_ids"])
+        e2e_rows = unpack_array(rec["e2e_mean"]).astype(np.float64)
+        frame = int(rec["frame"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise EvaluationError(f"{where}: malformed frame record ({exc!r})") from None
+    n = len(ids)
+    if (
+        len(sources) != n
+        or mean.shape != (n, FUTURE_FRAMES, 2)
+        or e2e_rows.shape != (len(e2e_ids), FUTURE_FRAMES, 2)
+    ):
+        raise EvaluationError(f"{where}: frame {frame}: arrays disagree with the ids")
+    placed = track.locate(frame)
+    if placed is None or n == 0:
+        return n, 0
+    loop, index = placed
+    truth = track.scene.truth(loop, index)
+    row_of = {a: i for i, a in enumerate(truth.ids)}
+    rows = np.array([row_of.get(int(a), -1) for a in ids], dtype=np.int64)
+    keep = rows >= 0
+    if not keep.any():
+        return n, 0
+    code = _source_codes(sources)
+    e2e = np.full_like(mean, np.nan)
+    e2e[code == 0] = mean[code == 0]
+    where_id = {int(a): i for i, a in enumerate(ids)}
+    for j, agent in enumerate(e2e_ids):
+        i = where_id.get(int(agent))
+        if i is not None:
+            e2e[i] = e2e_rows[j]
+    ids, code, mean, e2e, rows = ids[keep], code[keep], mean[keep], e2e[keep], rows[keep]
+    future = truth.future_xy_m[rows].astype(np.float64)
+    valid = truth.future_valid[rows]
+    full = valid.all(axis=1)
+    nan = np.full(len(ids), np.nan)
+    ade, fde = nan.copy(), nan.copy()
+    e2e_ade, e2e_fde = nan.copy(), nan.copy()
+    if full.any():
+        ade[full], fde[full] = ade_m(mean[full], future[full]), fde_m(mean[full], future[full])
+        judged = full & np.isfinite(e2e[:, 0, 0])
+        if judged.any():
+            e2e_ade[judged] = ade_m(e2e[judged], future[judged])
+            e2e_fde[judged] = fde_m(e2e[judged], future[judged])
+    step1 = np.where(valid[:, 0], np.hypot(*(mean[:, 0] - future[:, 0]).T), np.nan)
+    out.scene.append(scene_index)
+    out.agent.append(ids)
+    out.frame.append(np.full(len(ids), frame, dtype=np.int64))
+    out.source.append(code)
+    out.ade.append(ade)
+    out.fde.append(fde)
+    out.e2e_ade.append(e2e_ade)
+    out.e2e_fde.append(e2e_fde)
+    out.step1_m.append(step1)
+    return n, int(keep.sum())
+
+
+def _match_scenes(
+    log_scenes: Sequence[str], tracks: Sequence[TrackScene]
+) -> tuple[dict[str, int], list[str]]:
+    """Log scene -> index into `tracks` (module docstring), and the unmatched."""
+    by_name = {t.name: i for i, t in enumerate(tracks)}
+    if len(tracks) == 1 and len(log_scenes) == 1:
+        return {log_scenes[0]: 0}, []
+    matched = {s: by_name[s] for s in log_scenes if s in by_name}
+    return matched, [s for s in log_scenes if s not in by_name]
+
+
+# ------------------------------------------------------------------ statistics
+
+
+def _mean(values: np.ndarray) -> float | None:
+    values = values[np.isfinite(values)]
+    return float(values.mean()) if values.size else None
+
+
+def distribution(values: Sequence[float] | np.ndarray) -> dict[str, float | int | None]:
+    """count, p50, p90, max, mean (None when empty)."""
+    a = np.asarray(values, dtype=np.float64)
+    if a.size == 0:
+        return {"count": 0, "p50": None, "p90": None, "max": None, "mean": None}
+    p50, p90 = np.percentile(a, [50, 90])
+    return {
+        "count": int(a.size),
+        "p50": float(p50),
+        "p90": float(p90),
+        "max": float(a.max()),
+        "mean": float(a.mean()),
+    }
+
+
+@dataclass
+class _Agent:
+    """One agent's rows in frame order."""
+
+    frames: np.ndarray
+    source: np.ndarray
+    bad: np.ndarray  # 1 bad, 0 good, -1 not judged / no e2e prediction
+
+
+@dataclass(frozen=True)
+class Episode:
+    """An agent's bad episode (module docstring): first and last bad e2e frame,
+    the switch frame (None unless switched) and the outcome."""
+
+    f0: int
+    last_bad: int
+    switch_frame: int | None
+    outcome: str  # "switched", "missed", "open"
+
+    @property
+    def delay_frames(self) -> int | None:
+        return None if self.switch_frame is None else self.switch_frame - self.f0
+
+
+def episodes_and_switches(
+    agent: _Agent, switch_frames: set[int], horizon: int = HORIZON
+) -> tuple[list[Episode], list[tuple[int, str]]]:
+    """One agent's episodes and its switches to the planner with their verdicts
+    ("true", "false", "unjudged"), in frame order (module docstring)."""
+    frames, source, bad = agent.frames, agent.source, agent.bad
+    plan = SOURCES.index("plan")
+    turned = {
+        int(frames[k])
+        for k in range(len(frames))
+        if source[k] == plan and (k == 0 or source[k - 1] != plan)
+    }
+    switches = sorted(set(switch_frames) | turned)
+    judged_frames = frames[bad >= 0]
+    bad_frames = frames[bad == 1]
+    verdicts: list[tuple[int, str]] = []
+    for fs in switches:
+        lo = np.searchsorted(judged_frames, fs - horizon)
+        hi = np.searchsorted(judged_frames, fs)  # made before fs
+        if hi == lo:
+            verdicts.append((fs, "unjudged"))
+        elif np.any((bad_frames >= fs - horizon) & (bad_frames < fs)):
+            verdicts.append((fs, "true"))
+        else:
+            verdicts.append((fs, "false"))
+    episodes: list[Episode] = []
+    opened: tuple[int, int] | None = None  # (f0, last bad)
+    pending = iter(switches)
+    next_switch = next(pending, None)
+    for k in range(len(frames)):
+        f = int(frames[k])
+        if opened is not None and f > opened[1] + horizon:
+            episodes.append(Episode(*opened, None, "missed"))
+            opened = None
+        while next_switch is not None and next_switch < f:
+            next_switch = next(pending, None)
+        if next_switch == f:
+            if opened is not None:
+                episodes.append(Episode(*opened, f, "switched"))
+                opened = None
+            next_switch = next(pending, None)
+        if source[k] == 0 and bad[k] == 1:
+            opened = (f, f) if opened is None else (opened[0], f)
+    if opened is not None:  # did the detector see every observation of its bad predictions?
+        seen_all = int(frames[-1]) >= opened[1] + horizon
+        episodes.append(Episode(*opened, None, "missed" if seen_all else "open"))
+    return episodes, verdicts
+
+
+# ------------------------------------------------------------------ one log
+
+
+def _records(path: Path) -> Iterator[dict[str, Any]]:
+    """The log's records, read errors as EvaluationError naming the file."""
+    try:
+        for record in read_decision_log(path):
+            if not isinstance(record, dict):
+                raise EvaluationError(f"{path}: a record is not a map")
+            yield record
+    except OSError as exc:
+        raise EvaluationError(f"{path}: cannot read it ({exc.strerror or exc})") from None
+    except EvaluationError:
+        raise
+    except ValueError as exc:
+        text = str(exc)
+        raise EvaluationError(text if text.startswith(str(path)) else f"{path}: {text}") from None
+
+
+@dataclass
+class _Scan:
+    header: dict[str, Any]
+    end: dict[str, Any] | None
+    frames: int
+    scenes: list[str]
+
+
+def _scan(path: Path) -> _Scan:
+    """A first pass over the log (it is read twice rather than held in memory)."""
+    if not path.exists():
+        part = path.with_name(path.name + ".part")
+        hint = f" ({part} does: the service has not closed it; give it to evaluate it)"
+        raise EvaluationError(f"{path}: no such decision log" + (hint if part.exists() else ""))
+    header: dict[str, Any] = {}
+    end = None
+    frames = 0
+    scenes: dict[str, None] = {}
+    for record in _records(path):
+        kind = record.get("kind")
+        if kind == "header":
+            header = record
+        elif kind == "frame":
+            frames += 1
+            scenes[str(record.get("scene"))] = None
+        elif kind == "end":
+            end = record
+    return _Scan(header, end, frames, list(scenes))
+
+
+def evaluate_log(
+    path: Path, tracks: Sequence[TrackScene], bad_ade_m: float | None = None
+) -> dict[str, Any]:
+    """The report of one decision log (module docstring); EvaluationError when it
+    cannot be evaluated."""
+    path = Path(path)
+    scan = _scan(path)
+    header, end = scan.header, scan.end
+    warnings: list[str] = []
+    complete = end is not None
+    if not complete:
+        warnings.append(
+            f"{path}: incomplete log (the service has not closed it); "
+            f"evaluating its {scan.frames} whole frame records"
+        )
+    if bad_ade_m is None:
+        models = header.get("models")
+        value = models.get("switch_threshold_m") if isinstance(models, dict) else None
+        if not isinstance(value, (int, float)) or not np.isfinite(value):
+            raise EvaluationError(
+                f"{path}: the header has no models.switch_threshold_m; give --bad-ade-m"
+            )
+        threshold, threshold_from = float(value), "log header (models.switch_threshold_m)"
+    else:
+        threshold, threshold_from = float(bad_ade_m), "--bad-ade-m"
+
+    if scan.frames == 0:
+        raise EvaluationError(f"{path}: the log has no frame records (nothing was predicted)")
+    log_scenes = scan.scenes
+    matched, unmatched = _match_scenes(log_scenes, tracks)
+    for s in unmatched:
+        warnings.append(f"{path}: scene {s!r} has no track file; skipped")
+    scene_ids = {s: i for i, s in enumerate(matched)}
+    joined = _Joined()
+    switch_sets: dict[tuple[int, int], set[int]] = {}
+    detector_steps: list[float] = []
+    logged = joined_n = 0
+    switches_back = 0
+    frames_read = 0  # a log still being written may have grown since the scan
+    for rec in _records(path):
+        if rec.get("kind") != "frame":
+            continue
+        frames_read += 1
+        scene = str(rec.get("scene"))
+        if scene not in matched:
+            continue
+        where = f"{path}: frame record of scene {scene!r}"
+        n, j = _join_record(rec, where, tracks[matched[scene]], scene_ids[scene], joined)
+        logged += n
+        joined_n += j
+        try:
+            for agent_id, to_source, _, steps in rec.get("switches") or ():
+                if to_source == "plan":
+                    who_switched = (scene_ids[scene], int(agent_id))
+                    switch_sets.setdefault(who_switched, set()).add(int(rec["frame"]))
+                    detector_steps.append(float(steps))
+                elif to_source == "e2e":
+                    switches_back += 1
+        except (TypeError, ValueError) as exc:
+            raise EvaluationError(f"{where}: malformed switches ({exc})") from None
+    files = ", ".join(str(tracks[i].path) for i in sorted(set(matched.values())))
+    if not matched:
+        names = ", ".join(repr(s) for s in log_scenes) or "none"
+        raise EvaluationError(
+            f"{path}: none of its scenes ({names}) has a track file among --tracks "
+            f"({', '.join(str(t.path) for t in tracks)})"
+        )
+    if joined_n == 0:
+        raise EvaluationError(
+            f"{path}: no agent-frame of the log is in {files} "
+            "(wrong track file, or not the file that was replayed)"
+        )
+    a = joined.arrays()
+    step1 = a["step1_m"][np.isfinite(a["step1_m"])]
+    step1_median = float(np.median(step1)) if step1.size else None
+    if step1_median is not None and step1_median >= MISMATCH_STEP_M:
+        raise EvaluationError(
+            f"{path}: its predictions are a median {step1_median:.1f} m from the recorded "
+            f"positions one frame ahead: {files} is not the file that was replayed"
+        )
+    if joined_n < logged:
+        warnings.append(
+            f"{path}: {logged - joined_n} of {logged} logged agent-frames are not in {files}"
+        )
+
+    evaluated = np.isfinite(a["ade"])
+    by_source: dict[str, Any] = {}
+    for code, name in enumerate(SOURCES):
+        on = a["source"] == code
+        by_source[name] = {
+            "agent_frames": int(on.sum()),
+            "share": float(on.mean()),
+            "evaluated": int((on & evaluated).sum()),
+            "ade_m": _mean(a["ade"][on]),
+            "fde_m": _mean(a["fde"][on]),
+        }
+    other = a["source"] == 3
+    if other.any():
+        by_source["other"] = {"agent_frames": int(other.sum()), "share": float(other.mean())}
+    judged = np.isfinite(a["e2e_ade"])
+    is_bad = judged & (a["e2e_ade"] > threshold)
+
+    scene_names = list(matched)
+    episode_list: list[dict[str, Any]] = []
+    switch_list: list[dict[str, Any]] = []
+    order = np.lexsort((a["frame"], a["agent"], a["scene"]))
+    key = np.stack([a["scene"][order], a["agent"][order]], axis=1)
+    starts = np.flatnonzero(np.r_[True, np.any(np.diff(key, axis=0) != 0, axis=1)])
+    ends = np.r_[starts[1:], len(order)]
+    bad_code = np.where(judged, is_bad.astype(np.int64), -1)
+    for start, stop in zip(starts, ends):
+        rows = order[start:stop]
+        scene_i, agent_id = int(key[start, 0]), int(key[start, 1])
+        agent = _Agent(a["frame"][rows], a["source"][rows], bad_code[rows])
+        episodes, verdicts = episodes_and_switches(
+            agent, switch_sets.get((scene_i, agent_id), set())
+        )
+        who: dict[str, Any] = {"scene": scene_names[scene_i], "agent": agent_id}
+        episode_list += [
+            who
+            | {
+                "first_bad_frame": ep.f0,
+                "last_bad_frame": ep.last_bad,
+                "switch_frame": ep.switch_frame,
+                "delay_frames": ep.delay_frames,
+                "outcome": ep.outcome,
+            }
+            for ep in episodes
+        ]
+        switch_list += [who | {"frame": f, "verdict": v} for f, v in verdicts]
+    delays = [ep["delay_frames"] for ep in episode_list if ep["outcome"] == "switched"]
+    outcomes = [ep["outcome"] for ep in episode_list]
+    verdict_counts = {v: sum(sw["verdict"] == v for sw in switch_list) for v in VERDICTS}
+    delay_frames = distribution(delays)
+    delay_ms = {
+        k: (v if k == "count" or v is None else v * FRAME_PERIOD_MS)
+        for k, v in delay_frames.items()
+    }
+    return {
+        "file": str(path),
+        "complete": complete,
+        "policy": header.get("policy"),
+        "instance": header.get("instance"),
+        "detector": header.get("detector"),
+        "detector_threshold": _json_float(header.get("threshold")),
+        "bad_ade_m": threshold,
+        "bad_ade_from": threshold_from,
+        "scenes": {s: str(tracks[i].path) for s, i in matched.items()},
+        "unmatched_scenes": unmatched,
+        "frame_records": frames_read,
+        "counters": (end or {}).get("counters", {}),
+        "agent_frames": {
+            "logged": logged,
+            "joined": joined_n,
+            "not_in_recording": logged - joined_n,
+            "evaluated": int(evaluated.sum()),
+            "excluded_incomplete_future": int(joined_n - evaluated.sum()),
+        },
+        "ade_m": _mean(a["ade"]),
+        "fde_m": _mean(a["fde"]),
+        "by_source": by_source,
+        "e2e": {
+            "evaluated": int(judged.sum()),
+            "ade_m": _mean(a["e2e_ade"]),
+            "fde_m": _mean(a["e2e_fde"]),
+            "bad": int(is_bad.sum()),
+            "bad_share": float(is_bad.sum() / judged.sum()) if judged.any() else None,
+        },
+        "switches": {"to_plan": len(switch_list), "to_e2e": switches_back, **verdict_counts},
+        "episodes": {
+            "count": len(episode_list),
+            "switched": len(delays),
+            "missed": outcomes.count("missed"),
+            "open_at_end": outcomes.count("open"),
+        },
+        "delay_frames": delay_frames,
+        "delay_ms": delay_ms,
+        "detector_steps": distribution(detector_steps),
+        "step1_error_m_median": step1_median,
+        "episode_list": episode_list,
+        "switch_list": switch_list,
+        "warnings": warnings,
+    }
+
+
+def _json_float(value: Any) -> float | None:
+    if not isinstance(value, (int, float)) or not np.isfinite(value):
+        return None
+    return float(value)
+
+
+def evaluate(
+    logs: Sequence[Path], tracks: Sequence[TrackScene], bad_ade_m: float | None = None
+) -> dict[str, Any]:
+    """The report of several logs of the same track files (one entry each)."""
+    if bad_ade_m is not None and not (np.isfinite(bad_ade_m) and bad_ade_m > 0):
+        raise EvaluationError(f"the bad-prediction threshold must be > 0 m, got {bad_ade_m}")
+    return {
+        "version": REPORT_VERSION,
+        "horizon_frames": HORIZON,
+        "frame_period_ms": FRAME_PERIOD_MS,
+        "tracks": [{"file": str(t.path), "scene": t.name} for t in tracks],
+        "logs": [evaluate_log(p, tracks, bad_ade_m) for p in logs],
+    }
+
+
+# ------------------------------------------------------------------ table
+
+
+def _f(value: float | None, digits: int = 2) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def format_table(report: dict[str, Any]) -> str:
+    """One row per log (module docstring for the definitions)."""
+    names = [Path(log["file"]).name for log in report["logs"]]
+    width = max([len("log"), *(len(n) for n in names)])
+    head = (
+        f"{'log':<{width}}  {'policy':<6}  {'scored':>8}  {'ADE m':>6}  {'FDE m':>6}  "
+        f"{'e2e%':>5}  {'plan%':>5}  {'cv%':>5}  {'e2eADE':>6}  {'bad':>5}  {'switch':>6}  "
+        f"{'delay p50/p90 fr':>16}  {'missed':>6}  {'false':>5}"
+    )
+    lines = [head, "-" * len(head)]
+    for name, log in zip(names, report["logs"]):
+        share = {s: 100 * log["by_source"][s]["share"] for s in SOURCES}
+        d = log["delay_frames"]
+        delay = "-" if d["count"] == 0 else f"{d['p50']:.0f}/{d['p90']:.0f}"
+        lines.append(
+            f"{name:<{width}}  {str(log['policy']):<6}  {log['agent_frames']['evaluated']:>8}  "
+            f"{_f(log['ade_m']):>6}  {_f(log['fde_m']):>6}  {share['e2e']:>5.1f}  "
+            f"{share['plan']:>5.1f}  {share['cv']:>5.1f}  {_f(log['e2e']['ade_m']):>6}  "
+            f"{log['e2e']['bad']:>5}  {log['switches']['to_plan']:>6}  {delay:>16}  "
+            f"{log['episodes']['missed']:>6}  {log['switches']['false']:>5}"
+        )
+    lines.append("")
+    for name, log in zip(names, report["logs"]):
+        af = log["agent_frames"]
+        d = log["delay_ms"]
+        lines.append(
+            f"{name}: bad = e2e ADE > {log['bad_ade_m']:.2f} m ({log['bad_ade_from']}); "
+            f"{af['evaluated']} of {af['joined']} agent-frames evaluated "
+            f"({af['excluded_incomplete_future']} without a whole recorded future); "
+            f"episodes {log['episodes']['count']}: {log['episodes']['switched']} switched, "
+            f"{log['episodes']['missed']} missed, {log['episodes']['open_at_end']} open; "
+            f"delay ms p50 {_f(d['p50'], 0)} p90 {_f(d['p90'], 0)} max {_f(d['max'], 0)}; "
+            f"switches true {log['switches']['true']} false {log['switches']['false']} "
+            f"unjudged {log['switches']['unjudged']}"
+            + ("" if log["complete"] else " [incomplete log]")
+        )
+    return "\n".join(lines)
