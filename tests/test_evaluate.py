@@ -1,0 +1,419 @@
+"""`hybrid-predict evaluate` on decision logs written by the real pipeline.
+
+A short generated merge recording (one agent teleported sideways mid-track, so
+its e2e predictions fail and the hybrid policy switches it) is run through
+service.pipeline.Pipeline in process, frame by frame as `hybrid-predict replay
+FILE` publishes it, and logged with the daemon's own record builder
+(service.decision_log.frame_record) under the hybrid, e2e and plan policies.
+Expected numbers are computed here, independently, from the pipeline's outputs
+and the track arrays.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from replay.interaction import write_recording
+from replay.publisher import ReplayScene, scene_from_source
+from replay.sources import load_source
+from replay.synth.dataset import generate
+from replay.synth.scenario import ScenarioConfig
+from replay.types import FUTURE_FRAMES, Recording, Track
+from replay.wire import ObsFrame
+from service.cli import main
+from service.daemon import _forced
+from service.decision_log import DecisionLog, frame_record, pack_array, read_decision_log
+from service.evaluate import (
+    EvaluationError,
+    evaluate,
+    evaluate_log,
+    load_track_scene,
+)
+from service.models import ServiceModels, load_models
+from service.pipeline import FrameResult, Pipeline
+
+WINDOW_FRAMES = 130  # frames of the generated file kept
+JUMP_M = 8.0  # sideways teleport: under the track store's reused-id limit (11 m a frame)
+PLAN_FRAMES = 30  # the plan-only run covers the start of the file (the planner is slow)
+
+
+@dataclass
+class Run:
+    policy: str
+    log: Path
+    frames: list[tuple[ObsFrame, FrameResult]]
+
+
+@dataclass
+class World:
+    track_file: Path
+    scene: ReplayScene
+    tracks: dict[int, Track]  # by wire id (= track id in a generated file)
+    jumped: int
+    jump_frame: int
+    threshold_m: float
+    runs: dict[str, Run]
+
+
+def _truncate_and_jump(track_file: Path) -> tuple[int, int]:
+    """Keep the first WINDOW_FRAMES frames; teleport the longest track sideways
+    25 frames after it appears (frames at and after the jump shifted)."""
+    recording = load_source(track_file).recording
+    first = min(t.first_frame for t in recording.tracks)
+    tracks = []
+    for t in recording.tracks:
+        keep = t.frame_ids < first + WINDOW_FRAMES
+        if keep.sum() >= 2:
+            tracks.append(
+                replace(
+                    t,
+                    frame_ids=t.frame_ids[keep],
+                    timestamp_ms=t.timestamp_ms[keep],
+                    xy_m=t.xy_m[keep],
+                    velocity_mps=t.velocity_mps[keep],
+                    heading_rad=None if t.heading_rad is None else t.heading_rad[keep],
+                )
+            )
+    victim = max(range(len(tracks)), key=lambda k: len(tracks[k]))
+    t = tracks[victim]
+    assert len(t) >= 80, "the scenario needs one long track"
+    k = 25
+    v = t.velocity_mps[k] / np.hypot(*t.velocity_mps[k])
+    xy = t.xy_m.copy()
+    xy[k:] += JUMP_M * np.array([-v[1], v[0]])
+    tracks[victim] = replace(t, xy_m=xy)
+    write_recording(replace(recording, tracks=tuple(tracks)), track_file)
+    return t.key.track_id, int(t.frame_ids[k])
+
+
+def _run(models: ServiceModels, scene: ReplayScene, policy: str, log: Path, frames: int) -> Run:
+    """What the daemon does per frame (service.daemon.Service), without Zenoh."""
+    detector = models.detectors["cusum"]
+    if policy != "hybrid":
+        detector = _forced(detector, policy)
+    pipeline = Pipeline(models.lstm, models.planner, detector)
+    pipeline.set_map(scene.name, scene.road_map)
+    header = {
+        "instance": "test",
+        "policy": policy,
+        "detector": "cusum",
+        "threshold": detector.threshold,
+        "models": models.manifest,
+    }
+    decisions = DecisionLog(log, header)
+    out = []
+    for index in range(min(frames, len(scene))):
+        obs = scene.obs(0, index)
+        result = pipeline.process(obs, 0)
+        decisions.frame(frame_record(obs, result, result.pred, 0))
+        out.append((obs, result))
+    decisions.close({"frames_predicted": len(out)})
+    return Run(policy, log, out)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory: pytest.TempPathFactory, service_models_dir: Path) -> World:
+    root = tmp_path_factory.mktemp("evaluate")
+    summary = generate(ScenarioConfig("merge", 0.3, 7, warmup_s=20.0), root / "data")
+    track_file = summary.files.tracks
+    jumped, jump_frame = _truncate_and_jump(track_file)
+    scene = scene_from_source(load_source(track_file), track_file.stem)  # as `replay` names it
+    models = load_models(service_models_dir)
+    runs = {
+        "hybrid": _run(models, scene, "hybrid", root / "hybrid.log", WINDOW_FRAMES),
+        "e2e": _run(models, scene, "e2e", root / "e2e.log", WINDOW_FRAMES),
+        "plan": _run(models, scene, "plan", root / "plan.log", PLAN_FRAMES),
+    }
+    tracks = {t.key.track_id: t for t in load_source(track_file).recording.tracks}
+    threshold = float(models.manifest["switch_threshold_m"])
+    return World(track_file, scene, tracks, jumped, jump_frame, threshold, runs)
+
+
+def _future(track: Track, frame: int) -> np.ndarray | None:
+    """The recorded next FUTURE_FRAMES positions, None unless all recorded."""
+    wanted = frame + np.arange(1, FUTURE_FRAMES + 1)
+    rows = np.searchsorted(track.frame_ids, wanted)
+    if rows[-1] >= len(track) or not np.array_equal(track.frame_ids[rows], wanted):
+        return None
+    return track.xy_m[rows]
+
+
+def _ade(mean: np.ndarray, future: np.ndarray) -> float:
+    return float(np.hypot(*(np.asarray(mean, np.float64) - future).T).mean())
+
+
+def _tracks(world: World) -> list[Any]:
+    return [load_track_scene(world.track_file, world.track_file.stem)]
+
+
+# ----------------------------------------------------------------------------- numbers
+
+
+def test_e2e_only_ade_is_the_pipelines_e2e_ade_against_the_recording(world: World) -> None:
+    report = evaluate_log(world.runs["e2e"].log, _tracks(world))
+    published, e2e, excluded, total = [], [], 0, 0
+    for obs, result in world.runs["e2e"].frames:
+        for i, agent in enumerate(obs.ids):
+            total += 1
+            future = _future(world.tracks[agent], obs.frame)
+            if future is None:
+                excluded += 1
+                continue
+            published.append(_ade(result.pred.mean_xy_m[i], future))
+            if result.pred.sources[i] == "e2e":
+                e2e.append(_ade(result.e2e_mean_xy_m[i], future))
+    assert e2e and excluded > 0
+    assert report["policy"] == "e2e" and report["complete"]
+    assert report["agent_frames"] == {
+        "logged": total,
+        "joined": total,
+        "not_in_recording": 0,
+        "evaluated": total - excluded,
+        "excluded_incomplete_future": excluded,
+    }
+    assert report["ade_m"] == pytest.approx(np.mean(published), rel=1e-5)
+    assert report["by_source"]["e2e"]["ade_m"] == pytest.approx(np.mean(e2e), rel=1e-5)
+    assert report["e2e"]["ade_m"] == pytest.approx(np.mean(e2e), rel=1e-5)
+    assert report["by_source"]["plan"]["agent_frames"] == 0
+    shares = [report["by_source"][s]["share"] for s in ("e2e", "plan", "cv")]
+    assert sum(shares) == pytest.approx(1.0)
+    assert report["switches"]["to_plan"] == 0 and report["episodes"]["switched"] == 0
+    bad = sum(a > world.threshold_m for a in e2e)
+    assert report["e2e"]["bad"] == bad > 0  # the teleported agent at least
+    assert report["bad_ade_m"] == world.threshold_m
+
+
+def test_the_hybrid_log_gives_the_same_e2e_numbers_and_catches_the_jump(world: World) -> None:
+    hybrid = evaluate_log(world.runs["hybrid"].log, _tracks(world))
+    e2e_only = evaluate_log(world.runs["e2e"].log, _tracks(world))
+    # The e2e predictions do not depend on the policy: the hybrid log's e2e rows
+    # (published mean on e2e, e2e_mean elsewhere) rebuild the same numbers.
+    assert hybrid["e2e"]["evaluated"] == e2e_only["e2e"]["evaluated"]
+    assert hybrid["e2e"]["ade_m"] == pytest.approx(e2e_only["e2e"]["ade_m"], rel=1e-6)
+    assert hybrid["e2e"]["bad"] == e2e_only["e2e"]["bad"]
+    assert sum(hybrid["by_source"][s]["share"] for s in ("e2e", "plan", "cv")) == pytest.approx(1)
+    assert hybrid["by_source"]["plan"]["agent_frames"] > 0
+
+    # Independently: the teleported agent's first bad e2e prediction while on e2e,
+    # and the pipeline's switch of it.
+    agent, f0, switch = world.jumped, None, None
+    for obs, result in world.runs["hybrid"].frames:
+        if agent not in obs.ids:
+            continue
+        i = obs.ids.index(agent)
+        if switch is None and any(
+            s.agent_id == agent and s.to_source == "plan" for s in result.switches
+        ):
+            if f0 is not None:
+                switch = obs.frame
+        future = _future(world.tracks[agent], obs.frame)
+        if f0 is None and result.pred.sources[i] == "e2e" and future is not None:
+            if _ade(result.e2e_mean_xy_m[i], future) > world.threshold_m:
+                f0 = obs.frame
+    assert f0 is not None and f0 < world.jump_frame
+    assert switch is not None and world.jump_frame <= switch <= world.jump_frame + 3
+    mine = [e for e in hybrid["episode_list"] if e["agent"] == agent]
+    assert mine[0]["first_bad_frame"] == f0
+    assert mine[0]["outcome"] == "switched" and mine[0]["switch_frame"] == switch
+    assert mine[0]["delay_frames"] == switch - f0
+    delays = [e["delay_frames"] for e in hybrid["episode_list"] if e["outcome"] == "switched"]
+    assert hybrid["delay_frames"]["count"] == len(delays)
+    assert hybrid["delay_frames"]["max"] == max(delays)
+    assert hybrid["delay_ms"]["p50"] == pytest.approx(100 * np.median(delays))
+    verdict = [s for s in hybrid["switch_list"] if s["agent"] == agent and s["frame"] == switch]
+    assert verdict[0]["verdict"] == "true"
+    # Under e2e only the same episode is never switched.
+    lost = [e for e in e2e_only["episode_list"] if e["agent"] == agent]
+    assert lost[0]["first_bad_frame"] == f0 and lost[0]["outcome"] == "missed"
+
+
+def test_episode_delay_and_false_switch_definitions(world: World, tmp_path: Path) -> None:
+    """A log written by hand around one recorded agent: truth + offsets make its
+    e2e predictions good or bad at chosen frames."""
+    agent = world.jumped
+    track = world.tracks[agent]
+    start = int(track.frame_ids[0])
+    end = int(track.frame_ids[-1]) - FUTURE_FRAMES  # the last frame with a whole future
+    assert end - start >= 90
+    plan: dict[int, str] = {}
+    bad_at = {start + 2, start + 3}  # episode 1: switched 4 frames later
+    plan.update({f: "plan" for f in range(start + 6, start + 10)})  # switch at +6: true
+    plan.update({f: "plan" for f in range(start + 38, start + 40)})  # switch at +38: false
+    bad_at |= {start + 42}  # episode 2: never switched, closes at +73: missed
+    bad_at |= {end - 10}  # episode 3: the log ends before its horizon: open
+    log = tmp_path / "hand.log"
+    decisions = DecisionLog(log, {"policy": "hybrid", "models": {"switch_threshold_m": 1.0}})
+    previous = "e2e"
+    for f in range(start, end + 1):
+        future = _future(track, f)
+        assert future is not None
+        mean = future + (3.0 if f in bad_at else 0.1)
+        source = plan.get(f, "e2e")
+        decisions.frame(
+            {
+                "scene": "anything",  # one log scene, one track file: paired
+                "frame": f,
+                "ids": [agent],
+                "source": [source],
+                "mean": pack_array(mean[None]),
+                "e2e_ids": [agent] if source != "e2e" else [],
+                "e2e_mean": pack_array(
+                    (future + 0.1)[None] if source != "e2e" else np.zeros((0, 30, 2))
+                ),
+                "switches": [[agent, "plan", 9.0, 3]] if source == "plan" != previous else [],
+            }
+        )
+        previous = source
+    decisions.close()
+    report = evaluate_log(log, _tracks(world))
+    episodes = [
+        (e["first_bad_frame"] - start, e["outcome"], e["delay_frames"])
+        for e in report["episode_list"]
+    ]
+    assert episodes == [(2, "switched", 4), (42, "missed", None), (end - 10 - start, "open", None)]
+    assert [(s["frame"] - start, s["verdict"]) for s in report["switch_list"]] == [
+        (6, "true"),
+        (38, "false"),
+    ]
+    assert report["switches"] == {"to_plan": 2, "to_e2e": 0, "true": 1, "false": 1, "unjudged": 0}
+    assert report["delay_ms"]["max"] == 400
+    assert report["e2e"]["bad"] == 4
+    assert report["episodes"] == {"count": 3, "switched": 1, "missed": 1, "open_at_end": 1}
+    # The threshold can be overridden: nothing is bad above 5 m.
+    assert evaluate_log(log, _tracks(world), bad_ade_m=5.0)["episodes"]["count"] == 0
+
+
+def test_a_second_loop_pass_maps_back_to_the_recording(world: World, tmp_path: Path) -> None:
+    """Pass 1 of `replay --loop`: frame ids + span, agent ids + the id stride."""
+    scene = world.scene
+    records = list(read_decision_log(world.runs["e2e"].log))
+    index_of = {scene.frame_id(0, i): i for i in range(len(scene))}
+    looped = tmp_path / "looped.log"
+    decisions = DecisionLog(looped, {k: v for k, v in records[0].items() if k not in ("kind", "v")})
+    for rec in records[1:-1]:
+        obs0, obs1 = scene.obs(0, index_of[rec["frame"]]), scene.obs(1, index_of[rec["frame"]])
+        to1 = dict(zip(obs0.ids, obs1.ids))
+        decisions.frame(
+            rec
+            | {
+                "frame": obs1.frame,
+                "ids": [to1[a] for a in rec["ids"]],
+                "e2e_ids": [to1[a] for a in rec["e2e_ids"]],
+            }
+        )
+    decisions.close()
+    first, second = evaluate([world.runs["e2e"].log, looped], _tracks(world))["logs"]
+    assert second["agent_frames"] == first["agent_frames"]
+    assert second["ade_m"] == pytest.approx(first["ade_m"], rel=1e-12)
+
+
+# ----------------------------------------------------------------------------- the command
+
+
+def test_cli_table_json_and_out_for_three_policies(
+    world: World, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    logs = [str(world.runs[p].log) for p in ("hybrid", "e2e", "plan")]
+    args = ["evaluate", "--decisions", *logs, "--tracks", str(world.track_file)]
+    assert main([*args, "--json", "--out", str(tmp_path / "eval")]) == 0
+    out = capsys.readouterr()
+    report = json.loads(out.out)
+    assert json.loads((tmp_path / "eval" / "evaluation.json").read_text()) == report
+    assert [log["policy"] for log in report["logs"]] == ["hybrid", "e2e", "plan"]
+    plan = report["logs"][2]
+    assert plan["by_source"]["plan"]["share"] > 0.3 and plan["switches"]["to_plan"] > 0
+    assert plan["frame_records"] == PLAN_FRAMES
+    for log in report["logs"]:
+        assert sum(log["by_source"][s]["share"] for s in ("e2e", "plan", "cv")) == pytest.approx(1)
+        assert math.isfinite(log["ade_m"])
+    assert main(args) == 0
+    table = capsys.readouterr().out
+    rows = table.splitlines()
+    assert rows[0].split()[:3] == ["log", "policy", "scored"]
+    assert [r.split()[1] for r in rows[2:5]] == ["hybrid", "e2e", "plan"]
+
+
+def test_an_incomplete_log_is_evaluated_with_a_warning(
+    world: World, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    data = world.runs["e2e"].log.read_bytes()
+    part = tmp_path / "cut.log.part"
+    part.write_bytes(data[: len(data) * 2 // 3])  # mid-record, as after a crash
+    report = evaluate_log(part, _tracks(world))
+    assert not report["complete"] and "incomplete" in report["warnings"][0]
+    assert 0 < report["frame_records"] < WINDOW_FRAMES
+    # The closed name of a log that only exists as .part: said so.
+    code = main(
+        ["evaluate", "--decisions", str(tmp_path / "cut.log"), "--tracks", str(world.track_file)]
+    )
+    assert code == 2
+    assert "cut.log.part" in capsys.readouterr().err
+
+
+def test_bad_inputs_are_errors_naming_the_file(
+    world: World, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    tracks = str(world.track_file)
+    hybrid = str(world.runs["hybrid"].log)
+
+    def error(*argv: str) -> str:
+        assert main(["evaluate", *argv]) == 2
+        return capsys.readouterr().err
+
+    # Not a decision log (a track file; an empty file), a missing one.
+    assert f"{tracks}: not a decision log" in error("--decisions", tracks, "--tracks", tracks)
+    empty = tmp_path / "empty.log"
+    empty.write_bytes(b"")
+    assert str(empty) in error("--decisions", str(empty), "--tracks", tracks)
+    assert "no such decision log" in error(
+        "--decisions", str(tmp_path / "nope.log"), "--tracks", tracks
+    )
+    assert "no such file" in error("--decisions", hybrid, "--tracks", str(tmp_path / "nope.csv"))
+    # A log without its end record under its final name.
+    data = world.runs["hybrid"].log.read_bytes()
+    cut = tmp_path / "cut.log"
+    cut.write_bytes(data[: len(data) // 2])
+    assert f"{cut}: decision log has no end record" in error(
+        "--decisions", str(cut), "--tracks", tracks
+    )
+
+    # A track file that is not the one replayed: ids and frames that do not exist ...
+    other = tmp_path / "other" / "vehicle_tracks_000.csv"
+    other.parent.mkdir()
+    recording = load_source(world.track_file).recording
+    shifted = [
+        replace(t, key=replace(t.key, track_id=t.key.track_id + 1000)) for t in recording.tracks
+    ]
+    write_recording(Recording(str(other), recording.format, tuple(shifted)), other)
+    text = error("--decisions", hybrid, "--tracks", str(other))
+    assert f"{hybrid}: no agent-frame of the log is in {other}" in text
+    # ... or the same ids and frames elsewhere (positions 100 m off).
+    moved = [replace(t, xy_m=t.xy_m + 100.0) for t in recording.tracks]
+    write_recording(Recording(str(other), recording.format, tuple(moved)), other)
+    assert f"{other} is not the file that was replayed" in error(
+        "--decisions", hybrid, "--tracks", str(other)
+    )
+
+    # A header without a threshold needs --bad-ade-m.
+    bare = tmp_path / "bare.log"
+    records = list(read_decision_log(world.runs["e2e"].log))
+    decisions = DecisionLog(bare, {"policy": "e2e"})
+    for rec in records[1:-1]:
+        decisions.frame({k: v for k, v in rec.items() if k != "kind"})
+    decisions.close()
+    assert "give --bad-ade-m" in error("--decisions", str(bare), "--tracks", tracks)
+    assert main(["evaluate", "--decisions", str(bare), "--tracks", tracks, "--bad-ade-m", "2"]) == 0
+    capsys.readouterr()
+    assert "--bad-ade-m must be > 0" in error(
+        "--decisions", hybrid, "--tracks", tracks, "--bad-ade-m", "0"
+    )
+    two = [load_track_scene(world.track_file, "x"), load_track_scene(other, "y")]
+    with pytest.raises(EvaluationError, match="none of its scenes .* has a track file"):
+        evaluate_log(world.runs["e2e"].log, two)
