@@ -1,0 +1,109 @@
+"""The latency benchmark (service.latency): a short real run on loopback with the
+service and the echo in their own processes. Structure and sanity only: the
+timing targets are a benchmark's, never asserted here."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from detectors.online import OnlineState
+from service.latency import ForcedPlanAgents, LatencyConfig, format_table, run_latency
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+class _Threshold:
+    threshold = 3.0
+
+    def update(self, state, observed, frame, present=None):  # noqa: ANN001, ANN201
+        state.statistic = np.where(np.isnan(state.statistic), 0.5, state.statistic)
+        return state
+
+    def fires(self, alarm: float) -> bool:
+        return alarm > self.threshold
+
+
+def test_forced_agents_read_above_the_threshold_and_are_replaced_when_they_leave() -> None:
+    forced = ForcedPlanAgents(_Threshold(), 2)
+    owner = np.array([7, 3, 3, 9, 5])
+    state = OnlineState(
+        made_frame=np.zeros(5, np.int64),
+        owner=owner,
+        statistic=np.array([np.nan, 0.1, 0.2, 0.1, 0.1]),
+    )
+    state = forced.update(state, np.zeros((5, 2)), 1)
+    assert forced.forced == {3, 5}
+    assert forced.fires(float(state.statistic[owner == 3].max()))
+    assert not forced.fires(float(state.statistic[owner == 7].max()))
+    present = np.array([True, False, False, True, True])  # agent 3 is gone
+    state = forced.update(state, np.zeros((5, 2)), 2, present)
+    assert forced.forced == {5, 7}
+
+
+def test_a_short_run_accounts_for_every_frame_and_writes_its_files(
+    service_models_dir: Path, tmp_path: Path
+) -> None:
+    config = LatencyConfig(
+        agents=6,
+        speed=1.0,
+        seconds=2.0,
+        planner_agents=2,
+        lead_in_s=1.5,
+        out=tmp_path / "out",
+        models_dir=service_models_dir,
+    )
+    result = run_latency(config, log=None)
+
+    assert result["scene"]["agents_per_frame"] == {"min": 6, "max": 6}
+    counts = result["counts"]
+    sent = counts["frames_sent"]
+    assert sent == config.lead_in_frames + config.measured_frames
+    assert counts["frames_in"] == sent, "an observation was lost"
+    accounted = (
+        counts["frames_predicted"]
+        + counts["frames_skipped"]
+        + sum(counts["rejected"].values())
+        + counts["internal_errors"]
+    )
+    assert accounted == counts["frames_in"]
+    assert counts["preds_received"] == counts["frames_predicted"]
+    assert counts["echo_sent"] == config.measured_frames
+    assert counts["echo_received"] == counts["echo_sent"]
+
+    for key in ("e2e_ms", "echo_ms"):
+        stats = result[key]
+        assert stats["n"] > 0
+        assert 0 < stats["p50"] <= stats["p90"] <= stats["p99"] <= stats["max"]
+    assert result["e2e_ms"]["n"] == counts["preds_received_measured"]
+    assert result["ratio"]["p50"] == pytest.approx(
+        result["e2e_ms"]["p50"] / result["echo_ms"]["p50"]
+    )
+    stages = result["stages_ms"]
+    for name in ("obs_transit", "queue", "tracks", "detector", "lstm", "planner", "service"):
+        assert stages[name]["n"] > 0 and stages[name]["p50"] >= 0
+    assert stages["service"]["p50"] <= result["e2e_ms"]["max"]
+    assert result["agents_by_source"]["plan"]["p50"] >= config.planner_agents
+    assert result["age_of_newest_prediction"]["frames"]["n"] == result["e2e_ms"]["n"]
+    assert set(result["targets"]) >= {"p50_ratio", "p99_ratio", "p99_ms", "no_observation_lost"}
+
+    json_path, png_path = (Path(p) for p in result["files"])
+    assert json_path.parent == png_path.parent == tmp_path / "out"
+    assert png_path.read_bytes()[:8] == PNG_SIGNATURE
+    doc = json.loads(json_path.read_text())
+    assert doc["counts"] == counts
+    assert len(doc["samples"]["e2e_ms"]) == result["e2e_ms"]["n"]
+    assert not [p for p in json_path.parent.iterdir() if p.name.startswith(".")]
+
+    table = format_table(result)
+    assert "end to end" in table and "bare zenoh echo" in table and "skipped" in table
+
+
+def test_config_rejects_nonsense() -> None:
+    with pytest.raises(ValueError, match="planner_agents"):
+        LatencyConfig(agents=3, planner_agents=4)
+    with pytest.raises(ValueError, match="speed"):
+        LatencyConfig(speed=-1.0)
