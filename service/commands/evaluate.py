@@ -11,7 +11,7 @@ from pathlib import Path
 from service.cli import CliError, HelpFormatter
 
 DESCRIPTION = """\
-Join decision logs (serve --decisions LOG) with the track files that were
+Join decision logs (serve --decision-log LOG) with the track files that were
 replayed to the service and report, per log: ADE / FDE of what was published,
 overall and by source (e2e, plan, cv); the share of agent-frames on each
 source; the e2e ADE and how many e2e predictions were bad; the switch delay
@@ -41,7 +41,7 @@ record, with a warning. --json prints the whole report; --out DIR also writes
 DIR/evaluation.json.
 
 examples:
-  hybrid-predict evaluate --decisions runs/hybrid.log --tracks data/merge/vehicle_tracks_000.csv
+  hybrid-predict evaluate --decisions hybrid.msgpack --tracks data/merge/vehicle_tracks_000.csv
   hybrid-predict evaluate --decisions hybrid.log e2e.log plan.log \\
       --tracks data/merge/vehicle_tracks_000.csv --out runs/eval
   hybrid-predict evaluate --decisions run.log --tracks a.csv b.csv --bad-ade-m 2.0 --json
@@ -61,7 +61,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=Path,
         required=True,
         metavar="LOG",
-        help="decision logs (serve --decisions), one table row each",
+        help="decision logs (serve --decision-log), one table row each",
     )
     parser.add_argument(
         "--tracks",
@@ -76,7 +76,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=float,
         default=None,
         metavar="M",
-        help="an e2e prediction is bad above this ADE (default: the log header's threshold)",
+        help="an e2e prediction is bad above this ADE in m (None: each log header's threshold)",
     )
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     parser.add_argument(
