@@ -107,3 +107,32 @@ def test_config_rejects_nonsense() -> None:
         LatencyConfig(agents=3, planner_agents=4)
     with pytest.raises(ValueError, match="speed"):
         LatencyConfig(speed=-1.0)
+
+
+def test_as_fast_as_possible_loses_no_observation(service_models_dir: Path) -> None:
+    config = LatencyConfig(
+        agents=4,
+        speed=0.0,
+        seconds=1.5,
+        planner_agents=1,
+        lead_in_s=1.2,
+        out=None,
+        models_dir=service_models_dir,
+    )
+    result = run_latency(config, log=None)
+    counts = result["counts"]
+    assert counts["frames_in"] == counts["frames_sent"]
+    assert (
+        counts["frames_predicted"]
+        + counts["frames_skipped"]
+        + sum(counts["rejected"].values())
+        + counts["internal_errors"]
+        == counts["frames_in"]
+    )
+    assert counts["sent_frames_not_predicted"] == counts["frames_skipped"] + counts[
+        "internal_errors"
+    ] + sum(counts["rejected"].values())
+    age = result["age_of_newest_prediction"]["frames"]
+    assert age["n"] > 0 and 0 <= age["p50"] <= age["max"] < counts["frames_sent"]
+    assert counts["echo_received"] == counts["echo_sent"] > 0
+    assert "files" not in result
