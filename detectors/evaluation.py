@@ -9,9 +9,12 @@ Per split (validation or test) and detector:
   to t + k). So a detector that fires at step 0 gets the planner's prediction
   at t, one that fires at step 5 keeps e2e for 5 steps, and bayes30, which
   needs the whole future, never helps;
-- switch delay: mean fire step over the switch cases it caught, the share it
-  caught (detection rate), and the false-alarm rate: the share of good samples
-  on which it fired within the horizon.
+- switch delay: the mean fire step over the switch cases, a case not caught
+  within the horizon counting as F (the robot kept the failing prediction for
+  all of it), so that detectors that catch different shares compare; also the
+  mean over the caught ones only, the share caught (detection rate), and the
+  false-alarm rate: the share of good samples on which it fired within the
+  horizon.
 
 The oracle row picks, per sample, whichever of the two predictions is closer
 to the truth, at prediction time: the bound on any detector.
@@ -92,13 +95,16 @@ def split_metrics(decisions: Decisions, split: SplitOutcome) -> dict[str, float 
     )
     caught = fired & split.switch
     good = ~split.switch
+    horizon = split.truth_xy_m.shape[1]
+    steps = np.where(fired, np.minimum(decisions.fire_step, horizon), horizon)
     return {
         "acc": float(np.mean(fired == split.switch)),
         "ade": ade,
         "fde": fde,
         "ade_delayed": delayed_ade,
         "fde_delayed": delayed_fde,
-        "delay_frames": float(decisions.fire_step[caught].mean()) if caught.any() else None,
+        "delay_frames": float(steps[split.switch].mean()) if split.switch.any() else None,
+        "delay_caught_frames": float(steps[caught].mean()) if caught.any() else None,
         "detection_rate": float(caught.sum() / split.switch.sum()) if split.switch.any() else None,
         "false_alarm_rate": float(fired[good].mean()) if good.any() else None,
         "switch_rate": float(fired.mean()),

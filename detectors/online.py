@@ -13,13 +13,18 @@ log p_j. Three detectors use these (j = 1..F):
   by the mean and std of L_j over good training predictions,
   z_j = (mean_j - L_j) / std_j, and the detector fires at the first j where
   z_j > tau. A decision is available from one step after a prediction on.
-- `OnlineDetector(statistic="cusum")`, *ours*: Page's CUSUM on per-step
-  log-likelihood ratios, S_j = max(0, S_{j-1} + log q_j - log p_j), where q is
-  the alternative "the e2e prediction has failed", modelled as the same
-  Gaussian with every std inflated by `cusum_inflation`. CUSUM minimises the
-  worst-case detection delay at a given false-alarm rate (Lorden 1971) and,
-  unlike a sum from the prediction on, forgets the early steps that matched
-  well, so evidence of a late failure is not diluted by them.
+- `OnlineDetector(statistic="cusum")`, *ours*: Page's CUSUM on the per-step
+  surprise, S_j = max(0, S_{j-1} + g_j - k) with g_j = (mean_j - log p_j) /
+  std_j the step's negative log density standardised by its mean and std over
+  good training predictions, and k = `cusum_allowance` the drift the statistic
+  is allowed per step. CUSUM is the sequential test with the least worst-case
+  detection delay at a given false-alarm rate for a shift in the mean of its
+  increments (Lorden 1971); unlike a sum from the prediction on it forgets the
+  early steps that matched well, so a late failure is not diluted by them, and
+  the per-step standardisation makes an early step (small std, sharp density)
+  count as much as a late one. (A first version used the log-likelihood ratio
+  against the same Gaussian with inflated stds; on validation data it caught
+  fewer failures, later: replaced.)
 
 Incremental state is explicit (`init` / `add` / `update`): an `OnlineState`
 holds the outstanding predictions of one agent (or, offline, a batch of
@@ -81,14 +86,14 @@ class BayesWindow:
 @dataclass(frozen=True)
 class OnlineConfig:
     statistic: str = "cusum"
-    cusum_inflation: float = 3.0
+    cusum_allowance: float = 1.0
     false_alarm_target: float = FALSE_ALARM_TARGET
 
     def __post_init__(self) -> None:
         if self.statistic not in STATISTICS:
             raise ValueError(f"OnlineConfig.statistic must be one of {STATISTICS}")
-        if not self.cusum_inflation > 1:
-            raise ValueError("OnlineConfig.cusum_inflation must be > 1")
+        if not self.cusum_allowance >= 0:
+            raise ValueError("OnlineConfig.cusum_allowance must be >= 0")
         if not 0 < self.false_alarm_target < 1:
             raise ValueError("OnlineConfig.false_alarm_target must be in (0, 1)")
 
@@ -137,7 +142,8 @@ class OnlineDetector:
         self.config = config
         self.name = "bayes_inc" if config.statistic == "bayes" else "cusum"
         self.threshold = float("nan")
-        # per-step mean / std of the running log-likelihood on good training data
+        # per-step mean / std over good training predictions of the running sum
+        # of log densities (bayes) or of the step's log density (cusum)
         self.sum_mean = np.zeros(FUTURE_FRAMES)
         self.sum_std = np.ones(FUTURE_FRAMES)
 
@@ -202,14 +208,10 @@ class OnlineDetector:
         if self.config.statistic == "bayes":
             state.statistic[rows] = (self.sum_mean[j] - state.sum_log_p[rows]) / self.sum_std[j]
         else:
-            # log q - log p for q = the same Gaussian with stds times lambda:
-            # -2 log(lambda) + (1 - 1/lambda^2) * Mahalanobis^2 / 2 in 2-D, where
-            # Mahalanobis^2 / 2 = log p(at the mean) - log p(observed).
-            lam = self.config.cusum_inflation
-            half_maha = at_step.log_density(at_step.mean_xy_m)[:, 0] - log_p
-            llr = -2.0 * np.log(lam) + (1.0 - lam**-2) * half_maha
+            surprise = (self.sum_mean[j] - log_p) / self.sum_std[j]
             previous = np.nan_to_num(state.statistic[rows], nan=0.0)
-            state.statistic[rows] = np.maximum(0.0, previous + llr)
+            step = surprise - self.config.cusum_allowance
+            state.statistic[rows] = np.maximum(0.0, previous + step)
         return state
 
     def alarm(self, state: OnlineState, made_after: int | None = None) -> float:
@@ -228,7 +230,7 @@ class OnlineDetector:
         """The fitted detector as JSON (config, threshold, standardisation)."""
         return {
             "statistic": self.config.statistic,
-            "cusum_inflation": self.config.cusum_inflation,
+            "cusum_allowance": self.config.cusum_allowance,
             "false_alarm_target": self.config.false_alarm_target,
             "threshold": self.threshold,
             "sum_mean": self.sum_mean.tolist(),
@@ -243,7 +245,7 @@ class OnlineDetector:
             detector = cls(
                 OnlineConfig(
                     str(doc["statistic"]),
-                    float(doc["cusum_inflation"]),
+                    float(doc["cusum_allowance"]),
                     float(doc["false_alarm_target"]),
                 )
             )
@@ -274,11 +276,10 @@ class OnlineDetector:
 
     def fit(self, train: DetectorInputs, switch: BoolArray) -> None:
         good = ~np.asarray(switch, dtype=bool)
-        if self.config.statistic == "bayes":
-            log_p = train.e2e.log_density(train.observed_future_xy_m)[good]
-            sums = np.cumsum(log_p, axis=1)
-            self.sum_mean = sums.mean(axis=0)
-            self.sum_std = np.maximum(sums.std(axis=0), 1e-6)
+        log_p = train.e2e.log_density(train.observed_future_xy_m)[good]
+        per_step = np.cumsum(log_p, axis=1) if self.config.statistic == "bayes" else log_p
+        self.sum_mean = per_step.mean(axis=0)
+        self.sum_std = np.maximum(per_step.std(axis=0), 1e-6)
         peak = self.running_statistic(train).max(axis=1)
         self.threshold = false_alarm_threshold(peak, switch, self.config.false_alarm_target)
 

@@ -272,6 +272,7 @@ TABLE_COLUMNS: Final = (
     ("test_ade", "Test ADE", "{:.3f}"),
     ("val_ade_delayed", "Val ADE*", "{:.3f}"),
     ("test_ade_delayed", "Test ADE*", "{:.3f}"),
+    ("val_delay_frames", "Val dly", "{:.1f}"),
     ("test_delay_frames", "Delay", "{:.1f}"),
     ("test_detection_rate", "Caught", "{:.1%}"),
     ("test_false_alarm_rate", "False al", "{:.1%}"),
@@ -282,8 +283,9 @@ TABLE_COLUMNS: Final = (
 def format_table(results: dict[str, Any]) -> str:
     """The paper's Table I layout (Val acc, Test acc, Val ADE, Test ADE), then
     ours: the delay-aware hybrid ADE (*: what a robot had, the planner from the
-    step the detector fired), the test switch delay in frames over the switch
-    cases caught, the share caught, and the false-alarm rates."""
+    step the detector fired), the switch delay in frames over the switch cases
+    (a miss counts as the whole horizon, 30), the share caught on test, and the
+    false-alarm rates."""
     lines = [
         f"Experiment {results['experiment']}: {results['description']}",
         f"samples: {results['sizes']}; switch case: e2e ADE > "

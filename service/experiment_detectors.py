@@ -37,7 +37,7 @@ from replay.splits import ExperimentData, noisy_observations
 from replay.types import Sample
 
 ENSEMBLE_MEMBERS = 5
-COMBINATION = ("classifier", "cusum")  # fire at the first of these
+COMBINATION = ("classifier", "bayes_inc")  # the paper's recommendation: first to fire
 
 
 def _log(stream: TextIO | None, text: str) -> None:
@@ -53,7 +53,7 @@ def trained_ensemble(
     from predictors.batch import batch_from_samples
     from predictors.ensemble import member_seeds, stack_members
     from predictors.model_io import ModelFileError, load_model, save_model
-    from predictors.training import DEFAULT_TRAIN, QUICK_TRAIN, train_lstm_on_batches
+    from predictors.training import QUICK_TRAIN, train_lstm_on_batches
 
     fingerprint = sample_fingerprint(data.train)
     if path.exists():
@@ -64,7 +64,10 @@ def trained_ensemble(
                 return model
         except ModelFileError as exc:
             _log(log, f"retraining the ensemble: {exc}")
-    schedule = replace(QUICK_TRAIN, max_epochs=10) if quick else DEFAULT_TRAIN
+    # The extra members are a detector's baseline, not the predictor: a short
+    # schedule keeps full runs within their budget (4 more full trainings of the
+    # largest split would take over an hour on two cores).
+    schedule = replace(QUICK_TRAIN, max_epochs=8 if quick else 12)
     _log(log, f"training {ENSEMBLE_MEMBERS - 1} more ensemble members ...")
     train_batch = batch_from_samples(data.train, lstm.config.inputs)
     val_batch = batch_from_samples(data.val, lstm.config.inputs)

@@ -12,7 +12,8 @@ outstanding e2e predictions crosses the threshold. It switches back once the
 e2e predictions made *after* the switch have stayed under the threshold for
 `switch_back_frames` consecutive frames (the LSTM has regained likelihood);
 predictions made before the switch keep failing until they leave the horizon,
-so they cannot hold an agent on the planner.
+so they cannot hold an agent on the planner; likewise, back on e2e, only the
+predictions made since the switch back can send it to the planner again.
 
 The planner's neighbours are the other agents' e2e predictions of this very
 frame (the paper predicts them iteratively with simpler models offline; the
@@ -245,26 +246,25 @@ class Pipeline:
         finite = np.isfinite(det.statistic)
         for i, agent in enumerate(ids.tolist()):
             policy = scene.policies.setdefault(agent, AgentPolicy(since_frame=obs.frame))
-            mine = (owners == agent) & finite
-            alarm = float(det.statistic[mine].max()) if mine.any() else float("-inf")
-            score[i] = alarm if np.isfinite(alarm) else np.nan
             if not full[i]:
                 if policy.source != "cv":
                     policy.source, policy.since_frame = "cv", obs.frame
                 continue
             if policy.source == "cv":
                 policy.source, policy.since_frame = "e2e", obs.frame
+            # Only predictions made since the current source was chosen count: those
+            # made before a switch have had their say (no flapping on old evidence).
+            current = (owners == agent) & finite & (det.made_frame >= policy.since_frame)
+            alarm = float(det.statistic[current].max()) if current.any() else float("-inf")
+            score[i] = alarm if np.isfinite(alarm) else np.nan
             if policy.source == "e2e" and self.detector.fires(alarm):
-                firing = np.flatnonzero(mine)[np.argmax(det.statistic[mine])]
+                firing = np.flatnonzero(current)[np.argmax(det.statistic[current])]
                 policy.source, policy.since_frame, policy.regained_frames = "plan", obs.frame, 0
                 policy.detector_steps = int(det.seen[firing])
                 switches.append(Switch(agent, obs.frame, "plan", alarm, policy.detector_steps))
             elif policy.source == "plan":
-                after = mine & (det.made_frame > policy.since_frame)
-                if after.any() and not self.detector.fires(float(det.statistic[after].max())):
-                    policy.regained_frames += 1
-                else:
-                    policy.regained_frames = 0
+                regained = current.any() and not self.detector.fires(alarm)
+                policy.regained_frames = policy.regained_frames + 1 if regained else 0
                 if policy.regained_frames >= self.config.switch_back_frames:
                     policy.source, policy.since_frame = "e2e", obs.frame
                     switches.append(Switch(agent, obs.frame, "e2e", alarm, 0))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from motion_samples import make_sample, make_samples, straight_path
 
 from detectors.base import (
     FALSE_ALARM_TARGET,
@@ -24,7 +25,6 @@ from predictors.prediction import EnsemblePrediction, Prediction
 from replay.samples import Observed, advance
 from replay.splits import noisy_observations
 from replay.types import FUTURE_FRAMES
-from motion_samples import make_sample, make_samples, straight_path
 
 F = FUTURE_FRAMES
 
@@ -130,14 +130,22 @@ def test_incremental_state_per_agent_matches_the_batch_statistic(statistic: str)
     assert len(state) == 0  # every prediction left the horizon and was dropped
 
 
-def test_cusum_increment_is_the_log_likelihood_ratio_of_inflated_stds() -> None:
-    pred, observed = _gaussian_world(50, 4)
-    lam = 3.0
-    detector = OnlineDetector(OnlineConfig(statistic="cusum", cusum_inflation=lam))
-    state = detector.update(detector.add(detector.init(), pred, 0), observed[:, 0], 1)
-    alt = Prediction(pred.mean_xy_m, pred.std_xy_m * lam)
-    llr = alt.log_density(observed[:, :1])[:, 0] - pred.log_density(observed[:, :1])[:, 0]
-    np.testing.assert_allclose(state.statistic, np.maximum(0.0, llr), rtol=1e-9)
+def test_cusum_accumulates_standardised_surprise_beyond_the_allowance() -> None:
+    train = _inputs(*_gaussian_world(2000, 4))
+    detector = OnlineDetector(OnlineConfig(statistic="cusum", cusum_allowance=0.5))
+    detector.fit(train, np.zeros(2000, bool))
+    log_p = train.e2e.log_density(train.observed_future_xy_m)
+    np.testing.assert_allclose(detector.sum_mean, log_p.mean(axis=0))
+    np.testing.assert_allclose(detector.sum_std, log_p.std(axis=0))
+    pred, observed = _gaussian_world(50, 8)
+    state = detector.add(detector.init(), pred, 0)
+    expected = np.zeros(50)
+    lp = pred.log_density(observed)
+    for j in range(3):
+        state = detector.update(state, observed[:, j], j + 1)
+        surprise = (detector.sum_mean[j] - lp[:, j]) / detector.sum_std[j]
+        expected = np.maximum(0.0, expected + surprise - 0.5)
+        np.testing.assert_allclose(state.statistic, expected, rtol=1e-9, atol=1e-12)
 
 
 def test_sequential_detectors_fire_sooner_than_five_steps_on_early_failures() -> None:
@@ -230,6 +238,8 @@ def test_delay_aware_hybrid_uses_e2e_until_firing_then_the_later_plan() -> None:
     assert len(planner.asked) == 1  # later plans are kept
     metrics = split_metrics(Decisions(np.zeros(3), fire), split)
     assert metrics["acc"] == 1.0 and metrics["delay_frames"] == 3.5
+    missed = split_metrics(Decisions(np.zeros(3), np.array([NEVER, 7, NEVER])), split)
+    assert missed["delay_frames"] == (F + 7) / 2 and missed["delay_caught_frames"] == 7
     assert metrics["detection_rate"] == 1.0 and metrics["false_alarm_rate"] == 0.0
     plan_better = np.hypot(*(plan - truth).T).mean(0) < np.hypot(*(e2e - truth).T).mean(0)
     assert oracle_decisions(split).fired.tolist() == plan_better.tolist()
