@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "service.commands.train",
     "service.commands.experiment",
     "service.commands.serve",
+    "service.commands.demo",
     "service.commands.replay",
     "service.commands.latency",
     "service.commands.evaluate",
