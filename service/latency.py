@@ -21,10 +21,13 @@ parent waits until its last frame is predicted. Then S seconds of frames: when
 paced (speed > 0, period 100 ms / speed, absolute schedule, congestion DROP),
 the echo of each frame is sent half a period after it, so that both see the
 same machine at the same time; at `speed 0` the frames go out as fast as the
-parent can send them (congestion BLOCK, nothing dropped), the service keeping
-up by latest-wins (every observation updates the tracks, only the newest is
-predicted), and the echo runs after the service has drained, the same frames
-at 10 Hz (at most ECHO_FRAMES_AT_SPEED_0).
+parent can send them (congestion BLOCK, nothing dropped; BLOCK only holds the
+sender while Zenoh's queue is full, and the service's callback empties it at
+once, so this is a flood), the service keeping up by latest-wins (every
+observation updates the tracks, only the newest is predicted), and the echo
+runs after the service has drained, the same frames at 10 Hz (at most
+ECHO_FRAMES_AT_SPEED_0). `throughput`: how long the measured frames took to
+send and until the last one's prediction arrived.
 
 The scene (`latency_scene`): exactly N agents in every frame, in real traffic:
 copies of the roundabout side by side (COPY_OFFSET_M apart, route ids
@@ -46,13 +49,14 @@ result reports how many agents were on each source per frame.
 
 Measured per prediction received: end to end = receipt - obs t_send_ns
 (encoding, transport, queue, pipeline, publication, transport back);
-obs transit = t_recv_ns - t_send_ns; the service's stages (stages_ms: queue,
+obs transit = t_recv_ns - t_send_ns (encoding and transport); the service's stages (stages_ms: queue,
 tracks, detector, lstm, policy, planner, service = receive -> publish); pred
 transit = receipt - t_pub_ns (encoding the prediction and transport); the age
 of the newest prediction: the newest frame sent by then minus the predicted
 frame, in frames and in send time. Counters come from the service's final
-status: every observation it received (frames_in) is predicted, skipped or
-rejected, so "no observation lost" is frames_in == frames sent.
+status: every observation it received (frames_in) is predicted, skipped,
+rejected or lost to an internal error (counted), so "no observation lost" is
+frames_in == frames sent.
 """
 
 from __future__ import annotations
@@ -651,6 +655,7 @@ def _analyse(
         "age_of_newest_prediction": age,
         "agents_by_source": {name: percentiles(v) for name, v in sources.items()},
         "counts": counts,
+        "throughput": _throughput(len(measured_sent), timings),
         "targets": targets,
         "timings_s": timings,
         "service_status": status,
@@ -658,6 +663,18 @@ def _analyse(
             "e2e_ms": [round(v, 4) for v in e2e],
             "echo_ms": [round(v, 4) for v in echo_ms],
         },
+    }
+
+
+def _throughput(frames: int, timings: dict[str, float]) -> dict[str, float | None]:
+    """How fast the measured frames went out, and were served: sent until the
+    last one's prediction was received."""
+    send, drain = timings.get("send"), timings.get("drain")
+    return {
+        "send_s": send,
+        "send_to_last_prediction_s": None if send is None or drain is None else send + drain,
+        "frames_per_s_sent": None if not send else frames / send,
+        "frames_per_s_served": None if send is None or not drain else frames / (send + drain),
     }
 
 
@@ -851,6 +868,13 @@ def format_table(result: dict[str, Any]) -> str:
         f"{counts['rejected'] or 'none'}; predictions received {counts['preds_received']}; "
         f"echoes {counts['echo_received']}/{counts['echo_sent']}"
     )
+    rate = result["throughput"]
+    if rate["send_to_last_prediction_s"] is not None:
+        lines.append(
+            f"  measured frames sent in {rate['send_s']:.2f} s, last one predicted after "
+            f"{rate['send_to_last_prediction_s']:.2f} s: {rate['frames_per_s_served']:.0f} "
+            "frames/s served"
+        )
     age = result["age_of_newest_prediction"]
     lines.append(
         f"  age of the newest prediction (frames): p50 {_count(age['frames']['p50'])}, "
