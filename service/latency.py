@@ -48,15 +48,15 @@ wrapped so that the predictions of K agents with outstanding LSTM predictions
 result reports how many agents were on each source per frame.
 
 Measured per prediction received: end to end = receipt - obs t_send_ns
-(encoding, transport, queue, pipeline, publication, transport back);
-obs transit = t_recv_ns - t_send_ns (encoding and transport); the service's stages (stages_ms: queue,
-tracks, detector, lstm, policy, planner, service = receive -> publish); pred
-transit = receipt - t_pub_ns (encoding the prediction and transport); the age
-of the newest prediction: the newest frame sent by then minus the predicted
-frame, in frames and in send time. Counters come from the service's final
-status: every observation it received (frames_in) is predicted, skipped,
-rejected or lost to an internal error (counted), so "no observation lost" is
-frames_in == frames sent.
+(encoding, transport, queue, pipeline, publication, transport back); obs
+transit = t_recv_ns - t_send_ns (encoding and transport); the service's stages
+(stages_ms: queue, tracks, detector, lstm, policy, planner, service = receive
+-> publish); pred transit = receipt - t_pub_ns (encoding the prediction and
+transport); the age of the newest prediction: the newest frame sent by then
+minus the predicted frame, in frames and in send time. Counters come from the
+service's final status: every observation it received (frames_in) is
+predicted, skipped, rejected or lost to an internal error (counted), so "no
+observation lost" is frames_in == frames sent.
 """
 
 from __future__ import annotations
@@ -869,11 +869,12 @@ def format_table(result: dict[str, Any]) -> str:
         f"echoes {counts['echo_received']}/{counts['echo_sent']}"
     )
     rate = result["throughput"]
-    if rate["send_to_last_prediction_s"] is not None:
+    if c["speed"] == 0 and rate["send_to_last_prediction_s"] is not None:
         lines.append(
-            f"  measured frames sent in {rate['send_s']:.2f} s, last one predicted after "
-            f"{rate['send_to_last_prediction_s']:.2f} s: {rate['frames_per_s_served']:.0f} "
-            "frames/s served"
+            f"  {counts['frames_sent_measured']} frames sent in {rate['send_s']:.3f} s "
+            f"({rate['frames_per_s_sent']:.0f}/s); the last one predicted "
+            f"{rate['send_to_last_prediction_s']:.2f} s after the first was sent: "
+            f"{rate['frames_per_s_served']:.0f} frames/s through the service"
         )
     age = result["age_of_newest_prediction"]
     lines.append(
