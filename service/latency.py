@@ -303,8 +303,10 @@ def _service_main(
     settings: dict[str, Any],
     planner_agents: int,
     torch_threads: int,
+    quiet: bool,
 ) -> None:
-    """The service child: its own session, models and Service; 'stop' -> status."""
+    """The service child: its own session, models and Service ('serve: ' lines on
+    stderr unless quiet); 'stop' -> its final status."""
     try:
         import torch
 
@@ -315,7 +317,7 @@ def _service_main(
         models = load_models(Path(models_dir))
         config = ServeConfig(**settings)
         session = zenoh.open(loopback_config(port, listen=False))
-        service = Service(session, models, config, log=None)
+        service = Service(session, models, config, log=None if quiet else sys.stderr)
         if planner_agents > 0:
             service.pipeline.detector = ForcedPlanAgents(  # type: ignore[assignment]
                 service.pipeline.detector, planner_agents
@@ -740,6 +742,7 @@ def run_latency(config: LatencyConfig, log: TextIO | None = sys.stderr) -> dict[
             settings,
             config.planner_agents,
             config.torch_threads,
+            log is None,
         )
         children.append(service)
         echo = _start(ctx, "latency-echo", _echo_main, port, echo_in, echo_out)
@@ -865,7 +868,8 @@ def format_table(result: dict[str, Any]) -> str:
         f"  frames: sent {counts['frames_sent']}, received by the service "
         f"{_count(counts['frames_in'])}, predicted {_count(counts['frames_predicted'])}, "
         f"skipped {_count(counts['frames_skipped'])}, rejected "
-        f"{counts['rejected'] or 'none'}; predictions received {counts['preds_received']}; "
+        f"{counts['rejected'] or 'none'}, internal errors {_count(counts['internal_errors'])}; "
+        f"predictions received {counts['preds_received']}; "
         f"echoes {counts['echo_received']}/{counts['echo_sent']}"
     )
     rate = result["throughput"]
