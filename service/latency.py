@@ -847,7 +847,7 @@ def format_table(result: dict[str, Any]) -> str:
     lines.append(f"  stages (ms){'':<11}{'p50':>8}{'p90':>8}{'p99':>8}{'max':>8}")
     labels = {
         "obs_transit": "obs send -> receive",
-        "service": "service recv -> publish",
+        "service": "service recv -> pub",
         "pred_transit": "pred encode + transit",
         "queue": "queue (recv -> start)",
     }
