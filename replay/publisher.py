@@ -71,6 +71,7 @@ from replay.wire import (
 
 LATE_TOLERANCE_MS: Final = 5.0
 _NS_PER_MS: Final = 1_000_000
+_POLL_NS: Final = 10_000_000  # map queries are answered within this while waiting
 
 
 def _power_of_ten_above(value: int) -> int:
@@ -374,6 +375,7 @@ class ReplayPublisher:
         period_ns = 0 if speed == 0 else round(FRAME_PERIOD_MS * _NS_PER_MS / speed)
         self.stats = ReplayStats(scene.name, period_ns)
         self._map_payload = encode_map(scene.map_frame())
+        self._queryable: zenoh.Queryable[Any] | None = None
 
     # -- frames
 
@@ -396,11 +398,28 @@ class ReplayPublisher:
         f4 = np.float32
         return self.scene.obs(loop, index, xy.astype(f4), velocity.astype(f4), yaw.astype(f4))
 
-    def _on_query(self, query: zenoh.Query) -> None:
-        try:
-            query.reply(self.keys.map, self._map_payload)
-        except zenoh.ZError as exc:  # the querier went away: nothing to answer
-            self.stats.errors.append(f"map query: {exc}")
+    def _serve_queries(self) -> None:
+        """Answer the map queries waiting in the queryable's channel."""
+        queryable = self._queryable
+        while queryable is not None:
+            query = queryable.try_recv()
+            if query is None:
+                return
+            with query:  # leaving the block finalises the query: the querier stops waiting
+                try:
+                    query.reply(self.keys.map, self._map_payload)
+                except zenoh.ZError as exc:  # the querier went away: nothing to answer
+                    self.stats.errors.append(f"map query: {exc}")
+
+    def _wait_until(self, deadline_ns: int, stop: threading.Event) -> bool:
+        """Sleep until `deadline_ns` (monotonic) serving map queries; True if stopped."""
+        while True:
+            self._serve_queries()
+            left_ns = deadline_ns - time.monotonic_ns()
+            if left_ns <= 0:
+                return False
+            if stop.wait(min(left_ns, _POLL_NS) / 1e9):
+                return True
 
     # -- run
 
@@ -409,47 +428,46 @@ class ReplayPublisher:
     ) -> ReplayStats:
         """Declare the keys, wait (up to `wait_for_subscriber_s`, 0: not at all) for
         a subscriber of the obs or truth key, publish the map, then every frame on
-        schedule until the end (with `loop`: until `stop_event` is set)."""
+        schedule until the end (with `loop`: until `stop_event` is set).
+
+        No Python callback is handed to Zenoh (map queries are taken from a channel
+        between frames, matching is polled): with zenoh 1.10, callbacks declared
+        from a thread other than the main one can abort the process at exit."""
         stop = stop_event if stop_event is not None else threading.Event()
         block = zenoh.CongestionControl.BLOCK
         congestion = block if self.stats.period_ns == 0 else zenoh.CongestionControl.DROP
         reliable = zenoh.Reliability.RELIABLE
         session = self.session
-        matched = threading.Event()
         declared: list[Any] = []  # undeclared in reverse order at the end
-
-        def publisher(key: str, congestion_control: zenoh.CongestionControl) -> zenoh.Publisher:
-            pub = session.declare_publisher(
-                key, congestion_control=congestion_control, reliability=reliable
-            )
-            declared.append(pub)
-            declared.append(
-                pub.declare_matching_listener(lambda m: matched.set() if m.matching else None)
-            )
-            if _matching(pub):
-                matched.set()
-            return pub
-
         try:
-            obs_pub = publisher(self.keys.obs, congestion)
-            truth_pub = publisher(self.keys.truth, congestion) if self.truth else None
+            obs_pub = session.declare_publisher(
+                self.keys.obs, congestion_control=congestion, reliability=reliable
+            )
+            declared.append(obs_pub)
+            truth_pub = None
+            if self.truth:
+                truth_pub = session.declare_publisher(
+                    self.keys.truth, congestion_control=congestion, reliability=reliable
+                )
+                declared.append(truth_pub)
             map_pub = session.declare_publisher(
                 self.keys.map, congestion_control=block, reliability=reliable
             )
             declared.append(map_pub)
-            declared.append(session.declare_queryable(self.keys.map, self._on_query, complete=True))
+            self._queryable = session.declare_queryable(self.keys.map, complete=True)
+            declared.append(self._queryable)
             if self.liveliness:
                 declared.append(session.liveliness().declare_token(self.keys.alive))
-            if wait_for_subscriber_s > 0:
-                deadline = time.monotonic() + wait_for_subscriber_s
-                while not matched.is_set() and not stop.is_set():
-                    left = deadline - time.monotonic()
-                    if left <= 0:
-                        break
-                    matched.wait(min(0.05, left))
+            deadline = time.monotonic_ns() + round(max(wait_for_subscriber_s, 0.0) * 1e9)
+            while not (_matching(obs_pub) or (truth_pub is not None and _matching(truth_pub))):
+                if time.monotonic_ns() >= deadline or self._wait_until(
+                    min(deadline, time.monotonic_ns() + _POLL_NS), stop
+                ):
+                    break
             map_pub.put(self._map_payload)
             self._send_frames(stop, obs_pub, truth_pub)
         finally:
+            self._queryable = None
             for entity in reversed(declared):
                 entity.undeclare()
         return self.stats
@@ -472,9 +490,10 @@ class ReplayPublisher:
                     )
                     due = t0 + (obs.frame - scene.first_frame) * period
                     if period:
-                        wait_ns = due - time.monotonic_ns()
-                        if wait_ns > 0 and stop.wait(wait_ns / 1e9):
+                        if self._wait_until(due, stop):
                             break
+                    else:
+                        self._serve_queries()
                     payload = encode_obs(obs, time.time_ns())
                     lateness_ms = (time.monotonic_ns() - due) / _NS_PER_MS
                     obs_pub.put(payload)
