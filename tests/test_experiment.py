@@ -87,26 +87,65 @@ def test_experiment_three_adds_noise_to_test_histories_only(work_dir: Path) -> N
     assert not train_keys & set(clean)  # the noisy test runs are never trained on
 
 
-def test_run_writes_results_with_every_predictor_row_and_reuses_models(work_dir: Path) -> None:
+DETECTOR_ROWS = [
+    "ensemble",
+    "gan",
+    "classifier",
+    "bayes30",
+    "bayes5",
+    "bayes_inc",
+    "cusum",
+    "classifier+bayes_inc",
+    "oracle",
+]
+
+
+def test_run_writes_every_row_and_figure_and_reuses_models(work_dir: Path) -> None:
     config = _config(work_dir, 1)
     results = run_experiment(config, log=None)
     on_disk = json.loads((config.out_dir / "results.json").read_text())
     assert on_disk == results
-    assert [r["method"] for r in results["rows"]] == ["e2e", "plan", "cv"]
-    for row in results["rows"]:
+    rows = {r["method"]: r for r in results["rows"]}
+    assert list(rows) == ["e2e", "plan", "cv", *DETECTOR_ROWS]
+    for name in ("e2e", "plan", "cv"):
+        row = rows[name]
         for key in ("val_ade", "test_ade", "val_fde", "test_fde"):
             assert np.isfinite(row[key]) and row[key] > 0
         assert row["val_fde"] > row["val_ade"]
         assert row["val_acc"] is None and row["test_acc"] is None
+    for split in ("val", "test"):
+        e2e, plan = rows["e2e"][f"{split}_ade"], rows["plan"][f"{split}_ade"]
+        for name in DETECTOR_ROWS:
+            row = rows[name]
+            # a hybrid picks one of the two per sample: between the oracle and the worst
+            assert rows["oracle"][f"{split}_ade"] - 1e-9 <= row[f"{split}_ade"]
+            assert row[f"{split}_ade"] <= max(e2e, plan) + 1e-9
+            assert 0 <= row[f"{split}_false_alarm_rate"] <= 1
+        assert rows["oracle"][f"{split}_ade"] <= min(e2e, plan) + 1e-9
+        # offline detectors decide at prediction time: the delay changes nothing
+        for name in ("ensemble", "gan", "classifier"):
+            assert rows[name][f"{split}_ade_delayed"] == pytest.approx(rows[name][f"{split}_ade"])
+        # bayes30 needs the whole future: what the robot had is e2e
+        assert rows["bayes30"][f"{split}_ade_delayed"] == pytest.approx(e2e)
+        assert rows["bayes30"][f"{split}_delay_frames"] in (30.0, None)
+        assert rows["bayes5"][f"{split}_delay_caught_frames"] in (5.0, None)
+    for name in ("ensemble", "gan", "classifier", "bayes5", "cusum"):
+        assert rows[name]["val_acc"] is not None and 0 <= rows[name]["val_acc"] <= 1
+    figures = results["figures"]
+    assert "predictors.png" in figures and "detector_cusum.png" in figures
+    for name in figures:
+        assert (config.out_dir / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     models = sorted((work_dir / "models").rglob("*"))
-    stamps = [p.stat().st_mtime_ns for p in models if p.is_file()]
-    assert len(stamps) == 2  # lstm.pt and planner_weights.json
+    stamps = {p.name: p.stat().st_mtime_ns for p in models if p.is_file()}
+    assert {"lstm.pt", "planner_weights.json", "ensemble.pt", "gan.pt", "classifier.pt"} <= set(
+        stamps
+    )
     again = run_experiment(config, log=None)
-    assert [p.stat().st_mtime_ns for p in models if p.is_file()] == stamps
+    assert {p.name: p.stat().st_mtime_ns for p in models if p.is_file()} == stamps
     # The same models give the same rows (OSQP warm starts move the planner's within its tolerance).
     for first, second in zip(results["rows"], again["rows"], strict=True):
         assert second == {
-            k: v if isinstance(v, str) or v is None else pytest.approx(v, rel=1e-3)
+            k: v if isinstance(v, str) or v is None else pytest.approx(v, rel=1e-3, abs=1e-6)
             for k, v in first.items()
         }
 
