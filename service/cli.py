@@ -60,4 +60,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # `python -m service.cli` runs this file as __main__, a second copy of the
+    # module: the commands raise service.cli.CliError, so run that module's main.
+    from service.cli import main as cli_main
+
+    sys.exit(cli_main())

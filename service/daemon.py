@@ -40,6 +40,8 @@ import msgpack
 import numpy as np
 import zenoh
 
+from predictors.plan_config import PlannerConfig
+from predictors.planner import PlanningPredictor
 from replay.wire import (
     ObsFrame,
     TruthFrame,
@@ -58,6 +60,13 @@ from service.models import ServiceModels
 from service.pipeline import FrameResult, Pipeline, PolicyConfig
 
 POLICIES: Final = ("hybrid", "e2e", "plan")
+# The planner as the service runs it: stacks of up to 8 agents (a padded slot
+# costs solver time), stacked from 2 agents on, a tolerance of 1e-4 (a tenth of
+# a millimetre on metres) and at most 20 ms per solve, after which the agent
+# falls back to its IDM roll-out (counted as plan_fallbacks).
+SERVICE_PLANNER: Final = PlannerConfig(
+    slots=8, stack_min_agents=2, eps=1e-4, max_iter=2000, time_limit_s=0.02
+)
 LATENCY_WINDOW: Final = 2000
 
 
@@ -75,6 +84,8 @@ class ServeConfig:
     detector: str = "cusum"
     policy: str = "hybrid"
     switch_back_frames: int = 10
+    plan_agents: int = 0  # hold this many agents on the planner (latency experiments)
+    torch_threads: int = 1  # the model's tensors are small; more threads contend with Zenoh's
     status_period_s: float = 1.0
     map_query_timeout_s: float = 2.0
     log_every_s: float = 10.0
@@ -143,9 +154,12 @@ class Service:
             detector = _forced(detector, config.policy)
         self.pipeline = Pipeline(
             models.lstm,
-            models.planner,
+            PlanningPredictor(SERVICE_PLANNER, models.planner.weights),
             detector,
-            PolicyConfig(switch_back_frames=config.switch_back_frames),
+            PolicyConfig(
+                switch_back_frames=config.switch_back_frames,
+                force_plan_agents=config.plan_agents,
+            ),
         )
         self.decisions = (
             None
@@ -177,11 +191,18 @@ class Service:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._handles: list[Any] = []
         self._threads: list[threading.Thread] = []
+        self._last_pred: Any = None
+        self._last_pub_ns = 0
         self.started_s = time.monotonic()
 
     # ---- lifecycle --------------------------------------------------------------
 
     def start(self) -> Service:
+        if self.config.torch_threads > 0:
+            import torch
+
+            torch.set_num_threads(self.config.torch_threads)
+        self.pipeline.warm_up()
         p, s = self.config.prefix, self.config.scenes
         self._handles = [
             self.session.declare_subscriber(f"{p}/{s}/obs", self._on_obs),
@@ -305,8 +326,12 @@ class Service:
                 self.counters["frames_skipped"] += 1
             obs, t_recv = frames[-1]
             t_start = time.time_ns()
-            result = self.pipeline.process(obs, t_recv)
+            result = self.pipeline.predict(obs, self.pipeline.observe(obs), t_recv)
             self._publish(obs, result, t_recv, t_start)
+            started = time.perf_counter()
+            self.counters.update(self.pipeline.plan_pending(obs.scene))
+            self.latency.add({"planner_after_publish": (time.perf_counter() - started) * 1e3})
+            self._record(obs, result, self._last_pred, self._last_pub_ns)
 
     def _validate(self, key: str, payload: bytes) -> ObsFrame | None:
         scene = scene_of(self.config.prefix, key)
@@ -366,7 +391,7 @@ class Service:
             if sw.to_source == "plan":
                 self.detector_steps.append(sw.detector_steps)
         self.sources_now[obs.scene] = Counter(result.pred.sources)
-        self._record(obs, result, pred, t_pub)
+        self._last_pred, self._last_pub_ns = pred, t_pub
 
     def _record(self, obs: ObsFrame, result: FrameResult, pred: Any, t_pub: int) -> None:
         events = tuple(

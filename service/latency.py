@@ -40,12 +40,11 @@ overlap; new agents start on the Kalman model until they have a full history.
 The models see coordinates centred on each agent, so the copies' offsets
 change nothing for them.
 
-Planner agents: `planner_agents` K > 0 keeps K agents on the planner through
-the real switching policy: the detector (the fitted one, run as always) is
-wrapped so that the predictions of K agents with outstanding LSTM predictions
-(lowest ids first, replaced as they leave) read far above its threshold
-(`ForcedPlanAgents`). Agents whose detector really fires join them; the
-result reports how many agents were on each source per frame.
+Planner agents: `planner_agents` K > 0 keeps K agents on the planner
+(ServeConfig.plan_agents: the lowest ids with a full history and a route,
+replaced as they leave), the detector running as always. Agents whose detector
+really fires join them; the result reports how many agents were on each source
+per frame.
 
 Measured per prediction received: end to end = receipt - obs t_send_ns
 (encoding, transport, queue, pipeline, publication, transport back); obs
@@ -93,8 +92,7 @@ ECHO_PREFIX: Final = "latency-echo"
 ECHO_FRAMES_AT_SPEED_0: Final = 100
 COPY_OFFSET_M: Final = 500.0  # between copies of the roundabout: far beyond any neighbour radius
 LANE_MARGIN: Final = 2  # lanes per copy: the fewest vehicles present at once, less this
-STAGES: Final = ("queue", "tracks", "detector", "lstm", "policy", "planner", "service")
-FORCED_STATISTIC: Final = 1e9
+STAGES: Final = ("queue", "tracks", "detector", "lstm", "policy", "plans", "service")
 # Benchmark targets (issue 5): ratios to the echo, absolute p99, freshness.
 TARGET_P50_RATIO: Final = 4.0
 TARGET_P99_RATIO: Final = 5.0
@@ -250,49 +248,6 @@ def latency_scene(agents: int, frames: int, seed: int = 0, name: str = SCENE) ->
     return ReplayScene(name, road_map, pieces, [t.key.track_id for t in pieces], routes)
 
 
-# ------------------------------------------------------------ forced planner agents
-
-
-class ForcedPlanAgents:
-    """An online detector (detectors.online.OnlineDetector interface) that runs the
-    wrapped one unchanged, then reads the predictions of `count` agents far above
-    its threshold, so that the switching policy keeps them on the planner. The
-    agents: those with outstanding predictions present in the frame, lowest ids
-    first; one that leaves is replaced."""
-
-    def __init__(self, inner: Any, count: int) -> None:
-        self.inner = inner
-        self.count = count
-        self.threshold = inner.threshold
-        self.forced: set[int] = set()
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.inner, name)
-
-    def init(self) -> Any:
-        return self.inner.init()
-
-    def add(self, state: Any, prediction: Any, frame: Any, owner: Any = 0) -> Any:
-        return self.inner.add(state, prediction, frame, owner)
-
-    def fires(self, alarm: float) -> bool:
-        return bool(self.inner.fires(alarm))
-
-    def update(self, state: Any, observed_xy_m: Any, frame: Any, present: Any = None) -> Any:
-        owners = state.owner if present is None else state.owner[np.asarray(present, bool)]
-        here = set(owners.tolist())
-        self.forced &= here
-        for agent in sorted(here - self.forced)[: max(self.count - len(self.forced), 0)]:
-            self.forced.add(agent)
-        state = self.inner.update(state, observed_xy_m, frame, present)
-        if self.forced and len(state):
-            mine = np.isin(state.owner, list(self.forced)) & np.isfinite(state.statistic)
-            state.statistic = np.where(
-                mine, np.maximum(state.statistic, FORCED_STATISTIC), state.statistic
-            )
-        return state
-
-
 # ---------------------------------------------------------------- child processes
 
 
@@ -315,13 +270,9 @@ def _service_main(
         from service.models import load_models
 
         models = load_models(Path(models_dir))
-        config = ServeConfig(**settings)
+        config = ServeConfig(**settings, plan_agents=planner_agents)
         session = zenoh.open(loopback_config(port, listen=False))
         service = Service(session, models, config, log=None if quiet else sys.stderr)
-        if planner_agents > 0:
-            service.pipeline.detector = ForcedPlanAgents(  # type: ignore[assignment]
-                service.pipeline.detector, planner_agents
-            )
         service.start()
     except BaseException as exc:
         conn.send(("error", f"service: {type(exc).__name__}: {exc}"))

@@ -2,9 +2,13 @@
 
     track store -> online detector update with the new observation -> one
     batched LSTM pass (Kalman cv prediction for agents without a full history
-    or a route) -> switching policy -> planner (one stacked cvxpy solve) for the
-    agents on the planner -> the prediction message and what Rerun and the
-    decision log need.
+    or a route) -> switching policy -> the prediction message (agents on the
+    planner from their latest plan) -> [published] -> planner (one stacked cvxpy
+    solve) for the agents that have just switched and the stalest plans.
+
+Planning after publication keeps every solve off the frame's latency: an agent
+that switches is published from its e2e prediction in the switching frame and
+from the planner from the next frame on (100 ms later at 10 Hz).
 
 Switching policy: an agent starts on e2e (cv until it has a full history).
 It switches to the planner when the online detector's alarm over its
@@ -46,6 +50,7 @@ from service.tracks import SceneTracks, TrackConfig, TrackStore
 
 SWITCH_BACK_FRAMES: Final = 10
 REPLAN_EVERY_FRAMES: Final = 5
+MAX_REPLANS_PER_FRAME: Final = 2
 PLAN_REACH_M: Final = 30.0  # plus 3 s at the agent's speed: neighbours beyond cannot matter
 
 
@@ -69,15 +74,24 @@ class PolicyConfig:
     on the planner is re-planned at its switch and then every this many frames;
     in between its last plan is published advanced in time (its first steps
     dropped, the end extended at its final velocity), which bounds the solver's
-    share of a frame (planners re-plan at a few hertz for the same reason)."""
+    share of a frame (planners re-plan at a few hertz for the same reason). An
+    agent that has just switched is always planned; refreshes of older plans are
+    limited to max_replans_per_frame per frame, the stalest first, so that a
+    backlog (frames skipped under load) cannot make every frame re-plan everyone.
+    force_plan_agents: keep this many agents (lowest ids with a full history and
+    a route) on the planner whatever the detector says (latency experiments)."""
 
     switch_back_frames: int = SWITCH_BACK_FRAMES
     replan_every_frames: int = REPLAN_EVERY_FRAMES
+    max_replans_per_frame: int = MAX_REPLANS_PER_FRAME
+    force_plan_agents: int = 0
     track: TrackConfig = field(default_factory=TrackConfig)
 
     def __post_init__(self) -> None:
         if self.switch_back_frames < 1 or self.replan_every_frames < 1:
             raise ValueError("switch_back_frames and replan_every_frames must be >= 1")
+        if self.max_replans_per_frame < 0 or self.force_plan_agents < 0:
+            raise ValueError("max_replans_per_frame and force_plan_agents must be >= 0")
 
 
 @dataclass
@@ -90,6 +104,22 @@ class AgentPolicy:
     detector_steps: int = 0  # observations after the prediction that fired
 
 
+@dataclass(frozen=True, eq=False)
+class PendingPlans:
+    """What a predicted frame leaves for the planner: the frame, slots of its
+    agents, the rows due for a plan, and the frame's ids, paths, positions and
+    predictions (the planned agents' neighbours)."""
+
+    frame: int
+    rows: np.ndarray
+    due: np.ndarray
+    ids: np.ndarray
+    paths: list[ReferencePath | None]
+    xy_m: FloatArray
+    e2e_mean_xy_m: FloatArray
+    cv: Prediction
+
+
 @dataclass(eq=False)
 class SceneState:
     scene: str
@@ -99,6 +129,8 @@ class SceneState:
     detector: OnlineState = field(default_factory=OnlineState)
     policies: dict[int, AgentPolicy] = field(default_factory=dict)
     plans: dict[int, tuple[int, FloatArray, FloatArray]] = field(default_factory=dict)
+    path_s_m: dict[int, tuple[str, float]] = field(default_factory=dict)  # id -> (route, s)
+    pending: PendingPlans | None = None
     last_frame: int = -1
 
 
@@ -159,15 +191,36 @@ class Pipeline:
         self.track_store = TrackStore(config.track)
         self.scenes: dict[str, SceneState] = {}
 
+    def warm_up(self) -> None:
+        """One LSTM pass and one solve of each compiled QP on a made-up straight
+        road, so that torch's first pass and cvxpy's first compiles (about a
+        second) happen before the first frame, not in it."""
+        road = np.stack([np.linspace(0.0, 200.0, 41), np.zeros(41)], axis=1)
+        path = ReferencePath.from_polyline("warm-up", road, 10.0)
+        h = self.lstm.config.history_frames
+        n = max(self.planner.config.slots, 2)
+        history = np.zeros((n, h, 2))
+        history[..., 0] = 10.0 * np.arange(n)[:, None] + np.arange(h) * 0.8
+        batch, _ = batch_from_scene(
+            history, np.ones((n, h), bool), [path] * n, self.lstm.config.inputs
+        )
+        self.lstm.predict(batch)
+        request = PlanRequest(path=path, s0_m=20.0, d0_m=0.0, v0_mps=8.0)
+        self.planner.plan([request])
+        self.planner.plan([request] * n)
+
     def set_map(self, scene: str, road_map: RoadMap) -> None:
         state = self.scenes.setdefault(scene, SceneState(scene))
         state.road_map = road_map
         state.paths = road_map.reference_paths()
 
     def process(self, obs: ObsFrame, t_recv_ns: int) -> FrameResult:
-        """Observe and predict one frame (its frame id later than the scene's
-        last: the caller checks order and that the scene is known)."""
-        return self.predict(obs, self.observe(obs), t_recv_ns)
+        """Observe, predict and then plan one frame (its frame id later than the
+        scene's last: the caller checks order and that the scene is known). The
+        daemon runs the three steps itself, publishing between predict and plan."""
+        result = self.predict(obs, self.observe(obs), t_recv_ns)
+        result.counters.update(self.plan_pending(obs.scene))
+        return result
 
     def observe(self, obs: ObsFrame) -> Observation:
         """Tracks and detector updated with the frame's observations (every frame,
@@ -191,6 +244,8 @@ class Pipeline:
         gone = set(update.dropped) | set(update.reused)
         for agent in gone:
             scene.policies.pop(agent, None)
+            scene.plans.pop(agent, None)
+            scene.path_s_m.pop(agent, None)
         if gone:
             scene.detector = scene.detector.keep(~np.isin(scene.detector.owner, list(gone)))
         for agent, new in zip(ids.tolist(), update.new.tolist()):
@@ -229,9 +284,23 @@ class Pipeline:
         )
         targets = rows[full]
         if len(targets):
+            # Last frame's arc length on the same route as a hint: the projection
+            # then searches a window around it, not the whole path.
+            hints = np.full(len(tracks), np.nan)
+            for k, agent, route in zip(rows.tolist(), ids.tolist(), obs.routes):
+                known = scene.path_s_m.get(agent)
+                if known is not None and known[0] == route:
+                    hints[k] = known[1]
             batch, _ = batch_from_scene(
-                tracks.history_xy_m, tracks.history_valid, paths, self.lstm.config.inputs, targets
+                tracks.history_xy_m,
+                tracks.history_valid,
+                paths,
+                self.lstm.config.inputs,
+                targets,
+                hints,
             )
+            for agent, k, s_m in zip(ids[full].tolist(), targets.tolist(), batch.path_s_m):
+                scene.path_s_m[agent] = (str(tracks.routes[k]), float(s_m))
             pred = self.lstm.predict(batch)
             e2e_mean[full], e2e_std[full] = pred.mean_xy_m, pred.std_xy_m
             det = self.detector.add(det, pred, obs.frame, ids[full])
@@ -268,40 +337,50 @@ class Pipeline:
                 if policy.regained_frames >= self.config.switch_back_frames:
                     policy.source, policy.since_frame = "e2e", obs.frame
                     switches.append(Switch(agent, obs.frame, "e2e", alarm, 0))
+        if self.config.force_plan_agents:
+            self._force_plan(scene, ids, full, obs.frame)
         clock.lap("policy")
 
-        # Planner for the agents on it, neighbours from this frame's e2e predictions.
+        # The latest plans, advanced to now. New and stale plans are solved after
+        # this frame is published (plan_pending): no solve ever delays a frame, and
+        # an agent that has just switched is published from the planner one frame
+        # later (its e2e prediction until then).
         sources = [scene.policies[a].source for a in ids.tolist()]
-        on_plan = np.array([s == "plan" for s in sources], dtype=bool)
         plan_mean = np.full((n, FUTURE_FRAMES, 2), np.nan)
         plan_std = np.full((n, FUTURE_FRAMES, 2), np.nan)
-        stale = []
-        for i in np.flatnonzero(on_plan).tolist():
+        on_plan = np.zeros(n, dtype=bool)
+        fresh, refresh = [], []
+        for i, source in enumerate(sources):
+            if source != "plan":
+                continue
             agent = int(ids[i])
             cached = scene.plans.get(agent)
-            since = scene.policies[agent].since_frame
-            age = obs.frame - cached[0] if cached is not None else 0
-            if cached is None or cached[0] < since or age >= self.config.replan_every_frames:
-                stale.append(i)
-            else:
-                plan_mean[i], plan_std[i] = _advanced(cached[1], age), _advanced(cached[2], age)
-        if stale:
-            planned = np.array(stale)
-            requests = self._plan_requests(scene, rows, planned, paths, xy, e2e_mean, cv)
-            plan = self.planner.plan(requests)
-            plan_mean[planned], plan_std[planned] = plan.mean_xy_m, plan.std_xy_m
-            for i, mean, std in zip(planned, plan.mean_xy_m, plan.std_xy_m):
-                scene.plans[int(ids[i])] = (obs.frame, mean, std)
-            counters["plans_solved"] += len(planned)
-            counters["plan_fallbacks"] += sum(s.value != "optimal" for s in plan.status)
+            if cached is None or cached[0] < scene.policies[agent].since_frame:
+                fresh.append(i)
+                continue
+            age = obs.frame - cached[0]
+            if age >= self.config.replan_every_frames:
+                refresh.append((age, i))
+            plan_mean[i] = _advanced(cached[1], age)
+            plan_std[i] = _advanced(cached[2], age, hold=True)
+            on_plan[i] = True
+        refresh.sort(reverse=True)
+        due = fresh + [i for _, i in refresh[: self.config.max_replans_per_frame]]
+        scene.pending = (
+            PendingPlans(obs.frame, rows, np.array(due), ids, paths, xy, e2e_mean, cv)
+            if due
+            else None
+        )
         for agent in [a for a in scene.plans if scene.policies.get(a, _E2E).source != "plan"]:
             del scene.plans[agent]
-        clock.lap("planner")
-
+        published = tuple(
+            "plan" if on_plan[i] else ("e2e" if s == "plan" else s) for i, s in enumerate(sources)
+        )
         mean = np.where(on_plan[:, None, None], plan_mean, e2e_mean)
         std = np.where(on_plan[:, None, None], plan_std, e2e_std)
-        use_cv = np.array([s == "cv" for s in sources], dtype=bool)
+        use_cv = np.array([s == "cv" for s in published], dtype=bool)
         mean[use_cv], std[use_cv] = cv.mean_xy_m[use_cv], cv.std_xy_m[use_cv]
+        clock.lap("plans")
         pred_frame = PredFrame(
             scene=obs.scene,
             frame=obs.frame,
@@ -309,7 +388,7 @@ class Pipeline:
             t_recv_ns=t_recv_ns,
             t_pub_ns=0,
             ids=obs.ids,
-            sources=tuple(sources),  # type: ignore[arg-type]
+            sources=published,  # type: ignore[arg-type]
             mean_xy_m=mean,
             std_xy_m=std,
             score=np.nan_to_num(score, nan=0.0, neginf=0.0),
@@ -329,6 +408,40 @@ class Pipeline:
             clock.stages_ms,
             counters,
         )
+
+    def plan_pending(self, scene_name: str) -> Counter[str]:
+        """Solve the plans the scene's last predicted frame left due (new
+        switches, then the stalest), in one stacked solve; call it after that
+        frame is published and before the scene's next frame is observed."""
+        counters: Counter[str] = Counter()
+        scene = self.scenes.get(scene_name)
+        pending = scene.pending if scene is not None else None
+        if scene is None or pending is None:
+            return counters
+        scene.pending = None
+        requests = self._plan_requests(
+            scene,
+            pending.rows,
+            pending.due,
+            pending.paths,
+            pending.xy_m,
+            pending.e2e_mean_xy_m,
+            pending.cv,
+        )
+        plan = self.planner.plan(requests)
+        for i, mean, std in zip(pending.due.tolist(), plan.mean_xy_m, plan.std_xy_m):
+            scene.plans[int(pending.ids[i])] = (pending.frame, mean, np.maximum(std, 1e-3))
+        counters["plans_solved"] += len(requests)
+        counters["plan_fallbacks"] += sum(s.value != "optimal" for s in plan.status)
+        return counters
+
+    def _force_plan(self, scene: SceneState, ids: np.ndarray, full: np.ndarray, frame: int) -> None:
+        """Hold the lowest-id agents with a full history and a route on the planner."""
+        eligible = sorted(int(a) for a in ids[full])
+        for agent in eligible[: self.config.force_plan_agents]:
+            policy = scene.policies[agent]
+            if policy.source != "plan":
+                policy.source, policy.since_frame, policy.regained_frames = "plan", frame, 0
 
     def _plan_requests(
         self,
@@ -377,11 +490,13 @@ class Pipeline:
 _E2E: Final = AgentPolicy(source="e2e")
 
 
-def _advanced(plan: FloatArray, steps: int) -> FloatArray:
+def _advanced(plan: FloatArray, steps: int, hold: bool = False) -> FloatArray:
     """A (F, 2) plan made `steps` frames ago as of now: its first `steps` rows
-    dropped, the end extended by its last step (constant velocity)."""
+    dropped, the end extended by its last step (constant velocity), or with
+    `hold` by repeating its last row (standard deviations)."""
     if steps == 0:
         return plan
-    last_step = plan[-1] - plan[-2]
+    steps = min(steps, len(plan) - 1)
+    last_step = np.zeros(2) if hold else plan[-1] - plan[-2]
     tail = plan[-1] + last_step * np.arange(1, steps + 1)[:, None]
     return np.concatenate([plan[steps:], tail])

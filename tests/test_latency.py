@@ -7,41 +7,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from detectors.online import OnlineState
-from service.latency import ForcedPlanAgents, LatencyConfig, format_table, run_latency
+from service.latency import LatencyConfig, format_table, run_latency
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-
-
-class _Threshold:
-    threshold = 3.0
-
-    def update(self, state, observed, frame, present=None):  # noqa: ANN001, ANN201
-        state.statistic = np.where(np.isnan(state.statistic), 0.5, state.statistic)
-        return state
-
-    def fires(self, alarm: float) -> bool:
-        return alarm > self.threshold
-
-
-def test_forced_agents_read_above_the_threshold_and_are_replaced_when_they_leave() -> None:
-    forced = ForcedPlanAgents(_Threshold(), 2)
-    owner = np.array([7, 3, 3, 9, 5])
-    state = OnlineState(
-        made_frame=np.zeros(5, np.int64),
-        owner=owner,
-        statistic=np.array([np.nan, 0.1, 0.2, 0.1, 0.1]),
-    )
-    state = forced.update(state, np.zeros((5, 2)), 1)
-    assert forced.forced == {3, 5}
-    assert forced.fires(float(state.statistic[owner == 3].max()))
-    assert not forced.fires(float(state.statistic[owner == 7].max()))
-    present = np.array([True, False, False, True, True])  # agent 3 is gone
-    state = forced.update(state, np.zeros((5, 2)), 2, present)
-    assert forced.forced == {5, 7}
 
 
 def test_a_short_run_accounts_for_every_frame_and_writes_its_files(
@@ -83,7 +53,7 @@ def test_a_short_run_accounts_for_every_frame_and_writes_its_files(
         result["e2e_ms"]["p50"] / result["echo_ms"]["p50"]
     )
     stages = result["stages_ms"]
-    for name in ("obs_transit", "queue", "tracks", "detector", "lstm", "planner", "service"):
+    for name in ("obs_transit", "queue", "tracks", "detector", "lstm", "plans", "service"):
         assert stages[name]["n"] > 0 and stages[name]["p50"] >= 0
     assert stages["service"]["p50"] <= result["e2e_ms"]["max"]
     assert result["agents_by_source"]["plan"]["p50"] >= config.planner_agents

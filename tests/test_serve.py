@@ -115,7 +115,7 @@ def test_a_replay_is_predicted_end_to_end(
         assert pred.t_send_ns <= pred.t_recv_ns <= pred.t_pub_ns
         assert set(pred.sources) <= {"e2e", "plan", "cv"}
         assert np.all(np.isfinite(pred.mean_xy_m)) and np.all(pred.std_xy_m > 0)
-        assert {"tracks", "detector", "lstm", "planner", "queue"} <= set(pred.stages_ms)
+        assert {"tracks", "detector", "lstm", "policy", "plans", "queue"} <= set(pred.stages_ms)
     sources = [s for p in preds for s in p.sources]
     assert sources.count("e2e") > sources.count("cv") > 0  # new agents start on cv
     # Every agent's published mean starts where it is now: within a few metres.
@@ -173,7 +173,8 @@ def test_a_failing_prediction_switches_that_agent_to_the_planner(
     assert before.count("plan") <= len(before) // 10  # hardly ever on the planner before
     _, pred = on_plan[0]
     i = pred.ids.index(agent)
-    assert pred.switched[i] and pred.since_frame[i] == first_plan_frame
+    # the switch frame; the plan, solved after that frame was published, is out next
+    assert pred.switched[i] and veer_frame < pred.since_frame[i] < first_plan_frame
     assert np.all(np.isfinite(pred.mean_xy_m[i])) and np.all(pred.std_xy_m[i] > 0)
 
 
