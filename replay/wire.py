@@ -32,7 +32,8 @@ the one below with N = len(id). Floats must be finite.
     pred   t_send_ns (the obs's, echoed), t_recv_ns, t_pub_ns: ints >= 0
            agents: id, source [str] in {"e2e", "plan", "cv"},
                    mean f4 (N, 30, 2) m, std f4 (N, 30, 2) m (>= 0),
-                   score f4 (N,), switched [bool],
+                   score f4 (N,) the detector's, switched [bool] (on the
+                   planner because the detector fired),
                    since_frame [int] (frame at which the current source was
                    chosen, <= frame)
            stages_ms (optional) {str: float >= 0}, at most 64 entries
@@ -374,8 +375,9 @@ class TruthFrame:
 @dataclass(frozen=True, eq=False)
 class PredFrame:
     """Predictions for one frame (module docstring, "pred"): per agent the chosen
-    source, mean and std (N, 30, 2) world metres, score (N,), whether it switched
-    at this frame and the frame since which the source holds."""
+    source, mean and std (N, 30, 2) world metres, the detector's score (N,),
+    whether it is on the planner because its detector fired (switched), and the
+    frame at which its current source was chosen."""
 
     scene: str
     frame: int

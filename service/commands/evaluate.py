@@ -95,10 +95,10 @@ def run(args: argparse.Namespace) -> int:
             raise CliError(f"--tracks {path}: no such file")
 
     from replay.maps import atomic_write_text
-    from service.commands.replay import _file_scene_names
+    from service.commands.replay import file_scene_names
     from service.evaluate import EvaluationError, evaluate, format_table, load_track_scene
 
-    names = _file_scene_names(list(args.tracks))
+    names = file_scene_names(list(args.tracks))
     try:
         tracks = [load_track_scene(p, n) for p, n in zip(args.tracks, names)]
         report = evaluate(args.decisions, tracks, args.bad_ade_m)

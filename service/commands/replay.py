@@ -106,7 +106,7 @@ def _noise(text: str | None) -> tuple[float, float] | None:
     return mean, std
 
 
-def _file_scene_names(files: list[Path]) -> list[str]:
+def file_scene_names(files: list[Path]) -> list[str]:
     """Scene names from file names: the stem, with the folder's name in front where
     two files share a stem."""
 
@@ -143,7 +143,7 @@ def _scenes(args: argparse.Namespace) -> list[Any]:
         return [synthetic_scene(args.synthetic, args.minutes, args.seed, args.scene)]
     if args.scene is not None and len(args.files) > 1:
         raise CliError("--scene names one scene: give one FILE")
-    names = [args.scene] if args.scene is not None else _file_scene_names(args.files)
+    names = [args.scene] if args.scene is not None else file_scene_names(args.files)
     scenes = []
     for path, name in zip(args.files, names):
         try:
