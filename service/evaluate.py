@@ -279,6 +279,15 @@ def episodes_and_switches(
         for k in range(len(frames))
         if source[k] == plan and (k == 0 or source[k - 1] != plan)
     }
+    # The service plans after publishing: a switch recorded at fs is published
+    # from the planner from a later frame on. That first plan row is the same
+    # switch, not another one (no plan row lies between the record and it).
+    plan_frames = frames[source == plan]
+    records = sorted(switch_frames)
+    for t in sorted(turned - set(records)):
+        before = [fs for fs in records if fs < t]
+        if before and not np.any((plan_frames >= before[-1]) & (plan_frames < t)):
+            turned.discard(t)
     switches = sorted(set(switch_frames) | turned)
     judged_frames = frames[bad >= 0]
     bad_frames = frames[bad == 1]

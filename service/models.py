@@ -49,6 +49,10 @@ class TrainingRecipe:
     irl_samples: int = 1500
     max_epochs: int | None = None
     seed: int = 0
+    # per prediction: an agent's alarm is the largest statistic over its ~30
+    # outstanding predictions, which raises more false alarms per agent than the
+    # per-sample rate the experiment tables use (5 %)
+    false_alarm_target: float = 0.01
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,7 +138,9 @@ def train_models(
     switch = switch_labels(inputs, threshold_m)
     detectors = {}
     for statistic in STATISTICS:
-        detector = OnlineDetector(OnlineConfig(statistic=statistic))
+        detector = OnlineDetector(
+            OnlineConfig(statistic=statistic, false_alarm_target=recipe.false_alarm_target)
+        )
         detector.fit(inputs, switch)
         detectors[statistic] = detector
     manifest = {
