@@ -14,10 +14,9 @@ are chosen by `LocalFrame`:
 - PATH_ALIGNED: +x is the reference path's direction at the target
   (predictors.batch.Frame.PATH_ALIGNED); needs a path projection per sample.
 
-The path ahead is the one predictors.batch gives the predictors (the same arc
-length on the path, the same points), computed here vectorised over the
-samples that share a path object: a sample-by-sample projection took most of
-a detector's inference time.
+The path ahead is the one predictors.batch gives the predictors: the same arc
+length on the path (predictors.batch.path_s_now_m, vectorised over the samples
+that share a path object) and the same points, grouped by path object here too.
 
 Model files follow predictors.model_io: one torch file of plain data that
 torch.load(weights_only=True) reads without executing code,
@@ -48,14 +47,13 @@ import numpy as np
 import torch
 
 from detectors.base import DetectorInputs
+from predictors.batch import path_s_now_m
 from predictors.model_io import ModelFileError
 from replay.arrays import FloatArray
-from replay.geometry import HINT_WINDOW_M, ReferencePath
 from replay.types import Sample
 
 FORMAT_VERSION: Final = 1
 MIN_SCALE: Final = 1e-3
-PROJECTION_CHUNK: Final = 1024
 
 
 class LocalFrame(str, Enum):
@@ -132,63 +130,6 @@ def local_histories(
     return np.einsum("bti,bij->btj", centred, rotation_of(current_headings(samples, where)))
 
 
-def _first_projection_s_m(
-    path: ReferencePath, xy_m: FloatArray, heading_rad: FloatArray
-) -> FloatArray:
-    """(N,) arc length of the nearest foot point of each (N, 2) point on the path,
-    among segments running within 90 degrees of its heading (NaN: no hint; all
-    segments excluded: the nearest overall). ReferencePath.project with a heading
-    hint, vectorised over per-point hints."""
-    a = path.xy_m[:-1]
-    seg = np.diff(path.xy_m, axis=0)
-    tangent = seg / np.hypot(seg[:, 0], seg[:, 1])[:, None]
-    seg_len = np.diff(path.s_m)
-    lo, hi = np.zeros_like(seg_len), seg_len.copy()
-    lo[0], hi[-1] = -np.inf, np.inf  # end segments are rays
-    w = xy_m[:, None, :] - a[None]
-    tau = np.clip(np.einsum("nsk,sk->ns", w, tangent), lo, hi)
-    offset = w - tau[..., None] * tangent[None]
-    dist2 = np.einsum("nsk,nsk->ns", offset, offset)
-    has_hint = np.isfinite(heading_rad)
-    direction = np.stack([np.cos(heading_rad), np.sin(heading_rad)], -1)
-    excluded = (direction @ tangent.T <= 0.0) & has_hint[:, None]
-    excluded &= ~excluded.all(axis=1, keepdims=True)
-    best = np.argmin(np.where(excluded, np.inf, dist2), axis=1)
-    rows = np.arange(len(xy_m))
-    return np.asarray(path.s_m[:-1][best] + tau[rows, best])
-
-
-def current_arc_length_m(samples: Sequence[Sample], history_xy_m: FloatArray) -> FloatArray:
-    """(B,) arc length of each target's current position on its reference path,
-    equal to predictors.batch.path_s_now_m without hints (ReferencePath.
-    project_trajectory's value at the last history point: the first point
-    projected onto a segment running the way the history sets off, the last
-    searched near that plus the distance travelled), but vectorised over the
-    samples that share a path object, in chunks of PROJECTION_CHUNK."""
-    b = len(samples)
-    out = np.empty(b)
-    first = history_xy_m[:, 0]
-    moved = np.hypot(*(history_xy_m - first[:, None]).transpose(2, 0, 1))  # (B, H)
-    away = moved >= 1.0
-    k = np.argmax(away, axis=1)
-    step = history_xy_m[np.arange(b), k] - first
-    heading = np.where(away.any(axis=1), np.arctan2(step[:, 1], step[:, 0]), np.nan)
-    travelled = np.hypot(*np.diff(history_xy_m, axis=1).transpose(2, 0, 1)).sum(axis=1)
-    groups: dict[int, list[int]] = {}
-    for i, smp in enumerate(samples):
-        groups.setdefault(id(smp.reference_path), []).append(i)
-    for members in groups.values():
-        path = samples[members[0]].reference_path
-        for start in range(0, len(members), PROJECTION_CHUNK):
-            idx = np.array(members[start : start + PROJECTION_CHUNK])
-            s0 = _first_projection_s_m(path, first[idx], heading[idx])
-            s, _ = path.project(
-                history_xy_m[idx, -1], s0 + travelled[idx], HINT_WINDOW_M + 0.5 * travelled[idx]
-            )
-            out[idx] = s
-    return out
-
-
 def path_ahead_m(
     samples: Sequence[Sample], s_m: FloatArray, points: int, step_m: float
 ) -> tuple[FloatArray, FloatArray]:
@@ -219,9 +160,8 @@ def local_scene_parts(
     itself: origin (B, 2) and rotation (B, 2, 2) (local = (world - origin) @ rotation)."""
     xy = stack_histories(samples, where, history_frames)
     origin = xy[:, -1]
-    path_world, path_heading = path_ahead_m(
-        samples, current_arc_length_m(samples, xy), path_points, path_step_m
-    )
+    s_now = path_s_now_m([s.reference_path for s in samples], xy)
+    path_world, path_heading = path_ahead_m(samples, s_now, path_points, path_step_m)
     if frame is LocalFrame.CENTRED:
         heading = np.zeros(len(samples))
     elif frame is LocalFrame.HEADING:

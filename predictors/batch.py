@@ -41,6 +41,7 @@ PATH_POINTS: Final = 20
 PATH_STEP_M: Final = 2.0
 MAX_NEIGHBOURS: Final = 16
 NEIGHBOUR_RADIUS_M: Final = 30.0  # as replay.samples.NEIGHBOUR_RADIUS_M
+PROJECTION_CHUNK: Final = 1024  # targets projected at once (path_s_now_m)
 
 
 class Frame(str, Enum):
@@ -194,30 +195,81 @@ def _last_valid(xy_m: FloatArray, valid: BoolArray) -> FloatArray:
     return np.where(has_valid[:, None], out, 0.0)
 
 
+def _first_projection_s_m(
+    path: ReferencePath, xy_m: FloatArray, heading_rad: FloatArray
+) -> FloatArray:
+    """(N,) arc length of the nearest foot point of each (N, 2) point on the path,
+    among segments running within 90 degrees of its heading (NaN: no hint; all
+    segments excluded: the nearest overall). ReferencePath.project with a heading
+    hint, vectorised over per-point hints."""
+    a = path.xy_m[:-1]
+    seg = np.diff(path.xy_m, axis=0)
+    tangent = seg / np.hypot(seg[:, 0], seg[:, 1])[:, None]
+    seg_len = np.diff(path.s_m)
+    lo, hi = np.zeros_like(seg_len), seg_len.copy()
+    lo[0], hi[-1] = -np.inf, np.inf  # end segments are rays
+    w = xy_m[:, None, :] - a[None]
+    tau = np.clip(np.einsum("nsk,sk->ns", w, tangent), lo, hi)
+    offset = w - tau[..., None] * tangent[None]
+    dist2 = np.einsum("nsk,nsk->ns", offset, offset)
+    has_hint = np.isfinite(heading_rad)
+    direction = np.stack([np.cos(heading_rad), np.sin(heading_rad)], -1)
+    excluded = (direction @ tangent.T <= 0.0) & has_hint[:, None]
+    excluded &= ~excluded.all(axis=1, keepdims=True)
+    best = np.argmin(np.where(excluded, np.inf, dist2), axis=1)
+    rows = np.arange(len(xy_m))
+    return np.asarray(path.s_m[:-1][best] + tau[rows, best])
+
+
+def _trajectory_start(history_xy_m: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(N,) the heading each (N, H, 2) history sets off in (towards its first
+    point at least 1 m from the start; NaN where none is) and (N,) the distance
+    it travels, as ReferencePath.project_trajectory reckons them."""
+    n, h = history_xy_m.shape[:2]
+    first = history_xy_m[:, 0]
+    moved = np.hypot(*(history_xy_m - first[:, None]).transpose(2, 0, 1))  # (N, H)
+    away = moved >= 1.0
+    step = history_xy_m[np.arange(n), np.argmax(away, axis=1)] - first
+    heading = np.where(away.any(axis=1), np.arctan2(step[:, 1], step[:, 0]), np.nan)
+    # summed in order, as replay.geometry.arc_length_m does
+    steps = np.hypot(*np.diff(history_xy_m, axis=1).transpose(2, 0, 1))  # (N, H-1)
+    travelled = np.cumsum(steps, axis=1)[:, -1] if h > 1 else np.zeros(n)
+    return heading, travelled
+
+
 def path_s_now_m(
     paths: Sequence[ReferencePath],
     history_xy_m: FloatArray,
     s_hint_m: Sequence[float | None] | None = None,
 ) -> FloatArray:
     """(B,) arc length of the last point of each (B, H, 2) history on its path:
-    the whole history projected continuously (ReferencePath.project_trajectory),
-    or, given a hint (an online tracker's previous s), only the last point within
-    HINT_WINDOW_M of it (targets sharing a path object in one call)."""
+    the whole history projected continuously (the last value of ReferencePath.
+    project_trajectory: the first point onto a segment running the way the
+    history sets off, the last searched near that plus the distance travelled),
+    or, given a hint (an online tracker's previous s), only the last point
+    within HINT_WINDOW_M of it. Vectorised over the targets that share a path
+    object, in chunks of PROJECTION_CHUNK."""
     b = len(paths)
+    xy = np.asarray(history_xy_m, dtype=np.float64)
     hints = [None] * b if s_hint_m is None else list(s_hint_m)
     out = np.empty(b)
-    groups: dict[int, list[int]] = {}
+    free: dict[int, list[int]] = {}
+    hinted: dict[int, list[int]] = {}
     for i in range(b):
-        if hints[i] is None:
-            s, _ = paths[i].project_trajectory(history_xy_m[i])
-            out[i] = s[-1]
-        else:
-            groups.setdefault(id(paths[i]), []).append(i)
-    for members in groups.values():
+        (free if hints[i] is None else hinted).setdefault(id(paths[i]), []).append(i)
+    if free:
+        heading, travelled = _trajectory_start(xy)
+    for members in free.values():
+        path = paths[members[0]]
+        for start in range(0, len(members), PROJECTION_CHUNK):
+            idx = members[start : start + PROJECTION_CHUNK]
+            s0 = _first_projection_s_m(path, xy[idx, 0], heading[idx])
+            window = HINT_WINDOW_M + 0.5 * travelled[idx]
+            out[idx], _ = path.project(xy[idx, -1], s0 + travelled[idx], window)
+    for members in hinted.values():
         path = paths[members[0]]
         hint = np.array([hints[i] for i in members], dtype=np.float64)
-        s, _ = path.project(history_xy_m[members, -1], hint, HINT_WINDOW_M)
-        out[members] = s
+        out[members], _ = path.project(xy[members, -1], hint, HINT_WINDOW_M)
     return out
 
 

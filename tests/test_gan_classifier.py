@@ -21,7 +21,6 @@ from detectors.base import (
 from detectors.classifier import ClassifierConfig, ClassifierDetector, classifier_features
 from detectors.features import (
     LocalFrame,
-    current_arc_length_m,
     distance_to_polyline_m,
     local_histories,
     local_scene,
@@ -29,7 +28,7 @@ from detectors.features import (
     stratified_holdout,
 )
 from detectors.gan import GanConfig, GanDetector
-from predictors.batch import BatchConfig, Frame, batch_from_samples, path_s_now_m
+from predictors.batch import BatchConfig, Frame, batch_from_samples
 from predictors.kalman import CvPredictor
 from predictors.model_io import ModelFileError
 from predictors.prediction import Prediction, ade_m
@@ -156,10 +155,6 @@ def test_scene_measures_how_far_the_prediction_leaves_the_path() -> None:
 )
 def test_path_ahead_is_the_one_the_predictors_see(frame: LocalFrame, batch_frame: Frame) -> None:
     samples = make_samples(40, seed=7)
-    xy = np.stack([s.history_xy_m for s in samples])
-    np.testing.assert_array_equal(
-        current_arc_length_m(samples, xy), path_s_now_m([s.reference_path for s in samples], xy)
-    )
     history, path, _, _ = local_scene_parts(samples, frame, "test", path_points=12)
     batch = batch_from_samples(samples, BatchConfig(frame=batch_frame, path_points=12))
     np.testing.assert_allclose(path, batch.path_ahead_m.double().numpy(), atol=1e-4)

@@ -7,11 +7,13 @@ import pytest
 import torch
 from motion_samples import make_sample, make_samples, straight_path
 
+import predictors.batch
 from predictors.batch import (
     BatchConfig,
     Frame,
     batch_from_samples,
     batch_from_scene,
+    path_s_now_m,
 )
 from predictors.bench import bench_lstm
 from predictors.ensemble import stack_members, train_ensemble, unstack_members
@@ -19,6 +21,7 @@ from predictors.prediction import ade_m
 from predictors.social_lstm import LstmConfig, Normalisation, SocialLstm
 from predictors.stacked import StackedLstm
 from predictors.training import TrainConfig, evaluate, train_lstm
+from replay.geometry import HINT_WINDOW_M, ReferencePath
 from replay.types import FUTURE_FRAMES, HISTORY_FRAMES
 
 SMALL = LstmConfig(embedding_size=8, hidden_size=16, pooling_size=16, path_size=16, head_size=32)
@@ -168,6 +171,42 @@ def test_scene_hints_reproduce_the_projected_arc_length() -> None:
     )
     np.testing.assert_allclose(hinted.path_s_m, full.path_s_m, atol=1e-9)
     np.testing.assert_allclose(full.path_s_m, [12.0, 49.0], atol=1e-9)
+
+
+def test_path_s_now_is_the_trajectory_projection_vectorised(monkeypatch) -> None:
+    samples = make_samples(30, seed=7)  # a few targets per path object
+    # A hairpin whose legs lie 4 m apart; a target on the way back drifting 2.4 m
+    # towards the outbound leg (nearer to it), and one parked.
+    th = np.linspace(-np.pi / 2, np.pi / 2, 30)
+    hairpin = ReferencePath.from_polyline(
+        "hairpin",
+        np.concatenate(
+            [
+                np.stack([np.linspace(0.0, 40.0, 41), np.full(41, -2.0)], 1),
+                np.stack([40.0 + 2.0 * np.cos(th[1:-1]), 2.0 * np.sin(th[1:-1])], 1),
+                np.stack([np.linspace(40.0, 0.0, 41), np.full(41, 2.0)], 1),
+            ]
+        ),
+        15.0,
+    )
+    back = hairpin.point(hairpin.end_s_m - 20.0 + 0.9 * np.arange(HISTORY_FRAMES), 2.4)
+    parked = np.repeat(hairpin.point(np.array([10.0])), HISTORY_FRAMES, axis=0)
+    paths = [s.reference_path for s in samples] + [hairpin, hairpin]
+    xy = np.concatenate([np.stack([s.history_xy_m for s in samples]), [back, parked]])
+    expected = np.array([p.project_trajectory(h)[0][-1] for p, h in zip(paths, xy)])
+    assert expected[-2] > 45.0  # on the return leg, not the nearer outbound one
+    np.testing.assert_array_equal(path_s_now_m(paths, xy), expected)
+    monkeypatch.setattr(predictors.batch, "PROJECTION_CHUNK", 3)
+    np.testing.assert_array_equal(path_s_now_m(paths, xy), expected)
+    one = [p.project_trajectory(h[-1:])[0][-1] for p, h in zip(paths, xy)]
+    np.testing.assert_array_equal(path_s_now_m(paths, xy[:, -1:]), one)
+    # Given a hint, only the last point is projected, within HINT_WINDOW_M of it.
+    hints = [None if i % 3 else float(e) + 2.0 for i, e in enumerate(expected)]
+    want = [
+        e if h is None else p.project(x[-1], h, HINT_WINDOW_M)[0]
+        for p, x, e, h in zip(paths, xy, expected, hints)
+    ]
+    np.testing.assert_array_equal(path_s_now_m(paths, xy, hints), want)
 
 
 # ---- the model --------------------------------------------------------------------
