@@ -55,7 +55,6 @@ from detectors.base import Decisions, DetectorInputs, at_prediction_time, false_
 from detectors.features import (
     LocalFrame,
     TorchThreads,
-    check_state,
     config_from_json,
     config_to_json,
     finite_float,
@@ -64,11 +63,15 @@ from detectors.features import (
     parse_frame,
     progress_line,
     progress_stream,
-    read_model_file,
     stratified_holdout,
-    write_model_file,
 )
-from predictors.model_io import ModelFileError, code_version
+from predictors.model_io import (
+    ModelFileError,
+    check_state_dict,
+    code_version,
+    read_weights_file,
+    write_weights_file,
+)
 from replay.arrays import BoolArray, FloatArray
 from replay.samples import sample_fingerprint
 from replay.types import FRAME_PERIOD_S, FUTURE_FRAMES, HISTORY_FRAMES
@@ -407,20 +410,20 @@ class ClassifierDetector:
             "code_version": code_version(),
             "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         }
-        write_model_file(path, FILE_FORMAT, meta, self.net.state_dict())
+        write_weights_file(path, FILE_FORMAT, meta, self.net.state_dict())
 
     @classmethod
     def load(cls, path: Path | str) -> ClassifierDetector:
         """A fitted detector from a file written by `save` (ModelFileError if the
         file does not fit this code)."""
         source = str(path)
-        meta, state = read_model_file(path, FILE_FORMAT)
+        meta, state = read_weights_file(path, FILE_FORMAT)
         for key in ("config", "seed", "threshold"):
             if key not in meta:
                 raise ModelFileError(f"{source}: metadata lacks {key}")
         config = config_from_json(ClassifierConfig, meta["config"], source)
         det = cls(config, seed=int(meta["seed"]))
-        check_state(source, state, det.net.state_dict())
+        check_state_dict(source, state, det.net.state_dict())
         det.net.load_state_dict(state)
         det.net.eval()
         det.threshold = finite_float(meta["threshold"], source, "threshold")

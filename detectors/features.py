@@ -18,7 +18,8 @@ The path ahead is the one predictors.batch gives the predictors: the same arc
 length on the path (predictors.batch.path_s_now_m, vectorised over the samples
 that share a path object) and the same points, grouped by path object here too.
 
-Model files follow predictors.model_io: one torch file of plain data that
+Model files are predictors.model_io's weights files (write_weights_file /
+read_weights_file): one torch file of plain data that
 torch.load(weights_only=True) reads without executing code,
 
     {"format": "<format name>", "format_version": 1,
@@ -32,15 +33,11 @@ keys, with model_io.ModelFileError (a ValueError) naming what is wrong.
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import sys
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from enum import Enum
-from pathlib import Path
 from typing import Any, Final, TextIO, TypeVar
 
 import numpy as np
@@ -52,7 +49,6 @@ from predictors.model_io import ModelFileError
 from replay.arrays import FloatArray
 from replay.types import Sample
 
-FORMAT_VERSION: Final = 1
 MIN_SCALE: Final = 1e-3
 
 
@@ -300,60 +296,6 @@ def progress_line(stream: TextIO | None, text: str) -> None:
 # ---- model files ------------------------------------------------------------
 
 
-def write_model_file(
-    path: Path | str, file_format: str, metadata: dict[str, Any], state: dict[str, torch.Tensor]
-) -> None:
-    """Write weights and JSON metadata atomically (module docstring)."""
-    payload = {
-        "format": file_format,
-        "format_version": FORMAT_VERSION,
-        "metadata_json": json.dumps(metadata, indent=2, sort_keys=True),
-        "state_dict": {k: v.detach().cpu().contiguous() for k, v in state.items()},
-    }
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            torch.save(payload, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, target)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
-
-
-def read_model_file(
-    path: Path | str, file_format: str
-) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
-    """(metadata, state_dict) of a file written by `write_model_file`."""
-    p = Path(path)
-    try:
-        payload = torch.load(p, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise
-    except Exception as exc:  # torch raises several types for corrupt / foreign files
-        raise ModelFileError(f"{p}: not a readable weights-only model file: {exc}") from exc
-    if not isinstance(payload, dict) or payload.get("format") != file_format:
-        raise ModelFileError(f"{p}: not a {file_format} file")
-    version = payload.get("format_version")
-    if version != FORMAT_VERSION:
-        raise ModelFileError(
-            f"{p}: file format version {version!r}, this code reads {FORMAT_VERSION}"
-        )
-    for key in ("metadata_json", "state_dict"):
-        if key not in payload:
-            raise ModelFileError(f"{p}: file lacks {key}")
-    try:
-        meta = json.loads(payload["metadata_json"])
-    except (TypeError, json.JSONDecodeError) as exc:
-        raise ModelFileError(f"{p}: metadata is not valid JSON: {exc}") from exc
-    if not isinstance(meta, dict):
-        raise ModelFileError(f"{p}: metadata must be a JSON object")
-    return meta, payload["state_dict"]
-
-
 def config_to_json(config: Any) -> dict[str, Any]:
     """A flat config dataclass as JSON-ready data (enums by value)."""
     return {
@@ -387,23 +329,6 @@ def config_from_json(cls: type[C], raw: Any, source: str) -> C:
         return cls(**raw)
     except (TypeError, ValueError) as exc:
         raise ModelFileError(f"{source}: invalid config: {exc}") from exc
-
-
-def check_state(
-    source: str, state: dict[str, torch.Tensor], wanted: dict[str, torch.Tensor]
-) -> None:
-    """ModelFileError naming missing, unexpected and wrong-shaped tensors."""
-    problems = [f"missing tensor {k}" for k in wanted if k not in state]
-    problems += [f"unexpected tensor {k}" for k in state if k not in wanted]
-    problems += [
-        f"tensor {k} has shape {tuple(state[k].shape)}, the configuration needs {tuple(v.shape)}"
-        for k, v in wanted.items()
-        if k in state and tuple(state[k].shape) != tuple(v.shape)
-    ]
-    if problems:
-        raise ModelFileError(
-            f"{source}: weights do not match the configuration: " + "; ".join(problems)
-        )
 
 
 def finite_float(value: Any, source: str, name: str) -> float:

@@ -88,7 +88,6 @@ from detectors.base import Decisions, DetectorInputs, at_prediction_time, false_
 from detectors.features import (
     LocalFrame,
     TorchThreads,
-    check_state,
     config_from_json,
     config_to_json,
     finite_float,
@@ -97,10 +96,14 @@ from detectors.features import (
     parse_frame,
     progress_line,
     progress_stream,
-    read_model_file,
-    write_model_file,
 )
-from predictors.model_io import ModelFileError, code_version
+from predictors.model_io import (
+    ModelFileError,
+    check_state_dict,
+    code_version,
+    read_weights_file,
+    write_weights_file,
+)
 from replay.arrays import BoolArray, FloatArray
 from replay.samples import sample_fingerprint
 from replay.types import FRAME_PERIOD_S, HISTORY_FRAMES
@@ -482,14 +485,14 @@ class GanDetector:
             "code_version": code_version(),
             "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         }
-        write_model_file(path, FILE_FORMAT, meta, state)
+        write_weights_file(path, FILE_FORMAT, meta, state)
 
     @classmethod
     def load(cls, path: Path | str) -> GanDetector:
         """A fitted detector from a file written by `save` (ModelFileError if the
         file does not fit this code)."""
         source = str(path)
-        meta, state = read_model_file(path, FILE_FORMAT)
+        meta, state = read_weights_file(path, FILE_FORMAT)
         for key in ("config", "seed", "threshold"):
             if key not in meta:
                 raise ModelFileError(f"{source}: metadata lacks {key}")
@@ -497,7 +500,7 @@ class GanDetector:
         det = cls(config, seed=int(meta["seed"]))
         wanted = {f"generator.{k}": v for k, v in det.generator.state_dict().items()}
         wanted |= {f"discriminator.{k}": v for k, v in det.discriminator.state_dict().items()}
-        check_state(source, state, wanted)
+        check_state_dict(source, state, wanted)
         det.generator.load_state_dict(
             {k[len("generator.") :]: v for k, v in state.items() if k.startswith("generator.")}
         )

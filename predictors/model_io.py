@@ -14,6 +14,9 @@ new one, never a partial file. Loading checks the configuration against the
 code's LstmConfig (unknown or missing keys), against an expected config if one
 is given, and the weights against the architecture (missing / unexpected
 tensors, wrong shapes), and raises ModelFileError naming every difference.
+
+`write_weights_file` / `read_weights_file` are that file layout for any format
+name (the detectors' files use them too, detectors.features).
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import json
 import os
 import subprocess
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields, is_dataclass
 from datetime import datetime, timezone
 from enum import Enum
@@ -59,31 +62,29 @@ class ModelMetadata:
     created_utc: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
 
+    def to_dict(self) -> dict[str, Any]:
+        """The metadata as plain JSON-ready data."""
+        return {
+            "config": _to_plain(self.config),
+            "normalisation": _to_plain(self.normalisation),
+            "members": self.members,
+            "data_fingerprint": self.data_fingerprint,
+            "validation": list(self.validation),
+            "seeds": list(self.seeds),
+            "code_version": self.code_version,
+            "created_utc": self.created_utc,
+            "extra": self.extra,
+        }
+
     def to_json(self) -> str:
-        return json.dumps(
-            {
-                "config": _to_plain(self.config),
-                "normalisation": _to_plain(self.normalisation),
-                "members": self.members,
-                "data_fingerprint": self.data_fingerprint,
-                "validation": list(self.validation),
-                "seeds": list(self.seeds),
-                "code_version": self.code_version,
-                "created_utc": self.created_utc,
-                "extra": self.extra,
-            },
-            indent=2,
-            sort_keys=True,
-        )
+        return _metadata_json(self.to_dict())
 
     @classmethod
     def from_json(cls, text: str, source: str = "<metadata>") -> ModelMetadata:
-        try:
-            raw = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ModelFileError(f"{source}: metadata is not valid JSON: {exc}") from exc
-        if not isinstance(raw, dict):
-            raise ModelFileError(f"{source}: metadata must be a JSON object")
+        return cls.from_dict(_parse_metadata(text, source), source)
+
+    @classmethod
+    def from_dict(cls, raw: dict[str, Any], source: str = "<metadata>") -> ModelMetadata:
         missing = [k for k in ("config", "normalisation", "members") if k not in raw]
         if missing:
             raise ModelFileError(f"{source}: metadata lacks {', '.join(missing)}")
@@ -197,24 +198,7 @@ def save_model(
         created_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"),
         extra=dict(extra or {}),
     )
-    payload = {
-        "format": FILE_FORMAT,
-        "format_version": FORMAT_VERSION,
-        "metadata_json": meta.to_json(),
-        "state_dict": {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
-    }
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            torch.save(payload, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, target)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
+    write_weights_file(path, FILE_FORMAT, meta.to_dict(), model.state_dict())
     return meta
 
 
@@ -239,30 +223,99 @@ def save_trained(
     )
 
 
-def _read_payload(path: Path) -> dict[str, Any]:
+def _metadata_json(metadata: dict[str, Any]) -> str:
+    return json.dumps(metadata, indent=2, sort_keys=True)
+
+
+def _parse_metadata(text: Any, source: str) -> dict[str, Any]:
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
+        raw = json.loads(text)
+    except (TypeError, json.JSONDecodeError) as exc:
+        raise ModelFileError(f"{source}: metadata is not valid JSON: {exc}") from exc
+    if not isinstance(raw, dict):
+        raise ModelFileError(f"{source}: metadata must be a JSON object")
+    return raw
+
+
+def write_weights_file(
+    path: Path | str,
+    file_format: str,
+    metadata: dict[str, Any],
+    state_dict: Mapping[str, torch.Tensor],
+    format_version: int = FORMAT_VERSION,
+) -> None:
+    """Write `state_dict` (as CPU tensors) and `metadata` (as JSON text) to
+    `path` in the layout of the module docstring, atomically: a temporary file
+    in the target's folder, fsynced, then renamed over the target."""
+    payload = {
+        "format": file_format,
+        "format_version": format_version,
+        "metadata_json": _metadata_json(metadata),
+        "state_dict": {k: v.detach().cpu().contiguous() for k, v in state_dict.items()},
+    }
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            torch.save(payload, handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp_name, target)
+    except BaseException:
+        Path(tmp_name).unlink(missing_ok=True)
+        raise
+
+
+def read_weights_file(
+    path: Path | str, file_format: str, format_version: int = FORMAT_VERSION
+) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """(metadata, state_dict) of a file written by `write_weights_file`, read
+    weights-only. ModelFileError (FileNotFoundError for a missing file) where
+    the file is unreadable, of another format or version, lacks a part, or its
+    metadata is not a JSON object."""
+    p = Path(path)
+    try:
+        payload = torch.load(p, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise
     except Exception as exc:  # torch raises several types for corrupt / foreign files
-        raise ModelFileError(f"{path}: not a readable weights-only model file: {exc}") from exc
-    if not isinstance(payload, dict) or payload.get("format") != FILE_FORMAT:
-        raise ModelFileError(f"{path}: not a {FILE_FORMAT} file")
+        raise ModelFileError(f"{p}: not a readable weights-only model file: {exc}") from exc
+    if not isinstance(payload, dict) or payload.get("format") != file_format:
+        raise ModelFileError(f"{p}: not a {file_format} file")
     version = payload.get("format_version")
-    if version != FORMAT_VERSION:
+    if version != format_version:
         raise ModelFileError(
-            f"{path}: file format version {version!r}, this code reads {FORMAT_VERSION}"
+            f"{p}: file format version {version!r}, this code reads {format_version}"
         )
     for key in ("metadata_json", "state_dict"):
         if key not in payload:
-            raise ModelFileError(f"{path}: file lacks {key}")
-    return payload
+            raise ModelFileError(f"{p}: file lacks {key}")
+    return _parse_metadata(payload["metadata_json"], str(p)), payload["state_dict"]
+
+
+def check_state_dict(
+    source: str, state: Mapping[str, torch.Tensor], wanted: Mapping[str, torch.Tensor]
+) -> None:
+    """ModelFileError naming every missing, unexpected and wrong-shaped tensor
+    of `state` against the `wanted` one (a model's own state_dict)."""
+    problems = [f"missing tensor {k}" for k in wanted if k not in state]
+    problems += [f"unexpected tensor {k}" for k in state if k not in wanted]
+    problems += [
+        f"tensor {k} has shape {tuple(state[k].shape)}, the configuration needs {tuple(v.shape)}"
+        for k, v in wanted.items()
+        if k in state and tuple(state[k].shape) != tuple(v.shape)
+    ]
+    if problems:
+        raise ModelFileError(
+            f"{source}: weights do not match the configuration: " + "; ".join(problems)
+        )
 
 
 def read_metadata(path: Path | str) -> ModelMetadata:
     """The metadata of a model file (the weights are read but not checked)."""
     p = Path(path)
-    return ModelMetadata.from_json(_read_payload(p)["metadata_json"], str(p))
+    return ModelMetadata.from_dict(read_weights_file(p, FILE_FORMAT)[0], str(p))
 
 
 def load_model(
@@ -272,8 +325,8 @@ def load_model(
     configuration. With `expected_config`, a file whose configuration differs
     from it is refused. ModelFileError names every difference found."""
     p = Path(path)
-    payload = _read_payload(p)
-    meta = ModelMetadata.from_json(payload["metadata_json"], str(p))
+    raw, state = read_weights_file(p, FILE_FORMAT)
+    meta = ModelMetadata.from_dict(raw, str(p))
     if expected_config is not None:
         diffs = config_differences(meta.config, expected_config)
         if diffs:
@@ -281,17 +334,7 @@ def load_model(
                 f"{p}: configuration differs from the expected one: " + "; ".join(diffs)
             )
     model = SocialLstm(meta.config, meta.normalisation, members=meta.members)
-    state = payload["state_dict"]
-    wanted = model.state_dict()
-    problems = [f"missing tensor {k}" for k in wanted if k not in state]
-    problems += [f"unexpected tensor {k}" for k in state if k not in wanted]
-    problems += [
-        f"tensor {k} has shape {tuple(state[k].shape)}, the configuration needs {tuple(v.shape)}"
-        for k, v in wanted.items()
-        if k in state and tuple(state[k].shape) != tuple(v.shape)
-    ]
-    if problems:
-        raise ModelFileError(f"{p}: weights do not match the configuration: " + "; ".join(problems))
+    check_state_dict(str(p), state, model.state_dict())
     model.load_state_dict(state)
     model.eval()
     return model, meta

@@ -17,8 +17,10 @@ from predictors.model_io import (
     ModelFileError,
     load_model,
     read_metadata,
+    read_weights_file,
     save_model,
     save_trained,
+    write_weights_file,
 )
 from predictors.social_lstm import LstmConfig, Normalisation, SocialLstm
 from predictors.training import TrainConfig, train_lstm
@@ -69,6 +71,25 @@ def test_the_file_is_weights_only_with_json_metadata(tmp_path: Path) -> None:
     assert meta["config"]["inputs"]["frame"] == "path_aligned"
     assert meta["config"]["hidden_size"] == 64
     assert all(isinstance(v, torch.Tensor) for v in payload["state_dict"].values())
+
+
+def test_weights_files_of_any_format_round_trip_and_check_format_and_version(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "sub" / "w.pt"
+    state = {"layer.weight": torch.arange(6.0).view(2, 3)}
+    write_weights_file(path, "test/format", {"b": [1, 2], "a": "x"}, state, format_version=3)
+    payload = torch.load(path, weights_only=True)
+    assert payload["metadata_json"] == json.dumps({"a": "x", "b": [1, 2]}, indent=2, sort_keys=True)
+    meta, back = read_weights_file(path, "test/format", format_version=3)
+    assert meta == {"a": "x", "b": [1, 2]} and torch.equal(
+        back["layer.weight"], state["layer.weight"]
+    )
+    with pytest.raises(ModelFileError, match="not a test/other file"):
+        read_weights_file(path, "test/other", format_version=3)
+    with pytest.raises(ModelFileError, match="file format version 3, this code reads 1"):
+        read_weights_file(path, "test/format")
+    assert not list(tmp_path.rglob("*.tmp"))
 
 
 def test_expected_config_mismatch_names_the_field(tmp_path: Path) -> None:
