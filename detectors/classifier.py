@@ -42,7 +42,6 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Final, TextIO
 
@@ -55,23 +54,18 @@ from detectors.base import Decisions, DetectorInputs, at_prediction_time, false_
 from detectors.features import (
     LocalFrame,
     TorchThreads,
-    config_from_json,
-    config_to_json,
-    finite_float,
+    check_fitted,
     fit_scale,
     local_scene,
+    mark_loaded,
     parse_frame,
     progress_line,
     progress_stream,
+    read_detector_file,
+    save_detector,
     stratified_holdout,
 )
-from predictors.model_io import (
-    ModelFileError,
-    check_state_dict,
-    code_version,
-    read_weights_file,
-    write_weights_file,
-)
+from predictors.model_io import check_state_dict
 from replay.arrays import BoolArray, FloatArray
 from replay.samples import sample_fingerprint
 from replay.types import FRAME_PERIOD_S, FUTURE_FRAMES, HISTORY_FRAMES
@@ -381,53 +375,31 @@ class ClassifierDetector:
 
     def score(self, inputs: DetectorInputs) -> FloatArray:
         """(B,) log-odds that each e2e prediction is bad."""
-        self._check_fitted()
+        check_fitted(self)
         return self._score(self.features(inputs))
 
     def decide(self, inputs: DetectorInputs) -> Decisions:
         return at_prediction_time(self.score(inputs), self.threshold)
-
-    def _check_fitted(self) -> None:
-        if not self.fitted:
-            raise RuntimeError("ClassifierDetector: fit (or load) it before deciding")
 
     # ---- files ------------------------------------------------------------
 
     def save(self, path: Path | str, data_fingerprint: str | None = None) -> None:
         """Weights and metadata (config, threshold, training report, the training
         data's fingerprint: `data_fingerprint` if given, else that of the
-        samples `fit` saw) atomically."""
-        self._check_fitted()
-        if data_fingerprint is not None:
-            self.data_fingerprint = data_fingerprint
-        meta = {
-            "detector": self.name,
-            "config": config_to_json(self.config),
-            "seed": self.seed,
-            "threshold": self.threshold,
-            "data_fingerprint": self.data_fingerprint,
-            "report": self.report.as_dict(),
-            "code_version": code_version(),
-            "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        }
-        write_weights_file(path, FILE_FORMAT, meta, self.net.state_dict())
+        samples `fit` saw) atomically (features.save_detector)."""
+        save_detector(self, path, FILE_FORMAT, self.net.state_dict(), data_fingerprint)
 
     @classmethod
     def load(cls, path: Path | str) -> ClassifierDetector:
         """A fitted detector from a file written by `save` (ModelFileError if the
         file does not fit this code)."""
-        source = str(path)
-        meta, state = read_weights_file(path, FILE_FORMAT)
-        for key in ("config", "seed", "threshold"):
-            if key not in meta:
-                raise ModelFileError(f"{source}: metadata lacks {key}")
-        config = config_from_json(ClassifierConfig, meta["config"], source)
-        det = cls(config, seed=int(meta["seed"]))
-        check_state_dict(source, state, det.net.state_dict())
-        det.net.load_state_dict(state)
+        file = read_detector_file(path, FILE_FORMAT, ClassifierConfig)
+        det = cls(file.config, seed=file.seed)
+        check_state_dict(file.source, file.state, det.net.state_dict())
+        det.net.load_state_dict(file.state)
         det.net.eval()
-        det.threshold = finite_float(meta["threshold"], source, "threshold")
-        report = meta.get("report", {})
+        mark_loaded(det, file)
+        report = file.report
         det.report = ClassifierReport(
             seed=det.seed,
             train_samples=int(report.get("train_samples", 0)),
@@ -439,6 +411,4 @@ class ClassifierDetector:
             seconds=float(report.get("seconds", 0.0)),
             threshold=det.threshold,
         )
-        det.data_fingerprint = str(meta.get("data_fingerprint", ""))
-        det.fitted = True
         return det

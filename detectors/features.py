@@ -26,26 +26,32 @@ torch.load(weights_only=True) reads without executing code,
      "metadata_json": "<JSON text>", "state_dict": {name: tensor}},
 
 written to a temporary file in the target's folder, fsynced, then renamed over
-the target (a reader sees the old file or the complete new one). Reading
-refuses another format or version, and configurations with unknown or missing
-keys, with model_io.ModelFileError (a ValueError) naming what is wrong.
+the target (a reader sees the old file or the complete new one). The metadata
+of a detector's file (`save_detector`, `read_detector_file`): the detector's
+name, its config, seed, threshold, training data fingerprint, training report,
+the code version and the time written. Reading refuses another format or
+version, configurations with unknown or missing keys and weights that do not
+fit the configuration, with model_io.ModelFileError (a ValueError) naming what
+is wrong.
 """
 
 from __future__ import annotations
 
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
+from datetime import datetime, timezone
 from enum import Enum
-from typing import Any, Final, TextIO, TypeVar
+from pathlib import Path
+from typing import Any, Final, Generic, Protocol, TextIO, TypeVar
 
 import numpy as np
 import torch
 
 from detectors.base import DetectorInputs
 from predictors.batch import path_s_now_m
-from predictors.model_io import ModelFileError
+from predictors.model_io import ModelFileError, code_version, read_weights_file, write_weights_file
 from replay.arrays import FloatArray
 from replay.types import Sample
 
@@ -296,6 +302,103 @@ def progress_line(stream: TextIO | None, text: str) -> None:
 # ---- model files ------------------------------------------------------------
 
 
+class _Report(Protocol):
+    def as_dict(self) -> dict[str, Any]: ...
+
+
+class SavedDetector(Protocol):
+    """What `check_fitted`, `save_detector` and `mark_loaded` use of a learned
+    detector (GanDetector, ClassifierDetector)."""
+
+    name: str
+    seed: int
+    threshold: float
+    fitted: bool
+    data_fingerprint: str
+
+    @property
+    def config(self) -> Any: ...
+
+    @property
+    def report(self) -> _Report: ...
+
+
+def check_fitted(detector: SavedDetector) -> None:
+    """RuntimeError unless the detector was fitted or loaded."""
+    if not detector.fitted:
+        raise RuntimeError(f"{type(detector).__name__}: fit (or load) it before deciding")
+
+
+def save_detector(
+    detector: SavedDetector,
+    path: Path | str,
+    file_format: str,
+    state: Mapping[str, torch.Tensor],
+    data_fingerprint: str | None = None,
+) -> None:
+    """Write a fitted detector's weights `state` and its metadata (module
+    docstring) atomically; `data_fingerprint`, if given, replaces the
+    fingerprint of the samples `fit` saw."""
+    check_fitted(detector)
+    if data_fingerprint is not None:
+        detector.data_fingerprint = data_fingerprint
+    meta = {
+        "detector": detector.name,
+        "config": config_to_json(detector.config),
+        "seed": detector.seed,
+        "threshold": detector.threshold,
+        "data_fingerprint": detector.data_fingerprint,
+        "report": detector.report.as_dict(),
+        "code_version": code_version(),
+        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+    write_weights_file(path, file_format, meta, state)
+
+
+C = TypeVar("C")
+
+
+@dataclass(frozen=True, eq=False)
+class DetectorFile(Generic[C]):
+    """A detector file read back (`read_detector_file`): its config (checked
+    against the code), seed, whole metadata and weights (not yet checked)."""
+
+    source: str
+    config: C
+    seed: int
+    metadata: dict[str, Any]
+    state: dict[str, torch.Tensor]
+
+    @property
+    def report(self) -> dict[str, Any]:
+        """The training report's JSON data ({} where the file has none)."""
+        report: dict[str, Any] = self.metadata.get("report", {})
+        return report
+
+
+def read_detector_file(
+    path: Path | str, file_format: str, config_class: type[C]
+) -> DetectorFile[C]:
+    """The file `save_detector` wrote; ModelFileError where it is of another
+    format, lacks config, seed or threshold, or its config does not fit
+    `config_class`."""
+    source = str(path)
+    meta, state = read_weights_file(path, file_format)
+    for key in ("config", "seed", "threshold"):
+        if key not in meta:
+            raise ModelFileError(f"{source}: metadata lacks {key}")
+    config = config_from_json(config_class, meta["config"], source)
+    return DetectorFile(source, config, int(meta["seed"]), meta, state)
+
+
+def mark_loaded(detector: SavedDetector, file: DetectorFile[Any]) -> None:
+    """Give a detector whose weights came from `file` the file's threshold
+    (ModelFileError unless finite) and data fingerprint, and call it fitted."""
+    detector.threshold = finite_float(file.metadata["threshold"], file.source, "threshold")
+    detector.data_fingerprint = str(file.metadata.get("data_fingerprint", ""))
+    detector.fitted = True
+
+
 def config_to_json(config: Any) -> dict[str, Any]:
     """A flat config dataclass as JSON-ready data (enums by value)."""
     return {
@@ -306,9 +409,6 @@ def config_to_json(config: Any) -> dict[str, Any]:
         )
         for f in fields(config)
     }
-
-
-C = TypeVar("C")
 
 
 def config_from_json(cls: type[C], raw: Any, source: str) -> C:

@@ -74,7 +74,6 @@ import copy
 import math
 import time
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Final, TextIO
 
@@ -88,22 +87,17 @@ from detectors.base import Decisions, DetectorInputs, at_prediction_time, false_
 from detectors.features import (
     LocalFrame,
     TorchThreads,
-    config_from_json,
-    config_to_json,
-    finite_float,
+    check_fitted,
     fit_scale,
     local_histories,
+    mark_loaded,
     parse_frame,
     progress_line,
     progress_stream,
+    read_detector_file,
+    save_detector,
 )
-from predictors.model_io import (
-    ModelFileError,
-    check_state_dict,
-    code_version,
-    read_weights_file,
-    write_weights_file,
-)
+from predictors.model_io import check_state_dict
 from replay.arrays import BoolArray, FloatArray
 from replay.samples import sample_fingerprint
 from replay.types import FRAME_PERIOD_S, HISTORY_FRAMES
@@ -445,7 +439,7 @@ class GanDetector:
 
     def score(self, inputs: DetectorInputs) -> FloatArray:
         """(B,) the discriminator's "fake" logit of each target's history."""
-        self._check_fitted()
+        check_fitted(self)
         return self._score(self.histories(inputs))
 
     def decide(self, inputs: DetectorInputs) -> Decisions:
@@ -453,54 +447,35 @@ class GanDetector:
 
     def sample_histories(self, n: int, seed: int = 0) -> FloatArray:
         """(n, H, 2) generated local histories (for inspection)."""
-        self._check_fitted()
+        check_fitted(self)
         noise = torch.randn(
             n, self.config.noise_size, generator=torch.Generator().manual_seed(seed)
         )
         with torch.inference_mode():
             return self.generator(noise).double().numpy()
 
-    def _check_fitted(self) -> None:
-        if not self.fitted:
-            raise RuntimeError("GanDetector: fit (or load) it before deciding")
-
     # ---- files ------------------------------------------------------------
+
+    def _state_dict(self) -> dict[str, torch.Tensor]:
+        """Both networks' weights, keyed "generator.*" and "discriminator.*"."""
+        state = {f"generator.{k}": v for k, v in self.generator.state_dict().items()}
+        state |= {f"discriminator.{k}": v for k, v in self.discriminator.state_dict().items()}
+        return state
 
     def save(self, path: Path | str, data_fingerprint: str | None = None) -> None:
         """Weights and metadata (config, threshold, training report, the training
         data's fingerprint: `data_fingerprint` if given, else that of the
-        samples `fit` saw) atomically."""
-        self._check_fitted()
-        if data_fingerprint is not None:
-            self.data_fingerprint = data_fingerprint
-        state = {f"generator.{k}": v for k, v in self.generator.state_dict().items()}
-        state |= {f"discriminator.{k}": v for k, v in self.discriminator.state_dict().items()}
-        meta = {
-            "detector": self.name,
-            "config": config_to_json(self.config),
-            "seed": self.seed,
-            "threshold": self.threshold,
-            "data_fingerprint": self.data_fingerprint,
-            "report": self.report.as_dict(),
-            "code_version": code_version(),
-            "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        }
-        write_weights_file(path, FILE_FORMAT, meta, state)
+        samples `fit` saw) atomically (features.save_detector)."""
+        save_detector(self, path, FILE_FORMAT, self._state_dict(), data_fingerprint)
 
     @classmethod
     def load(cls, path: Path | str) -> GanDetector:
         """A fitted detector from a file written by `save` (ModelFileError if the
         file does not fit this code)."""
-        source = str(path)
-        meta, state = read_weights_file(path, FILE_FORMAT)
-        for key in ("config", "seed", "threshold"):
-            if key not in meta:
-                raise ModelFileError(f"{source}: metadata lacks {key}")
-        config = config_from_json(GanConfig, meta["config"], source)
-        det = cls(config, seed=int(meta["seed"]))
-        wanted = {f"generator.{k}": v for k, v in det.generator.state_dict().items()}
-        wanted |= {f"discriminator.{k}": v for k, v in det.discriminator.state_dict().items()}
-        check_state_dict(source, state, wanted)
+        file = read_detector_file(path, FILE_FORMAT, GanConfig)
+        det = cls(file.config, seed=file.seed)
+        check_state_dict(file.source, file.state, det._state_dict())
+        state = file.state
         det.generator.load_state_dict(
             {k[len("generator.") :]: v for k, v in state.items() if k.startswith("generator.")}
         )
@@ -513,8 +488,8 @@ class GanDetector:
         )
         det.generator.eval()
         det.discriminator.eval()
-        det.threshold = finite_float(meta["threshold"], source, "threshold")
-        report = meta.get("report", {})
+        mark_loaded(det, file)
+        report = file.report
         det.report = GanReport(
             seed=det.seed,
             train_samples=int(report.get("train_samples", 0)),
@@ -522,8 +497,6 @@ class GanDetector:
             seconds=float(report.get("seconds", 0.0)),
             threshold=det.threshold,
         )
-        det.data_fingerprint = str(meta.get("data_fingerprint", ""))
-        det.fitted = True
         return det
 
 
