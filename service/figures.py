@@ -24,7 +24,9 @@ if TYPE_CHECKING:
 GRAY, ORANGE, BLUE = "#8c8c8c", "#f28e2b", "#4e79a7"
 
 
-def _save(fig: Figure, path: Path) -> None:
+def save_png(fig: Figure, path: Path) -> None:
+    """Write `fig` as a PNG (110 dpi) under a temporary name in `path`'s folder
+    (made if missing), then rename it to `path`: a file that exists is complete."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
     os.close(fd)
@@ -84,7 +86,7 @@ def write_figures(out_dir: Path, results: DetectorResults) -> list[str]:
                 ax, outcome, colour_by[split], f"{name.removeprefix('detector_')}: {split}", labels
             )
         fig.tight_layout()
-        _save(fig, out_dir / f"{name}.png")
+        save_png(fig, out_dir / f"{name}.png")
         plt.close(fig)
         names.append(f"{name}.png")
     return names

@@ -66,7 +66,6 @@ import math
 import multiprocessing
 import os
 import sys
-import tempfile
 import threading
 import time
 from collections import Counter
@@ -892,6 +891,8 @@ def _write_png(result: dict[str, Any], path: Path) -> None:
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
 
+    from service.figures import save_png
+
     e2e = np.asarray(result["samples"]["e2e_ms"], float)
     echo = np.asarray(result["samples"]["echo_ms"], float)
     fig, (ax, bars) = plt.subplots(1, 2, figsize=(11, 4.2), width_ratios=(3, 2))
@@ -935,14 +936,7 @@ def _write_png(result: dict[str, Any], path: Path) -> None:
     bars.set_title("per stage")
     bars.legend(fontsize=8)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=110, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        save_png(fig, path)
     finally:
         plt.close(fig)
