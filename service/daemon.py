@@ -15,7 +15,7 @@ out_of_order) and logged once per reason per `log_every_s` with the count.
 A scene is served once its map is known: asked of the replay's queryable on
 the scene's first frame (again at most once a second while unanswered) and
 updated from the map publications. `scenes` (a key expression for the scene
-chunk, e.g. `"junction-*"`) limits the instance to some scenes: several
+chunk, e.g. `"junction-$*"`; Zenoh's `$*` matches part of a chunk) limits the instance to some scenes: several
 instances split the scenes between them by subscription, Zenoh routing.
 
 Shutdown (`stop`, SIGINT, SIGTERM): the frame in hand is finished, queued ones
@@ -92,6 +92,13 @@ class ServeConfig:
 
     def __post_init__(self) -> None:
         check_name(self.instance, "instance")
+        try:
+            zenoh.KeyExpr(f"{self.prefix}/{self.scenes}/obs")
+        except zenoh.ZError:
+            raise ValueError(
+                f"scenes {self.scenes!r} is not a key expression for scene names "
+                "(e.g. '*', 'roundabout-$*'; '$*' matches part of a name)"
+            ) from None
         if self.policy not in POLICIES:
             raise ValueError(f"policy must be one of {POLICIES}, got {self.policy!r}")
         if self.switch_back_frames < 1 or self.status_period_s <= 0:

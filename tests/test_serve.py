@@ -281,3 +281,51 @@ def test_sigterm_flushes_the_recording_and_the_decision_log(
     records = list(read_decision_log(log_path))
     assert records[-1]["kind"] == "end" and records[-1]["frames"] >= 1
     assert "predicted" in err
+
+
+def test_instances_split_the_scenes_by_key_expression(
+    scene: ReplayScene, service_models_dir: Path
+) -> None:
+    """Two instances with disjoint --scenes joined through a Zenoh router: each
+    serves only its own scenes, Zenoh doing the routing."""
+    port = free_port()
+    router_config = loopback_config(port, listen=True)
+    router_config.insert_json5("mode", '"router"')
+    router = zenoh.open(router_config)
+
+    def client_session() -> zenoh.Session:
+        config = loopback_config(port, listen=False)
+        config.insert_json5("mode", '"client"')
+        return zenoh.open(config)
+
+    first, second, client = client_session(), client_session(), client_session()
+    models = load_models(service_models_dir)
+    services = [
+        Service(session, models, ServeConfig(instance=name, scenes=pattern), log=None).start()
+        for session, name, pattern in ((first, "east", "east-$*"), (second, "west", "west-$*"))
+    ]
+    short = [
+        scene.tracks[i]
+        for i in range(len(scene.tracks))
+        if scene.tracks[i].frame_ids[0] < scene.first_frame + 60
+    ]
+    sent = {}
+    for name in ("east-1", "west-1", "west-2"):
+        renamed = ReplayScene(
+            name, scene.road_map, short, scene.ids[: len(short)], scene.routes[: len(short)]
+        )
+        sent[name] = (
+            ReplayPublisher(client, renamed, speed=8.0).run(wait_for_subscriber_s=5.0).frames_sent
+        )
+    deadline = time.monotonic() + TIMEOUT_S
+    while time.monotonic() < deadline and (
+        services[0].status()["frames_in"] < sent["east-1"]
+        or services[1].status()["frames_in"] < sent["west-1"] + sent["west-2"]
+    ):
+        time.sleep(0.05)
+    east, west = (service.stop() for service in services)
+    for session in (client, second, first, router):
+        session.close()
+    assert east["scenes"] == ["east-1"] and east["frames_in"] == sent["east-1"]
+    assert west["scenes"] == ["west-1", "west-2"]
+    assert west["frames_in"] == sent["west-1"] + sent["west-2"]

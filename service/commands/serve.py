@@ -30,14 +30,14 @@ two cores, once); later starts load them in seconds.
 --config FILE is a JSON object of settings (keys: prefix, instance, scenes,
 detector, policy, switch_back_frames, status_period_s, map_query_timeout_s,
 log_every_s); command-line options override it. --scenes is a key expression
-for the scene name, e.g. 'junction-*': instances with disjoint --scenes split
+for the scene name, e.g. 'junction-$*' ($* matches part of a name): instances with disjoint --scenes split
 the scenes between them through Zenoh's routing (e.g. all joined to a router).
 --policy e2e (never switch) and plan (always the planner) give the baselines
 that `hybrid-predict evaluate` compares with.
 
 examples:
   hybrid-predict serve --rerun-save demo.rrd --decision-log decisions.msgpack
-  hybrid-predict serve --models runs/service-models --scenes 'roundabout-*' \\
+  hybrid-predict serve --models runs/service-models --scenes 'roundabout-$*' \\
       --mode client --connect tcp/10.0.0.5:7447 --instance east-1
   hybrid-predict serve --config serve.json --zenoh-config zenoh.json5 \\
       --rerun-connect rerun+http://127.0.0.1:9876/proxy
