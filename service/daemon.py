@@ -15,8 +15,9 @@ out_of_order) and logged once per reason per `log_every_s` with the count.
 A scene is served once its map is known: asked of the replay's queryable on
 the scene's first frame (again at most once a second while unanswered) and
 updated from the map publications. `scenes` (a key expression for the scene
-chunk, e.g. `"junction-$*"`; Zenoh's `$*` matches part of a chunk) limits the instance to some scenes: several
-instances split the scenes between them by subscription, Zenoh routing.
+chunk, e.g. `"junction-$*"`; Zenoh's `$*` matches part of a chunk) limits the
+instance to some scenes: several instances split the scenes between them by
+subscription, Zenoh routing.
 
 Shutdown (`stop`, SIGINT, SIGTERM): the frame in hand is finished, queued ones
 are counted (unprocessed_at_exit), the Rerun recording and the decision log are
