@@ -250,34 +250,49 @@ class ReferencePath:
         pts = np.asarray(xy_m, dtype=np.float64)
         shape = pts.shape[:-1]
         p = pts.reshape(-1, 2)
-        a = self.xy_m[:-1]
-        t = self._segment_tangent
-        seg_len = np.diff(self.s_m)
-        w = p[:, None, :] - a[None, :, :]  # (N, P-1, 2)
-        tau = np.einsum("nsk,sk->ns", w, t)
-        lo = np.zeros_like(seg_len)
-        hi = seg_len.copy()
-        lo[0], hi[-1] = -np.inf, np.inf  # end segments are rays
-        tau = np.clip(tau, lo, hi)
-        offset = w - tau[..., None] * t[None]
-        dist2 = np.einsum("nsk,nsk->ns", offset, offset)
-        s_cand = self.s_m[:-1][None, :] + tau
-        excluded = np.zeros(dist2.shape, dtype=bool)
+        first, stop = 0, len(self.s_m) - 1  # the segments searched: [first, stop)
+        hint = win = None
         if s_hint_m is not None:
             hint = np.broadcast_to(np.asarray(s_hint_m, dtype=np.float64), shape).reshape(-1, 1)
             win = np.broadcast_to(np.asarray(window_m, dtype=np.float64), shape).reshape(-1, 1)
+            if len(p):  # only segments that can hold a candidate within a window
+                reach_lo, reach_hi = float((hint - win).min()), float((hint + win).max())
+                first = max(int(np.searchsorted(self.s_m, reach_lo, side="right")) - 1, 0)
+                stop = min(int(np.searchsorted(self.s_m, reach_hi, side="left")) + 1, stop)
+                if stop <= first:
+                    first, stop = 0, len(self.s_m) - 1
+        a = self.xy_m[first:stop]
+        t = self._segment_tangent[first:stop]
+        seg_len = np.diff(self.s_m[first : stop + 1])
+        w = p[:, None, :] - a[None, :, :]  # (N, S, 2)
+        tau = np.einsum("nsk,sk->ns", w, t)
+        lo = np.zeros_like(seg_len)
+        hi = seg_len.copy()
+        if first == 0:
+            lo[0] = -np.inf  # the end segments are rays
+        if stop == len(self.s_m) - 1:
+            hi[-1] = np.inf
+        tau = np.clip(tau, lo, hi)
+        offset = w - tau[..., None] * t[None]
+        dist2 = np.einsum("nsk,nsk->ns", offset, offset)
+        s_cand = self.s_m[first:stop][None, :] + tau
+        excluded = np.zeros(dist2.shape, dtype=bool)
+        if hint is not None:
             excluded |= np.abs(s_cand - hint) > win
         if heading_hint_rad is not None:
             direction = np.array([np.cos(heading_hint_rad), np.sin(heading_hint_rad)])
             excluded |= (t @ direction <= 0.0)[None, :]
+        none_left = excluded.all(axis=1)
         if excluded.any():
-            none_left = excluded.all(axis=1, keepdims=True)
-            dist2 = np.where(excluded & ~none_left, np.inf, dist2)
+            dist2 = np.where(excluded & ~none_left[:, None], np.inf, dist2)
         best = np.argmin(dist2, axis=1)
         rows = np.arange(len(p))
         s = s_cand[rows, best]
         cross = t[best, 0] * w[rows, best, 1] - t[best, 1] * w[rows, best, 0]
         d = np.sign(cross) * np.sqrt(dist2[rows, best])
+        if (first > 0 or stop < len(self.s_m) - 1) and none_left.any():
+            # no candidate within the hints: the nearest on the whole path, as documented
+            s[none_left], d[none_left] = self.project(p[none_left])
         return s.reshape(shape), d.reshape(shape)
 
     def project_trajectory(

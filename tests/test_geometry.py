@@ -138,3 +138,33 @@ def test_track_path_follows_the_track() -> None:
     _, d = truth.project_trajectory(path.point(np.arange(0.0, 89.0, 1.0)))
     assert np.max(np.abs(d[1:])) < 0.1  # the end points keep their own noise (0.05 m std)
     assert arc_length_m(path.xy_m)[-1] == pytest.approx(89.0 + 2 * PATH_EXTENSION_M, abs=2.0)
+
+
+def test_hinted_projection_finds_the_nearest_foot_point_within_the_window() -> None:
+    """A hint limits the search to foot points with |s - hint| <= window (and
+    only the segments that can hold one are examined): checked against every
+    segment's foot point, on the U-turn where the nearest point overall lies on
+    the other leg."""
+    path = ReferencePath.from_polyline("u", _u_turn(), 10.0)
+    rng = np.random.default_rng(4)
+    n = 200
+    hints = rng.uniform(path.s_m[0] - 20.0, path.s_m[-1] + 20.0, n)
+    windows = rng.uniform(2.0, 15.0, n)
+    points = path.point(hints + rng.uniform(-3.0, 3.0, n), rng.uniform(-6.0, 6.0, n))
+    s, d = path.project(points, hints, windows)
+    starts, ends = path.xy_m[:-1], path.xy_m[1:]
+    seg = ends - starts
+    length = np.hypot(*seg.T)
+    last = len(seg) - 1
+    for i in range(n):
+        tau = np.einsum("sk,sk->s", points[i] - starts, seg) / length
+        tau = np.clip(tau, [-np.inf] + [0.0] * last, [*length[:-1], np.inf])  # end rays
+        foot_s = path.s_m[:-1] + tau
+        foot = starts + (tau / length)[:, None] * seg
+        dist = np.hypot(*(foot - points[i]).T)
+        inside = np.abs(foot_s - hints[i]) <= windows[i]
+        best = dist[inside].min() if inside.any() else dist.min()
+        assert abs(d[i]) == pytest.approx(best, abs=1e-9)
+    # a hint far off the path's range leaves no candidate: the nearest overall
+    far = path.project(points[:5], np.full(5, 1e6), 1.0)
+    np.testing.assert_allclose(far[0], path.project(points[:5])[0])
