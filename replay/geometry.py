@@ -25,7 +25,7 @@ from typing import Final
 
 import numpy as np
 
-from replay.arrays import FloatArray
+from replay.arrays import BoolArray, FloatArray
 
 PATH_SPACING_M: Final = 0.5
 PATH_EXTENSION_M: Final = 60.0  # 3 s at 20 m/s: a planner overshoot stays on the path
@@ -282,7 +282,7 @@ class ReferencePath:
         if heading_hint_rad is not None:
             direction = np.array([np.cos(heading_hint_rad), np.sin(heading_hint_rad)])
             excluded |= (t @ direction <= 0.0)[None, :]
-        none_left = excluded.all(axis=1)
+        none_left: BoolArray = np.asarray(excluded.all(axis=1))
         if excluded.any():
             dist2 = np.where(excluded & ~none_left[:, None], np.inf, dist2)
         best = np.argmin(dist2, axis=1)
