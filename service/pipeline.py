@@ -308,35 +308,7 @@ class Pipeline:
         cv = self.track_store.kalman.predict(tracks.kalman.select(rows))
         scene.detector = det
 
-        # Switching policy.
-        switches: list[Switch] = []
-        score = np.full(n, np.nan)
-        owners = det.owner
-        finite = np.isfinite(det.statistic)
-        for i, agent in enumerate(ids.tolist()):
-            policy = scene.policies.setdefault(agent, AgentPolicy(since_frame=obs.frame))
-            if not full[i]:
-                if policy.source != "cv":
-                    policy.source, policy.since_frame = "cv", obs.frame
-                continue
-            if policy.source == "cv":
-                policy.source, policy.since_frame = "e2e", obs.frame
-            # Only predictions made since the current source was chosen count: those
-            # made before a switch have had their say (no flapping on old evidence).
-            current = (owners == agent) & finite & (det.made_frame >= policy.since_frame)
-            alarm = float(det.statistic[current].max()) if current.any() else float("-inf")
-            score[i] = alarm if np.isfinite(alarm) else np.nan
-            if policy.source == "e2e" and self.detector.fires(alarm):
-                firing = np.flatnonzero(current)[np.argmax(det.statistic[current])]
-                policy.source, policy.since_frame, policy.regained_frames = "plan", obs.frame, 0
-                policy.detector_steps = int(det.seen[firing])
-                switches.append(Switch(agent, obs.frame, "plan", alarm, policy.detector_steps))
-            elif policy.source == "plan":
-                regained = current.any() and not self.detector.fires(alarm)
-                policy.regained_frames = policy.regained_frames + 1 if regained else 0
-                if policy.regained_frames >= self.config.switch_back_frames:
-                    policy.source, policy.since_frame = "e2e", obs.frame
-                    switches.append(Switch(agent, obs.frame, "e2e", alarm, 0))
+        score, switches = self._switch(scene, ids, full, obs.frame)
         if self.config.force_plan_agents:
             self._force_plan(scene, ids, full, obs.frame)
         clock.lap("policy")
@@ -408,6 +380,41 @@ class Pipeline:
             clock.stages_ms,
             counters,
         )
+
+    def _switch(
+        self, scene: SceneState, ids: np.ndarray, full: np.ndarray, frame: int
+    ) -> tuple[FloatArray, list[Switch]]:
+        """The switching policy (module docstring) for the frame's agents: each
+        one's alarm (its score, NaN where none) and the switches it made."""
+        det = scene.detector
+        switches: list[Switch] = []
+        score = np.full(len(ids), np.nan)
+        finite = np.isfinite(det.statistic)
+        for i, agent in enumerate(ids.tolist()):
+            policy = scene.policies.setdefault(agent, AgentPolicy(since_frame=frame))
+            if not full[i]:
+                if policy.source != "cv":
+                    policy.source, policy.since_frame = "cv", frame
+                continue
+            if policy.source == "cv":
+                policy.source, policy.since_frame = "e2e", frame
+            # Only predictions made since the current source was chosen count: those
+            # made before a switch have had their say (no flapping on old evidence).
+            current = (det.owner == agent) & finite & (det.made_frame >= policy.since_frame)
+            alarm = float(det.statistic[current].max()) if current.any() else float("-inf")
+            score[i] = alarm if np.isfinite(alarm) else np.nan
+            if policy.source == "e2e" and self.detector.fires(alarm):
+                firing = np.flatnonzero(current)[np.argmax(det.statistic[current])]
+                policy.source, policy.since_frame, policy.regained_frames = "plan", frame, 0
+                policy.detector_steps = int(det.seen[firing])
+                switches.append(Switch(agent, frame, "plan", alarm, policy.detector_steps))
+            elif policy.source == "plan":
+                regained = current.any() and not self.detector.fires(alarm)
+                policy.regained_frames = policy.regained_frames + 1 if regained else 0
+                if policy.regained_frames >= self.config.switch_back_frames:
+                    policy.source, policy.since_frame = "e2e", frame
+                    switches.append(Switch(agent, frame, "e2e", alarm, 0))
+        return score, switches
 
     def plan_pending(self, scene_name: str) -> Counter[str]:
         """Solve the plans the scene's last predicted frame left due (new

@@ -315,7 +315,8 @@ def test_instances_split_the_scenes_by_key_expression(
             name, scene.road_map, short, scene.ids[: len(short)], scene.routes[: len(short)]
         )
         sent[name] = (
-            ReplayPublisher(client, renamed, speed=8.0).run(wait_for_subscriber_s=5.0).frames_sent
+            # speed 0: congestion control BLOCK, so no frame is dropped on the way
+            ReplayPublisher(client, renamed, speed=0.0).run(wait_for_subscriber_s=5.0).frames_sent
         )
     deadline = time.monotonic() + TIMEOUT_S
     while time.monotonic() < deadline and (
