@@ -23,11 +23,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
-import numpy as np
 import zenoh
 
 from replay.maps import atomic_write_text
 from replay.wire import status_key
+from service.daemon import percentiles
 from service.zenoh_session import free_port, loopback_config
 
 
@@ -41,13 +41,6 @@ class DemoConfig:
     seed: int = 7
     speed: float = 2.0
     policy: str = "hybrid"
-
-
-def _percentiles(values_ms: list[float]) -> dict[str, float | None]:
-    if not values_ms:
-        return {"p50": None, "p90": None, "p99": None, "max": None}
-    p50, p90, p99 = np.percentile(values_ms, [50, 90, 99])
-    return {"p50": p50, "p90": p90, "p99": p99, "max": float(max(values_ms))}
 
 
 def run_demo(config: DemoConfig, log: TextIO | None = sys.stderr) -> dict[str, Any]:
@@ -140,7 +133,7 @@ def run_demo(config: DemoConfig, log: TextIO | None = sys.stderr) -> dict[str, A
     result = {
         "scene": scene_name,
         "frames_sent": stats.frames_sent,
-        "latency_ms": _percentiles(latency_ms),
+        "latency_ms": percentiles(latency_ms),
         "predictions_received": len(latency_ms),
         "serve": serve_err.strip().splitlines()[-1] if serve_err.strip() else "",
         "evaluation": report,
@@ -164,7 +157,9 @@ def format_demo(result: dict[str, Any]) -> str:
         f"scene {result['scene']}: {result['frames_sent']} frames replayed, "
         f"{result['predictions_received']} predictions received",
         "end-to-end latency (obs sent -> prediction received), ms: "
-        + ", ".join(f"{k} {v:.2f}" for k, v in lat.items() if v is not None),
+        + ", ".join(
+            f"{k} {lat[k]:.2f}" for k in ("p50", "p90", "p99", "max") if lat[k] is not None
+        ),
         result["serve"],
         "",
         result["table"],

@@ -35,14 +35,10 @@ from predictors.prediction import ade_m
 from replay.samples import Observed, sample_fingerprint
 from replay.splits import ExperimentData, noisy_observations
 from replay.types import Sample
+from service.experiment import _log
 
 ENSEMBLE_MEMBERS = 5
 COMBINATION = ("classifier", "bayes_inc")  # the paper's recommendation: first to fire
-
-
-def _log(stream: TextIO | None, text: str) -> None:
-    if stream is not None:
-        print(text, file=stream, flush=True)
 
 
 def trained_ensemble(

@@ -79,6 +79,7 @@ import zenoh
 
 from replay.maps import Boundary, RoadMap, Route
 from replay.types import FRAME_PERIOD_MS
+from service.daemon import percentiles
 from service.models import DEFAULT_MODELS_DIR
 from service.zenoh_session import free_port, loopback_config
 
@@ -460,22 +461,6 @@ def _wait_matching(publisher: zenoh.Publisher, what: str, timeout_s: float) -> N
 
 
 # -------------------------------------------------------------------- statistics
-
-
-def percentiles(values: Any) -> dict[str, float | int | None]:
-    """p50 / p90 / p99 / max / mean and the count of a sample (None when empty)."""
-    a = np.asarray(values, dtype=float)
-    if a.size == 0:
-        return {"p50": None, "p90": None, "p99": None, "max": None, "mean": None, "n": 0}
-    p50, p90, p99 = np.percentile(a, [50, 90, 99])
-    return {
-        "p50": float(p50),
-        "p90": float(p90),
-        "p99": float(p99),
-        "max": float(a.max()),
-        "mean": float(a.mean()),
-        "n": int(a.size),
-    }
 
 
 def _ratio(a: float | int | None, b: float | int | None) -> float | None:

@@ -33,7 +33,6 @@ from predictors.prediction import ade_m
 from predictors.social_lstm import SocialLstm
 from replay.samples import SampleConfig
 from replay.splits import split_train_val
-from replay.types import Sample
 
 DEFAULT_MODELS_DIR: Final = Path("runs/service-models")
 MANIFEST_VERSION: Final = 1
@@ -61,13 +60,6 @@ class ServiceModels:
     planner: PlanningPredictor
     detectors: dict[str, OnlineDetector]  # by statistic
     manifest: dict[str, Any]
-
-
-def _subsample(samples: list[Sample], limit: int, seed: int) -> list[Sample]:
-    if len(samples) <= limit:
-        return samples
-    keep = np.sort(np.random.default_rng(seed).choice(len(samples), limit, replace=False))
-    return [samples[i] for i in keep]
 
 
 def load_models(models_dir: Path) -> ServiceModels:
@@ -109,7 +101,7 @@ def train_models(
     from predictors.irl import IrlConfig, fit_irl
     from predictors.model_io import save_trained
     from predictors.training import QUICK_TRAIN, train_lstm
-    from service.experiment import generated_sources
+    from service.experiment import generated_sources, subsample
 
     started = time.perf_counter()
 
@@ -119,8 +111,8 @@ def train_models(
 
     sources = [s for runs in generated_sources(work_dir, recipe.preset).values() for s in runs]
     train, val = split_train_val(sources, SampleConfig())
-    train = _subsample(train, recipe.max_train_samples, recipe.seed)
-    val = _subsample(val, recipe.max_val_samples, recipe.seed + 1)
+    train = subsample(train, recipe.max_train_samples, recipe.seed)
+    val = subsample(val, recipe.max_val_samples, recipe.seed + 1)
     say(f"training the social LSTM on {len(train)} samples")
     schedule = QUICK_TRAIN
     if recipe.max_epochs is not None:
@@ -129,7 +121,7 @@ def train_models(
         schedule = replace(schedule, max_epochs=recipe.max_epochs)
     lstm, metrics = train_lstm(train, val, seed=recipe.seed, train_config=schedule, progress=False)
     say(f"fitting the planner's cost on {min(recipe.irl_samples, len(train))} samples")
-    irl = fit_irl(_subsample(train, recipe.irl_samples, recipe.seed + 4), IrlConfig())
+    irl = fit_irl(subsample(train, recipe.irl_samples, recipe.seed + 4), IrlConfig())
     say("fitting the online detectors")
     e2e = lstm.predict_samples(train)
     truth = np.stack([s.future_xy_m for s in train])
