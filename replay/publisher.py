@@ -24,9 +24,13 @@ Pacing. Frame i of the replay (counted in frame ids since the first, so gaps
 in a recording keep their length) is sent at t0 + i * 100 ms / speed on an
 absolute schedule: the publisher sleeps until then, and when it is behind it
 sends at once and counts the lateness, so delays never accumulate. Speed 0 sends
-as fast as possible with congestion control BLOCK (nothing dropped); paced
-replays use DROP (a slow receiver loses frames rather than delaying the
-schedule). Obs and truth are published reliably.
+as fast as possible. Obs and truth are published reliably with congestion
+control BLOCK: nothing is dropped on the way (BLOCK only holds the sender while
+Zenoh's queue is full; a receiver that queues in its callback, as the service
+does, never holds it). `drop_when_congested` selects DROP instead for a paced
+replay that must keep its schedule against a stalled receiver, as a sensor
+would; Zenoh then also drops a frame when its queue is briefly unavailable on a
+loaded machine, which a replay meant to be measured must not do.
 
 Loops. With `loop`, the replay starts again at the end; pass p's frame ids are
 the first pass's plus p * span (span = frames in a pass) and its agent ids the
@@ -355,6 +359,7 @@ class ReplayPublisher:
         noise_seed: int = 0,
         truth: bool = False,
         liveliness: bool = True,
+        drop_when_congested: bool = False,
     ) -> None:
         if not (math.isfinite(speed) and speed >= 0):
             raise ValueError(f"speed must be finite and >= 0, got {speed}")
@@ -370,6 +375,7 @@ class ReplayPublisher:
         self.noise = noise
         self.truth = truth
         self.liveliness = liveliness
+        self.drop_when_congested = drop_when_congested and speed > 0
         self._rng = np.random.default_rng(noise_seed)
         self._previous: dict[int, tuple[int, FloatArray]] = {}  # noisy: wire id -> (frame, xy)
         period_ns = 0 if speed == 0 else round(FRAME_PERIOD_MS * _NS_PER_MS / speed)
@@ -435,7 +441,7 @@ class ReplayPublisher:
         from a thread other than the main one can abort the process at exit."""
         stop = stop_event if stop_event is not None else threading.Event()
         block = zenoh.CongestionControl.BLOCK
-        congestion = block if self.stats.period_ns == 0 else zenoh.CongestionControl.DROP
+        congestion = zenoh.CongestionControl.DROP if self.drop_when_congested else block
         reliable = zenoh.Reliability.RELIABLE
         session = self.session
         declared: list[Any] = []  # undeclared in reverse order at the end

@@ -87,6 +87,9 @@ class ServeConfig:
     switch_back_frames: int = 10
     plan_agents: int = 0  # hold this many agents on the planner (latency experiments)
     torch_threads: int = 1  # the model's tensors are small; more threads contend with Zenoh's
+    # predictions go out with congestion control DROP: a stalled subscriber must not
+    # hold the service; True: BLOCK, every prediction is delivered (a recorder's choice)
+    block_when_congested: bool = False
     status_period_s: float = 1.0
     map_query_timeout_s: float = 2.0
     log_every_s: float = 10.0
@@ -393,7 +396,11 @@ class Service:
         if pub is None:
             pub = self.session.declare_publisher(
                 keys(self.config.prefix, obs.scene).pred,
-                congestion_control=zenoh.CongestionControl.DROP,
+                congestion_control=(
+                    zenoh.CongestionControl.BLOCK
+                    if self.config.block_when_congested
+                    else zenoh.CongestionControl.DROP
+                ),
                 reliability=zenoh.Reliability.RELIABLE,
             )
             self._publishers[obs.scene] = pub

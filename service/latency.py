@@ -18,12 +18,9 @@ One run, on loopback (multicast scouting off), three processes:
 Timeline: a lead-in (default 3 s, paced) warms everything up (torch's first
 pass, cvxpy's first compiles, route discovery) and is never measured; the
 parent waits until its last frame is predicted. Then S seconds of frames: when
-paced (speed > 0, period 100 ms / speed, absolute schedule, congestion DROP),
-the echo of each frame is sent half a period after it, so that both see the
+paced (speed > 0, period 100 ms / speed, absolute schedule), the echo of each frame is sent half a period after it, so that both see the
 same machine at the same time; at `speed 0` the frames go out as fast as the
-parent can send them (congestion BLOCK, nothing dropped; BLOCK only holds the
-sender while Zenoh's queue is full, and the service's callback empties it at
-once, so this is a flood), the service keeping up by latest-wins (every
+parent can send them (a flood), the service keeping up by latest-wins (every
 observation updates the tracks, only the newest is predicted), and the echo
 runs after the service has drained, the same frames at 10 Hz (at most
 ECHO_FRAMES_AT_SPEED_0). `throughput`: how long the measured frames took to
@@ -686,9 +683,10 @@ def run_latency(config: LatencyConfig, log: TextIO | None = sys.stderr) -> dict[
         service.expect("ready", config.ready_timeout_s)
         timings["start"] = time.perf_counter() - started
         say("service and echo ready")
-        congestion = (
-            zenoh.CongestionControl.BLOCK if config.speed == 0 else zenoh.CongestionControl.DROP
-        )
+        # BLOCK in every mode: it only holds the sender while Zenoh's queue is full,
+        # which the service's callback (it queues and returns) empties at once; DROP
+        # also loses a frame when the queue is briefly unavailable on a loaded machine
+        congestion = zenoh.CongestionControl.BLOCK
         reliable = zenoh.Reliability.RELIABLE
         obs_pub = session.declare_publisher(
             scene_keys.obs, congestion_control=congestion, reliability=reliable

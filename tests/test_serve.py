@@ -86,7 +86,8 @@ def test_a_replay_is_predicted_end_to_end(
     service = Service(
         server,
         load_models(service_models_dir),
-        ServeConfig(instance="test-1", status_period_s=0.2),
+        # BLOCK: every prediction reaches the probe (DROP may lose one on a loaded machine)
+        ServeConfig(instance="test-1", status_period_s=0.2, block_when_congested=True),
         decision_log_path=log_path,
         log=None,
     ).start()

@@ -82,6 +82,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--truth", action="store_true", help="also publish each frame's future on SCENE/truth"
     )
+    parser.add_argument(
+        "--drop-when-congested",
+        action="store_true",
+        help="paced: drop a frame rather than wait when Zenoh's queue is full (a sensor's "
+        "choice; by default nothing is dropped)",
+    )
     parser.add_argument("--prefix", default="hp", help="key prefix")
     parser.add_argument(
         "--wait-subscriber",
@@ -195,6 +201,7 @@ def run(args: argparse.Namespace) -> int:
                 noise=noise,
                 noise_seed=args.noise_seed + i,
                 truth=args.truth,
+                drop_when_congested=args.drop_when_congested,
             )
             for i, scene in enumerate(scenes)
         ]
