@@ -18,8 +18,9 @@ One run, on loopback (multicast scouting off), three processes:
 Timeline: a lead-in (default 3 s, paced) warms everything up (torch's first
 pass, cvxpy's first compiles, route discovery) and is never measured; the
 parent waits until its last frame is predicted. Then S seconds of frames: when
-paced (speed > 0, period 100 ms / speed, absolute schedule), the echo of each frame is sent half a period after it, so that both see the
-same machine at the same time; at `speed 0` the frames go out as fast as the
+paced (speed > 0, period 100 ms / speed, absolute schedule), the echo of each
+frame is sent half a period after it, so that both see the same machine at the
+same time; at `speed 0` the frames go out as fast as the
 parent can send them (a flood), the service keeping up by latest-wins (every
 observation updates the tracks, only the newest is predicted), and the echo
 runs after the service has drained, the same frames at 10 Hz (at most
