@@ -35,6 +35,7 @@ import torch
 
 from replay.arrays import BoolArray, FloatArray, IntArray
 from replay.geometry import HINT_WINDOW_M, ReferencePath
+from replay.path_bank import PathBank
 from replay.types import Sample
 
 PATH_POINTS: Final = 20
@@ -195,32 +196,6 @@ def _last_valid(xy_m: FloatArray, valid: BoolArray) -> FloatArray:
     return np.where(has_valid[:, None], out, 0.0)
 
 
-def _first_projection_s_m(
-    path: ReferencePath, xy_m: FloatArray, heading_rad: FloatArray
-) -> FloatArray:
-    """(N,) arc length of the nearest foot point of each (N, 2) point on the path,
-    among segments running within 90 degrees of its heading (NaN: no hint; all
-    segments excluded: the nearest overall). ReferencePath.project with a heading
-    hint, vectorised over per-point hints."""
-    a = path.xy_m[:-1]
-    seg = np.diff(path.xy_m, axis=0)
-    tangent = seg / np.hypot(seg[:, 0], seg[:, 1])[:, None]
-    seg_len = np.diff(path.s_m)
-    lo, hi = np.zeros_like(seg_len), seg_len.copy()
-    lo[0], hi[-1] = -np.inf, np.inf  # end segments are rays
-    w = xy_m[:, None, :] - a[None]
-    tau = np.clip(np.einsum("nsk,sk->ns", w, tangent), lo, hi)
-    offset = w - tau[..., None] * tangent[None]
-    dist2 = np.einsum("nsk,nsk->ns", offset, offset)
-    has_hint = np.isfinite(heading_rad)
-    direction = np.stack([np.cos(heading_rad), np.sin(heading_rad)], -1)
-    excluded = (direction @ tangent.T <= 0.0) & has_hint[:, None]
-    excluded &= ~excluded.all(axis=1, keepdims=True)
-    best = np.argmin(np.where(excluded, np.inf, dist2), axis=1)
-    rows = np.arange(len(xy_m))
-    return np.asarray(path.s_m[:-1][best] + tau[rows, best])
-
-
 def _trajectory_start(history_xy_m: FloatArray) -> tuple[FloatArray, FloatArray]:
     """(N,) the heading each (N, H, 2) history sets off in (towards its first
     point at least 1 m from the start; NaN where none is) and (N,) the distance
@@ -240,55 +215,66 @@ def _trajectory_start(history_xy_m: FloatArray) -> tuple[FloatArray, FloatArray]
 def path_s_now_m(
     paths: Sequence[ReferencePath],
     history_xy_m: FloatArray,
-    s_hint_m: Sequence[float | None] | None = None,
+    s_hint_m: Sequence[float | None] | FloatArray | None = None,
+    bank: PathBank | None = None,
 ) -> FloatArray:
     """(B,) arc length of the last point of each (B, H, 2) history on its path:
     the whole history projected continuously (the last value of ReferencePath.
     project_trajectory: the first point onto a segment running the way the
     history sets off, the last searched near that plus the distance travelled),
-    or, given a hint (an online tracker's previous s), only the last point
-    within HINT_WINDOW_M of it. Vectorised over the targets that share a path
-    object, in chunks of PROJECTION_CHUNK."""
-    b = len(paths)
-    xy = np.asarray(history_xy_m, dtype=np.float64)
-    hints = [None] * b if s_hint_m is None else list(s_hint_m)
+    or, given a hint (an online tracker's previous s; None or NaN: none), only
+    the last point within HINT_WINDOW_M of it. Vectorised over all targets
+    (a PathBank of the paths, or `bank` if it holds them), in chunks of
+    PROJECTION_CHUNK."""
+    bank, which = _bank_rows(paths, bank)
+    return _s_now_m(bank, which, np.asarray(history_xy_m, dtype=np.float64), s_hint_m)
+
+
+def _s_now_m(
+    bank: PathBank,
+    which: IntArray,
+    xy: FloatArray,
+    s_hint_m: Sequence[float | None] | FloatArray | None,
+) -> FloatArray:
+    b = len(which)
+    hints = np.full(b, np.nan) if s_hint_m is None else _float_hints(s_hint_m)
     out = np.empty(b)
-    free: dict[int, list[int]] = {}
-    hinted: dict[int, list[int]] = {}
-    for i in range(b):
-        (free if hints[i] is None else hinted).setdefault(id(paths[i]), []).append(i)
-    if free:
-        heading, travelled = _trajectory_start(xy)
-    for members in free.values():
-        path = paths[members[0]]
-        for start in range(0, len(members), PROJECTION_CHUNK):
-            idx = members[start : start + PROJECTION_CHUNK]
-            s0 = _first_projection_s_m(path, xy[idx, 0], heading[idx])
-            window = HINT_WINDOW_M + 0.5 * travelled[idx]
-            out[idx], _ = path.project(xy[idx, -1], s0 + travelled[idx], window)
-    for members in hinted.values():
-        path = paths[members[0]]
-        hint = np.array([hints[i] for i in members], dtype=np.float64)
-        out[members], _ = path.project(xy[members, -1], hint, HINT_WINDOW_M)
+    for start in range(0, b, PROJECTION_CHUNK):
+        rows = slice(start, start + PROJECTION_CHUNK)
+        w, h, last = which[rows], hints[rows], xy[rows, -1]
+        free = np.isnan(h)
+        window = np.full(len(w), HINT_WINDOW_M)
+        if free.any():
+            heading, travelled = _trajectory_start(xy[rows][free])
+            s0, _ = bank.project(w[free], xy[rows][free, 0], heading_hint_rad=heading)
+            h = h.copy()
+            h[free] = s0 + travelled
+            window[free] += 0.5 * travelled
+        out[rows], _ = bank.project(w, last, h, window)
     return out
 
 
+def _float_hints(hints: Sequence[float | None] | FloatArray) -> FloatArray:
+    """(B,) hints, NaN for none."""
+    if isinstance(hints, np.ndarray):
+        return hints.astype(np.float64)
+    return np.array([np.nan if v is None else v for v in hints], dtype=np.float64)
+
+
+def _bank_rows(paths: Sequence[ReferencePath], bank: PathBank | None) -> tuple[PathBank, IntArray]:
+    """The bank to use (`bank`, or one of the distinct paths) and each path's row."""
+    if bank is None:
+        return PathBank.of(paths)
+    return bank, bank.rows(paths)
+
+
 def _path_ahead(
-    paths: Sequence[ReferencePath], s_now_m: FloatArray, config: BatchConfig
+    bank: PathBank, which: IntArray, s_now_m: FloatArray, config: BatchConfig
 ) -> tuple[FloatArray, FloatArray]:
     """(B, P, 2) world points of each path ahead of s_now, and (B,) path heading
-    at s_now; one call per distinct path object."""
+    at s_now."""
     steps = np.arange(config.path_points) * config.path_step_m
-    points = np.empty((len(paths), config.path_points, 2))
-    heading = np.empty(len(paths))
-    groups: dict[int, list[int]] = {}
-    for i, p in enumerate(paths):
-        groups.setdefault(id(p), []).append(i)
-    for members in groups.values():
-        path = paths[members[0]]
-        points[members] = path.point(s_now_m[members, None] + steps)
-        heading[members] = path.heading_rad(s_now_m[members])
-    return points, heading
+    return bank.point(which, s_now_m[:, None] + steps), bank.heading_rad(which, s_now_m)
 
 
 def build_batch(
@@ -299,7 +285,8 @@ def build_batch(
     paths: Sequence[ReferencePath],
     config: BatchConfig = DEFAULT_BATCH,
     future_xy_m: FloatArray | None = None,
-    path_s_hint_m: Sequence[float | None] | None = None,
+    path_s_hint_m: Sequence[float | None] | FloatArray | None = None,
+    bank: PathBank | None = None,
 ) -> AgentBatch:
     """The one constructor of model inputs, from world-frame arrays.
 
@@ -309,8 +296,9 @@ def build_batch(
     for none (any order: the radius and nearest-first selection happen here;
     the target itself and agents with no valid frame are skipped); paths (B,)
     the targets' reference paths; future_xy_m (B, F, 2) optional labels;
-    path_s_hint_m (B,) optional arc-length hints (None entries project the
-    whole history).
+    path_s_hint_m (B,) optional arc-length hints (None or NaN entries project
+    the whole history); bank: a PathBank holding the paths (the service keeps
+    one per map), else one is made of them.
     """
     xy = np.asarray(agent_history_xy_m, dtype=np.float64)
     valid = np.asarray(agent_valid, dtype=bool)
@@ -336,8 +324,9 @@ def build_batch(
         raise ValueError("agent_history_xy_m has non-finite values at valid steps")
 
     origin = xy[tgt, -1].copy()
-    s_now = path_s_now_m(paths, xy[tgt], path_s_hint_m)
-    path_world, path_heading = _path_ahead(paths, s_now, config)
+    bank, which = _bank_rows(paths, bank)
+    s_now = _s_now_m(bank, which, xy[tgt], path_s_hint_m)
+    path_world, path_heading = _path_ahead(bank, which, s_now, config)
     theta = path_heading if config.frame is Frame.PATH_ALIGNED else np.zeros(b)
     c, s = np.cos(theta), np.sin(theta)
     rotation = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (B, 2, 2)
@@ -448,6 +437,7 @@ def batch_from_scene(
     config: BatchConfig = DEFAULT_BATCH,
     targets: Sequence[int] | IntArray | None = None,
     path_s_hint_m: FloatArray | None = None,
+    bank: PathBank | None = None,
 ) -> tuple[AgentBatch, IntArray]:
     """The batch of every predictable agent of one frame (the service's form).
 
@@ -456,7 +446,8 @@ def batch_from_scene(
     fine); paths (N,) each agent's reference path or None. Targets are
     `targets` if given, else every agent with a full history and a path; each
     target's neighbour candidates are all other agents present at the current
-    (last) frame. path_s_hint_m (N,) optional arc-length hints, NaN for none.
+    (last) frame. path_s_hint_m (N,) optional arc-length hints, NaN for none;
+    bank: a PathBank holding the paths (build_batch).
     Returns the batch and the (B,) agent index of each row.
     """
     xy = np.asarray(history_xy_m, dtype=np.float64)
@@ -472,17 +463,15 @@ def batch_from_scene(
         )
     else:
         idx = np.asarray(targets, dtype=np.int64)
-        bad = [int(i) for i in idx if not valid[i].all() or paths[i] is None]
-        if bad:
-            raise ValueError(f"targets {bad[:5]} lack a full history or a reference path")
+        no_path = np.array([paths[i] is None for i in idx.tolist()], dtype=bool)
+        bad = idx[~valid[idx].all(axis=1) | no_path]
+        if len(bad):
+            raise ValueError(f"targets {bad[:5].tolist()} lack a full history or a reference path")
     if len(idx) == 0:
         raise ValueError("no agent of the scene has a full history and a reference path")
     present = np.flatnonzero(valid[:, -1])
     candidates = np.broadcast_to(present, (len(idx), len(present)))
-    hints = None
-    if path_s_hint_m is not None:
-        raw = np.asarray(path_s_hint_m, dtype=np.float64)[idx]
-        hints = [None if np.isnan(v) else float(v) for v in raw]
+    hints = None if path_s_hint_m is None else np.asarray(path_s_hint_m, dtype=np.float64)[idx]
     batch = build_batch(
         np.where(valid[..., None], xy, 0.0),
         valid,
@@ -491,5 +480,6 @@ def batch_from_scene(
         [paths[i] for i in idx],
         config,
         path_s_hint_m=hints,
+        bank=bank,
     )
     return batch, idx

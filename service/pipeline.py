@@ -44,6 +44,7 @@ from predictors.social_lstm import SocialLstm
 from replay.arrays import FloatArray
 from replay.geometry import ReferencePath
 from replay.maps import RoadMap
+from replay.path_bank import PathBank
 from replay.types import FUTURE_FRAMES
 from replay.wire import ObsFrame, PredFrame
 from service.tracks import SceneTracks, TrackConfig, TrackStore
@@ -124,6 +125,7 @@ class PendingPlans:
 class SceneState:
     scene: str
     paths: dict[str, ReferencePath] = field(default_factory=dict)
+    bank: PathBank | None = None  # the map's paths, for the batched projections
     road_map: RoadMap | None = None
     tracks: SceneTracks = field(default_factory=SceneTracks)
     detector: OnlineState = field(default_factory=OnlineState)
@@ -213,6 +215,7 @@ class Pipeline:
         state = self.scenes.setdefault(scene, SceneState(scene))
         state.road_map = road_map
         state.paths = road_map.reference_paths()
+        state.bank = PathBank(list(state.paths.values())) if state.paths else None
 
     def process(self, obs: ObsFrame, t_recv_ns: int) -> FrameResult:
         """Observe, predict and then plan one frame (its frame id later than the
@@ -298,6 +301,7 @@ class Pipeline:
                 self.lstm.config.inputs,
                 targets,
                 hints,
+                scene.bank,
             )
             for agent, k, s_m in zip(ids[full].tolist(), targets.tolist(), batch.path_s_m):
                 scene.path_s_m[agent] = (str(tracks.routes[k]), float(s_m))
