@@ -177,6 +177,7 @@ class CvKalman:
         self._q = config.process_noise
         self._h = config.observation
         self._r = config.observation_noise
+        self._power_cache: dict[int, tuple[FloatArray, FloatArray]] = {}
 
     # ---- explicit-state online form ---------------------------------------------
 
@@ -224,16 +225,27 @@ class CvKalman:
     def predict(
         self, state: KalmanState, steps: int = FUTURE_FRAMES, name: str = "cv"
     ) -> Prediction:
-        """Mean and std of the position 1..steps frames ahead, (N, steps, 2)."""
-        mean = np.empty((len(state), steps, 2))
-        std = np.empty((len(state), steps, 2))
-        m, p = state.mean, state.cov
-        for k in range(steps):
-            m = m @ self._f.T
-            p = self._f @ p @ self._f.T + self._q
-            mean[:, k] = m[:, :2]
-            std[:, k] = np.sqrt(np.stack([p[:, 0, 0], p[:, 1, 1]], -1))
-        return Prediction(mean, std, None, predictor=name)
+        """Mean and std of the position 1..steps frames ahead, (N, steps, 2): with
+        F^k and the noise accumulated over k steps, Q_k = sum_{j<k} F^j Q F^jT,
+        the prior k steps ahead is F^k m and F^k P F^kT + Q_k, all k at once."""
+        power, noise = self._powers(steps)  # (steps, 4, 4) each
+        pos = power[:, :2]  # (steps, 2, 4): rows of F^k giving the position
+        mean = np.einsum("kij,nj->nki", pos, state.mean)
+        var = np.einsum("kij,njl,kil->nki", pos, state.cov, pos, optimize=True)
+        var += np.stack([noise[:, 0, 0], noise[:, 1, 1]], axis=-1)[None]
+        return Prediction(mean, np.sqrt(var), None, predictor=name)
+
+    def _powers(self, steps: int) -> tuple[FloatArray, FloatArray]:
+        """(steps, 4, 4) F^k and Q_k for k = 1..steps (cached per steps)."""
+        cached = self._power_cache.get(steps)
+        if cached is None:
+            power, noise = np.empty((steps, 4, 4)), np.empty((steps, 4, 4))
+            f_k, q_k = np.eye(4), np.zeros((4, 4))
+            for k in range(steps):
+                f_k, q_k = self._f @ f_k, self._f @ q_k @ self._f.T + self._q
+                power[k], noise[k] = f_k, q_k
+            cached = self._power_cache[steps] = (power, noise)
+        return cached
 
     # ---- whole histories -------------------------------------------------------
 

@@ -258,8 +258,7 @@ class Pipeline:
 
         # Detector: the new observation of every agent, to its outstanding predictions.
         det = scene.detector
-        where = {a: i for i, a in enumerate(ids.tolist())}
-        row_of = np.array([where.get(int(o), -1) for o in det.owner], dtype=np.int64)
+        row_of = _rows_of(ids, det.owner)
         present = row_of >= 0
         observed = xy[np.maximum(row_of, 0)] if len(det) else np.zeros((0, 2))
         scene.detector = self.detector.update(det, observed, obs.frame, present)
@@ -392,28 +391,40 @@ class Pipeline:
         one's alarm (its score, NaN where none) and the switches it made."""
         det = scene.detector
         switches: list[Switch] = []
-        score = np.full(len(ids), np.nan)
-        finite = np.isfinite(det.statistic)
+        policies = []
         for i, agent in enumerate(ids.tolist()):
             policy = scene.policies.setdefault(agent, AgentPolicy(since_frame=frame))
             if not full[i]:
                 if policy.source != "cv":
                     policy.source, policy.since_frame = "cv", frame
-                continue
-            if policy.source == "cv":
+            elif policy.source == "cv":
                 policy.source, policy.since_frame = "e2e", frame
-            # Only predictions made since the current source was chosen count: those
-            # made before a switch have had their say (no flapping on old evidence).
-            current = (det.owner == agent) & finite & (det.made_frame >= policy.since_frame)
-            alarm = float(det.statistic[current].max()) if current.any() else float("-inf")
-            score[i] = alarm if np.isfinite(alarm) else np.nan
+            policies.append(policy)
+        # Each agent's alarm: the largest statistic over its predictions made since
+        # its current source was chosen (those made before a switch have had their
+        # say: no flapping on old evidence).
+        since = np.array([p.since_frame for p in policies], dtype=np.int64)
+        row = _rows_of(ids, det.owner)
+        safe = np.maximum(row, 0)
+        current = (row >= 0) & np.isfinite(det.statistic) & (det.made_frame >= since[safe])
+        current &= full[safe]
+        alarms = np.full(len(ids), -np.inf)
+        np.maximum.at(alarms, row[current], det.statistic[current])
+        counted = np.zeros(len(ids), dtype=bool)
+        counted[row[current]] = True
+        score = np.where(counted, alarms, np.nan)
+        for i, policy in enumerate(policies):
+            if not full[i]:
+                continue
+            agent, alarm = int(ids[i]), float(alarms[i])
             if policy.source == "e2e" and self.detector.fires(alarm):
-                firing = np.flatnonzero(current)[np.argmax(det.statistic[current])]
+                mine = np.flatnonzero(current & (row == i))
+                firing = mine[np.argmax(det.statistic[mine])]
                 policy.source, policy.since_frame, policy.regained_frames = "plan", frame, 0
                 policy.detector_steps = int(det.seen[firing])
                 switches.append(Switch(agent, frame, "plan", alarm, policy.detector_steps))
             elif policy.source == "plan":
-                regained = current.any() and not self.detector.fires(alarm)
+                regained = counted[i] and not self.detector.fires(alarm)
                 policy.regained_frames = policy.regained_frames + 1 if regained else 0
                 if policy.regained_frames >= self.config.switch_back_frames:
                     policy.source, policy.since_frame = "e2e", frame
@@ -499,6 +510,15 @@ class Pipeline:
 
 
 _E2E: Final = AgentPolicy(source="e2e")
+
+
+def _rows_of(ids: np.ndarray, owner: np.ndarray) -> np.ndarray:
+    """(P,) the row of each owner in the (N,) distinct ids, -1 where absent."""
+    if len(ids) == 0:
+        return np.full(len(owner), -1, dtype=np.int64)
+    order = np.argsort(ids, kind="stable")
+    pos = np.minimum(np.searchsorted(ids[order], owner), len(ids) - 1)
+    return np.where(ids[order][pos] == owner, order[pos], -1).astype(np.int64)
 
 
 def _advanced(plan: FloatArray, steps: int, hold: bool = False) -> FloatArray:
