@@ -273,8 +273,9 @@ def _path_ahead(
 ) -> tuple[FloatArray, FloatArray]:
     """(B, P, 2) world points of each path ahead of s_now, and (B,) path heading
     at s_now."""
-    steps = np.arange(config.path_points) * config.path_step_m
-    return bank.point(which, s_now_m[:, None] + steps), bank.heading_rad(which, s_now_m)
+    steps = np.arange(config.path_points) * config.path_step_m  # the first at s_now
+    points, heading = bank.point_and_heading(which, s_now_m[:, None] + steps)
+    return points, heading[:, 0]
 
 
 def build_batch(

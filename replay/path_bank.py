@@ -76,18 +76,26 @@ class PathBank:
 
     # ---- segment lookups ----------------------------------------------------------
 
-    def _searchsorted(self, which: IntArray, s_m: FloatArray, side: str) -> IntArray:
-        """np.searchsorted(path.s_m, s, side) of each row's path; s_m (N, ...)."""
-        out = np.empty(s_m.shape, dtype=np.int64)
-        for row in np.unique(which).tolist():
-            members = which == row
-            out[members] = np.searchsorted(self.paths[row].s_m, s_m[members], side=side)  # type: ignore[call-overload]
+    def _searchsorted(
+        self, which: IntArray, queries: Sequence[tuple[FloatArray, str]]
+    ) -> list[IntArray]:
+        """np.searchsorted(path.s_m, s, side) of each row's path, for each (s (N,
+        ...), side) of `queries`, in one pass over the distinct paths."""
+        out = [np.empty(s.shape, dtype=np.int64) for s, _ in queries]
+        order = np.argsort(which, kind="stable")
+        rows = which[order]
+        cuts = np.flatnonzero(np.diff(rows)) + 1
+        for start, stop in zip(np.r_[0, cuts].tolist(), np.r_[cuts, len(rows)].tolist()):
+            members = order[start:stop]
+            s_m = self.paths[int(rows[start])].s_m
+            for (s, side), result in zip(queries, out):
+                result[members] = np.searchsorted(s_m, s[members], side=side)  # type: ignore[call-overload]
         return out
 
     def _segment(self, which: IntArray, s_m: FloatArray) -> IntArray:
         """Flat index of the segment holding each arc length (clipped to the
         path's first and last: ReferencePath._segment_index)."""
-        local = self._searchsorted(which, s_m, "right") - 1
+        local = self._searchsorted(which, [(s_m, "right")])[0] - 1
         last = (self.segment_count[which] - 1).reshape(which.shape + (1,) * (s_m.ndim - 1))
         offset = self.segment_offset[which].reshape(last.shape)
         return offset + np.clip(local, 0, last)
@@ -97,18 +105,23 @@ class PathBank:
     def point(self, which: IntArray, s_m: FloatArray, d_m: FloatArray | float = 0.0) -> FloatArray:
         """(N, ..., 2) world position of each row's path at arc lengths s_m
         (N, ...) and lateral offsets d_m (left +), as ReferencePath.point."""
+        return self.point_and_heading(which, s_m, d_m)[0]
+
+    def heading_rad(self, which: IntArray, s_m: FloatArray) -> FloatArray:
+        """(N, ...) direction of each row's path at s_m (its segment's)."""
+        return self.point_and_heading(which, s_m)[1]
+
+    def point_and_heading(
+        self, which: IntArray, s_m: FloatArray, d_m: FloatArray | float = 0.0
+    ) -> tuple[FloatArray, FloatArray]:
+        """`point` and `heading_rad` from one segment lookup."""
         s = np.asarray(s_m, dtype=np.float64)
         d = np.asarray(d_m, dtype=np.float64)
         j = self._segment(np.asarray(which), s)
         t = self._tangent[j]
         foot = self._start[j] + (s - self._s_start[j])[..., None] * t
         normal = np.stack([-t[..., 1], t[..., 0]], axis=-1)
-        return foot + d[..., None] * normal
-
-    def heading_rad(self, which: IntArray, s_m: FloatArray) -> FloatArray:
-        """(N, ...) direction of each row's path at s_m (its segment's)."""
-        t = self._tangent[self._segment(np.asarray(which), np.asarray(s_m, dtype=np.float64))]
-        return np.arctan2(t[..., 1], t[..., 0])
+        return foot + d[..., None] * normal, np.arctan2(t[..., 1], t[..., 0])
 
     # ---- projection ---------------------------------------------------------------
 
@@ -136,8 +149,9 @@ class PathBank:
         if hinted.any():
             lo = np.where(hinted, hint - win, 0.0)
             hi = np.where(hinted, hint + win, 0.0)
-            narrow_first = np.maximum(self._searchsorted(which, lo, "right") - 1, 0)
-            narrow_stop = np.minimum(self._searchsorted(which, hi, "left") + 1, stop)
+            after_lo, before_hi = self._searchsorted(which, [(lo, "right"), (hi, "left")])
+            narrow_first = np.maximum(after_lo - 1, 0)
+            narrow_stop = np.minimum(before_hi + 1, stop)
             narrow = hinted & (narrow_stop > narrow_first)
             first = np.where(narrow, narrow_first, first)
             stop = np.where(narrow, narrow_stop, stop)
