@@ -72,12 +72,17 @@ class StackedLstm(nn.Module):
         gates_x = gates_x.reshape(m, n, t, 4 * hd)
         h = x.new_zeros(m, n, hd)
         c = x.new_zeros(m, n, hd)
+        every_row = step_valid.all(dim=0).tolist()  # steps with no state to hold
         for step in range(t):
             gates = torch.baddbmm(gates_x[:, :, step], h, self.weight_hh)
-            i, f, g, o = gates.chunk(4, dim=-1)
-            c_new = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
-            h_new = torch.sigmoid(o) * torch.tanh(c_new)
-            keep = step_valid[:, step, None]
-            c = torch.where(keep, c_new, c)
-            h = torch.where(keep, h_new, h)
+            act = torch.sigmoid(gates)  # i, f and o are read from it, g gets tanh
+            i, f, o = act[..., :hd], act[..., hd : 2 * hd], act[..., 3 * hd :]
+            c_new = torch.addcmul(f * c, i, torch.tanh(gates[..., 2 * hd : 3 * hd]))
+            h_new = o * torch.tanh(c_new)
+            if every_row[step]:
+                c, h = c_new, h_new
+            else:
+                keep = step_valid[:, step, None]
+                c = torch.where(keep, c_new, c)
+                h = torch.where(keep, h_new, h)
         return h

@@ -69,6 +69,7 @@ SERVICE_PLANNER: Final = PlannerConfig(
     slots=8, stack_min_agents=2, eps=1e-4, max_iter=2000, time_limit_s=0.02
 )
 LATENCY_WINDOW: Final = 2000
+PUBLISH_GRACE_S: Final = 0.002  # between a publication and the planner (_let_the_prediction_leave)
 
 
 def default_instance() -> str:
@@ -350,10 +351,20 @@ class Service:
             t_start = time.time_ns()
             result = self.pipeline.predict(obs, self.pipeline.observe(obs), t_recv)
             self._publish(obs, result, t_recv, t_start)
+            self._let_the_prediction_leave()
             started = time.perf_counter()
             self.counters.update(self.pipeline.plan_pending(obs.scene))
             self.latency.add({"planner_after_publish": (time.perf_counter() - started) * 1e3})
             self._record(obs, result, self._last_pred, self._last_pub_ns)
+
+    def _let_the_prediction_leave(self) -> None:
+        """Wait up to PUBLISH_GRACE_S (less when an observation arrives) before
+        the planner: started at once, the solve takes the core that Zenoh's
+        transmit thread needs to send the prediction just published (on two
+        cores this delayed it by 3.9 ms at p90 against 1.1 ms with the grace)."""
+        with self._cond:
+            if not self._pending and not self._stop.is_set():
+                self._cond.wait(PUBLISH_GRACE_S)
 
     def _validate(self, key: str, payload: bytes) -> ObsFrame | None:
         scene = scene_of(self.config.prefix, key)
