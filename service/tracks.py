@@ -102,17 +102,17 @@ class TrackStore:
         valid[:, -shift:] = False
         kalman = self.kalman.advance(tracks.kalman, gap) if len(tracks) else tracks.kalman
         slot = tracks.slot_of()
-        reused: list[int] = []
-        found = np.array([slot.get(int(i), -1) for i in ids], dtype=np.int64)
-        for row, k in enumerate(found):
-            if k < 0:
-                continue
-            frames_gone = frame - tracks.last_seen[k]
-            jump = float(np.hypot(*(xy[row] - tracks.kalman.xy_m[k])))
-            limit = cfg.max_speed_mps * FRAME_PERIOD_S * frames_gone + 5.0
-            if agent_types[row] is not tracks.agent_types[k] or jump > limit:
-                reused.append(int(ids[row]))
-                found[row] = -1  # a new track; the old slot is dropped below
+        found = np.array([slot.get(i, -1) for i in ids.tolist()], dtype=np.int64)
+        # A known id that changed type or jumped further than it could have moved
+        # is a reused id: a new track; the old slot is dropped below.
+        rows = np.flatnonzero(found >= 0)
+        k = found[rows]
+        jump = np.hypot(*(xy[rows] - tracks.kalman.xy_m[k]).T)
+        limit = cfg.max_speed_mps * FRAME_PERIOD_S * (frame - tracks.last_seen[k]) + 5.0
+        retyped = [agent_types[r] is not tracks.agent_types[j] for r, j in zip(rows, k.tolist())]
+        reused_rows = rows[np.asarray(retyped, dtype=bool) | (jump > limit)]
+        reused: list[int] = ids[reused_rows].tolist()
+        found[reused_rows] = -1
         keep = (frame - tracks.last_seen) <= cfg.drop_after_frames
         reused_slots = [slot[i] for i in reused]
         keep[reused_slots] = False

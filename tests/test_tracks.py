@@ -1,0 +1,78 @@
+"""The service's track store: agents appear, vanish, reappear, are forgotten,
+and reused ids start new tracks."""
+
+import numpy as np
+
+from replay.types import HISTORY_FRAMES, AgentType
+from service.tracks import SceneTracks, TrackConfig, TrackStore
+
+CAR, PED = AgentType.CAR, AgentType.PEDESTRIAN
+
+
+def _update(store: TrackStore, tracks: SceneTracks, frame: int, agents: dict):
+    """agents: id -> (x, y, type, route)."""
+    ids = np.array(list(agents), dtype=np.int64)
+    xy = np.array([a[:2] for a in agents.values()], dtype=float).reshape(-1, 2)
+    types = tuple(a[2] for a in agents.values())
+    routes = tuple(a[3] for a in agents.values())
+    sizes = np.full(len(ids), 4.0)
+    return store.update(tracks, frame, ids, types, xy, routes, sizes, sizes / 2)
+
+
+def _row(tracks: SceneTracks, agent: int) -> int:
+    return tracks.slot_of()[agent]
+
+
+def test_histories_fill_shift_and_keep_gaps_where_an_agent_was_missing() -> None:
+    store, tracks = TrackStore(), SceneTracks()
+    for frame in range(HISTORY_FRAMES):
+        agents = {7: (1.0 * frame, 0.0, CAR, "r1"), 9: (0.0, 2.0 * frame, CAR, None)}
+        if frame == 4:
+            del agents[9]  # vanishes for one frame
+        tracks, update = _update(store, tracks, frame, agents)
+        assert tracks.ids[update.slots].tolist() == list(agents)  # slot of each agent
+        assert update.new.tolist() == ([True, True] if frame == 0 else [False] * len(agents))
+    a, b = _row(tracks, 7), _row(tracks, 9)
+    assert tracks.history_valid[a].all()
+    np.testing.assert_array_equal(tracks.history_xy_m[a, :, 0], np.arange(HISTORY_FRAMES))
+    assert tracks.history_valid[b].tolist() == [k != 4 for k in range(HISTORY_FRAMES)]
+    # The Kalman state has followed 1 m per frame along x.
+    np.testing.assert_allclose(tracks.kalman.velocity_mps[a], [10.0, 0.0], atol=0.5)
+    # A frame gap of 3 shifts the histories by 3; the missing frames are invalid.
+    tracks, _ = _update(store, tracks, HISTORY_FRAMES + 2, {7: (12.0, 0.0, CAR, "r1")})
+    assert tracks.history_valid[_row(tracks, 7)].tolist()[-3:] == [False, False, True]
+
+
+def test_an_agent_missing_too_long_is_forgotten_and_comes_back_new() -> None:
+    store = TrackStore(TrackConfig(drop_after_frames=3))
+    tracks, _ = _update(store, SceneTracks(), 0, {1: (0.0, 0.0, CAR, None), 2: (5, 5, CAR, None)})
+    for frame in (1, 2, 3):
+        tracks, update = _update(store, tracks, frame, {2: (5.0, 5.0, CAR, None)})
+        assert update.dropped == () and 1 in tracks.ids  # still remembered
+    tracks, update = _update(store, tracks, 4, {2: (5.0, 5.0, CAR, None)})
+    assert update.dropped == (1,) and 1 not in tracks.ids
+    tracks, update = _update(store, tracks, 5, {1: (0.5, 0.0, CAR, None)})
+    assert update.new.tolist() == [True]
+    assert tracks.history_valid[_row(tracks, 1)].sum() == 1
+
+
+def test_a_reused_id_starts_a_new_track() -> None:
+    store, tracks = TrackStore(), SceneTracks()
+    for frame in range(5):
+        tracks, _ = _update(
+            store,
+            tracks,
+            frame,
+            {3: (1.0 * frame, 0.0, CAR, "r"), 4: (0.0, 0.0, CAR, "r"), 5: (9.0, 9.0, CAR, "r")},
+        )
+    # id 3 moves on normally; id 4 reappears 40 m away in one frame (no car can);
+    # id 5 comes back as a pedestrian where it was.
+    agents = {3: (5.0, 0.0, CAR, "r"), 4: (40.0, 0.0, CAR, "r"), 5: (9.0, 9.0, PED, None)}
+    tracks, update = _update(store, tracks, 5, agents)
+    assert update.reused == (4, 5) and update.dropped == ()
+    assert update.new.tolist() == [False, True, True]
+    for agent in (4, 5):
+        assert tracks.history_valid[_row(tracks, agent)].sum() == 1  # its history restarts
+    assert tracks.history_valid[_row(tracks, 3)].sum() == 6
+    assert tracks.agent_types[_row(tracks, 5)] is PED and tracks.routes[_row(tracks, 5)] is None
+    np.testing.assert_allclose(tracks.kalman.xy_m[_row(tracks, 4)], [40.0, 0.0])
