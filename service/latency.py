@@ -293,7 +293,7 @@ def _echo_main(conn: Connection, port: int, in_key: str, out_key: str) -> None:
         session = zenoh.open(loopback_config(port, listen=False))
         pub = session.declare_publisher(
             out_key,
-            congestion_control=zenoh.CongestionControl.DROP,
+            congestion_control=zenoh.CongestionControl.BLOCK,  # as the service's, below
             reliability=zenoh.Reliability.RELIABLE,
         )
         echoed = [0]
@@ -665,6 +665,9 @@ def run_latency(config: LatencyConfig, log: TextIO | None = sys.stderr) -> dict[
             "scenes": scene.name,
             "detector": config.detector,
             "policy": config.policy,
+            # every prediction reaches the probe (DROP may lose one on a loaded
+            # machine); the latency is the same while Zenoh's queue has room
+            "block_when_congested": True,
         }
         service = _start(
             ctx,

@@ -189,7 +189,11 @@ def test_bad_input_is_rejected_by_reason_and_the_service_goes_on(
     map_pub = client.declare_queryable(
         k.map, lambda q: q.reply(k.map, _map_payload(scene)), complete=True
     )
-    obs_pub = client.declare_publisher(k.obs, reliability=zenoh.Reliability.RELIABLE)
+    # BLOCK: the 9 MB payload fills Zenoh's queue; DROP could lose the messages after it
+    block = zenoh.CongestionControl.BLOCK
+    obs_pub = client.declare_publisher(
+        k.obs, reliability=zenoh.Reliability.RELIABLE, congestion_control=block
+    )
     deadline = time.monotonic() + TIMEOUT_S
     while not obs_pub.matching_status.matching and time.monotonic() < deadline:
         time.sleep(0.02)
@@ -206,7 +210,7 @@ def test_bad_input_is_rejected_by_reason_and_the_service_goes_on(
     ]
     for payload in payloads:
         obs_pub.put(payload)
-    other = client.declare_publisher(keys("hp", "nowhere").obs)
+    other = client.declare_publisher(keys("hp", "nowhere").obs, congestion_control=block)
     other.put(encode_obs(dataclasses.replace(good[2], scene="nowhere")))
     time.sleep(0.3)
     obs_pub.put(encode_obs(good[0]))  # out of order now
