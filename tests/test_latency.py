@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from service.latency import LatencyConfig, format_table, run_latency
+from service.latency import LatencyConfig, run_latency
+from service.latency_report import format_table
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

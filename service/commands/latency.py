@@ -67,7 +67,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.latency import LatencyConfig, format_table, run_latency
+    from service.latency import LatencyConfig, run_latency
+    from service.latency_report import format_table
 
     if args.seed < 0:
         raise CliError(f"--seed must be >= 0, got {args.seed}")
@@ -93,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     except (RuntimeError, ValueError, OSError) as exc:
         raise CliError(str(exc)) from None
     if args.json:
-        from service.latency import json_default
+        from service.latency_report import json_default
 
         print(json.dumps(result, indent=1, default=json_default))
     else:
