@@ -45,7 +45,9 @@ class PathBank:
         self.segment_count: IntArray = count
         self.segment_offset: IntArray = np.r_[0, np.cumsum(count)[:-1]].astype(np.int64)
         self._start = np.concatenate([p.xy_m[:-1] for p in self.paths])  # (S, 2)
-        self._tangent = np.concatenate([p._segment_tangent for p in self.paths])
+        segment = np.concatenate([np.diff(p.xy_m, axis=0) for p in self.paths])
+        # unit tangents, as ReferencePath computes them (the same bits)
+        self._tangent = segment / np.hypot(segment[:, 0], segment[:, 1])[:, None]
         self._s_start = np.concatenate([p.s_m[:-1] for p in self.paths])
         length = np.concatenate([np.diff(p.s_m) for p in self.paths])
         self._lo = np.zeros_like(length)
