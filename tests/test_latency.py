@@ -107,3 +107,24 @@ def test_as_fast_as_possible_loses_no_observation(service_models_dir: Path) -> N
     assert age["n"] > 0 and 0 <= age["p50"] <= age["max"] < counts["frames_sent"]
     assert counts["echo_received"] == counts["echo_sent"] > 0
     assert "files" not in result
+
+
+def test_the_pipeline_benchmark_times_every_stage_in_both_passes(service_models_dir: Path) -> None:
+    from service.pipeline_bench import bench_pipeline
+
+    result = bench_pipeline(
+        service_models_dir, agents=4, frames=6, pause_s=0.01, planner_agents=1, lead_in=12
+    )
+    for key in ("back_to_back_ms", "paused_ms"):
+        stages = result[key]
+        assert set(stages) == {"tracks", "detector", "lstm", "policy", "plans", "frame"}
+        assert all(s["n"] == 6 for s in stages.values())
+        # the frame's time holds every stage's
+        parts = sum(stages[name]["mean"] for name in stages if name != "frame")
+        assert parts <= stages["frame"]["mean"]
+    ratio = result["paused_over_back_to_back"]["p50"]
+    assert ratio == pytest.approx(
+        result["paused_ms"]["frame"]["p50"] / result["back_to_back_ms"]["frame"]["p50"]
+    )
+    with pytest.raises(ValueError, match="frames"):
+        bench_pipeline(service_models_dir, frames=0)

@@ -3,6 +3,8 @@
 bench synth        simulated time / wall time of the scenario generator on one core
 bench predictors   batched vs per-agent LSTM, parametrised vs rebuilt cvxpy problem,
                    stacked planner solves, IRL fit time
+bench pipeline     the service's per-frame stages in one process, back to back and
+                   paused between frames
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import os
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 from service.cli import CliError, HelpFormatter
 
@@ -21,6 +24,19 @@ Benchmarks that measure this project's components on this machine.
 examples:
   hybrid-predict bench synth
   hybrid-predict bench predictors
+  hybrid-predict bench pipeline
+"""
+
+PIPELINE_DESCRIPTION = """\
+Run the service's per-frame pipeline (tracks, detector, batched LSTM, policy;
+the planner after each frame, untimed) in this process on the latency
+benchmark's scene of --agents agents, one torch thread, no Zenoh: --frames
+frames back to back, then the same frames with --pause-ms between them, as a
+10 Hz stream leaves it. Prints each stage's p50 / p99 in both passes and the
+ratio of the frame's time (paused / back to back): what cold caches cost.
+
+example:
+  hybrid-predict bench pipeline --agents 50 --frames 100 --pause-ms 100
 """
 
 PREDICTORS_DESCRIPTION = """\
@@ -74,6 +90,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pred.add_argument("--repeats", type=int, default=30, help="timed repeats")
     pred.add_argument("--json", action="store_true", help="print one JSON object")
     pred.set_defaults(run=run_predictors)
+    pipe = sub.add_parser(
+        "pipeline",
+        help="the service's per-frame stages, back to back and paused",
+        description=PIPELINE_DESCRIPTION,
+        formatter_class=HelpFormatter,
+    )
+    pipe.add_argument("--agents", type=int, default=50, help="agents in every frame")
+    pipe.add_argument("--frames", type=int, default=100, help="measured frames per pass")
+    pipe.add_argument("--pause-ms", type=float, default=100.0, help="pause between frames")
+    pipe.add_argument("--planner-agents", type=int, default=5, help="agents held on the planner")
+    pipe.add_argument("--models", type=Path, default=None, help="models (default: the service's)")
+    pipe.add_argument("--work", type=Path, default=Path("runs"), help="data to train them on")
+    pipe.add_argument("--json", action="store_true", help="print one JSON object")
+    pipe.set_defaults(run=run_pipeline)
 
 
 @contextmanager
@@ -153,4 +183,38 @@ def run_predictors(args: argparse.Namespace) -> int:
           f"{1e3 * plan['per_agent_stacked_clarabel_s']:.2f} ms (Clarabel)")  # fmt: skip
     print(f"  IRL fit: {plan['irl_fit_s']:.2f} s, max relative theta error "
           f"{plan['irl_max_rel_error']:.3f}")  # fmt: skip
+    return 0
+
+
+def run_pipeline(args: argparse.Namespace) -> int:
+    import json
+
+    import torch
+
+    from service.models import DEFAULT_MODELS_DIR, ensure_models
+    from service.pipeline_bench import bench_pipeline
+
+    if args.agents < 1 or args.frames < 1 or not args.pause_ms >= 0:
+        raise CliError("--agents and --frames must be >= 1, --pause-ms >= 0")
+    if not 0 <= args.planner_agents <= args.agents:
+        raise CliError("--planner-agents must be in [0, --agents]")
+    torch.set_num_threads(1)
+    models_dir = args.models or DEFAULT_MODELS_DIR
+    ensure_models(models_dir, args.work)  # trained on first use, as `serve` does
+    result = bench_pipeline(
+        models_dir, args.agents, args.frames, args.pause_ms / 1e3, args.planner_agents
+    )
+    if args.json:
+        print(json.dumps(result, indent=1))
+        return 0
+    hot, cold = result["back_to_back_ms"], result["paused_ms"]
+    print(f"bench pipeline: {args.agents} agents, {args.frames} frames per pass, "
+          f"{args.planner_agents} on the planner, one torch thread")  # fmt: skip
+    print(f"  {'ms':<12}{'back to back':>16}{f'paused {args.pause_ms:g} ms':>22}")
+    print(f"  {'':<12}{'p50':>8}{'p99':>8}{'p50':>11}{'p99':>11}")
+    for name in hot:
+        print(f"  {name:<12}{hot[name]['p50']:8.2f}{hot[name]['p99']:8.2f}"
+              f"{cold[name]['p50']:11.2f}{cold[name]['p99']:11.2f}")  # fmt: skip
+    r = result["paused_over_back_to_back"]
+    print(f"  a frame paused / back to back: p50 {r['p50']:.2f}x, p99 {r['p99']:.2f}x")
     return 0
