@@ -63,6 +63,7 @@ from detectors.features import (
     progress_stream,
     read_detector_file,
     save_detector,
+    score_in_chunks,
     stratified_holdout,
 )
 from predictors.model_io import check_state_dict
@@ -71,7 +72,6 @@ from replay.samples import sample_fingerprint
 from replay.types import FRAME_PERIOD_S, FUTURE_FRAMES, HISTORY_FRAMES
 
 FILE_FORMAT: Final = "hybrid-predict/classifier-detector"
-SCORE_CHUNK: Final = 8192
 POSITION_FLOOR_M: Final = 0.05
 VELOCITY_FLOOR_MPS: Final = 0.1
 LOG_SPREAD_FLOOR: Final = 0.01
@@ -365,13 +365,13 @@ class ClassifierDetector:
     # ---- decide -----------------------------------------------------------
 
     def _score(self, x: torch.Tensor) -> FloatArray:
-        out = []
         self.net.eval()
-        with TorchThreads(self.config.torch_threads), torch.inference_mode():
-            for start in range(0, len(x), SCORE_CHUNK):
-                logits = self.net(x[start : start + SCORE_CHUNK]).double()
-                out.append(logits[:, 1] - logits[:, 0])
-        return torch.cat(out).numpy()
+
+        def log_odds(rows: torch.Tensor) -> torch.Tensor:
+            logits = self.net(rows)
+            return logits[:, 1] - logits[:, 0]
+
+        return score_in_chunks(log_odds, x, self.config.torch_threads)
 
     def score(self, inputs: DetectorInputs) -> FloatArray:
         """(B,) log-odds that each e2e prediction is bad."""

@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import math
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields
 from datetime import datetime, timezone
 from enum import Enum
@@ -279,6 +279,21 @@ class TorchThreads:
 
     def __exit__(self, *exc: object) -> None:
         torch.set_num_threads(self.previous)
+
+
+SCORE_CHUNK: Final = 8192  # samples per forward pass when scoring
+
+
+def score_in_chunks(
+    score: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, torch_threads: int
+) -> FloatArray:
+    """(B,) float64 scores of the rows of x, SCORE_CHUNK rows per call of
+    `score` (a network's eval-mode forward), without autograd."""
+    out = []
+    with TorchThreads(torch_threads), torch.inference_mode():
+        for start in range(0, len(x), SCORE_CHUNK):
+            out.append(score(x[start : start + SCORE_CHUNK]).double())
+    return torch.cat(out).numpy()
 
 
 # ---- progress lines ---------------------------------------------------------

@@ -96,6 +96,7 @@ from detectors.features import (
     progress_stream,
     read_detector_file,
     save_detector,
+    score_in_chunks,
 )
 from predictors.model_io import check_state_dict
 from replay.arrays import BoolArray, FloatArray
@@ -103,7 +104,6 @@ from replay.samples import sample_fingerprint
 from replay.types import FRAME_PERIOD_S, HISTORY_FRAMES
 
 FILE_FORMAT: Final = "hybrid-predict/gan-detector"
-SCORE_CHUNK: Final = 8192
 
 
 @dataclass(frozen=True)
@@ -430,12 +430,10 @@ class GanDetector:
     # ---- decide -----------------------------------------------------------
 
     def _score(self, history: torch.Tensor) -> FloatArray:
-        out = []
         self.discriminator.eval()
-        with TorchThreads(self.config.torch_threads), torch.inference_mode():
-            for start in range(0, len(history), SCORE_CHUNK):
-                out.append(-self.discriminator(history[start : start + SCORE_CHUNK]).double())
-        return torch.cat(out).numpy()
+        return score_in_chunks(
+            lambda rows: -self.discriminator(rows), history, self.config.torch_threads
+        )
 
     def score(self, inputs: DetectorInputs) -> FloatArray:
         """(B,) the discriminator's "fake" logit of each target's history."""

@@ -216,7 +216,6 @@ def path_s_now_m(
     paths: Sequence[ReferencePath],
     history_xy_m: FloatArray,
     s_hint_m: Sequence[float | None] | FloatArray | None = None,
-    bank: PathBank | None = None,
 ) -> FloatArray:
     """(B,) arc length of the last point of each (B, H, 2) history on its path:
     the whole history projected continuously (the last value of ReferencePath.
@@ -224,9 +223,8 @@ def path_s_now_m(
     history sets off, the last searched near that plus the distance travelled),
     or, given a hint (an online tracker's previous s; None or NaN: none), only
     the last point within HINT_WINDOW_M of it. Vectorised over all targets
-    (a PathBank of the paths, or `bank` if it holds them), in chunks of
-    PROJECTION_CHUNK."""
-    bank, which = _bank_rows(paths, bank)
+    (a PathBank of the paths), in chunks of PROJECTION_CHUNK."""
+    bank, which = PathBank.of(paths)
     return _s_now_m(bank, which, np.asarray(history_xy_m, dtype=np.float64), s_hint_m)
 
 
@@ -259,13 +257,6 @@ def _float_hints(hints: Sequence[float | None] | FloatArray) -> FloatArray:
     if isinstance(hints, np.ndarray):
         return hints.astype(np.float64)
     return np.array([np.nan if v is None else v for v in hints], dtype=np.float64)
-
-
-def _bank_rows(paths: Sequence[ReferencePath], bank: PathBank | None) -> tuple[PathBank, IntArray]:
-    """The bank to use (`bank`, or one of the distinct paths) and each path's row."""
-    if bank is None:
-        return PathBank.of(paths)
-    return bank, bank.rows(paths)
 
 
 def _path_ahead(
@@ -325,7 +316,7 @@ def build_batch(
         raise ValueError("agent_history_xy_m has non-finite values at valid steps")
 
     origin = xy[tgt, -1].copy()
-    bank, which = _bank_rows(paths, bank)
+    bank, which = PathBank.of(paths) if bank is None else (bank, bank.rows(paths))
     s_now = _s_now_m(bank, which, xy[tgt], path_s_hint_m)
     path_world, path_heading = _path_ahead(bank, which, s_now, config)
     theta = path_heading if config.frame is Frame.PATH_ALIGNED else np.zeros(b)

@@ -14,7 +14,7 @@ per-path methods' (the same formulas, element by element; tests compare them):
   narrows its search) and only foot points within the window count; with a
   heading hint only segments running within 90 degrees of it; a point left
   with no candidate takes the nearest on its whole path.
-- `point` / `heading_rad`: world position (on the centre line, or at a lateral
+- `point_and_heading`: world position (on the centre line, or at a lateral
   offset) and direction at arc lengths, end segments extrapolated.
 
 The segment lookups (np.searchsorted) run once per distinct path in a call;
@@ -104,19 +104,13 @@ class PathBank:
 
     # ---- evaluation ---------------------------------------------------------------
 
-    def point(self, which: IntArray, s_m: FloatArray, d_m: FloatArray | float = 0.0) -> FloatArray:
-        """(N, ..., 2) world position of each row's path at arc lengths s_m
-        (N, ...) and lateral offsets d_m (left +), as ReferencePath.point."""
-        return self.point_and_heading(which, s_m, d_m)[0]
-
-    def heading_rad(self, which: IntArray, s_m: FloatArray) -> FloatArray:
-        """(N, ...) direction of each row's path at s_m (its segment's)."""
-        return self.point_and_heading(which, s_m)[1]
-
     def point_and_heading(
         self, which: IntArray, s_m: FloatArray, d_m: FloatArray | float = 0.0
     ) -> tuple[FloatArray, FloatArray]:
-        """`point` and `heading_rad` from one segment lookup."""
+        """(N, ..., 2) world position of each row's path at arc lengths s_m
+        (N, ...) and lateral offsets d_m (left +), and (N, ...) the path's
+        direction there (its segment's): ReferencePath.point and .heading_rad,
+        from one segment lookup."""
         s = np.asarray(s_m, dtype=np.float64)
         d = np.asarray(d_m, dtype=np.float64)
         j = self._segment(np.asarray(which), s)

@@ -28,10 +28,11 @@ def test_point_and_heading_equal_the_per_path_ones() -> None:
     which = rng.integers(0, len(paths), 300)
     s = rng.uniform(-100.0, 300.0, (300, 7))  # past both ends too: extrapolated rays
     d = rng.normal(0.0, 3.0, (300, 7))
+    point, heading = bank.point_and_heading(which, s, d)
     want = np.stack([paths[w].point(v, o) for w, v, o in zip(which, s, d)])
-    np.testing.assert_array_equal(bank.point(which, s, d), want)
-    heading = np.stack([paths[w].heading_rad(v) for w, v in zip(which, s)])
-    np.testing.assert_array_equal(bank.heading_rad(which, s), heading)
+    np.testing.assert_array_equal(point, want)
+    want_heading = np.stack([paths[w].heading_rad(v) for w, v in zip(which, s)])
+    np.testing.assert_array_equal(heading, want_heading)
 
 
 @pytest.mark.parametrize("arc_hint", [False, True])
