@@ -14,7 +14,7 @@ Per sample, concatenated and standardised per feature on the training data:
 
 - the history: H-1 positions before the origin and H-1 velocities;
 - the reference path ahead: `path_points` points every `path_step_m` from the
-  target's projection (predictors.batch's path points);
+  target's projection (predictors.lstm.batch's path points);
 - the e2e prediction's mean, F points;
 - each predicted point's distance from the path ahead (features.LocalScene:
   "how far does the prediction leave the road");
@@ -66,7 +66,7 @@ from detectors.features import (
     score_in_chunks,
     stratified_holdout,
 )
-from predictors.model_io import check_state_dict
+from predictors.lstm.model_io import check_state_dict
 from replay.arrays import BoolArray, FloatArray
 from replay.samples import sample_fingerprint
 from replay.types import FRAME_PERIOD_S, FUTURE_FRAMES, HISTORY_FRAMES

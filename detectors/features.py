@@ -2,7 +2,7 @@
 target's local frame, input standardisation, and their model files.
 
 Local frame. Every coordinate is relative to the target's current position (the
-last history frame), as the predictors' inputs are (predictors.batch). The axes
+last history frame), as the predictors' inputs are (predictors.lstm.batch). The axes
 are chosen by `LocalFrame`:
 
 - CENTRED: world axes (the social LSTM's default frame; absolute headings show);
@@ -12,13 +12,13 @@ are chosen by `LocalFrame`:
   and its relation to the road remain. The detectors' default (see gan.py and
   classifier.py for why);
 - PATH_ALIGNED: +x is the reference path's direction at the target
-  (predictors.batch.Frame.PATH_ALIGNED); needs a path projection per sample.
+  (predictors.lstm.batch.Frame.PATH_ALIGNED); needs a path projection per sample.
 
-The path ahead is the one predictors.batch gives the predictors: the same arc
-length on the path (predictors.batch.path_s_now_m, vectorised over the samples
+The path ahead is the one predictors.lstm.batch gives the predictors: the same arc
+length on the path (predictors.lstm.batch.path_s_now_m, vectorised over the samples
 that share a path object) and the same points, grouped by path object here too.
 
-Model files are predictors.model_io's weights files (write_weights_file /
+Model files are predictors.lstm.model_io's weights files (write_weights_file /
 read_weights_file): one torch file of plain data that
 torch.load(weights_only=True) reads without executing code,
 
@@ -50,8 +50,13 @@ import numpy as np
 import torch
 
 from detectors.base import DetectorInputs
-from predictors.batch import path_s_now_m
-from predictors.model_io import ModelFileError, code_version, read_weights_file, write_weights_file
+from predictors.lstm.batch import path_s_now_m
+from predictors.lstm.model_io import (
+    ModelFileError,
+    code_version,
+    read_weights_file,
+    write_weights_file,
+)
 from replay.arrays import FloatArray
 from replay.types import Sample
 
@@ -102,7 +107,7 @@ def stack_histories(
 
 def rotation_of(heading_rad: FloatArray) -> FloatArray:
     """(B, 2, 2) rotations whose columns are the local axes in world coordinates
-    (+x along `heading_rad`): local = world @ rotation (predictors.batch's form)."""
+    (+x along `heading_rad`): local = world @ rotation (predictors.lstm.batch's form)."""
     c, s = np.cos(heading_rad), np.sin(heading_rad)
     return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
 
@@ -136,7 +141,7 @@ def path_ahead_m(
     samples: Sequence[Sample], s_m: FloatArray, points: int, step_m: float
 ) -> tuple[FloatArray, FloatArray]:
     """(B, P, 2) world points of each path every `step_m` from s, and (B,) the
-    path heading at s (predictors.batch's path points), grouped by path object."""
+    path heading at s (predictors.lstm.batch's path points), grouped by path object."""
     ahead = np.arange(points) * step_m
     xy = np.empty((len(samples), points, 2))
     heading = np.empty(len(samples))

@@ -98,7 +98,7 @@ from detectors.features import (
     save_detector,
     score_in_chunks,
 )
-from predictors.model_io import check_state_dict
+from predictors.lstm.model_io import check_state_dict
 from replay.arrays import BoolArray, FloatArray
 from replay.samples import sample_fingerprint
 from replay.types import FRAME_PERIOD_S, HISTORY_FRAMES

@@ -12,6 +12,8 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from service.errors import UserError
+
 COMMAND_MODULES = (
     "service.commands.synth",
     "service.commands.data",
@@ -24,10 +26,6 @@ COMMAND_MODULES = (
     "service.commands.latency",
     "service.commands.evaluate",
 )
-
-
-class CliError(Exception):
-    """A bad argument or input the user can fix; printed without a traceback, exit 2."""
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
@@ -52,7 +50,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.run(args))
-    except CliError as exc:
+    except UserError as exc:
         print(f"hybrid-predict {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -60,8 +58,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # `python -m service.cli` runs this file as __main__, a second copy of the
-    # module: the commands raise service.cli.CliError, so run that module's main.
-    from service.cli import main as cli_main
-
-    sys.exit(cli_main())
+    sys.exit(main())

@@ -41,9 +41,9 @@ import msgpack
 import numpy as np
 import zenoh
 
-from predictors.plan_config import PlannerConfig
-from predictors.planner import PlanningPredictor
-from replay.wire import (
+from predictors.planning.config import PlannerConfig
+from predictors.planning.planner import PlanningPredictor
+from replay.stream.wire import (
     ObsFrame,
     TruthFrame,
     WireError,

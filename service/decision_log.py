@@ -30,7 +30,7 @@ import msgpack
 import numpy as np
 
 if TYPE_CHECKING:
-    from replay.wire import ObsFrame, PredFrame
+    from replay.stream.wire import ObsFrame, PredFrame
     from service.pipeline import FrameResult
 
 LOG_VERSION: Final = 1

@@ -1,8 +1,8 @@
 """The service's models: a social LSTM, the planner's IRL weights and the fitted
 online detector, in one folder:
 
-    DIR/lstm.pt              predictors.model_io (weights only + metadata)
-    DIR/planner_weights.json predictors.irl
+    DIR/lstm.pt              predictors.lstm.model_io (weights only + metadata)
+    DIR/planner_weights.json predictors.planning.irl
     DIR/detector.json        detectors.online.OnlineDetector.to_json, one per statistic
     DIR/manifest.json        what they were trained on, written last
 
@@ -28,9 +28,9 @@ import numpy as np
 
 from detectors.base import DetectorInputs, switch_labels, switch_threshold_m
 from detectors.online import STATISTICS, OnlineConfig, OnlineDetector
-from predictors.planner import PlanningPredictor
+from predictors.lstm.social_lstm import SocialLstm
+from predictors.planning.planner import PlanningPredictor
 from predictors.prediction import ade_m
-from predictors.social_lstm import SocialLstm
 from replay.samples import SampleConfig
 from replay.splits import split_train_val
 
@@ -64,8 +64,8 @@ class ServiceModels:
 
 def load_models(models_dir: Path) -> ServiceModels:
     """The models in `models_dir`; ValueError naming the file that is missing or bad."""
-    from predictors.irl import load_weights
-    from predictors.model_io import load_model
+    from predictors.lstm.model_io import load_model
+    from predictors.planning.irl import load_weights
 
     manifest_path = models_dir / "manifest.json"
     if not manifest_path.is_file():
@@ -98,10 +98,10 @@ def train_models(
 ) -> ServiceModels:
     """Train the LSTM, fit the planner's cost and the online detectors on the
     generated preset (all maps), and write `models_dir` atomically."""
-    from predictors.irl import IrlConfig, fit_irl
-    from predictors.model_io import save_trained
-    from predictors.training import QUICK_TRAIN, train_lstm
-    from service.experiment import generated_sources, subsample
+    from predictors.lstm.model_io import save_trained
+    from predictors.lstm.training import QUICK_TRAIN, train_lstm
+    from predictors.planning.irl import IrlConfig, fit_irl
+    from service.offline.experiment import generated_sources, subsample
 
     started = time.perf_counter()
 

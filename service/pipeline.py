@@ -35,18 +35,18 @@ from typing import Final
 import numpy as np
 
 from detectors.online import OnlineDetector, OnlineState
-from predictors.batch import batch_from_scene
-from predictors.plan_features import PlanRequest, frenet_state, stop_to_respect
-from predictors.plan_scene import corridor_ahead
-from predictors.planner import PlanningPredictor
+from predictors.lstm.batch import batch_from_scene
+from predictors.lstm.social_lstm import SocialLstm
+from predictors.planning.features import PlanRequest, frenet_state, stop_to_respect
+from predictors.planning.planner import PlanningPredictor
+from predictors.planning.scene import corridor_ahead
 from predictors.prediction import Prediction
-from predictors.social_lstm import SocialLstm
 from replay.arrays import FloatArray
 from replay.geometry import ReferencePath
 from replay.maps import RoadMap
 from replay.path_bank import PathBank
+from replay.stream.wire import ObsFrame, PredFrame
 from replay.types import FUTURE_FRAMES
-from replay.wire import ObsFrame, PredFrame
 from service.tracks import SceneTracks, TrackConfig, TrackStore
 
 SWITCH_BACK_FRAMES: Final = 10

@@ -23,7 +23,7 @@ from typing import Final
 
 import zenoh
 
-from service.cli import CliError
+from service.errors import UserError
 
 MODES: Final = ("peer", "client", "router")
 _RUST_LOCATION = re.compile(r"\s+at /\S+\.rs:\d+\.?")
@@ -74,7 +74,7 @@ def _insert(config: zenoh.Config, key: str, value: str | list[str], option: str)
         config.insert_json5(key, json.dumps(value))
     except zenoh.ZError as exc:
         shown = " ".join(value) if isinstance(value, list) else value
-        raise CliError(f"{option} {shown}: {zenoh_error_text(exc)}") from None
+        raise UserError(f"{option} {shown}: {zenoh_error_text(exc)}") from None
 
 
 def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
@@ -86,13 +86,13 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
         try:
             text = Path(path).read_text()
         except OSError as exc:
-            raise CliError(f"--zenoh-config {path}: cannot read it ({exc.strerror})") from None
+            raise UserError(f"--zenoh-config {path}: cannot read it ({exc.strerror})") from None
         except UnicodeDecodeError:
-            raise CliError(f"--zenoh-config {path}: not UTF-8 text") from None
+            raise UserError(f"--zenoh-config {path}: not UTF-8 text") from None
         try:
             config = zenoh.Config.from_json5(text)
         except zenoh.ZError as exc:
-            raise CliError(f"--zenoh-config {path}: {zenoh_error_text(exc)}") from None
+            raise UserError(f"--zenoh-config {path}: {zenoh_error_text(exc)}") from None
     if getattr(args, "mode", None) is not None:
         _insert(config, "mode", args.mode, "--mode")
     if getattr(args, "connect", None):
@@ -103,15 +103,15 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
 
 
 def open_config(config: zenoh.Config, what: str = "zenoh") -> zenoh.Session:
-    """zenoh.open, with a failure as a CliError."""
+    """zenoh.open, with a failure as a UserError."""
     try:
         return zenoh.open(config)
     except zenoh.ZError as exc:
-        raise CliError(f"{what}: cannot open a session: {zenoh_error_text(exc)}") from None
+        raise UserError(f"{what}: cannot open a session: {zenoh_error_text(exc)}") from None
 
 
 def open_session(args: argparse.Namespace) -> zenoh.Session:
-    """Open the session the command-line options describe; CliError if it fails."""
+    """Open the session the command-line options describe; UserError if it fails."""
     return open_config(zenoh_config(args))
 
 

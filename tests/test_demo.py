@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from service.demo import DemoConfig, format_demo, run_demo
+from service.offline.demo import DemoConfig, format_demo, run_demo
 
 
 def test_demo_serves_replays_and_evaluates(service_models_dir: Path, tmp_path: Path) -> None:

@@ -21,22 +21,22 @@ import numpy as np
 import pytest
 
 from replay.interaction import write_recording
-from replay.publisher import ReplayScene, scene_from_source
 from replay.sources import load_source
+from replay.stream.publisher import ReplayScene, scene_from_source
+from replay.stream.wire import ObsFrame
 from replay.synth.dataset import generate
 from replay.synth.scenario import ScenarioConfig
 from replay.types import FUTURE_FRAMES, Recording, Track
-from replay.wire import ObsFrame
 from service.cli import main
 from service.daemon import _forced
 from service.decision_log import DecisionLog, frame_record, pack_array, read_decision_log
-from service.evaluate import (
+from service.models import ServiceModels, load_models
+from service.offline.evaluate import (
     EvaluationError,
     evaluate,
     evaluate_log,
     load_track_scene,
 )
-from service.models import ServiceModels, load_models
 from service.pipeline import FrameResult, Pipeline
 
 WINDOW_FRAMES = 130  # frames of the generated file kept

@@ -9,7 +9,7 @@ import pytest
 from replay.sources import load_source
 from replay.synth import dataset
 from replay.synth.scenario import ScenarioConfig
-from service.experiment import ExperimentConfig, build_experiment, run_experiment
+from service.offline.experiment import ExperimentConfig, build_experiment, run_experiment
 
 MAPS = ("roundabout", "intersection", "merge")
 LIMITS = {"train": 400, "val": 80, "test": 120}

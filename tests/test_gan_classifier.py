@@ -28,9 +28,9 @@ from detectors.features import (
     stratified_holdout,
 )
 from detectors.gan import GanConfig, GanDetector
-from predictors.batch import BatchConfig, Frame, batch_from_samples
 from predictors.kalman import CvPredictor
-from predictors.model_io import ModelFileError
+from predictors.lstm.batch import BatchConfig, Frame, batch_from_samples
+from predictors.lstm.model_io import ModelFileError
 from predictors.prediction import Prediction, ade_m
 from replay.geometry import ReferencePath
 from replay.samples import sample_fingerprint

@@ -10,7 +10,9 @@ import torch
 from plan_cases import CURVED, LIMIT_MPS, STRAIGHT, Mover, make_sample
 from scipy.stats import multivariate_normal
 
-from predictors.irl import (
+from predictors.planning.config import FEATURE_NAMES, SAFETY, CostWeights, PlannerConfig
+from predictors.planning.features import feature_terms
+from predictors.planning.irl import (
     Demonstrations,
     GaussianTerms,
     IrlConfig,
@@ -22,9 +24,7 @@ from predictors.irl import (
     sample_about_plan,
     save_weights,
 )
-from predictors.plan_config import FEATURE_NAMES, SAFETY, CostWeights, PlannerConfig
-from predictors.plan_features import feature_terms
-from predictors.planner import PlanningPredictor
+from predictors.planning.planner import PlanningPredictor
 from replay.geometry import ReferencePath
 from replay.samples import sample_fingerprint
 

@@ -1,4 +1,4 @@
-"""The latency benchmark (service.latency): a short real run on loopback with the
+"""The latency benchmark (service.bench.latency): a short real run on loopback with the
 service and the echo in their own processes. Structure and sanity only: the
 timing targets are a benchmark's, never asserted here."""
 
@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from service.latency import LatencyConfig, run_latency
-from service.latency_report import format_table
+from service.bench.latency import LatencyConfig, run_latency
+from service.bench.latency_report import format_table
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -110,7 +110,7 @@ def test_as_fast_as_possible_loses_no_observation(service_models_dir: Path) -> N
 
 
 def test_the_pipeline_benchmark_times_every_stage_in_both_passes(service_models_dir: Path) -> None:
-    from service.pipeline_bench import bench_pipeline
+    from service.bench.pipeline import bench_pipeline
 
     result = bench_pipeline(
         service_models_dir, agents=4, frames=6, pause_s=0.01, planner_agents=1, lead_in=12

@@ -10,8 +10,8 @@ import pytest
 import torch
 from motion_samples import make_samples
 
-from predictors.batch import BatchConfig, Frame, batch_from_samples
-from predictors.model_io import (
+from predictors.lstm.batch import BatchConfig, Frame, batch_from_samples
+from predictors.lstm.model_io import (
     FILE_FORMAT,
     FORMAT_VERSION,
     ModelFileError,
@@ -22,8 +22,8 @@ from predictors.model_io import (
     save_trained,
     write_weights_file,
 )
-from predictors.social_lstm import LstmConfig, Normalisation, SocialLstm
-from predictors.training import TrainConfig, train_lstm
+from predictors.lstm.social_lstm import LstmConfig, Normalisation, SocialLstm
+from predictors.lstm.training import TrainConfig, train_lstm
 
 CONFIG = LstmConfig(embedding_size=8, hidden_size=16, pooling_size=16, path_size=16, head_size=32)
 NORM = Normalisation(position_scale_m=11.5, step_scale_m=0.7)

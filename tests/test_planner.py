@@ -15,14 +15,14 @@ from plan_cases import (
     speeds_mps,
 )
 
-from predictors.idm import IdmConfig, desired_gap_m, idm_rollout
-from predictors.plan_bench import bench_planner
-from predictors.plan_config import SAFETY, CostWeights, PlannerConfig, default_weights
-from predictors.plan_features import PlanRequest, feature_terms
-from predictors.plan_qp import PlanQp
-from predictors.plan_scene import NeighbourModel, neighbour_models
-from predictors.planner import PlanningPredictor, PlanStatus
+from predictors.planning.config import SAFETY, CostWeights, PlannerConfig, default_weights
+from predictors.planning.features import PlanRequest, feature_terms
+from predictors.planning.idm import IdmConfig, desired_gap_m, idm_rollout
+from predictors.planning.planner import PlanningPredictor, PlanStatus
+from predictors.planning.qp import PlanQp
+from predictors.planning.scene import NeighbourModel, neighbour_models
 from replay.geometry import ReferencePath
+from service.bench.planner import bench_planner
 
 STOP_S_M = 108.0
 STOP_PATH = ReferencePath.from_polyline(

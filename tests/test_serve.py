@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from replay.publisher import ReplayPublisher, ReplayScene, synthetic_scene
-from replay.wire import decode_pred, encode_obs, keys, status_key
+from replay.stream.publisher import ReplayPublisher, ReplayScene, synthetic_scene
+from replay.stream.wire import decode_pred, encode_obs, keys, status_key
 from service.daemon import ServeConfig, Service
 from service.decision_log import read_decision_log, unpack_array
 from service.models import load_models
@@ -230,7 +230,7 @@ def test_bad_input_is_rejected_by_reason_and_the_service_goes_on(
 
 
 def _map_payload(scene: ReplayScene) -> bytes:
-    from replay.wire import encode_map
+    from replay.stream.wire import encode_map
 
     return encode_map(scene.map_frame())
 

@@ -7,22 +7,22 @@ import pytest
 import torch
 from motion_samples import make_sample, make_samples, straight_path
 
-import predictors.batch
-from predictors.batch import (
+import predictors.lstm.batch
+from predictors.lstm.batch import (
     BatchConfig,
     Frame,
     batch_from_samples,
     batch_from_scene,
     path_s_now_m,
 )
-from predictors.bench import bench_lstm
-from predictors.ensemble import stack_members, train_ensemble, unstack_members
+from predictors.lstm.ensemble import stack_members, train_ensemble, unstack_members
+from predictors.lstm.social_lstm import LstmConfig, Normalisation, SocialLstm
+from predictors.lstm.stacked import StackedLstm
+from predictors.lstm.training import TrainConfig, evaluate, train_lstm
 from predictors.prediction import ade_m
-from predictors.social_lstm import LstmConfig, Normalisation, SocialLstm
-from predictors.stacked import StackedLstm
-from predictors.training import TrainConfig, evaluate, train_lstm
 from replay.geometry import HINT_WINDOW_M, ReferencePath
 from replay.types import FUTURE_FRAMES, HISTORY_FRAMES
+from service.bench.lstm import bench_lstm
 
 SMALL = LstmConfig(embedding_size=8, hidden_size=16, pooling_size=16, path_size=16, head_size=32)
 FAST_TRAIN = TrainConfig(max_epochs=3, patience_epochs=3, batch_size=32, learning_rate=3e-3)
@@ -196,7 +196,7 @@ def test_path_s_now_is_the_trajectory_projection_vectorised(monkeypatch) -> None
     expected = np.array([p.project_trajectory(h)[0][-1] for p, h in zip(paths, xy)])
     assert expected[-2] > 45.0  # on the return leg, not the nearer outbound one
     np.testing.assert_array_equal(path_s_now_m(paths, xy), expected)
-    monkeypatch.setattr(predictors.batch, "PROJECTION_CHUNK", 3)
+    monkeypatch.setattr(predictors.lstm.batch, "PROJECTION_CHUNK", 3)
     np.testing.assert_array_equal(path_s_now_m(paths, xy), expected)
     one = [p.project_trajectory(h[-1:])[0][-1] for p, h in zip(paths, xy)]
     np.testing.assert_array_equal(path_s_now_m(paths, xy[:, -1:]), one)

@@ -14,8 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from replay.maps import Boundary, RoadMap, Route
-from replay.types import AgentType
-from replay.wire import (
+from replay.stream.wire import (
     MAX_AGENTS,
     MAX_MESSAGE_BYTES,
     REASONS,
@@ -40,6 +39,7 @@ from replay.wire import (
     scene_wildcard,
     status_key,
 )
+from replay.types import AgentType
 
 RNG = np.random.default_rng(7)
 

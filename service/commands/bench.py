@@ -16,7 +16,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from service.cli import CliError, HelpFormatter
+from service.cli import HelpFormatter
+from service.errors import UserError
 
 DESCRIPTION = """\
 Benchmarks that measure this project's components on this machine.
@@ -128,11 +129,11 @@ def run_synth(args: argparse.Namespace) -> int:
     from replay.synth.simulate import Simulator
 
     if args.map not in MAP_NAMES:
-        raise CliError(f"unknown map {args.map!r}; maps: {', '.join(MAP_NAMES)}")
+        raise UserError(f"unknown map {args.map!r}; maps: {', '.join(MAP_NAMES)}")
     try:
         config = ScenarioConfig(args.map, args.minutes, args.seed, density=args.density)
     except ValueError as exc:
-        raise CliError(str(exc)) from None
+        raise UserError(str(exc)) from None
     with _one_core() as pinned:
         start = time.perf_counter()
         simulator = Simulator(config)
@@ -154,11 +155,11 @@ def run_synth(args: argparse.Namespace) -> int:
 def run_predictors(args: argparse.Namespace) -> int:
     import json
 
-    from predictors.bench import bench_lstm
-    from predictors.plan_bench import bench_planner
+    from service.bench.lstm import bench_lstm
+    from service.bench.planner import bench_planner
 
     if args.agents < 1 or args.stacked < 1 or args.repeats < 2:
-        raise CliError("--agents and --stacked must be >= 1, --repeats >= 2")
+        raise UserError("--agents and --stacked must be >= 1, --repeats >= 2")
     lstm = bench_lstm(agents=args.agents, repeats=args.repeats)
     plan = bench_planner(agents=args.stacked, repeats=max(args.repeats // 3, 3))
     if args.json:
@@ -191,13 +192,13 @@ def run_pipeline(args: argparse.Namespace) -> int:
 
     import torch
 
+    from service.bench.pipeline import bench_pipeline
     from service.models import DEFAULT_MODELS_DIR, ensure_models
-    from service.pipeline_bench import bench_pipeline
 
     if args.agents < 1 or args.frames < 1 or not args.pause_ms >= 0:
-        raise CliError("--agents and --frames must be >= 1, --pause-ms >= 0")
+        raise UserError("--agents and --frames must be >= 1, --pause-ms >= 0")
     if not 0 <= args.planner_agents <= args.agents:
-        raise CliError("--planner-agents must be in [0, --agents]")
+        raise UserError("--planner-agents must be in [0, --agents]")
     torch.set_num_threads(1)
     models_dir = args.models or DEFAULT_MODELS_DIR
     ensure_models(models_dir, args.work)  # trained on first use, as `serve` does

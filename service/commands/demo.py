@@ -1,11 +1,12 @@
-"""`hybrid-predict demo`: the main job on the embedded default (service.demo)."""
+"""`hybrid-predict demo`: the main job on the embedded default (service.offline.demo)."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from service.cli import CliError, HelpFormatter
+from service.cli import HelpFormatter
+from service.errors import UserError
 
 DESCRIPTION = """\
 Run the whole system once on generated data, on this machine: make sure the
@@ -43,10 +44,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.demo import DemoConfig, format_demo, run_demo
+    from service.offline.demo import DemoConfig, format_demo, run_demo
 
     if not args.speed > 0 or not args.minutes > 0:
-        raise CliError("--speed and --minutes must be > 0")
+        raise UserError("--speed and --minutes must be > 0")
     config = DemoConfig(
         out_dir=args.out,
         models_dir=args.models,
@@ -59,6 +60,6 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = run_demo(config)
     except (RuntimeError, ValueError) as exc:
-        raise CliError(str(exc)) from None
+        raise UserError(str(exc)) from None
     print(format_demo(result))
     return 0

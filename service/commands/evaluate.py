@@ -1,5 +1,5 @@
 """`hybrid-predict evaluate`: decision logs of the service joined with the
-recordings that were replayed to it (service.evaluate)."""
+recordings that were replayed to it (service.offline.evaluate)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import json
 import sys
 from pathlib import Path
 
-from service.cli import CliError, HelpFormatter
+from service.cli import HelpFormatter
+from service.errors import UserError
 
 DESCRIPTION = """\
 Join decision logs (serve --decision-log LOG) with the track files that were
@@ -25,7 +26,7 @@ whatever the names; --loop passes map back to the recording). Only
 agent-frames whose 30 future positions are all recorded are scored; the others
 are counted as excluded.
 
-Definitions (service/evaluate.py):
+Definitions (service/offline/evaluate.py):
   bad           e2e ADE > --bad-ade-m, by default the models' switch threshold
                 in the log header (training mean + 2 std)
   episode       opens at an agent's first bad e2e prediction while it is
@@ -87,23 +88,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.bad_ade_m is not None and not 0 < args.bad_ade_m < float("inf"):
-        raise CliError(f"--bad-ade-m must be > 0, got {args.bad_ade_m:g}")
+        raise UserError(f"--bad-ade-m must be > 0, got {args.bad_ade_m:g}")
     if args.out is not None and args.out.exists() and not args.out.is_dir():
-        raise CliError(f"--out {args.out}: exists and is not a folder")
+        raise UserError(f"--out {args.out}: exists and is not a folder")
     for path in args.tracks:
         if not path.is_file():
-            raise CliError(f"--tracks {path}: no such file")
+            raise UserError(f"--tracks {path}: no such file")
 
     from replay.maps import atomic_write_text
     from service.commands.replay import file_scene_names
-    from service.evaluate import EvaluationError, evaluate, format_table, load_track_scene
+    from service.offline.evaluate import EvaluationError, evaluate, format_table, load_track_scene
 
     names = file_scene_names(list(args.tracks))
     try:
         tracks = [load_track_scene(p, n) for p, n in zip(args.tracks, names)]
         report = evaluate(args.decisions, tracks, args.bad_ade_m)
     except EvaluationError as exc:
-        raise CliError(str(exc)) from None
+        raise UserError(str(exc)) from None
     for log in report["logs"]:
         for warning in log["warnings"]:
             print(f"hybrid-predict evaluate: warning: {warning}", file=sys.stderr)
@@ -113,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             atomic_write_text(target, text + "\n")
         except OSError as exc:
-            raise CliError(f"--out {args.out}: cannot write {target.name} ({exc})") from None
+            raise UserError(f"--out {args.out}: cannot write {target.name} ({exc})") from None
         print(f"wrote {target}", file=sys.stderr)
     print(text if args.json else format_table(report))
     return 0

@@ -45,12 +45,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.cli import CliError
-    from service.experiment import ExperimentConfig, format_table, run_experiment
+    from service.errors import UserError
+    from service.offline.experiment import ExperimentConfig, format_table, run_experiment
 
     for path in (*args.train, *args.test):
         if not path.is_file():
-            raise CliError(f"no such track file: {path}")
+            raise UserError(f"no such track file: {path}")
     try:
         config = ExperimentConfig(
             experiment=args.exp,
@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         )
         results = run_experiment(config)
     except ValueError as exc:
-        raise CliError(str(exc)) from None
+        raise UserError(str(exc)) from None
     if args.json:
         print(json.dumps(results, indent=1))
     else:

@@ -1,5 +1,5 @@
 """`hybrid-predict latency`: end-to-end latency of the service against a bare
-Zenoh echo, in one run on loopback (service.latency)."""
+Zenoh echo, in one run on loopback (service.bench.latency)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import json
 import sys
 from pathlib import Path
 
-from service.cli import CliError, HelpFormatter
+from service.cli import HelpFormatter
+from service.errors import UserError
 
 DESCRIPTION = """\
 Run a replay, the service (in a process of its own) and a probe on loopback
@@ -67,13 +68,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.latency import LatencyConfig, run_latency
-    from service.latency_report import format_table
+    from service.bench.latency import LatencyConfig, run_latency
+    from service.bench.latency_report import format_table
 
     if args.seed < 0:
-        raise CliError(f"--seed must be >= 0, got {args.seed}")
+        raise UserError(f"--seed must be >= 0, got {args.seed}")
     if args.out.exists() and not args.out.is_dir():
-        raise CliError(f"--out {args.out}: not a folder")
+        raise UserError(f"--out {args.out}: not a folder")
     try:
         config = LatencyConfig(
             agents=args.agents,
@@ -88,13 +89,13 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed,
         )
     except ValueError as exc:
-        raise CliError(str(exc)) from None
+        raise UserError(str(exc)) from None
     try:
         result = run_latency(config)
     except (RuntimeError, ValueError, OSError) as exc:
-        raise CliError(str(exc)) from None
+        raise UserError(str(exc)) from None
     if args.json:
-        from service.latency_report import json_default
+        from service.bench.latency_report import json_default
 
         print(json.dumps(result, indent=1, default=json_default))
     else:

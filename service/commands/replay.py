@@ -1,5 +1,5 @@
 """`hybrid-predict replay`: publish track files or a generated scene over Zenoh as
-paced obs messages (replay.publisher, replay.wire), the streaming service's input."""
+paced obs messages (replay.stream.publisher, replay.stream.wire), the streaming service's input."""
 
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from service.cli import CliError, HelpFormatter
+from service.cli import HelpFormatter
+from service.errors import UserError
 from service.zenoh_session import add_zenoh_arguments, open_config, zenoh_config
 
 MAP_NAMES = ("roundabout", "intersection", "merge")  # replay.synth.maps_builtin.MAP_NAMES
@@ -24,7 +25,7 @@ lateness is counted). Each FILE is a scene of its own (named after the file, or
 --scene with one file), replayed side by side; --synthetic simulates a scene on
 a built-in map in memory (named MAP-SEED).
 
-Keys, under --prefix (message schema: replay/wire.py):
+Keys, under --prefix (message schema: replay/stream/wire.py):
   PREFIX/SCENE/obs     observations (reliable)
   PREFIX/SCENE/truth   the next 30 recorded positions per agent (with --truth)
   PREFIX/SCENE/map     the map and routes: queryable, also published at start
@@ -106,9 +107,9 @@ def _noise(text: str | None) -> tuple[float, float] | None:
     try:
         mean, std = (float(v) for v in text.split(","))
     except ValueError:
-        raise CliError(f"--noise {text!r}: want MEAN,STD in metres, e.g. 0.5,0.1") from None
+        raise UserError(f"--noise {text!r}: want MEAN,STD in metres, e.g. 0.5,0.1") from None
     if not (abs(mean) < float("inf") and 0 <= std < float("inf")):
-        raise CliError(f"--noise {text!r}: MEAN must be finite and STD finite and >= 0")
+        raise UserError(f"--noise {text!r}: MEAN must be finite and STD finite and >= 0")
     return mean, std
 
 
@@ -123,62 +124,62 @@ def file_scene_names(files: list[Path]) -> list[str]:
     if len(set(names)) != len(names):
         names = [clean(f"{f.resolve().parent.name}-{f.stem}") for f in files]
     if len(set(names)) != len(names):
-        raise CliError("two FILEs give the same scene name; replay them in separate commands")
+        raise UserError("two FILEs give the same scene name; replay them in separate commands")
     return [n if n != "status" else "status_" for n in names]
 
 
 def _scenes(args: argparse.Namespace) -> list[Any]:
     from replay.interaction import TrackFileError
     from replay.maps import MapFileError
-    from replay.publisher import scene_from_source, synthetic_scene
     from replay.sources import load_source
-    from replay.wire import WireError, check_name
+    from replay.stream.publisher import scene_from_source, synthetic_scene
+    from replay.stream.wire import WireError, check_name
 
     if args.scene is not None:
         try:
             check_name(args.scene)
         except WireError as exc:
-            raise CliError(f"--scene: {exc.detail}") from None
+            raise UserError(f"--scene: {exc.detail}") from None
     if args.synthetic is not None:
         if args.synthetic not in MAP_NAMES:
-            raise CliError(f"unknown map {args.synthetic!r}; maps: {', '.join(MAP_NAMES)}")
+            raise UserError(f"unknown map {args.synthetic!r}; maps: {', '.join(MAP_NAMES)}")
         if not args.minutes > 0:
-            raise CliError(f"--minutes must be > 0, got {args.minutes:g}")
+            raise UserError(f"--minutes must be > 0, got {args.minutes:g}")
         if args.seed < 0:
-            raise CliError(f"--seed must be >= 0, got {args.seed}")
+            raise UserError(f"--seed must be >= 0, got {args.seed}")
         return [synthetic_scene(args.synthetic, args.minutes, args.seed, args.scene)]
     if args.scene is not None and len(args.files) > 1:
-        raise CliError("--scene names one scene: give one FILE")
+        raise UserError("--scene names one scene: give one FILE")
     names = [args.scene] if args.scene is not None else file_scene_names(args.files)
     scenes = []
     for path, name in zip(args.files, names):
         try:
             scenes.append(scene_from_source(load_source(path), name))
         except (TrackFileError, MapFileError) as exc:
-            raise CliError(str(exc)) from None
+            raise UserError(str(exc)) from None
         except OSError as exc:
-            raise CliError(f"{path}: cannot read it ({exc.strerror or exc})") from None
+            raise UserError(f"{path}: cannot read it ({exc.strerror or exc})") from None
         except ValueError as exc:
-            raise CliError(f"{path}: {exc}") from None
+            raise UserError(f"{path}: {exc}") from None
     return scenes
 
 
 def run(args: argparse.Namespace) -> int:
     if bool(args.files) == (args.synthetic is not None):
-        raise CliError("give FILE... or --synthetic MAP (one of them)")
+        raise UserError("give FILE... or --synthetic MAP (one of them)")
     if not (0 <= args.speed < float("inf")):
-        raise CliError(f"--speed must be >= 0, got {args.speed:g}")
+        raise UserError(f"--speed must be >= 0, got {args.speed:g}")
     if not args.wait_subscriber >= 0:
-        raise CliError(f"--wait-subscriber must be >= 0, got {args.wait_subscriber:g}")
+        raise UserError(f"--wait-subscriber must be >= 0, got {args.wait_subscriber:g}")
     noise = _noise(args.noise)
 
-    from replay.publisher import ReplayPublisher, ReplayStats
-    from replay.wire import WireError, check_prefix
+    from replay.stream.publisher import ReplayPublisher, ReplayStats
+    from replay.stream.wire import WireError, check_prefix
 
     try:
         check_prefix(args.prefix)
     except WireError as exc:
-        raise CliError(f"--prefix: {exc.detail}") from None
+        raise UserError(f"--prefix: {exc.detail}") from None
     config = zenoh_config(args)  # a bad file or endpoint fails before any work
     scenes = _scenes(args)
     stop = threading.Event()
@@ -227,5 +228,5 @@ def run(args: argparse.Namespace) -> int:
     for stats in results:
         print(stats.summary(), file=sys.stderr)
     if failures:
-        raise CliError("; ".join(failures))
+        raise UserError("; ".join(failures))
     return 0

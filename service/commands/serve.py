@@ -8,12 +8,13 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from service.cli import CliError, HelpFormatter
+from service.cli import HelpFormatter
+from service.errors import UserError
 from service.zenoh_session import add_zenoh_arguments, open_session
 
 DESCRIPTION = """\
 Serve predictions for every scene whose observations arrive on PREFIX/SCENE/obs
-(the replay command publishes them; schema in the README and replay/wire.py).
+(the replay command publishes them; schema in the README and replay/stream/wire.py).
 Per frame: validate -> track store (Kalman per agent) -> online failure
 detector with the new observation -> one batched social-LSTM pass -> the cvxpy
 planner for agents whose detector fired -> PREFIX/SCENE/pred -> Rerun -> the
@@ -80,14 +81,14 @@ def serve_config(args: argparse.Namespace):  # noqa: ANN201 (ServeConfig, import
             try:
                 doc = json.loads(args.config.read_text())
             except OSError as exc:
-                raise CliError(f"--config {args.config}: {exc.strerror}") from None
+                raise UserError(f"--config {args.config}: {exc.strerror}") from None
             except json.JSONDecodeError as exc:
-                raise CliError(f"--config {args.config}: not JSON: {exc}") from None
+                raise UserError(f"--config {args.config}: not JSON: {exc}") from None
             config = ServeConfig.from_json(doc, str(args.config))
         overrides = {k: getattr(args, k) for k in SETTINGS if getattr(args, k) is not None}
         return replace(config, **overrides)
     except ValueError as exc:
-        raise CliError(str(exc)) from None
+        raise UserError(str(exc)) from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -97,11 +98,11 @@ def run(args: argparse.Namespace) -> int:
     config = serve_config(args)
     for path in (args.rerun_save, args.decision_log):
         if path is not None and not path.parent.is_dir():
-            raise CliError(f"{path}: folder {path.parent} does not exist")
+            raise UserError(f"{path}: folder {path.parent} does not exist")
     try:
         models = ensure_models(args.models, args.work)
     except (ValueError, OSError) as exc:
-        raise CliError(f"--models {args.models}: {exc}") from None
+        raise UserError(f"--models {args.models}: {exc}") from None
     rerun = None
     if args.rerun_save is not None or args.rerun_connect is not None:
         from service.rerun_log import RerunLog
@@ -109,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             rerun = RerunLog(save_path=args.rerun_save, connect_url=args.rerun_connect)
         except (ValueError, OSError) as exc:
-            raise CliError(str(exc)) from None
+            raise UserError(str(exc)) from None
     session = open_session(args)
     try:
         service = Service(session, models, config, rerun, args.decision_log).start()

@@ -7,7 +7,8 @@ import argparse
 import os
 from pathlib import Path
 
-from service.cli import CliError, HelpFormatter
+from service.cli import HelpFormatter
+from service.errors import UserError
 
 MAP_NAMES = ("roundabout", "intersection", "merge")  # replay.synth.maps_builtin.MAP_NAMES
 PRESET_NAMES = ("quick", "experiments")  # replay.synth.dataset.PRESETS
@@ -53,30 +54,30 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _check_out_dir(out: Path) -> None:
-    """Create `out` (and parents) or raise CliError saying why it cannot be written."""
+    """Create `out` (and parents) or raise UserError saying why it cannot be written."""
     if out.exists() and not out.is_dir():
-        raise CliError(f"--out {out}: exists and is not a folder")
+        raise UserError(f"--out {out}: exists and is not a folder")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise CliError(f"--out {out}: cannot create it ({exc.strerror})") from None
+        raise UserError(f"--out {out}: cannot create it ({exc.strerror})") from None
     if not os.access(out, os.W_OK | os.X_OK):
-        raise CliError(f"--out {out}: not writable")
+        raise UserError(f"--out {out}: not writable")
 
 
 def run(args: argparse.Namespace) -> int:
     if args.map is None and args.preset is None:
-        raise CliError(f"give --map NAME ({', '.join(MAP_NAMES)}) or --preset NAME")
+        raise UserError(f"give --map NAME ({', '.join(MAP_NAMES)}) or --preset NAME")
     if args.preset is not None and args.preset not in PRESET_NAMES:
-        raise CliError(f"unknown preset {args.preset!r}; presets: {', '.join(PRESET_NAMES)}")
+        raise UserError(f"unknown preset {args.preset!r}; presets: {', '.join(PRESET_NAMES)}")
     if args.map is not None and args.map not in MAP_NAMES:
-        raise CliError(f"unknown map {args.map!r}; maps: {', '.join(MAP_NAMES)}")
+        raise UserError(f"unknown map {args.map!r}; maps: {', '.join(MAP_NAMES)}")
     if not args.minutes > 0:
-        raise CliError(f"--minutes must be > 0, got {args.minutes:g}")
+        raise UserError(f"--minutes must be > 0, got {args.minutes:g}")
     if args.seed < 0:
-        raise CliError(f"--seed must be >= 0, got {args.seed}")
+        raise UserError(f"--seed must be >= 0, got {args.seed}")
     if not 0 < args.density <= 5:
-        raise CliError(f"--density must be in (0, 5], got {args.density:g}")
+        raise UserError(f"--density must be in (0, 5], got {args.density:g}")
     _check_out_dir(args.out)
 
     from replay.synth.dataset import RunSummary, generate, generate_preset
@@ -103,5 +104,5 @@ def run(args: argparse.Namespace) -> int:
             config = ScenarioConfig(args.map, args.minutes, args.seed, density=args.density)
             report(generate(config, args.out))
     except OSError as exc:
-        raise CliError(f"cannot write under {args.out}: {exc}") from None
+        raise UserError(f"cannot write under {args.out}: {exc}") from None
     return 0

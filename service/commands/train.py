@@ -60,43 +60,43 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _sources(args: argparse.Namespace) -> list[TrackSource]:
     from replay.sources import load_source
-    from service.cli import CliError
-    from service.experiment import generated_sources
+    from service.errors import UserError
+    from service.offline.experiment import generated_sources
 
     if not args.data:
         preset = "quick" if args.quick else "experiments"
         return [s for runs in generated_sources(args.work, preset).values() for s in runs]
     for path in args.data:
         if not path.is_file():
-            raise CliError(f"no such track file: {path}")
+            raise UserError(f"no such track file: {path}")
     return [load_source(p) for p in args.data]
 
 
 def run(args: argparse.Namespace) -> int:
     from replay.samples import SampleConfig
     from replay.splits import split_train_val
-    from service.cli import CliError
+    from service.errors import UserError
 
     if args.kind == "ensemble" and args.members < 2:
-        raise CliError(f"--members must be >= 2, got {args.members}")
+        raise UserError(f"--members must be >= 2, got {args.members}")
     try:
         train, val = split_train_val(_sources(args), SampleConfig())
     except ValueError as exc:
-        raise CliError(str(exc)) from None
+        raise UserError(str(exc)) from None
     if not train or not val:
-        raise CliError(f"too little data: {len(train)} training, {len(val)} validation samples")
+        raise UserError(f"too little data: {len(train)} training, {len(val)} validation samples")
     print(f"{len(train)} training, {len(val)} validation samples", file=sys.stderr)
     if args.kind == "irl":
-        from predictors.irl import IrlConfig, fit_irl
-        from service.experiment import subsample
+        from predictors.planning.irl import IrlConfig, fit_irl
+        from service.offline.experiment import subsample
 
         result = fit_irl(subsample(train, IRL_MAX_SAMPLES, args.seed), IrlConfig())
         result.save(args.out)
         print(f"theta {result.theta.tolist()}; log-likelihood {result.training_log_likelihood:.2f}")
     else:
-        from predictors.ensemble import train_ensemble
-        from predictors.model_io import save_trained
-        from predictors.training import DEFAULT_TRAIN, QUICK_TRAIN, train_lstm
+        from predictors.lstm.ensemble import train_ensemble
+        from predictors.lstm.model_io import save_trained
+        from predictors.lstm.training import DEFAULT_TRAIN, QUICK_TRAIN, train_lstm
 
         schedule = QUICK_TRAIN if args.quick else DEFAULT_TRAIN
         if args.kind == "lstm":

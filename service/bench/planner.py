@@ -15,11 +15,11 @@ from statistics import median
 
 import numpy as np
 
-from predictors.irl import Demonstrations, IrlConfig, fit_demonstrations, sample_about_plan
-from predictors.plan_config import CostWeights, PlannerConfig, QpSolver, default_weights
-from predictors.plan_features import FeatureTerms, PlanRequest, feature_terms
-from predictors.plan_qp import PlanQp
-from predictors.planner import PlanningPredictor
+from predictors.planning.config import CostWeights, PlannerConfig, QpSolver, default_weights
+from predictors.planning.features import FeatureTerms, PlanRequest, feature_terms
+from predictors.planning.irl import Demonstrations, IrlConfig, fit_demonstrations, sample_about_plan
+from predictors.planning.planner import PlanningPredictor
+from predictors.planning.qp import PlanQp
 from replay.geometry import ReferencePath
 
 _PATH = ReferencePath.from_polyline(

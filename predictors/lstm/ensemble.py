@@ -4,7 +4,7 @@ M members (5 by default) share the architecture, the training data and the
 normalisation; each has its own seed, hence its own initialisation and data
 order. Trained one after the other, they are then stacked into one SocialLstm
 with `members = M`, whose forward pass evaluates all members at once
-(predictors.stacked). `SocialLstm.predict_members` gives each member's
+(predictors.lstm.stacked). `SocialLstm.predict_members` gives each member's
 prediction and, from the members' most likely final positions, the
 disagreement E = max(var x_F, var y_F) that the ensemble detector thresholds.
 """
@@ -17,9 +17,9 @@ from typing import Final, TextIO
 import numpy as np
 import torch
 
-from predictors.batch import batch_from_samples
-from predictors.social_lstm import LstmConfig, Normalisation, SocialLstm
-from predictors.training import (
+from predictors.lstm.batch import batch_from_samples
+from predictors.lstm.social_lstm import LstmConfig, Normalisation, SocialLstm
+from predictors.lstm.training import (
     DEFAULT_TRAIN,
     TrainConfig,
     TrainingMetrics,

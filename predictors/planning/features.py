@@ -16,7 +16,7 @@ Each feature k is f_k(x) = sum_t m_kt ((A_k x)_t - b_kt)^2 with a mask m_kt in {
                  stop line is within reach, so that the reference comes to rest there
     idm_headway  the headway to the nearest agent in the corridor ahead (its centre
                  minus both half lengths, minus x_t) against the IDM desired gap
-                 s*(v_t) (predictors/idm.py), s* linearised in v about the agent's
+                 s*(v_t) (predictors/planning/idm.py), s* linearised in v about the agent's
                  IDM roll-out speeds vbar_t: s*(v) ~ s*(vbar) + c_t (v - vbar), so
                  A = I + diag(c) E and b = s_lead,t - s*(vbar_t) + c_t vbar_t; on
                  where the roll-out's gap < idm_active_gap_ratio * s*
@@ -44,8 +44,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from predictors.idm import desired_gap_m, desired_gap_slope_s, idm_rollout
-from predictors.plan_config import (
+from predictors.planning.config import (
     ACCELERATION,
     GOAL,
     IDM_HEADWAY,
@@ -55,6 +54,7 @@ from predictors.plan_config import (
     SPEED,
     PlannerConfig,
 )
+from predictors.planning.idm import desired_gap_m, desired_gap_slope_s, idm_rollout
 from replay.arrays import BoolArray, FloatArray
 from replay.geometry import ReferencePath
 from replay.types import FUTURE_FRAMES

@@ -2,7 +2,7 @@
 
 S agents are stacked in one problem (fixed slots; unused ones padded). The
 decision variable s_var (S, T) is the arc length each agent travels at steps
-1..T (x of predictors/plan_features.py; x_0 = 0). Speed, acceleration and jerk
+1..T (x of predictors/planning/features.py; x_0 = 0). Speed, acceleration and jerk
 are its finite differences, carried as auxiliary variables tied to it by
 equality constraints, one difference at a time, with the known v_0, a_0:
 
@@ -42,7 +42,7 @@ from typing import Final
 import cvxpy as cp
 import numpy as np
 
-from predictors.plan_config import (
+from predictors.planning.config import (
     ACCELERATION,
     GOAL,
     IDM_HEADWAY,
@@ -53,7 +53,7 @@ from predictors.plan_config import (
     PlannerConfig,
     QpSolver,
 )
-from predictors.plan_features import FeatureTerms
+from predictors.planning.features import FeatureTerms
 from replay.arrays import BoolArray, FloatArray
 
 NO_STOP_BOUND_M: Final = 1e4  # finite stand-in for "no stop line": OSQP wants finite data

@@ -2,7 +2,7 @@
 recordings that were replayed to the service (`hybrid-predict evaluate`).
 
 Join. A frame record (scene, frame, wire ids) is placed in a track file's
-ReplayScene (replay.publisher: the same wire ids, case shifts and --loop
+ReplayScene (replay.stream.publisher: the same wire ids, case shifts and --loop
 offsets as `hybrid-predict replay FILE`): pass p = (frame - first) // span,
 the first pass's frame = frame - p * span and its agent id = id - p * L (L the
 scene's id stride). The agent-frame's ground truth is `ReplayScene.truth`, the
@@ -60,8 +60,8 @@ from typing import Any, Final
 import numpy as np
 
 from predictors.prediction import ade_m, fde_m
-from replay.publisher import ReplayScene, scene_from_source
 from replay.sources import load_source
+from replay.stream.publisher import ReplayScene, scene_from_source
 from replay.types import FRAME_PERIOD_MS, FUTURE_FRAMES
 from service.decision_log import read_decision_log, unpack_array
 

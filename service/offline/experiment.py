@@ -170,8 +170,8 @@ def _log(stream: TextIO | None, text: str) -> None:
 def trained_lstm(config: ExperimentConfig, data: ExperimentData, log: TextIO | None) -> Any:
     """The experiment's social LSTM: reused when a cached file was trained on
     exactly this training split (same data fingerprint), else trained and saved."""
-    from predictors.model_io import ModelFileError, load_model, save_trained
-    from predictors.training import DEFAULT_TRAIN, QUICK_TRAIN, train_lstm
+    from predictors.lstm.model_io import ModelFileError, load_model, save_trained
+    from predictors.lstm.training import DEFAULT_TRAIN, QUICK_TRAIN, train_lstm
 
     path = model_dir(config) / "lstm.pt"
     fingerprint = sample_fingerprint(data.train)
@@ -197,8 +197,8 @@ def trained_lstm(config: ExperimentConfig, data: ExperimentData, log: TextIO | N
 def fitted_planner(config: ExperimentConfig, data: ExperimentData, log: TextIO | None) -> Any:
     """The planning-based predictor with theta fitted by max-ent IRL on (a subset
     of) the training split, reused when cached for exactly that subset."""
-    from predictors.irl import IrlConfig, fit_irl, load_weights
-    from predictors.planner import PlanningPredictor
+    from predictors.planning.irl import IrlConfig, fit_irl, load_weights
+    from predictors.planning.planner import PlanningPredictor
 
     demos = subsample(
         data.train, min(IRL_LIMITS[config.quick], config.limits["train"]), config.seed + 4
@@ -307,8 +307,8 @@ def format_table(results: dict[str, Any]) -> str:
 def run_experiment(config: ExperimentConfig, log: TextIO | None = sys.stderr) -> dict[str, Any]:
     """Build the data, get the models, fill the predictor and detector rows,
     draw the figures, write results.json; return it."""
-    from service.experiment_detectors import detector_results, trained_ensemble
-    from service.figures import write_figures
+    from service.offline.experiment_detectors import detector_results, trained_ensemble
+    from service.offline.figures import write_figures
 
     started = time.perf_counter()
     data = build_experiment(config)

@@ -35,7 +35,7 @@ from predictors.prediction import ade_m
 from replay.samples import Observed, sample_fingerprint
 from replay.splits import ExperimentData, noisy_observations
 from replay.types import Sample
-from service.experiment import _log
+from service.offline.experiment import _log
 
 ENSEMBLE_MEMBERS = 5
 COMBINATION = ("classifier", "bayes_inc")  # the paper's recommendation: first to fire
@@ -46,10 +46,10 @@ def trained_ensemble(
 ) -> Any:
     """The e2e LSTM plus ENSEMBLE_MEMBERS - 1 more members trained on the same
     split with their own seeds, stacked; cached like the LSTM."""
-    from predictors.batch import batch_from_samples
-    from predictors.ensemble import member_seeds, stack_members
-    from predictors.model_io import ModelFileError, load_model, save_model
-    from predictors.training import QUICK_TRAIN, train_lstm_on_batches
+    from predictors.lstm.batch import batch_from_samples
+    from predictors.lstm.ensemble import member_seeds, stack_members
+    from predictors.lstm.model_io import ModelFileError, load_model, save_model
+    from predictors.lstm.training import QUICK_TRAIN, train_lstm_on_batches
 
     fingerprint = sample_fingerprint(data.train)
     if path.exists():

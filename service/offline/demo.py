@@ -26,7 +26,7 @@ from typing import Any, TextIO
 import zenoh
 
 from replay.maps import atomic_write_text
-from replay.wire import status_key
+from replay.stream.wire import status_key
 from service.daemon import percentiles
 from service.zenoh_session import free_port, loopback_config
 
@@ -44,12 +44,12 @@ class DemoConfig:
 
 
 def run_demo(config: DemoConfig, log: TextIO | None = sys.stderr) -> dict[str, Any]:
-    from replay.publisher import ReplayPublisher, scene_from_source
     from replay.sources import load_source
+    from replay.stream.publisher import ReplayPublisher, scene_from_source
     from replay.synth.dataset import RunFiles
     from replay.synth.scenario import ScenarioConfig
-    from service.evaluate import evaluate, format_table, load_track_scene
     from service.models import ensure_models
+    from service.offline.evaluate import evaluate, format_table, load_track_scene
 
     started = time.perf_counter()
 
@@ -106,7 +106,7 @@ def run_demo(config: DemoConfig, log: TextIO | None = sys.stderr) -> dict[str, A
 
         def on_pred(sample: zenoh.Sample) -> None:
             received = time.time_ns()
-            from replay.wire import decode_pred
+            from replay.stream.wire import decode_pred
 
             latency_ms.append((received - decode_pred(sample.payload.to_bytes()).t_send_ns) / 1e6)
 

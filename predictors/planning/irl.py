@@ -2,7 +2,7 @@
 
 For a demonstration x (T,) (arc length travelled along the path, as the planner's
 decision variable) the cost is C(x) = sum_k theta_k / scale_k f_k(x), with
-f_k(x) = sum_t m_kt ((A_k x)_t - b_kt)^2 (predictors/plan_features.py). beta is folded
+f_k(x) = sum_t m_kt ((A_k x)_t - b_kt)^2 (predictors/planning/features.py). beta is folded
 into theta (beta = 1), so theta's absolute size is learned too and sets the
 predictive spread. C is quadratic, C(x) = x'Qx - 2q'x + c with
 
@@ -50,9 +50,9 @@ import numpy as np
 import torch
 from scipy.optimize import OptimizeResult, minimize
 
-from predictors.plan_config import FEATURE_NAMES, CostWeights, PlannerConfig
-from predictors.plan_features import FeatureTerms, feature_terms, lateral_offsets_m
-from predictors.planner import PlanningPredictor
+from predictors.planning.config import FEATURE_NAMES, CostWeights, PlannerConfig
+from predictors.planning.features import FeatureTerms, feature_terms, lateral_offsets_m
+from predictors.planning.planner import PlanningPredictor
 from replay.arrays import FloatArray
 from replay.samples import sample_fingerprint
 from replay.types import Sample

@@ -1,5 +1,5 @@
 """The replay publisher: a recording sent over Zenoh as paced obs messages
-(replay.wire), the streaming service's input (DESIGN.md sections 1 and 5).
+(replay.stream.wire), the streaming service's input (DESIGN.md sections 1 and 5).
 
 A `ReplayScene` is what is replayed: the tracks of a recording, a wire id and a
 route per track, and the scene's map. Scenes come from
@@ -61,8 +61,7 @@ from replay.arrays import Float32Array, FloatArray, IntArray
 from replay.geometry import PATH_EXTENSION_M
 from replay.maps import RoadMap, Route
 from replay.sources import TrackSource
-from replay.types import FRAME_PERIOD_MS, FUTURE_FRAMES, AgentKey, Track
-from replay.wire import (
+from replay.stream.wire import (
     MapFrame,
     ObsFrame,
     TruthFrame,
@@ -72,6 +71,7 @@ from replay.wire import (
     encode_truth,
     keys,
 )
+from replay.types import FRAME_PERIOD_MS, FUTURE_FRAMES, AgentKey, Track
 
 LATE_TOLERANCE_MS: Final = 5.0
 _NS_PER_MS: Final = 1_000_000

@@ -1,5 +1,5 @@
 """The service's per-frame pipeline in one process, no Zenoh: the same frames of
-the latency scene (service.latency_scene) run back to back and then again with
+the latency scene (service.bench.latency_scene) run back to back and then again with
 a pause between frames, as a service sees them at 10 Hz. The ratio shows how
 much a frame costs more when caches and cores have gone cold in between.
 
@@ -15,8 +15,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from service.bench.latency_scene import latency_scene
 from service.daemon import SERVICE_PLANNER, percentiles
-from service.latency_scene import latency_scene
 from service.models import load_models
 from service.pipeline import Pipeline, PolicyConfig
 
@@ -24,7 +24,7 @@ from service.pipeline import Pipeline, PolicyConfig
 def _pass(
     models_dir: Path, scene: Any, lead_in: int, pause_s: float, planner_agents: int
 ) -> dict[str, Any]:
-    from predictors.planner import PlanningPredictor
+    from predictors.planning.planner import PlanningPredictor
 
     models = load_models(models_dir)
     pipeline = Pipeline(

@@ -20,10 +20,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from predictors.batch import Frame, batch_from_scene
-from predictors.ensemble import ENSEMBLE_MEMBERS, unstack_members
 from predictors.kalman import CvPredictor
-from predictors.social_lstm import LstmConfig, SocialLstm, parameter_count
+from predictors.lstm.batch import Frame, batch_from_scene
+from predictors.lstm.ensemble import ENSEMBLE_MEMBERS, unstack_members
+from predictors.lstm.social_lstm import LstmConfig, SocialLstm, parameter_count
 from replay.geometry import ReferencePath
 from replay.types import FRAME_PERIOD_S, HISTORY_FRAMES
 

@@ -20,8 +20,8 @@ from typing import Any, Final, TextIO
 
 import torch
 
-from predictors.batch import AgentBatch, batch_from_samples
-from predictors.social_lstm import LstmConfig, Normalisation, SocialLstm
+from predictors.lstm.batch import AgentBatch, batch_from_samples
+from predictors.lstm.social_lstm import LstmConfig, Normalisation, SocialLstm
 from replay.samples import sample_fingerprint
 from replay.types import Sample
 

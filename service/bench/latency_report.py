@@ -1,4 +1,4 @@
-"""What the latency benchmark (service.latency) makes of a run: statistics,
+"""What the latency benchmark (service.bench.latency) makes of a run: statistics,
 targets, the printed table, JSON and PNG.
 
 Measured per prediction received: end to end = receipt - obs t_send_ns
@@ -27,8 +27,8 @@ import numpy as np
 from service.daemon import percentiles
 
 if TYPE_CHECKING:
-    from replay.publisher import ReplayScene
-    from service.latency import LatencyConfig
+    from replay.stream.publisher import ReplayScene
+    from service.bench.latency import LatencyConfig
 
 STAGES: Final = ("queue", "tracks", "detector", "lstm", "policy", "plans", "service")
 # Benchmark targets (issue 5): ratios to the echo, absolute p99, freshness.
@@ -67,7 +67,7 @@ def analyse(
     """The result of a run (module docstring) from what was sent, the (receipt
     time, payload) of every prediction and echo received, the service's and the
     echo's final status and the phases' timings."""
-    from replay.wire import decode_obs, decode_pred
+    from replay.stream.wire import decode_obs, decode_pred
 
     send_times = [s.t_send_ns for s in sent]
     frame_ids = [s.frame for s in sent]
@@ -326,7 +326,7 @@ def _write_png(result: dict[str, Any], path: Path) -> None:
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
 
-    from service.figures import save_png
+    from service.offline.figures import save_png
 
     e2e = np.asarray(result["samples"]["e2e_ms"], float)
     echo = np.asarray(result["samples"]["echo_ms"], float)

@@ -1,7 +1,7 @@
 """Configuration and cost weights of the planning-based predictor (paper Appendix A).
 
 The cost of a future xi of T steps is C(xi) = sum_k theta_k / scale_k * f_k(xi) with
-the features named in FEATURE_NAMES (definitions in predictors/plan_features.py).
+the features named in FEATURE_NAMES (definitions in predictors/planning/features.py).
 `CostWeights` holds theta (learned on features divided by a per-feature scale,
 so that theta = 1 weighs every feature like the training data's typical value of
 it), the scale, and the lateral std of the predictions.
@@ -15,7 +15,7 @@ from typing import Final
 
 import numpy as np
 
-from predictors.idm import IdmConfig
+from predictors.planning.idm import IdmConfig
 from replay.arrays import FloatArray
 from replay.types import FRAME_PERIOD_S, FUTURE_FRAMES
 

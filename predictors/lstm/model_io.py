@@ -35,9 +35,9 @@ from typing import Any, Final
 
 import torch
 
-from predictors.batch import BatchConfig
-from predictors.social_lstm import LstmConfig, Normalisation, SocialLstm
-from predictors.training import TrainingMetrics
+from predictors.lstm.batch import BatchConfig
+from predictors.lstm.social_lstm import LstmConfig, Normalisation, SocialLstm
+from predictors.lstm.training import TrainingMetrics
 
 FILE_FORMAT: Final = "hybrid-predict/social-lstm"
 FORMAT_VERSION: Final = 1

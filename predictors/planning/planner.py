@@ -2,10 +2,10 @@
 
 Each agent's future is planned along its reference path: the decision variable
 is x (T,), the arc length travelled at steps 1..T, and the prediction minimises
-C(x) = sum_k w_k f_k(x) over the features of predictors/plan_features.py
+C(x) = sum_k w_k f_k(x) over the features of predictors/planning/features.py
 (speed vs limit, IDM headway, acceleration^2, jerk^2, a squared-hinge safety
 surrogate, goal) subject to v >= 0 and not passing a stop line the agent must
-still stop at, by the parametrised cvxpy QP of predictors/plan_qp.py.
+still stop at, by the parametrised cvxpy QP of predictors/planning/qp.py.
 
 Outputs. Positions are path.point(s0 + x_t, d_t) with the lateral offset decaying
 back to the path, d_t = d0 exp(-t / lateral_decay_s). Uncertainty is the max-ent
@@ -14,7 +14,7 @@ distribution P(x) ~ exp(-C(x)) (beta folded into theta): for the quadratic cost
 with precision Lambda = Hessian of C; the std along the path is
 sqrt(diag(Lambda^-1)) (the truncation by the constraints is ignored, so it is
 conservative near a stop line); the lateral std is CostWeights.lateral_std_m
-(fitted on training residuals of d by predictors/irl.py). Both are rotated into
+(fitted on training residuals of d by predictors/planning/irl.py). Both are rotated into
 x/y by the path heading at each predicted point; the x/y correlation is dropped
 (the wire carries per-axis stds).
 
@@ -25,7 +25,7 @@ line, flagged PlanStatus.FALLBACK_IDM; `predict` and `plan` never raise for a
 solver failure. A stacked solve that fails is retried agent by agent so that one
 bad agent does not take its 19 slot-mates down with it.
 
-Entry points: `predict(samples)` (neighbours predicted first, predictors/plan_scene.py)
+Entry points: `predict(samples)` (neighbours predicted first, predictors/planning/scene.py)
 and `plan(requests)`, which takes PlanRequests (raw Frenet state, path, agents
 ahead, stop line) from a caller that has no Samples (the streaming service).
 """
@@ -40,21 +40,21 @@ from enum import Enum
 
 import numpy as np
 
-from predictors.plan_config import (
+from predictors.planning.config import (
     FEATURE_NAMES,
     CostWeights,
     PlannerConfig,
     QpSolver,
     default_weights,
 )
-from predictors.plan_features import (
+from predictors.planning.features import (
     FeatureTerms,
     PlanRequest,
     feature_terms,
     lateral_offsets_m,
 )
-from predictors.plan_qp import PlanQp, QpResult
-from predictors.plan_scene import target_requests
+from predictors.planning.qp import PlanQp, QpResult
+from predictors.planning.scene import target_requests
 from replay.arrays import FloatArray
 from replay.types import Sample
 
@@ -135,7 +135,7 @@ class PlanningPredictor:
         return dataclasses.replace(out, total_time_s=time.perf_counter() - start)
 
     def requests(self, samples: Sequence[Sample]) -> list[PlanRequest]:
-        """The targets' PlanRequests, neighbours predicted (predictors/plan_scene.py)."""
+        """The targets' PlanRequests, neighbours predicted (predictors/planning/scene.py)."""
         return target_requests(samples, self.config, self._plan_x)
 
     def plan(self, requests: Sequence[PlanRequest]) -> PlanPrediction:

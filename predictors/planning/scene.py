@@ -32,8 +32,8 @@ from typing import TypedDict
 
 import numpy as np
 
-from predictors.plan_config import PlannerConfig
-from predictors.plan_features import (
+from predictors.planning.config import PlannerConfig
+from predictors.planning.features import (
     FrenetState,
     PlanRequest,
     feature_terms,

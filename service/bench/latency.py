@@ -27,7 +27,7 @@ has drained, the same frames at 10 Hz (at most ECHO_FRAMES_AT_SPEED_0).
 `throughput`: how long the measured frames took to send and until the last
 one's prediction arrived.
 
-The scene: `service.latency_scene`.
+The scene: `service.bench.latency_scene`.
 
 Planner agents: `planner_agents` K > 0 keeps K agents on the planner
 (ServeConfig.plan_agents: the lowest ids with a full history and a route,
@@ -35,7 +35,7 @@ replaced as they leave), the detector running as always. Agents whose detector
 really fires join them; the result reports how many agents were on each source
 per frame.
 
-What is measured, and the output: `service.latency_report`.
+What is measured, and the output: `service.bench.latency_report`.
 """
 
 from __future__ import annotations
@@ -54,13 +54,13 @@ from typing import TYPE_CHECKING, Any, Final, TextIO
 import zenoh
 
 from replay.types import FRAME_PERIOD_MS
-from service.latency_report import NS_PER_MS, Sent, analyse, write_outputs
-from service.latency_scene import latency_scene
+from service.bench.latency_report import NS_PER_MS, Sent, analyse, write_outputs
+from service.bench.latency_scene import latency_scene
 from service.models import DEFAULT_MODELS_DIR
 from service.zenoh_session import free_port, loopback_config
 
 if TYPE_CHECKING:
-    from replay.publisher import ReplayScene
+    from replay.stream.publisher import ReplayScene
 
 ECHO_PREFIX: Final = "latency-echo"
 ECHO_FRAMES_AT_SPEED_0: Final = 100
@@ -282,7 +282,7 @@ def _send(
     """Frames `indices` of the scene on an absolute schedule from now (all at once
     when period_ns is 0), to the service and/or the echo; with both and a
     period, each frame's echo half a period after it."""
-    from replay.wire import encode_obs
+    from replay.stream.wire import encode_obs
 
     sent: list[Sent] = []
     echoed: list[Sent] = []
@@ -324,7 +324,7 @@ def _wait_matching(publisher: zenoh.Publisher, what: str, timeout_s: float) -> N
 def run_latency(config: LatencyConfig, log: TextIO | None = sys.stderr) -> dict[str, Any]:
     """One latency run (module docstring): the result as a JSON-able dict; with
     `config.out`, also written there as JSON and a PNG (`result["files"]`)."""
-    from replay.wire import encode_map, keys
+    from replay.stream.wire import encode_map, keys
 
     started = time.perf_counter()
 

@@ -19,7 +19,7 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
     from detectors.evaluation import SplitOutcome
-    from service.experiment_detectors import DetectorResults
+    from service.offline.experiment_detectors import DetectorResults
 
 GRAY, ORANGE, BLUE = "#8c8c8c", "#f28e2b", "#4e79a7"
 

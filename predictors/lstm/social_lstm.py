@@ -1,6 +1,6 @@
 """The end-to-end predictor: a social LSTM (paper, Appendix B).
 
-Per target, in its local frame (predictors.batch; default: centred on the
+Per target, in its local frame (predictors.lstm.batch; default: centred on the
 target's current position, world axes, as the paper):
 
 1. motion encoder, weights shared by the target and its neighbours: each
@@ -12,7 +12,7 @@ target's current position, world axes, as the paper):
    its own last position" is exactly the paper's target-centred coordinates;
    for a neighbour its position relative to the target enters at pooling. In
    the default centred frame these features do not depend on the target, so
-   the batch encodes each agent of a frame once (predictors.batch), which is
+   the batch encodes each agent of a frame once (predictors.lstm.batch), which is
    what makes a 50-agent frame one small forward pass.
 2. social pooling: for each neighbour, an MLP of (its current position
    relative to the target, its last step, its hidden state) -> ReLU, then a
@@ -31,7 +31,7 @@ Loss: negative log-likelihood of the target's future, summed over the F steps
 (paper: Loss = -sum_xi sum_t log P(x_t, y_t | mu^t, sigma^t)), averaged over
 the batch.
 
-The network has a leading member axis (predictors.stacked), so an ensemble of
+The network has a leading member axis (predictors.lstm.stacked), so an ensemble of
 M members runs in one forward pass; a single model is M = 1. There is no
 dropout or batch norm: train and eval mode compute the same function, and
 inference is deterministic.
@@ -49,9 +49,9 @@ import torch
 from torch import nn
 from torch.nn import functional
 
-from predictors.batch import AgentBatch, BatchConfig, Frame, batch_from_samples
+from predictors.lstm.batch import AgentBatch, BatchConfig, Frame, batch_from_samples
+from predictors.lstm.stacked import StackedLinear, StackedLstm
 from predictors.prediction import EnsemblePrediction, Prediction, concat_predictions
-from predictors.stacked import StackedLinear, StackedLstm
 from replay.types import FUTURE_FRAMES, HISTORY_FRAMES, Sample
 
 MOTION_FEATURES: Final = 4  # relative x, y; step dx, dy

@@ -1,0 +1,1 @@
+"""The social LSTM: the model, its batches, training, the ensemble and its weights-only files."""

@@ -1,0 +1,1 @@
+"""The stream: the wire codec and the replay publisher."""
