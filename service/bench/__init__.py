@@ -1,1 +1,2 @@
-"""Benchmarks: the latency harness (replay, service and probe on loopback) and the in-process stage benches."""
+"""Benchmarks: the latency harness (replay, service and probe on loopback) and
+the in-process stage benches."""

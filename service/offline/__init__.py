@@ -1,1 +1,2 @@
-"""Offline tools: the experiments, log evaluation, the demo and the one training recipe (never imported by the daemon)."""
+"""Offline tools: the experiments, log evaluation, the demo and the one training
+recipe. The daemon never imports them."""
