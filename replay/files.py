@@ -1,0 +1,99 @@
+"""Writing files so that a reader never sees one half written.
+
+`atomic_text_file(path)` and `atomic_binary_file(path)` open a temporary file
+beside `path` (same folder, so the rename cannot cross file systems; the folder
+made if missing), hand it to the caller, then flush, fsync and rename it over
+`path`. If anything raises before the rename, the temporary file is removed
+and whatever stood under `path` is untouched: a file under its final name is
+always complete. Permissions are those a plain open() gives (0o666 less the
+umask; mkstemp's 0o600 would hide results from other users).
+
+`atomic_folder(path)` does the same for a folder of files (a models folder):
+written under a temporary name, renamed over `path` when the block ends.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import IO, BinaryIO, TextIO
+
+
+def _temporary_name(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.part")
+
+
+@contextmanager
+def atomic_text_file(path: Path | str) -> Iterator[TextIO]:
+    """A text file (UTF-8, no newline translation) that becomes `path` when the
+    block ends without an error (module docstring)."""
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _temporary_name(target)
+    try:
+        with open(tmp, "x", encoding="utf-8", newline="") as handle:
+            yield handle
+            _sync(handle)
+        os.replace(tmp, target)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+@contextmanager
+def atomic_binary_file(path: Path | str) -> Iterator[BinaryIO]:
+    """A binary file that becomes `path` when the block ends without an error."""
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _temporary_name(target)
+    try:
+        with open(tmp, "xb") as handle:
+            yield handle
+            _sync(handle)
+        os.replace(tmp, target)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _sync(handle: IO) -> None:
+    handle.flush()
+    os.fsync(handle.fileno())
+
+
+def atomic_write_text(path: Path | str, text: str | Iterable[str]) -> None:
+    """Write `text` (a string, or chunks of one) to `path` atomically."""
+    with atomic_text_file(path) as handle:
+        if isinstance(text, str):
+            handle.write(text)
+        else:
+            for chunk in text:
+                handle.write(chunk)
+
+
+def atomic_write_bytes(path: Path | str, data: bytes) -> None:
+    """Write `data` to `path` atomically."""
+    with atomic_binary_file(path) as handle:
+        handle.write(data)
+
+
+@contextmanager
+def atomic_folder(path: Path | str) -> Iterator[Path]:
+    """A fresh temporary folder beside `path`, renamed over `path` (replacing a
+    folder there) when the block ends without an error, removed otherwise."""
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _temporary_name(target)
+    tmp.mkdir()
+    try:
+        yield tmp
+        if target.exists():
+            shutil.rmtree(target)
+        os.replace(tmp, target)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
