@@ -24,19 +24,15 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
 from detectors.base import NEVER, Decisions
-from predictors.prediction import displacement_m
+from predictors.prediction import Predictor, displacement_m
 from replay.arrays import BoolArray, FloatArray, IntArray
 from replay.samples import Observed, advance
 from replay.types import Sample
-
-
-class PlansSamples(Protocol):
-    def predict(self, samples: Sequence[Sample]) -> Any: ...  # -> .mean_xy_m (B, F, 2)
 
 
 @dataclass(eq=False)
@@ -50,7 +46,7 @@ class SplitOutcome:
     e2e_xy_m: FloatArray
     plan_xy_m: FloatArray
     switch: BoolArray
-    planner: PlansSamples
+    planner: Predictor
     _later: dict[tuple[int, int], FloatArray] = field(default_factory=dict)
 
     def __len__(self) -> int:
@@ -63,7 +59,7 @@ class SplitOutcome:
         missing = sorted({w for w in wanted if w not in self._later})
         if missing:
             advanced = [advance(self.samples[i], k, self.observed[i]) for i, k in missing]
-            means = np.asarray(self.planner.predict(advanced).mean_xy_m)
+            means = np.asarray(self.planner.predict_samples(advanced).mean_xy_m)
             for (i, k), mean in zip(missing, means):
                 self._later[(i, k)] = mean[: self.truth_xy_m.shape[1] - k]
         return [self._later[w] for w in wanted]

@@ -38,9 +38,9 @@ from typing import Final
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from predictors.prediction import Prediction
+from predictors.prediction import Prediction, Predictor
 from replay.arrays import BoolArray, FloatArray
-from replay.types import FRAME_PERIOD_S, FUTURE_FRAMES, Sample
+from replay.types import FRAME_PERIOD_S, FUTURE_FRAMES, Sample, Source
 
 MIN_HEADING_SPEED_MPS: Final = 0.5
 
@@ -343,11 +343,11 @@ def filterpy_filter(config: KalmanConfig, first_xy_m: FloatArray) -> KalmanFilte
     return kf
 
 
-class CvPredictor:
+class CvPredictor(Predictor):
     """The `cv` baseline: filter each target's history, predict F steps at
     constant velocity with the filter's growing uncertainty."""
 
-    name = "cv"
+    name = Source.CV
 
     def __init__(
         self, config: KalmanConfig = DEFAULT_KALMAN, future_frames: int = FUTURE_FRAMES

@@ -133,7 +133,12 @@ def concat_predictions(predictions: Sequence[Prediction]) -> Prediction:
 
 
 class Predictor(Protocol):
-    """What the experiment harness needs of a predictor."""
+    """The one interface of the three predictors (the social LSTM, the planner
+    and the constant-velocity Kalman filter), which each subclass explicitly:
+    predict each sample's target from its history, scene and reference path.
+    The service's online forms take what it has instead of Samples
+    (SocialLstm.predict(batch), PlanningPredictor.plan(requests),
+    CvKalman.predict(state)) and return the same Prediction."""
 
     name: str
 

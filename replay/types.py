@@ -42,6 +42,17 @@ class AgentType(str, Enum):
         return self in (AgentType.CAR, AgentType.TRUCK)
 
 
+class Source(str, Enum):
+    """Which predictor a prediction comes from: the social LSTM (E2E), the
+    planner (PLAN) or the constant-velocity Kalman filter (CV: an agent without
+    a full history or a route). The wire, Rerun, the decision log, evaluation
+    and the experiment tables all spell sources with these values."""
+
+    E2E = "e2e"
+    PLAN = "plan"
+    CV = "cv"
+
+
 class TrackFormat(str, Enum):
     """The INTERACTION file variants, told apart by their header."""
 

@@ -221,7 +221,7 @@ def test_delay_aware_hybrid_uses_e2e_until_firing_then_the_later_plan() -> None:
     truth = np.stack([s.future_xy_m for s in samples])
     e2e = truth + 1.0
     planner = _HoldPosition()
-    plan = np.asarray(planner.predict(samples).mean_xy_m)
+    plan = np.asarray(planner.plan_samples(samples).mean_xy_m)
     planner.asked.clear()
     observed = [Observed.recorded(s) for s in samples]
     split = SplitOutcome(

@@ -87,7 +87,7 @@ FREE_ROAD = {"below_limit": 6.0, "above_limit": 13.5, "at_rest": 0.0}
 def test_free_road_agent_converges_to_the_speed_limit(
     predictor: PlanningPredictor, v0: float
 ) -> None:
-    out = predictor.predict([make_sample(Mover(STRAIGHT, 50.0, v0))])
+    out = predictor.plan_samples([make_sample(Mover(STRAIGHT, 50.0, v0))])
     assert out.status == (PlanStatus.OPTIMAL,)
     v = speeds_mps(50.0, out.s_m[0])
     gap = np.abs(v - LIMIT_MPS)
@@ -97,7 +97,7 @@ def test_free_road_agent_converges_to_the_speed_limit(
 
 
 def test_stop_line_within_reach_is_never_passed(predictor: PlanningPredictor) -> None:
-    out = predictor.predict([make_sample(Mover(STOP_PATH, 100.0, 5.0))])
+    out = predictor.plan_samples([make_sample(Mover(STOP_PATH, 100.0, 5.0))])
     assert out.status == (PlanStatus.OPTIMAL,)
     s = out.s_m[0]
     v = speeds_mps(100.0, s)
@@ -110,16 +110,16 @@ def test_stop_line_within_reach_is_never_passed(predictor: PlanningPredictor) ->
 def test_agent_already_stopped_at_the_line_goes_on(predictor: PlanningPredictor) -> None:
     """The documented rule: an agent seen at rest within stop_zone_m before the line has
     made its stop and may pass it."""
-    out = predictor.predict([make_sample(Mover(STOP_PATH, STOP_S_M - 1.0, 0.0))])
+    out = predictor.plan_samples([make_sample(Mover(STOP_PATH, STOP_S_M - 1.0, 0.0))])
     assert out.s_m[0, -1] > STOP_S_M + 5.0
-    moving = predictor.predict([make_sample(Mover(STOP_PATH, STOP_S_M - 1.0, 3.0))])
+    moving = predictor.plan_samples([make_sample(Mover(STOP_PATH, STOP_S_M - 1.0, 3.0))])
     assert np.all(moving.s_m[0] <= STOP_S_M + 1e-3)  # still rolling: it must stop
 
 
 def test_follower_keeps_its_distance_behind_a_slow_leader(predictor: PlanningPredictor) -> None:
     leader = Mover(STRAIGHT, 75.0, 5.0)
     follower = Mover(STRAIGHT, 50.0, 9.0)
-    out = predictor.predict([make_sample(follower, (leader,)), make_sample(follower)])
+    out = predictor.plan_samples([make_sample(follower, (leader,)), make_sample(follower)])
     s, s_free = out.s_m
     v = speeds_mps(50.0, s)
     lead_s = leader.s_at(DT * np.arange(1, 31))
@@ -134,7 +134,7 @@ def test_prediction_follows_a_curved_path_with_decaying_offset(
     predictor: PlanningPredictor,
 ) -> None:
     d0 = 0.6
-    out = predictor.predict([make_sample(Mover(CURVED, 40.0, 8.0, d0_m=d0))])
+    out = predictor.plan_samples([make_sample(Mover(CURVED, 40.0, 8.0, d0_m=d0))])
     s, d = CURVED.project(out.mean_xy_m[0], out.s_m[0])
     np.testing.assert_allclose(s, out.s_m[0], atol=1e-6)
     times = DT * np.arange(1, 31)
@@ -203,7 +203,7 @@ def test_prediction_shapes_and_uncertainty(predictor: PlanningPredictor) -> None
         make_sample(Mover(CURVED, 30.0, 8.0)),
         make_sample(Mover(STRAIGHT, 20.0, 9.0), (Mover(STRAIGHT, 40.0, 6.0),)),
     ]
-    out = predictor.predict(samples)
+    out = predictor.plan_samples(samples)
     assert len(out) == 3
     assert out.mean_xy_m.shape == out.std_xy_m.shape == (3, 30, 2)
     assert out.s_m.shape == out.std_s_m.shape == (3, 30)
@@ -216,7 +216,7 @@ def test_prediction_shapes_and_uncertainty(predictor: PlanningPredictor) -> None
     np.testing.assert_allclose(out.std_xy_m[0, :, 1], lateral, rtol=1e-6)
     total = np.hypot(out.std_xy_m[1, :, 0], out.std_xy_m[1, :, 1])
     np.testing.assert_allclose(total, np.hypot(out.std_s_m[1], lateral), rtol=1e-6)
-    assert predictor.predict([]).mean_xy_m.shape == (0, 30, 2)
+    assert predictor.plan_samples([]).mean_xy_m.shape == (0, 30, 2)
 
 
 def test_heavier_weights_mean_a_narrower_distribution() -> None:

@@ -51,8 +51,8 @@ from torch.nn import functional
 
 from predictors.lstm.batch import AgentBatch, BatchConfig, Frame, batch_from_samples
 from predictors.lstm.stacked import StackedLinear, StackedLstm
-from predictors.prediction import EnsemblePrediction, Prediction, concat_predictions
-from replay.types import FUTURE_FRAMES, HISTORY_FRAMES, Sample
+from predictors.prediction import EnsemblePrediction, Prediction, Predictor, concat_predictions
+from replay.types import FUTURE_FRAMES, HISTORY_FRAMES, Sample, Source
 
 MOTION_FEATURES: Final = 4  # relative x, y; step dx, dy
 NEIGHBOUR_FEATURES: Final = 4  # current x, y relative to the target; last step dx, dy
@@ -175,14 +175,14 @@ def _motion_features(
     return feats, step[torch.arange(motion_m.shape[0]), last]
 
 
-class SocialLstm(nn.Module):
+class SocialLstm(nn.Module, Predictor):
     """The social LSTM of the module docstring, with M members (M = 1: one model).
 
     forward(batch) -> GaussianTrajectories in the batch's local frame;
     predict / predict_members / predict_samples -> world-frame predictions.
     """
 
-    name = "lstm"
+    name = Source.E2E
 
     def __init__(
         self,

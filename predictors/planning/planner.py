@@ -21,22 +21,26 @@ x/y by the path heading at each predicted point; the x/y correlation is dropped
 Fallback. Where the solver fails (infeasible, numerical trouble, iteration or
 time limit, or a solution that breaks a constraint) the agent's prediction is
 its IDM roll-out along the path behind the nearest agent ahead and the stop
-line, flagged PlanStatus.FALLBACK_IDM; `predict` and `plan` never raise for a
-solver failure. A stacked solve that fails is retried agent by agent so that one
+line, flagged PlanStatus.FALLBACK_IDM; `plan_samples` and `plan` never raise
+for a solver failure. A stacked solve that fails is retried agent by agent so that one
 bad agent does not take its 19 slot-mates down with it.
 
-Entry points: `predict(samples)` (neighbours predicted first, predictors/planning/scene.py)
-and `plan(requests)`, which takes PlanRequests (raw Frenet state, path, agents
+Entry points: `predict_samples(samples)` (the Predictor interface; its detailed
+form `plan_samples` also gives arc lengths, statuses and solve times; the
+neighbours are predicted first, predictors/planning/scene.py) and
+`plan(requests)`, which takes PlanRequests (raw Frenet state, path, agents
 ahead, stop line) from a caller that has no Samples (the streaming service).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
+from typing import Final
 
 import numpy as np
 
@@ -55,8 +59,9 @@ from predictors.planning.features import (
 )
 from predictors.planning.qp import PlanQp, QpResult
 from predictors.planning.scene import target_requests
+from predictors.prediction import Prediction, Predictor
 from replay.arrays import FloatArray
-from replay.types import Sample
+from replay.types import Sample, Source
 
 __all__ = [
     "FEATURE_NAMES",
@@ -69,6 +74,8 @@ __all__ = [
     "QpSolver",
     "default_weights",
 ]
+
+MIN_STD_M: Final = 1e-3  # floor of a published planner std (PlanPrediction.prediction)
 
 
 class PlanStatus(str, Enum):
@@ -104,12 +111,20 @@ class PlanPrediction:
     def __len__(self) -> int:
         return int(self.mean_xy_m.shape[0])
 
+    def prediction(self) -> Prediction:
+        """The plans as a Prediction, stds floored at MIN_STD_M (a plan pinned by
+        its constraints can have a zero marginal std at a step)."""
+        std_xy_m = np.maximum(self.std_xy_m, MIN_STD_M)
+        return Prediction(self.mean_xy_m, std_xy_m, predictor=Source.PLAN)
 
-class PlanningPredictor:
+
+class PlanningPredictor(Predictor):
     """Plans agents' futures with the learned cost (module docstring). The QPs (one
-    of `config.slots` agents, one of a single agent) are built once here; cvxpy
-    compiles each on its first solve (about a second for the stacked one), every
-    later solve only maps new parameter values."""
+    of `config.slots` agents, one of a single agent) are built on first use and
+    kept; cvxpy compiles each on its first solve (about a second for the stacked
+    one), every later solve only maps new parameter values."""
+
+    name = Source.PLAN
 
     def __init__(
         self, config: PlannerConfig | None = None, weights: CostWeights | None = None
@@ -122,13 +137,24 @@ class PlanningPredictor:
                 f"weights.lateral_std_m is {self.weights.lateral_std_m.shape}, "
                 f"want ({config.horizon_steps},)"
             )
-        self.single_qp = PlanQp(1, config)
-        self.stacked_qp = PlanQp(config.slots, config) if config.slots > 1 else self.single_qp
+
+    @functools.cached_property
+    def single_qp(self) -> PlanQp:
+        return PlanQp(1, self.config)
+
+    @functools.cached_property
+    def stacked_qp(self) -> PlanQp:
+        return PlanQp(self.config.slots, self.config) if self.config.slots > 1 else self.single_qp
 
     # ---- public ---------------------------------------------------------------
 
-    def predict(self, samples: Sequence[Sample]) -> PlanPrediction:
-        """Predict each sample's target, its neighbours predicted first."""
+    def predict_samples(self, samples: Sequence[Sample]) -> Prediction:
+        """Each sample's target planned (`plan_samples`), as a Prediction."""
+        plan = self.plan_samples(samples)
+        return plan.prediction()
+
+    def plan_samples(self, samples: Sequence[Sample]) -> PlanPrediction:
+        """Plan each sample's target, its neighbours predicted first."""
         start = time.perf_counter()
         requests = self.requests(samples)
         out = self.plan(requests)
@@ -171,7 +197,7 @@ class PlanningPredictor:
             pending = np.arange(lo, min(lo + self.config.slots, b))
             if (
                 len(pending) >= self.config.stack_min_agents
-                and self.stacked_qp is not self.single_qp
+                and self.config.slots > 1
             ):
                 res = self._solve_rows(self.stacked_qp, pending, terms)
                 solve_time += res.solve_time_s
