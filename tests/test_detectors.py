@@ -21,7 +21,7 @@ from detectors.base import (
 from detectors.ensemble import EnsembleDetector
 from detectors.evaluation import SplitOutcome, oracle_decisions, split_metrics
 from detectors.online import BayesWindow, OnlineConfig, OnlineDetector
-from predictors.prediction import EnsemblePrediction, Prediction
+from predictors.prediction import EnsemblePrediction, Prediction, Predictor
 from replay.samples import Observed, advance
 from replay.splits import noisy_observations
 from replay.types import FUTURE_FRAMES
@@ -202,13 +202,15 @@ def test_ensemble_detector_thresholds_member_disagreement() -> None:
         detector.decide(DetectorInputs([sample] * n, pred, pred.mean_xy_m))
 
 
-class _HoldPosition:
+class _HoldPosition(Predictor):
     """Predicts that each agent stays where it is now; records what it was asked."""
+
+    name = "hold"
 
     def __init__(self) -> None:
         self.asked: list[tuple[int, int]] = []
 
-    def predict(self, samples):  # noqa: ANN001, ANN201
+    def predict_samples(self, samples):  # noqa: ANN001, ANN201
         self.asked += [(s.target.track_id, s.frame_id) for s in samples]
         return Prediction(
             np.stack([np.repeat(s.current_xy_m[None], F, 0) for s in samples]),
@@ -221,7 +223,7 @@ def test_delay_aware_hybrid_uses_e2e_until_firing_then_the_later_plan() -> None:
     truth = np.stack([s.future_xy_m for s in samples])
     e2e = truth + 1.0
     planner = _HoldPosition()
-    plan = np.asarray(planner.plan_samples(samples).mean_xy_m)
+    plan = np.asarray(planner.predict_samples(samples).mean_xy_m)
     planner.asked.clear()
     observed = [Observed.recorded(s) for s in samples]
     split = SplitOutcome(
