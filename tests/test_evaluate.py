@@ -22,7 +22,7 @@ import pytest
 
 from replay.interaction import write_recording
 from replay.sources import load_source
-from replay.stream.publisher import ReplayScene, scene_from_source
+from replay.stream.scene import ReplayScene, scene_from_source
 from replay.stream.wire import ObsFrame
 from replay.synth.dataset import generate
 from replay.synth.scenario import ScenarioConfig

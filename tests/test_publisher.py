@@ -22,13 +22,8 @@ import zenoh
 from replay.interaction import write_recording
 from replay.maps import RoadMap, Route
 from replay.sources import load_source
-from replay.stream.publisher import (
-    ReplayPublisher,
-    ReplayScene,
-    scene_from_source,
-    synthetic_scene,
-    wire_ids,
-)
+from replay.stream.publisher import ReplayPublisher
+from replay.stream.scene import ReplayScene, scene_from_source, synthetic_scene, wire_ids
 from replay.stream.wire import decode_map, decode_obs, decode_truth, encode_map, keys
 from replay.types import AgentKey, AgentType, Recording, Track, TrackFormat, scene_frames
 from service.cli import main

@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from replay.stream.publisher import ReplayPublisher, ReplayScene, synthetic_scene
+from replay.stream.publisher import ReplayPublisher
+from replay.stream.scene import ReplayScene, synthetic_scene
 from replay.stream.wire import decode_pred, encode_obs, keys, status_key
 from service.daemon import ServeConfig, Service
 from service.decision_log import read_decision_log, unpack_array

@@ -60,7 +60,7 @@ from service.models import DEFAULT_MODELS_DIR
 from service.zenoh_session import free_port, loopback_config
 
 if TYPE_CHECKING:
-    from replay.stream.publisher import ReplayScene
+    from replay.stream.scene import ReplayScene
 
 ECHO_PREFIX: Final = "latency-echo"
 ECHO_FRAMES_AT_SPEED_0: Final = 100

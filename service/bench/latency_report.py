@@ -27,7 +27,7 @@ import numpy as np
 from service.daemon import percentiles
 
 if TYPE_CHECKING:
-    from replay.stream.publisher import ReplayScene
+    from replay.stream.scene import ReplayScene
     from service.bench.latency import LatencyConfig
 
 STAGES: Final = ("queue", "tracks", "detector", "lstm", "policy", "plans", "service")

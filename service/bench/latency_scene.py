@@ -23,7 +23,7 @@ from replay.types import FRAME_PERIOD_MS
 
 if TYPE_CHECKING:
     from replay.arrays import FloatArray
-    from replay.stream.publisher import ReplayScene
+    from replay.stream.scene import ReplayScene
 
 SCENE: Final = "latency"
 COPY_OFFSET_M: Final = 500.0  # between copies of the roundabout: far beyond any neighbour radius
@@ -81,7 +81,7 @@ def latency_scene(agents: int, frames: int, seed: int = 0, name: str = SCENE) ->
     """A ReplayScene of exactly `agents` agents in each of `frames` frames
     (module docstring): copies of the roundabout side by side,
     COPY_OFFSET_M apart, each with lanes of its own generated traffic."""
-    from replay.stream.publisher import ReplayScene, synthetic_scene
+    from replay.stream.scene import ReplayScene, synthetic_scene
     from replay.types import AgentKey, Track
 
     rng = np.random.default_rng(seed)

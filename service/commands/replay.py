@@ -132,7 +132,7 @@ def _scenes(args: argparse.Namespace) -> list[Any]:
     from replay.interaction import TrackFileError
     from replay.maps import MapFileError
     from replay.sources import load_source
-    from replay.stream.publisher import scene_from_source, synthetic_scene
+    from replay.stream.scene import scene_from_source, synthetic_scene
     from replay.stream.wire import WireError, check_name
 
     if args.scene is not None:

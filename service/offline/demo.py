@@ -45,7 +45,8 @@ class DemoConfig:
 
 def run_demo(config: DemoConfig, log: TextIO | None = sys.stderr) -> dict[str, Any]:
     from replay.sources import load_source
-    from replay.stream.publisher import ReplayPublisher, scene_from_source
+    from replay.stream.publisher import ReplayPublisher
+    from replay.stream.scene import scene_from_source
     from replay.synth.dataset import RunFiles
     from replay.synth.scenario import ScenarioConfig
     from service.models import ensure_models

@@ -61,7 +61,7 @@ import numpy as np
 
 from predictors.prediction import ade_m, fde_m
 from replay.sources import load_source
-from replay.stream.publisher import ReplayScene, scene_from_source
+from replay.stream.scene import ReplayScene, scene_from_source
 from replay.types import FRAME_PERIOD_MS, FUTURE_FRAMES
 from service.decision_log import read_decision_log, unpack_array
 
