@@ -39,7 +39,7 @@ from replay.stream.wire import (
     scene_wildcard,
     status_key,
 )
-from replay.types import AgentType
+from replay.types import AgentType, Source
 
 RNG = np.random.default_rng(7)
 
@@ -79,7 +79,7 @@ def make_pred(n: int = 3) -> PredFrame:
         t_recv_ns=6,
         t_pub_ns=7,
         ids=tuple(range(n)),
-        sources=tuple(["e2e", "plan", "cv"][i % 3] for i in range(n)),  # type: ignore[misc]
+        sources=tuple([Source.E2E, Source.PLAN, Source.CV][i % 3] for i in range(n)),
         mean_xy_m=RNG.normal(0, 10, (n, 30, 2)).astype(np.float32),
         std_xy_m=RNG.uniform(0, 2, (n, 30, 2)).astype(np.float32),
         score=RNG.normal(0, 1, n).astype(np.float32),
@@ -154,6 +154,24 @@ def test_pred_round_trip() -> None:
     assert back.since_frame == (0, 1, 2) and back.stages_ms == {"lstm": 1.5, "planner": 3.25}
     for name in ("mean_xy_m", "std_xy_m", "score"):
         np.testing.assert_array_equal(getattr(back, name), getattr(pred, name))
+
+
+def test_unknown_scores_and_sizes_travel_as_nan() -> None:
+    """NaN means "no score yet" (pred) and "size unknown" (obs); a zero or a
+    negative score is a score and arrives as sent."""
+    pred = PredFrame(**{**make_pred().__dict__, "score": np.array([np.nan, 0.0, -1.5])})
+    back = decode_pred(encode_pred(pred))
+    assert np.isnan(back.score[0]) and back.score[1] == 0.0 and back.score[2] == -1.5
+    unknown = np.array([np.nan, 4.5, np.nan], np.float32)
+    obs = ObsFrame(**{**make_obs().__dict__, "length_m": unknown, "width_m": unknown})
+    got = decode_obs(encode_obs(obs))
+    np.testing.assert_array_equal(np.isnan(got.length_m), [True, False, True])
+    np.testing.assert_array_equal(np.isnan(got.width_m), [True, False, True])
+
+
+def test_pred_sources_decode_to_the_source_enum() -> None:
+    back = decode_pred(encode_pred(make_pred()))
+    assert all(isinstance(s, Source) for s in back.sources)
 
 
 def test_pred_without_stages_round_trips() -> None:
@@ -274,7 +292,8 @@ def _truncate_data(path: str) -> Mutation:
 
 
 OBS_REJECTIONS: dict[str, tuple[Mutation, str, str]] = {
-    "version 2": (_set("v", 2), "version", "v"),
+    "version 1 (sizes and scores as 0)": (_set("v", 1), "version", "v"),
+    "next version": (_set("v", WIRE_VERSION + 1), "version", "v"),
     "version missing": (_delete("v"), "version", "v"),
     "version as str": (_set("v", "1"), "version", "v"),
     "version as bool": (_set("v", True), "version", "v"),
@@ -314,6 +333,7 @@ OBS_REJECTIONS: dict[str, tuple[Mutation, str, str]] = {
     "NaN x": (_array_value("xy", (1, 0), np.nan), "non_finite", "agents.xy[1]"),
     "inf vx": (_array_value("vxy", (2, 1), np.inf), "non_finite", "agents.vxy[2]"),
     "NaN yaw": (_array_value("yaw", (0,), np.nan), "non_finite", "agents.yaw[0]"),
+    "infinite length": (_array_value("length", (1,), np.inf), "non_finite", "agents.length[1]"),
     "duplicate id": (_set("agents.id", [10, 11, 10]), "duplicate_id", "agents.id[2]"),
 }
 
@@ -340,14 +360,14 @@ def test_obs_rejection(case: str) -> None:
         (encode_obs(make_obs()) + b"\x00", "malformed"),  # two objects
         (encode_obs(make_obs())[:-3], "malformed"),
         (pack({1: 2}), "malformed"),  # int map key
-        (pack({"v": 1, "kind": "obs", "scene": b"\xff\xfe"}), "schema"),
+        (pack({"v": WIRE_VERSION, "kind": "obs", "scene": b"\xff\xfe"}), "schema"),
         (b"\xa3\xff\xfe\xfd", "malformed"),  # invalid utf-8
         (b"\x00" * (MAX_MESSAGE_BYTES + 1), "too_large"),
-        (pack({"v": 1, "big": b"\x00" * (MAX_MESSAGE_BYTES - 100)}), "schema"),
-        (pack({"v": 1, "s": "x" * 5000}), "too_large"),
+        (pack({"v": WIRE_VERSION, "big": b"\x00" * (MAX_MESSAGE_BYTES - 100)}), "schema"),
+        (pack({"v": WIRE_VERSION, "s": "x" * 5000}), "too_large"),
         (pack([0] * (MAX_AGENTS + 10)), "too_large"),
         (msgpack.packb(msgpack.ExtType(5, b"abc")), "malformed"),
-        (pack({"v": 1, "t": msgpack.Timestamp(1, 0)}), "schema"),
+        (pack({"v": WIRE_VERSION, "t": msgpack.Timestamp(1, 0)}), "schema"),
         (b"\x91" * 5000, "malformed"),  # nesting deeper than the unpacker's stack
     ],
 )

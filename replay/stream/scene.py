@@ -106,8 +106,8 @@ class ReplayScene:
         self._xy: FloatArray = np.concatenate([t.xy_m for t in self.tracks])
         self._velocity: FloatArray = np.concatenate([t.velocity_mps for t in self.tracks])
         self._yaw: FloatArray = np.concatenate([t.yaw_rad for t in self.tracks])
-        self._length = np.array([t.length_m or 0.0 for t in self.tracks])
-        self._width = np.array([t.width_m or 0.0 for t in self.tracks])
+        self._length = np.array([np.nan if t.length_m is None else t.length_m for t in self.tracks])
+        self._width = np.array([np.nan if t.width_m is None else t.width_m for t in self.tracks])
 
         self.first_frame = int(frames.min())
         self.span = int(frames.max()) - self.first_frame + 1

@@ -1,5 +1,5 @@
 """The wire schema of the streaming service: msgpack messages, one per frame per
-scene, columnar per-agent arrays, validated on receipt (DESIGN.md section 5).
+scene, columnar per-agent arrays, validated on receipt.
 
 The codec lives in `replay/` (the publisher encodes observations) so that
 `replay` never imports `service`; the service encodes predictions with it too.
@@ -19,26 +19,31 @@ Messages are msgpack maps. Every one has "v" (WIRE_VERSION), "kind", "scene"
 "id" is a list of unique ints (0 <= id < 2**63) and every other entry has one
 element per id. An array is a map {"dtype": "f4" | "u1", "shape": [..],
 "data": bin} holding the raw little-endian bytes in C order; its shape must be
-the one below with N = len(id). Floats must be finite.
+the one below with N = len(id). Floats must be finite, except where NaN is
+given a meaning below (never infinite).
 
     obs    t_data_ms int >= 0   the data's timestamp
            t_send_ns int >= 0   publisher's time.time_ns() when sent
            agents: id, type [str] (replay.types.AgentType values),
                    xy f4 (N, 2) m, vxy f4 (N, 2) m/s, yaw f4 (N,) rad,
-                   length f4 (N,) m, width f4 (N,) m (>= 0; 0 where unknown),
+                   length f4 (N,) m, width f4 (N,) m (>= 0; NaN where unknown),
                    route [str | nil] (route id in the scene's map)
     truth  agents: id, future_xy f4 (N, 30, 2) m (0 where not valid),
                    future_valid u1 (N, 30) in {0, 1}: the next 30 frames
     pred   t_send_ns (the obs's, echoed), t_recv_ns, t_pub_ns: ints >= 0
-           agents: id, source [str] in {"e2e", "plan", "cv"},
+           agents: id, source [str] in {"e2e", "plan", "cv"} (replay.types.Source),
                    mean f4 (N, 30, 2) m, std f4 (N, 30, 2) m (>= 0),
-                   score f4 (N,) the detector's, switched [bool] (on the
+                   score f4 (N,) the detector's alarm (NaN: no prediction of
+                   the agent's current source scored yet), switched [bool] (on the
                    planner because the detector fired),
                    since_frame [int] (frame at which the current source was
                    chosen, <= frame)
            stages_ms (optional) {str: float >= 0}, at most 64 entries
     map    map: RoadMap.to_json() (replay.maps), read back by RoadMap.from_json;
            frame: the first frame the map applies to
+
+Versions: 2 (this one) gives "no score" and "size unknown" as NaN; version 1
+sent 0 for both, which hid the detector's zero and negative scores.
 
 Unknown fields are rejected (a new field is a new version). In Python, arrays
 decode to read-only float32 (bool for future_valid): the wire's precision,
@@ -78,9 +83,9 @@ import numpy as np
 
 from replay.arrays import BoolArray, Float32Array
 from replay.maps import MapFileError, RoadMap
-from replay.types import FUTURE_FRAMES, AgentType
+from replay.types import FUTURE_FRAMES, AgentType, Source
 
-WIRE_VERSION: Final = 1
+WIRE_VERSION: Final = 2
 DEFAULT_PREFIX: Final = "hp"
 MAX_MESSAGE_BYTES: Final = 8 * 1024 * 1024
 MAX_MAP_BYTES: Final = 64 * 1024 * 1024
@@ -96,8 +101,7 @@ WireReason = Literal[
 ]
 REASONS: Final[frozenset[str]] = frozenset(get_args(WireReason))
 
-PredSource = Literal["e2e", "plan", "cv"]
-PRED_SOURCES: Final[frozenset[str]] = frozenset(get_args(PredSource))
+_SOURCES: Final = {s.value: s for s in Source}
 
 SceneKind = Literal["obs", "truth", "pred", "map", "alive"]
 
@@ -229,9 +233,14 @@ def _ids(value: object) -> tuple[int, ...]:
 
 
 def _float_array(
-    value: object, where: str, shape: tuple[int, ...], nonnegative: bool = False
+    value: object,
+    where: str,
+    shape: tuple[int, ...],
+    nonnegative: bool = False,
+    nan_ok: bool = False,
 ) -> Float32Array:
-    """A float32 read-only copy of `value` with `shape`, all finite."""
+    """A float32 read-only copy of `value` with `shape`, all finite (or NaN,
+    with `nan_ok`)."""
     if isinstance(value, (bool, str, bytes, dict)) or value is None:
         raise WireError("schema", f"{where}: want a float array, got {type(value).__name__}")
     try:
@@ -241,7 +250,7 @@ def _float_array(
         raise WireError("schema", f"{where}: not a float array ({exc})") from None
     if a.shape != shape:
         raise WireError("shape", f"{where}: shape {a.shape}, want {shape}")
-    _check_finite(a, where)
+    _check_finite(a, where, nan_ok)
     if nonnegative and np.any(a < 0):
         raise WireError("range", f"{where}[{_first(a < 0)}]: negative value")
     a.flags.writeable = False
@@ -253,10 +262,11 @@ def _first(mask: np.ndarray) -> int:
     return int(np.argwhere(mask)[0][0])
 
 
-def _check_finite(a: np.ndarray, where: str) -> None:
-    bad = ~np.isfinite(a)
+def _check_finite(a: np.ndarray, where: str, nan_ok: bool = False) -> None:
+    bad = np.isinf(a) if nan_ok else ~np.isfinite(a)
     if bad.any():
-        raise WireError("non_finite", f"{where}[{_first(bad)}]: NaN or infinite value")
+        what = "infinite" if nan_ok else "NaN or infinite"
+        raise WireError("non_finite", f"{where}[{_first(bad)}]: {what} value")
 
 
 def _bools(value: object, where: str, n: int) -> tuple[bool, ...]:
@@ -320,8 +330,8 @@ class ObsFrame:
         set_(self, "xy_m", _float_array(self.xy_m, "agents.xy", (n, 2)))
         set_(self, "velocity_mps", _float_array(self.velocity_mps, "agents.vxy", (n, 2)))
         set_(self, "yaw_rad", _float_array(self.yaw_rad, "agents.yaw", (n,)))
-        set_(self, "length_m", _float_array(self.length_m, "agents.length", (n,), True))
-        set_(self, "width_m", _float_array(self.width_m, "agents.width", (n,), True))
+        set_(self, "length_m", _float_array(self.length_m, "agents.length", (n,), True, True))
+        set_(self, "width_m", _float_array(self.width_m, "agents.width", (n,), True, True))
         routes = _seq(self.routes, "agents.route", n)
         set_(
             self,
@@ -385,7 +395,7 @@ class PredFrame:
     t_recv_ns: int
     t_pub_ns: int
     ids: tuple[int, ...]
-    sources: tuple[PredSource, ...]
+    sources: tuple[Source, ...]
     mean_xy_m: Float32Array
     std_xy_m: Float32Array
     score: Float32Array
@@ -406,14 +416,15 @@ class PredFrame:
         set_(self, "ids", ids)
         sources = []
         for i, s in enumerate(_seq(self.sources, "agents.source", n)):
-            if _str(s, f"agents.source[{i}]") not in PRED_SOURCES:
+            value = s.value if isinstance(s, Source) else _str(s, f"agents.source[{i}]")
+            if value not in _SOURCES:
                 raise WireError("range", f"agents.source[{i}]: unknown source {s!r}")
-            sources.append(s)
+            sources.append(_SOURCES[value])
         set_(self, "sources", tuple(sources))
         shape = (n, FUTURE_FRAMES, 2)
         set_(self, "mean_xy_m", _float_array(self.mean_xy_m, "agents.mean", shape))
         set_(self, "std_xy_m", _float_array(self.std_xy_m, "agents.std", shape, True))
-        set_(self, "score", _float_array(self.score, "agents.score", (n,)))
+        set_(self, "score", _float_array(self.score, "agents.score", (n,), nan_ok=True))
         set_(self, "switched", _bools(self.switched, "agents.switched", n))
         since = _seq(self.since_frame, "agents.since_frame", n)
         set_(
@@ -515,7 +526,7 @@ def encode_pred(pred: PredFrame, t_pub_ns: int | None = None) -> bytes:
     doc["t_pub_ns"] = pred.t_pub_ns if t_pub_ns is None else _time(t_pub_ns, "t_pub_ns")
     doc["agents"] = {
         "id": list(pred.ids),
-        "source": list(pred.sources),
+        "source": [s.value for s in pred.sources],
         "mean": _array(pred.mean_xy_m, "f4"),
         "std": _array(pred.std_xy_m, "f4"),
         "score": _array(pred.score, "f4"),
