@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
@@ -28,6 +26,7 @@ from typing import Any, Final
 import numpy as np
 
 from replay.arrays import FloatArray
+from replay.files import atomic_write_text
 from replay.geometry import ReferencePath, arc_length_m
 
 MAP_FILE_VERSION: Final = 1
@@ -156,27 +155,6 @@ class RoadMap:
                 raise MapFileError(f"{source}: {where}: duplicate route id {route.route_id!r}")
             routes[route.route_id] = route
         return cls(str(need(doc, "name", "top level")), tuple(boundaries), routes)
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write a file so that a reader never sees it half written (temp file in the
-    same folder, then rename); permissions as a plain open() would give."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
-    try:
-        os.fchmod(fd, 0o666 & ~_umask())
-        with os.fdopen(fd, "w", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def save_map(road_map: RoadMap, path: Path) -> None:

@@ -8,12 +8,13 @@ without executing code (DESIGN.md section 7):
 
 The metadata names the architecture (the LstmConfig), the member count, the
 normalisation, the training data's fingerprint, the validation metrics, the
-seeds and the code version. Writing goes to a temporary file in the target's
-directory, fsync, then os.replace: a reader sees the old file or the complete
-new one, never a partial file. Loading checks the configuration against the
-code's LstmConfig (unknown or missing keys), against an expected config if one
-is given, and the weights against the architecture (missing / unexpected
-tensors, wrong shapes), and raises ModelFileError naming every difference.
+seeds and the code version. Writing is atomic (replay.files: a temporary file
+in the target's folder, fsync, then rename): a reader sees the old file or the
+complete new one, never a partial file. Loading checks the configuration
+against the code's LstmConfig (unknown or missing keys), against an expected
+config if one is given, and the weights against the architecture (missing /
+unexpected tensors, wrong shapes), and raises ModelFileError naming every
+difference.
 
 `write_weights_file` / `read_weights_file` are that file layout for any format
 name (the detectors' files use them too, detectors.features).
@@ -22,9 +23,7 @@ name (the detectors' files use them too, detectors.features).
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields, is_dataclass
 from datetime import datetime, timezone
@@ -38,6 +37,7 @@ import torch
 from predictors.lstm.batch import BatchConfig
 from predictors.lstm.social_lstm import LstmConfig, Normalisation, SocialLstm
 from predictors.lstm.training import TrainingMetrics
+from replay.files import atomic_binary_file
 
 FILE_FORMAT: Final = "hybrid-predict/social-lstm"
 FORMAT_VERSION: Final = 1
@@ -245,26 +245,15 @@ def write_weights_file(
     format_version: int = FORMAT_VERSION,
 ) -> None:
     """Write `state_dict` (as CPU tensors) and `metadata` (as JSON text) to
-    `path` in the layout of the module docstring, atomically: a temporary file
-    in the target's folder, fsynced, then renamed over the target."""
+    `path` in the layout of the module docstring, atomically (replay.files)."""
     payload = {
         "format": file_format,
         "format_version": format_version,
         "metadata_json": _metadata_json(metadata),
         "state_dict": {k: v.detach().cpu().contiguous() for k, v in state_dict.items()},
     }
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            torch.save(payload, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, target)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
+    with atomic_binary_file(path) as handle:
+        torch.save(payload, handle)
 
 
 def read_weights_file(

@@ -54,6 +54,7 @@ from predictors.planning.config import FEATURE_NAMES, CostWeights, PlannerConfig
 from predictors.planning.features import FeatureTerms, feature_terms, lateral_offsets_m
 from predictors.planning.planner import PlanningPredictor
 from replay.arrays import FloatArray
+from replay.files import atomic_write_text
 from replay.samples import sample_fingerprint
 from replay.types import Sample
 
@@ -343,7 +344,7 @@ def save_weights(
         "lateral_std_m": weights.lateral_std_m.tolist(),
         "metadata": _jsonable(dict(metadata or {})),
     }
-    Path(path).write_text(json.dumps(doc, indent=2) + "\n")
+    atomic_write_text(path, json.dumps(doc, indent=2) + "\n")
 
 
 def load_weights(path: Path) -> tuple[CostWeights, dict[str, object]]:

@@ -311,7 +311,7 @@ def json_default(value: Any) -> Any:
 def write_outputs(result: dict[str, Any], out: Path, stem: str) -> list[str]:
     """OUT/STEM.json and OUT/STEM.png, each written under a temporary name and
     renamed; returns their paths."""
-    from replay.maps import atomic_write_text
+    from replay.files import atomic_write_text
 
     json_path, png_path = out / f"{stem}.json", out / f"{stem}.png"
     _write_png(result, png_path)

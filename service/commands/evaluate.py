@@ -95,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
         if not path.is_file():
             raise UserError(f"--tracks {path}: no such file")
 
-    from replay.maps import atomic_write_text
+    from replay.files import atomic_write_text
     from service.commands.replay import file_scene_names
     from service.offline.evaluate import EvaluationError, evaluate, format_table, load_track_scene
 

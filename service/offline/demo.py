@@ -25,7 +25,7 @@ from typing import Any, TextIO
 
 import zenoh
 
-from replay.maps import atomic_write_text
+from replay.files import atomic_write_text
 from replay.stream.wire import status_key
 from service.daemon import percentiles
 from service.zenoh_session import free_port, loopback_config

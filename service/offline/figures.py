@@ -1,18 +1,17 @@
 """The paper's figures as PNG files: the predictor scatter (e2e ADE against plan
 ADE, per sample, validation and test) and, per detector, the same scatter
-coloured by its decision. Each file is written under a temporary name and
-renamed, so a file that exists is complete."""
+coloured by its decision. Each file is written atomically (replay.files), so
+a file that exists is complete."""
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from predictors.prediction import ade_m
+from replay.files import atomic_binary_file
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -25,17 +24,10 @@ GRAY, ORANGE, BLUE = "#8c8c8c", "#f28e2b", "#4e79a7"
 
 
 def save_png(fig: Figure, path: Path) -> None:
-    """Write `fig` as a PNG (110 dpi) under a temporary name in `path`'s folder
-    (made if missing), then rename it to `path`: a file that exists is complete."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write `fig` as a PNG (110 dpi) to `path` atomically (replay.files; the
+    folder made if missing): a file that exists is complete."""
+    with atomic_binary_file(path) as handle:
+        fig.savefig(handle, format="png", dpi=110)
 
 
 def _scatter(
