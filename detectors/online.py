@@ -8,12 +8,12 @@ log p_j. Three detectors use these (j = 1..F):
   are in, switch when log P(xi_{t:t+m} | prediction at t) = sum_{j<=m} log p_j
   falls below tau (m = 5 and m = 30 in the paper; m = F sees the whole future,
   so it is a bound, not a practical detector).
-- `OnlineDetector(statistic="bayes")`, its incremental form (the form the
+- `OnlineDetector(statistic=Statistic.BAYES_INC)`, its incremental form (the form the
   service runs): after every observation the running sum L_j is standardised
   by the mean and std of L_j over good training predictions,
   z_j = (mean_j - L_j) / std_j, and the detector fires at the first j where
   z_j > tau. A decision is available from one step after a prediction on.
-- `OnlineDetector(statistic="cusum")`, *ours*: Page's CUSUM on the per-step
+- `OnlineDetector(statistic=Statistic.CUSUM)`, *ours*: Page's CUSUM on the per-step
   surprise, S_j = max(0, S_{j-1} + g_j - k) with g_j = (mean_j - log p_j) /
   std_j the step's negative log density standardised by its mean and std over
   good training predictions, and k = `cusum_allowance` the drift the statistic
@@ -40,7 +40,7 @@ within the horizon on good training predictions (one rule for all detectors).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Final
+from enum import Enum
 
 import numpy as np
 
@@ -56,7 +56,13 @@ from predictors.prediction import Prediction
 from replay.arrays import BoolArray, FloatArray, IntArray
 from replay.types import FUTURE_FRAMES
 
-STATISTICS: Final = ("bayes", "cusum")
+
+class Statistic(str, Enum):
+    """The online detectors' statistics, spelled as their rows in the tables,
+    the service's `--detector` and the keys of a models folder's detector.json."""
+
+    BAYES_INC = "bayes_inc"
+    CUSUM = "cusum"
 
 
 class BayesWindow:
@@ -85,13 +91,18 @@ class BayesWindow:
 
 @dataclass(frozen=True)
 class OnlineConfig:
-    statistic: str = "cusum"
+    statistic: Statistic = Statistic.CUSUM
     cusum_allowance: float = 1.0
     false_alarm_target: float = FALSE_ALARM_TARGET
 
     def __post_init__(self) -> None:
-        if self.statistic not in STATISTICS:
-            raise ValueError(f"OnlineConfig.statistic must be one of {STATISTICS}")
+        try:
+            object.__setattr__(self, "statistic", Statistic(self.statistic))
+        except ValueError:
+            known = [s.value for s in Statistic]
+            raise ValueError(
+                f"OnlineConfig.statistic must be one of {known}, got {self.statistic!r}"
+            ) from None
         if not self.cusum_allowance >= 0:
             raise ValueError("OnlineConfig.cusum_allowance must be >= 0")
         if not 0 < self.false_alarm_target < 1:
@@ -140,7 +151,7 @@ class OnlineDetector:
 
     def __init__(self, config: OnlineConfig = OnlineConfig()) -> None:
         self.config = config
-        self.name = "bayes_inc" if config.statistic == "bayes" else "cusum"
+        self.name = config.statistic.value
         self.threshold = float("nan")
         # per-step mean / std over good training predictions of the running sum
         # of log densities (bayes) or of the step's log density (cusum)
@@ -205,7 +216,7 @@ class OnlineDetector:
         log_p = at_step.log_density(observed[rows][:, None])[:, 0]
         state.seen[rows] += 1
         state.sum_log_p[rows] += log_p
-        if self.config.statistic == "bayes":
+        if self.config.statistic is Statistic.BAYES_INC:
             state.statistic[rows] = (self.sum_mean[j] - state.sum_log_p[rows]) / self.sum_std[j]
         else:
             surprise = (self.sum_mean[j] - log_p) / self.sum_std[j]
@@ -229,7 +240,7 @@ class OnlineDetector:
     def to_json(self) -> dict[str, object]:
         """The fitted detector as JSON (config, threshold, standardisation)."""
         return {
-            "statistic": self.config.statistic,
+            "statistic": self.config.statistic.value,
             "cusum_allowance": self.config.cusum_allowance,
             "false_alarm_target": self.config.false_alarm_target,
             "threshold": self.threshold,
@@ -244,7 +255,7 @@ class OnlineDetector:
         try:
             detector = cls(
                 OnlineConfig(
-                    str(doc["statistic"]),
+                    Statistic(doc["statistic"]),
                     float(doc["cusum_allowance"]),
                     float(doc["false_alarm_target"]),
                 )
@@ -277,7 +288,8 @@ class OnlineDetector:
     def fit(self, train: DetectorInputs, switch: BoolArray) -> None:
         good = ~np.asarray(switch, dtype=bool)
         log_p = train.e2e.log_density(train.observed_future_xy_m)[good]
-        per_step = np.cumsum(log_p, axis=1) if self.config.statistic == "bayes" else log_p
+        cumulative = self.config.statistic is Statistic.BAYES_INC
+        per_step = np.cumsum(log_p, axis=1) if cumulative else log_p
         self.sum_mean = per_step.mean(axis=0)
         self.sum_std = np.maximum(per_step.std(axis=0), 1e-6)
         peak = self.running_statistic(train).max(axis=1)

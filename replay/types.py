@@ -9,6 +9,7 @@ Validity is an explicit boolean mask, never a magic value.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Final
@@ -40,6 +41,30 @@ class AgentType(str, Enum):
     @property
     def is_vehicle(self) -> bool:
         return self in (AgentType.CAR, AgentType.TRUCK)
+
+
+# The box of an agent whose size is unknown (length, width), metres: what Rerun
+# draws and what the planner assumes for a neighbour's length.
+DEFAULT_BOX_M: Final = {
+    AgentType.CAR: (4.5, 1.8),
+    AgentType.TRUCK: (8.0, 2.5),
+    AgentType.PEDESTRIAN_BICYCLE: (1.2, 0.7),
+    AgentType.PEDESTRIAN: (0.7, 0.7),
+    AgentType.BICYCLE: (1.8, 0.6),
+    AgentType.OTHER: (4.0, 1.8),
+}
+
+
+def boxes_or_default_m(
+    agent_types: Sequence[AgentType], length_m: FloatArray, width_m: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """(N,) lengths and widths with every unknown size (NaN, or 0 in a file
+    without boxes) replaced by its agent type's DEFAULT_BOX_M."""
+    default = np.array([DEFAULT_BOX_M[t] for t in agent_types], dtype=np.float64).reshape(-1, 2)
+    length = np.asarray(length_m, dtype=np.float64)
+    width = np.asarray(width_m, dtype=np.float64)
+    unknown = ~(np.isfinite(length) & np.isfinite(width) & (length > 0) & (width > 0))
+    return np.where(unknown, default[:, 0], length), np.where(unknown, default[:, 1], width)
 
 
 class Source(str, Enum):

@@ -1,4 +1,4 @@
-"""The long-running prediction service on Zenoh (DESIGN.md section 5).
+"""The long-running prediction service on Zenoh.
 
 Threads: Zenoh's callback thread only stamps the receive time and queues the
 raw payload; one worker thread validates, predicts and publishes; a status
@@ -33,7 +33,7 @@ import sys
 import threading
 import time
 from collections import Counter, deque
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Final, TextIO
 
@@ -41,6 +41,7 @@ import msgpack
 import numpy as np
 import zenoh
 
+from detectors.online import Statistic
 from predictors.planning.config import PlannerConfig
 from predictors.planning.planner import PlanningPredictor
 from replay.stream.wire import (
@@ -56,11 +57,13 @@ from replay.stream.wire import (
     scene_of,
     status_key,
 )
+from replay.types import Source
 from service.decision_log import DecisionLog, frame_record
 from service.models import ServiceModels
-from service.pipeline import FrameResult, Pipeline, PolicyConfig
+from service.pipeline import FrameResult, Pipeline, PipelineConfig
+from service.policy import Policy, SwitchingConfig
+from service.stats import LATENCY_WINDOW, LatencyWindow
 
-POLICIES: Final = ("hybrid", "e2e", "plan")
 # The planner as the service runs it: stacks of up to 8 agents (a padded slot
 # costs solver time), stacked from 2 agents on, a tolerance of 1e-4 (a tenth of
 # a millimetre on metres) and at most 20 ms per solve, after which the agent
@@ -68,7 +71,6 @@ POLICIES: Final = ("hybrid", "e2e", "plan")
 SERVICE_PLANNER: Final = PlannerConfig(
     slots=8, stack_min_agents=2, eps=1e-4, max_iter=2000, time_limit_s=0.02
 )
-LATENCY_WINDOW: Final = 2000
 PUBLISH_GRACE_S: Final = 0.002  # between a publication and the planner (_let_the_prediction_leave)
 
 
@@ -83,8 +85,8 @@ class ServeConfig:
     prefix: str = "hp"
     instance: str = field(default_factory=default_instance)
     scenes: str = "*"
-    detector: str = "cusum"
-    policy: str = "hybrid"
+    detector: Statistic = Statistic.CUSUM
+    policy: Policy = Policy.HYBRID
     switch_back_frames: int = 10
     plan_agents: int = 0  # hold this many agents on the planner (latency experiments)
     torch_threads: int = 1  # the model's tensors are small; more threads contend with Zenoh's
@@ -104,8 +106,14 @@ class ServeConfig:
                 f"scenes {self.scenes!r} is not a key expression for scene names "
                 "(e.g. '*', 'roundabout-$*'; '$*' matches part of a name)"
             ) from None
-        if self.policy not in POLICIES:
-            raise ValueError(f"policy must be one of {POLICIES}, got {self.policy!r}")
+        for name, kind in (("detector", Statistic), ("policy", Policy)):
+            try:
+                object.__setattr__(self, name, kind(getattr(self, name)))
+            except ValueError:
+                known = [k.value for k in kind]
+                raise ValueError(
+                    f"{name} must be one of {known}, got {getattr(self, name)!r}"
+                ) from None
         if self.switch_back_frames < 1 or self.status_period_s <= 0:
             raise ValueError("switch_back_frames must be >= 1 and status_period_s > 0")
 
@@ -123,36 +131,6 @@ class ServeConfig:
             raise ValueError(f"{source}: {exc}") from exc
 
 
-def percentiles(values: Any) -> dict[str, float | int | None]:
-    """p50 / p90 / p99 / max / mean and the count of a sample (None when empty)."""
-    a = np.asarray(values, dtype=float)
-    if a.size == 0:
-        return {"p50": None, "p90": None, "p99": None, "max": None, "mean": None, "n": 0}
-    p50, p90, p99 = np.percentile(a, [50, 90, 99])
-    return {
-        "p50": float(p50),
-        "p90": float(p90),
-        "p99": float(p99),
-        "max": float(a.max()),
-        "mean": float(a.mean()),
-        "n": int(a.size),
-    }
-
-
-class LatencyWindow:
-    """The last LATENCY_WINDOW values of each stage, in ms, and their percentiles."""
-
-    def __init__(self) -> None:
-        self._values: dict[str, deque[float]] = {}
-
-    def add(self, stages_ms: dict[str, float]) -> None:
-        for name, value in stages_ms.items():
-            self._values.setdefault(name, deque(maxlen=LATENCY_WINDOW)).append(value)
-
-    def summary(self) -> dict[str, dict[str, float | int | None]]:
-        return {name: percentiles(list(values)) for name, values in self._values.items()}
-
-
 class Service:
     """One instance of the daemon on an open Zenoh session (module docstring)."""
 
@@ -165,23 +143,20 @@ class Service:
         decision_log_path: Path | None = None,
         log: TextIO | None = sys.stderr,
     ) -> None:
-        if config.detector not in models.detectors:
+        if config.detector.value not in models.detectors:
             raise ValueError(
-                f"no fitted {config.detector!r} detector in the models "
+                f"no fitted {config.detector.value!r} detector in the models "
                 f"(have {sorted(models.detectors)})"
             )
         self.session, self.models, self.config, self.rerun = session, models, config, rerun
         self.log = log
-        detector = models.detectors[config.detector]
-        if config.policy != "hybrid":  # never fire (e2e) / always on the planner (plan)
-            detector = _forced(detector, config.policy)
+        detector = models.detectors[config.detector.value]
         self.pipeline = Pipeline(
             models.lstm,
             PlanningPredictor(SERVICE_PLANNER, models.planner.weights),
             detector,
-            PolicyConfig(
-                switch_back_frames=config.switch_back_frames,
-                force_plan_agents=config.plan_agents,
+            PipelineConfig(
+                SwitchingConfig(config.policy, config.switch_back_frames, config.plan_agents)
             ),
         )
         self.decisions = (
@@ -191,8 +166,8 @@ class Service:
                 decision_log_path,
                 {
                     "instance": config.instance,
-                    "policy": config.policy,
-                    "detector": config.detector,
+                    "policy": config.policy.value,
+                    "detector": config.detector.value,
                     "threshold": detector.threshold,
                     "models": models.manifest,
                 },
@@ -238,7 +213,7 @@ class Service:
             thread = threading.Thread(target=target, name=f"hp-{target.__name__}", daemon=True)
             thread.start()
             self._threads.append(thread)
-        self._say(f"serving {p}/{s}/obs as {self.config.instance} ({self.config.policy})")
+        self._say(f"serving {p}/{s}/obs as {self.config.instance} ({self.config.policy.value})")
         return self
 
     def stop(self) -> dict[str, Any]:
@@ -349,7 +324,7 @@ class Service:
                 self.counters["frames_skipped"] += 1
             obs, t_recv = frames[-1]
             t_start = time.time_ns()
-            result = self.pipeline.predict(obs, self.pipeline.observe(obs), t_recv)
+            result = self.pipeline.predict(obs, self.pipeline.observe(obs))
             self._publish(obs, result, t_recv, t_start)
             self._let_the_prediction_leave()
             started = time.perf_counter()
@@ -418,22 +393,26 @@ class Service:
         stages = {"queue": (t_start - t_recv) / 1e6, **result.stages_ms}
         t_pub = time.time_ns()
         stages["service"] = (t_pub - t_recv) / 1e6
-        pred = replace(result.pred, stages_ms=stages)
-        pub.put(encode_pred(pred, t_pub))
+        pred = result.pred_frame(t_recv, t_pub, stages)
+        pub.put(encode_pred(pred))
         self.counters["frames_predicted"] += 1
         self.counters.update(result.counters)
         self.latency.add(stages | {"send_to_publish": max(t_pub - obs.t_send_ns, 0) / 1e6})
         for sw in result.switches:
-            self.counters["switches_to_" + sw.to_source] += 1
-            if sw.to_source == "plan":
+            self.counters["switches_to_" + sw.to_source.value] += 1
+            if sw.to_source is Source.PLAN:
                 self.detector_steps.append(sw.detector_steps)
-        self.sources_now[obs.scene] = Counter(result.pred.sources)
+        self.sources_now[obs.scene] = Counter(s.value for s in result.sources)
         self._last_pred, self._last_pub_ns = pred, t_pub
 
     def _record(self, obs: ObsFrame, result: FrameResult, pred: Any, t_pub: int) -> None:
         events = tuple(
-            f"agent {s.agent_id} -> {s.to_source} (score {s.score:.2f}"
-            + (f", {s.detector_steps} obs after the prediction)" if s.to_source == "plan" else ")")
+            f"agent {s.agent_id} -> {s.to_source.value} (score {s.score:.2f}"
+            + (
+                f", {s.detector_steps} obs after the prediction)"
+                if s.to_source is Source.PLAN
+                else ")"
+            )
             for s in result.switches
         )
         if self.rerun is not None:
@@ -444,7 +423,7 @@ class Service:
     def _log_rerun(self, obs: ObsFrame, result: FrameResult, events: tuple[str, ...]) -> None:
         from service.rerun_log import FrameLog
 
-        tracks, rows = result.tracks, result.rows
+        tracks, rows = result.tracks, result.slots
         history = np.where(tracks.history_valid[rows][..., None], tracks.history_xy_m[rows], np.nan)
         truth = self._truth.get((obs.scene, obs.frame))
         truth_xy = None
@@ -469,12 +448,12 @@ class Service:
                 length_m=obs.length_m.astype(np.float64),
                 width_m=obs.width_m.astype(np.float64),
                 history_xy_m=history,
-                source=tuple(result.pred.sources),
+                source=tuple(s.value for s in result.sources),
                 e2e_mean_xy_m=result.e2e_mean_xy_m,
                 e2e_std_xy_m=result.e2e_std_xy_m,
                 plan_mean_xy_m=result.plan_mean_xy_m,
                 plan_std_xy_m=result.plan_std_xy_m,
-                score=np.where(result.pred.score > 0, result.pred.score, np.nan),
+                score=result.score,
                 switch_events=events,
                 stages_ms=dict(result.stages_ms),
                 truth_xy_m=truth_xy,
@@ -533,13 +512,3 @@ class Service:
     def _say(self, text: str) -> None:
         if self.log is not None:
             print(f"serve: {text}", file=self.log, flush=True)
-
-
-def _forced(detector: Any, policy: str) -> Any:
-    """A copy of the detector whose threshold makes the policy fixed: +inf never
-    fires (e2e only), -inf always fires (the planner for every agent it can)."""
-    import copy
-
-    forced = copy.copy(detector)
-    forced.threshold = float("inf") if policy == "e2e" else float("-inf")
-    return forced

@@ -2,17 +2,19 @@
 
 A file of concatenated msgpack maps (read them with `read_decision_log`):
 
-    {"kind": "header", "v": 1, "instance", "policy", "detector", "threshold",
+    {"kind": "header", "v": 2, "instance", "policy", "detector", "threshold",
      "models": manifest}
     {"kind": "frame", "scene", "frame", "t_data_ms", "t_send_ns", "t_recv_ns",
-     "t_pub_ns", "ids": [int], "source": [str], "score": f4 (N,),
+     "t_pub_ns", "ids": [int], "source": [str], "score": f4 (N,) (NaN: none),
      "since_frame": [int], "mean": f4 (N, 30, 2) the published means,
      "e2e_ids": [int], "e2e_mean": f4 (M, 30, 2) the e2e means of agents that
      were published from another source (so e2e-only numbers can be computed),
      "switches": [[agent, to_source, score, detector_steps]], "stages_ms": {..}}
     {"kind": "end", "frames": int, "counters": {..}}
 
-Arrays are raw little-endian float32 bytes with their shape (as on the wire).
+Arrays are the wire's array maps (replay.stream.wire.encode_array: dtype,
+shape and raw little-endian bytes), read back with `decode_array`. Version 1
+logs (arrays without a dtype, 0 for "no score") are refused with their version.
 The file is written as PATH.part, flushed at least every `flush_every_s`, and
 renamed to PATH by `close()` after the end record: a PATH that exists is
 complete; a crash leaves PATH.part, readable up to its last whole record.
@@ -29,20 +31,14 @@ from typing import TYPE_CHECKING, Any, BinaryIO, Final
 import msgpack
 import numpy as np
 
+from replay.stream.wire import encode_array
+from replay.types import Source
+
 if TYPE_CHECKING:
     from replay.stream.wire import ObsFrame, PredFrame
     from service.pipeline import FrameResult
 
-LOG_VERSION: Final = 1
-
-
-def pack_array(a: np.ndarray) -> dict[str, Any]:
-    arr = np.ascontiguousarray(a, dtype="<f4")
-    return {"shape": list(arr.shape), "data": arr.tobytes()}
-
-
-def unpack_array(doc: dict[str, Any]) -> np.ndarray:
-    return np.frombuffer(doc["data"], dtype="<f4").reshape(doc["shape"])
+LOG_VERSION: Final = 2  # 2: arrays as the wire's array maps, NaN score where none
 
 
 def frame_record(
@@ -50,7 +46,7 @@ def frame_record(
 ) -> dict[str, Any]:
     """The frame record (module docstring) of one processed frame: `pred` is the
     message as published (its stages_ms complete), `t_pub_ns` its publish time."""
-    other = np.array([src != "e2e" for src in pred.sources], dtype=bool)
+    other = np.array([src is not Source.E2E for src in pred.sources], dtype=bool)
     other &= np.isfinite(result.e2e_mean_xy_m[:, 0, 0])
     return {
         "scene": obs.scene,
@@ -60,13 +56,15 @@ def frame_record(
         "t_recv_ns": pred.t_recv_ns,
         "t_pub_ns": t_pub_ns,
         "ids": list(obs.ids),
-        "source": list(pred.sources),
-        "score": pack_array(pred.score),
+        "source": [s.value for s in pred.sources],
+        "score": encode_array(pred.score),
         "since_frame": list(pred.since_frame),
-        "mean": pack_array(pred.mean_xy_m),
+        "mean": encode_array(pred.mean_xy_m),
         "e2e_ids": [obs.ids[i] for i in np.flatnonzero(other)],
-        "e2e_mean": pack_array(result.e2e_mean_xy_m[other]),
-        "switches": [[s.agent_id, s.to_source, s.score, s.detector_steps] for s in result.switches],
+        "e2e_mean": encode_array(result.e2e_mean_xy_m[other]),
+        "switches": [
+            [s.agent_id, s.to_source.value, s.score, s.detector_steps] for s in result.switches
+        ],
         "stages_ms": dict(pred.stages_ms),
     }
 

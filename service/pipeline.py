@@ -1,23 +1,15 @@
-"""One frame of one scene through the service (DESIGN.md section 5), no I/O:
+"""One frame of one scene through the service, no I/O:
 
     track store -> online detector update with the new observation -> one
     batched LSTM pass (Kalman cv prediction for agents without a full history
-    or a route) -> switching policy -> the prediction message (agents on the
-    planner from their latest plan) -> [published] -> planner (one stacked cvxpy
-    solve) for the agents that have just switched and the stalest plans.
+    or a route) -> switching policy (service.policy) -> the prediction message
+    (agents on the planner from their latest plan) -> [published] -> planner
+    (one stacked cvxpy solve) for the agents that have just switched and the
+    stalest plans.
 
 Planning after publication keeps every solve off the frame's latency: an agent
 that switches is published from its e2e prediction in the switching frame and
 from the planner from the next frame on (100 ms later at 10 Hz).
-
-Switching policy: an agent starts on e2e (cv until it has a full history).
-It switches to the planner when the online detector's alarm over its
-outstanding e2e predictions crosses the threshold. It switches back once the
-e2e predictions made *after* the switch have stayed under the threshold for
-`switch_back_frames` consecutive frames (the LSTM has regained likelihood);
-predictions made before the switch keep failing until they leave the horizon,
-so they cannot hold an agent on the planner; likewise, back on e2e, only the
-predictions made since the switch back can send it to the planner again.
 
 The planner's neighbours are the other agents' e2e predictions of this very
 frame (the paper predicts them iteratively with simpler models offline; the
@@ -37,22 +29,21 @@ import numpy as np
 from detectors.online import OnlineDetector, OnlineState
 from predictors.lstm.batch import batch_from_scene
 from predictors.lstm.social_lstm import SocialLstm
-from predictors.planning.features import PlanRequest, frenet_state, stop_to_respect
-from predictors.planning.planner import PlanningPredictor
-from predictors.planning.scene import corridor_ahead
+from predictors.planning.features import PlanRequest
+from predictors.planning.planner import MIN_STD_M, PlanningPredictor
+from predictors.planning.scene import track_requests
 from predictors.prediction import Prediction
-from replay.arrays import FloatArray
+from replay.arrays import BoolArray, FloatArray, IntArray
 from replay.geometry import ReferencePath
 from replay.maps import RoadMap
 from replay.path_bank import PathBank
 from replay.stream.wire import ObsFrame, PredFrame
-from replay.types import FUTURE_FRAMES
+from replay.types import FUTURE_FRAMES, Source, boxes_or_default_m
+from service.policy import Switch, SwitchingConfig, SwitchingPolicy, SwitchingState, rows_of
 from service.tracks import SceneTracks, TrackConfig, TrackStore
 
-SWITCH_BACK_FRAMES: Final = 10
 REPLAN_EVERY_FRAMES: Final = 5
 MAX_REPLANS_PER_FRAME: Final = 2
-PLAN_REACH_M: Final = 30.0  # plus 3 s at the agent's speed: neighbours beyond cannot matter
 
 
 class _Stages:
@@ -69,56 +60,63 @@ class _Stages:
 
 
 @dataclass(frozen=True)
-class PolicyConfig:
-    """switch_back_frames: frames the post-switch e2e predictions must stay under
-    the threshold before an agent returns to e2e. replan_every_frames: an agent
+class PipelineConfig:
+    """switching: the switching policy's settings. replan_every_frames: an agent
     on the planner is re-planned at its switch and then every this many frames;
     in between its last plan is published advanced in time (its first steps
     dropped, the end extended at its final velocity), which bounds the solver's
     share of a frame (planners re-plan at a few hertz for the same reason). An
     agent that has just switched is always planned; refreshes of older plans are
     limited to max_replans_per_frame per frame, the stalest first, so that a
-    backlog (frames skipped under load) cannot make every frame re-plan everyone.
-    force_plan_agents: keep this many agents (lowest ids with a full history and
-    a route) on the planner whatever the detector says (latency experiments)."""
+    backlog (frames skipped under load) cannot make every frame re-plan everyone."""
 
-    switch_back_frames: int = SWITCH_BACK_FRAMES
+    switching: SwitchingConfig = field(default_factory=SwitchingConfig)
     replan_every_frames: int = REPLAN_EVERY_FRAMES
     max_replans_per_frame: int = MAX_REPLANS_PER_FRAME
-    force_plan_agents: int = 0
     track: TrackConfig = field(default_factory=TrackConfig)
 
     def __post_init__(self) -> None:
-        if self.switch_back_frames < 1 or self.replan_every_frames < 1:
-            raise ValueError("switch_back_frames and replan_every_frames must be >= 1")
-        if self.max_replans_per_frame < 0 or self.force_plan_agents < 0:
-            raise ValueError("max_replans_per_frame and force_plan_agents must be >= 0")
+        if self.replan_every_frames < 1:
+            raise ValueError(f"replan_every_frames must be >= 1, got {self.replan_every_frames}")
+        if self.max_replans_per_frame < 0:
+            raise ValueError(
+                f"max_replans_per_frame must be >= 0, got {self.max_replans_per_frame}"
+            )
 
 
-@dataclass
-class AgentPolicy:
-    """One agent's switching state."""
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """An agent's plan made at `made_frame`: mean and std (F, 2) world metres."""
 
-    source: str = "cv"
-    since_frame: int = 0
-    regained_frames: int = 0
-    detector_steps: int = 0  # observations after the prediction that fired
+    made_frame: int
+    mean_xy_m: FloatArray
+    std_xy_m: FloatArray
+
+    def as_of(self, frame: int) -> tuple[FloatArray, FloatArray]:
+        """The plan at a later frame: its first steps dropped, the mean extended
+        at its last velocity, the std holding its last value."""
+        steps = min(frame - self.made_frame, len(self.mean_xy_m) - 1)
+        if steps <= 0:
+            return self.mean_xy_m, self.std_xy_m
+        ahead = np.arange(1, steps + 1)[:, None]
+        velocity = self.mean_xy_m[-1] - self.mean_xy_m[-2]
+        mean = np.concatenate([self.mean_xy_m[steps:], self.mean_xy_m[-1] + velocity * ahead])
+        std = np.concatenate([self.std_xy_m[steps:], np.repeat(self.std_xy_m[-1:], steps, 0)])
+        return mean, std
 
 
 @dataclass(frozen=True, eq=False)
 class PendingPlans:
-    """What a predicted frame leaves for the planner: the frame, slots of its
-    agents, the rows due for a plan, and the frame's ids, paths, positions and
-    predictions (the planned agents' neighbours)."""
+    """What a predicted frame leaves for the planner: the frame, the rows (of
+    its N agents) due for a plan, and the frame's agents: slots in the tracks,
+    ids, positions and predictions (the planned agents' neighbours)."""
 
     frame: int
-    rows: np.ndarray
-    due: np.ndarray
-    ids: np.ndarray
-    paths: list[ReferencePath | None]
+    due: IntArray
+    slots: IntArray
+    ids: IntArray
     xy_m: FloatArray
-    e2e_mean_xy_m: FloatArray
-    cv: Prediction
+    predicted_xy_m: FloatArray  # (N, F, 2): e2e where there is one, else cv
 
 
 @dataclass(eq=False)
@@ -129,23 +127,11 @@ class SceneState:
     road_map: RoadMap | None = None
     tracks: SceneTracks = field(default_factory=SceneTracks)
     detector: OnlineState = field(default_factory=OnlineState)
-    policies: dict[int, AgentPolicy] = field(default_factory=dict)
-    plans: dict[int, tuple[int, FloatArray, FloatArray]] = field(default_factory=dict)
+    switching: SwitchingState = field(default_factory=SwitchingState)
+    plans: dict[int, Plan] = field(default_factory=dict)
     path_s_m: dict[int, tuple[str, float]] = field(default_factory=dict)  # id -> (route, s)
     pending: PendingPlans | None = None
     last_frame: int = -1
-
-
-@dataclass(frozen=True, eq=False)
-class Switch:
-    """An agent changing source at a frame; detector_steps: how many observations
-    after the failing prediction the detector fired (0 for a switch back)."""
-
-    agent_id: int
-    frame: int
-    to_source: str
-    score: float
-    detector_steps: int
 
 
 @dataclass(frozen=True, eq=False)
@@ -153,27 +139,58 @@ class Observation:
     """A frame observed: slots (N,) of its agents in the scene's tracks, the
     stage clock and the counters so far."""
 
-    slots: np.ndarray
+    slots: IntArray
     clock: _Stages
     counters: Counter[str]
 
 
 @dataclass(frozen=True, eq=False)
 class FrameResult:
-    """What one frame produced: the prediction message (t_pub_ns still 0), the
-    e2e and planner predictions by agent row (NaN rows where none), the scene's
-    tracks after the frame, switches and per-stage times."""
+    """What one frame produced for its N agents: the published choice (sources,
+    mean and std (N, F, 2), the detector's alarm (N,) with NaN where none,
+    on_plan (N,) published from a plan, since_frame), the e2e and planner
+    predictions (NaN rows where none), the scene's tracks after the frame with
+    each agent's slot (N,), switches, per-stage times and counters."""
 
-    pred: PredFrame
+    scene: str
+    frame: int
+    t_send_ns: int
+    ids: tuple[int, ...]
+    sources: tuple[Source, ...]
+    mean_xy_m: FloatArray
+    std_xy_m: FloatArray
+    score: FloatArray
+    on_plan: BoolArray
+    since_frame: tuple[int, ...]
     e2e_mean_xy_m: FloatArray
     e2e_std_xy_m: FloatArray
     plan_mean_xy_m: FloatArray
     plan_std_xy_m: FloatArray
     tracks: SceneTracks
-    rows: np.ndarray  # (N,) slot of each predicted agent in `tracks`
+    slots: IntArray
     switches: tuple[Switch, ...]
     stages_ms: dict[str, float]
     counters: Counter[str]
+
+    def pred_frame(
+        self, t_recv_ns: int = 0, t_pub_ns: int = 0, stages_ms: dict[str, float] | None = None
+    ) -> PredFrame:
+        """The prediction message (built and validated once, at publication)."""
+        return PredFrame(
+            scene=self.scene,
+            frame=self.frame,
+            t_send_ns=self.t_send_ns,
+            t_recv_ns=t_recv_ns,
+            t_pub_ns=t_pub_ns,
+            ids=self.ids,
+            sources=self.sources,
+            mean_xy_m=self.mean_xy_m.astype(np.float32),
+            std_xy_m=self.std_xy_m.astype(np.float32),
+            score=self.score.astype(np.float32),
+            switched=tuple(bool(v) for v in self.on_plan),
+            since_frame=self.since_frame,
+            stages_ms=self.stages_ms if stages_ms is None else stages_ms,
+        )
 
 
 class Pipeline:
@@ -184,11 +201,12 @@ class Pipeline:
         lstm: SocialLstm,
         planner: PlanningPredictor,
         detector: OnlineDetector,
-        config: PolicyConfig = PolicyConfig(),
+        config: PipelineConfig = PipelineConfig(),
     ) -> None:
         self.lstm = lstm
         self.planner = planner
         self.detector = detector
+        self.policy = SwitchingPolicy(detector, config.switching)
         self.config = config
         self.track_store = TrackStore(config.track)
         self.scenes: dict[str, SceneState] = {}
@@ -217,11 +235,11 @@ class Pipeline:
         state.paths = road_map.reference_paths()
         state.bank = PathBank(list(state.paths.values())) if state.paths else None
 
-    def process(self, obs: ObsFrame, t_recv_ns: int) -> FrameResult:
+    def process(self, obs: ObsFrame) -> FrameResult:
         """Observe, predict and then plan one frame (its frame id later than the
         scene's last: the caller checks order and that the scene is known). The
         daemon runs the three steps itself, publishing between predict and plan."""
-        result = self.predict(obs, self.observe(obs), t_recv_ns)
+        result = self.predict(obs, self.observe(obs))
         result.counters.update(self.plan_pending(obs.scene))
         return result
 
@@ -245,20 +263,17 @@ class Pipeline:
         )
         counters["agents_reused"] += len(update.reused)
         gone = set(update.dropped) | set(update.reused)
+        self.policy.forget(scene.switching, gone)
         for agent in gone:
-            scene.policies.pop(agent, None)
             scene.plans.pop(agent, None)
             scene.path_s_m.pop(agent, None)
         if gone:
             scene.detector = scene.detector.keep(~np.isin(scene.detector.owner, list(gone)))
-        for agent, new in zip(ids.tolist(), update.new.tolist()):
-            if new:
-                scene.policies[agent] = AgentPolicy(since_frame=obs.frame)
         clock.lap("tracks")
 
         # Detector: the new observation of every agent, to its outstanding predictions.
         det = scene.detector
-        row_of = _rows_of(ids, det.owner)
+        row_of = rows_of(ids, det.owner)
         present = row_of >= 0
         observed = xy[np.maximum(row_of, 0)] if len(det) else np.zeros((0, 2))
         scene.detector = self.detector.update(det, observed, obs.frame, present)
@@ -266,170 +281,129 @@ class Pipeline:
         clock.lap("detector")
         return Observation(update.slots, clock, counters)
 
-    def predict(self, obs: ObsFrame, observation: Observation, t_recv_ns: int) -> FrameResult:
+    def predict(self, obs: ObsFrame, observation: Observation) -> FrameResult:
         """Predict every agent of the frame just observed (module docstring)."""
         scene = self.scenes[obs.scene]
-        clock, counters = observation.clock, observation.counters
+        clock = observation.clock
         ids = np.asarray(obs.ids, dtype=np.int64)
-        xy = obs.xy_m.astype(np.float64)
-        det = scene.detector
-
-        # One batched LSTM pass over every agent with a full history and a path.
-        tracks = scene.tracks
-        rows = observation.slots
-        paths = [scene.paths.get(r) if r is not None else None for r in tracks.routes]
-        n = len(ids)
-        e2e_mean = np.full((n, FUTURE_FRAMES, 2), np.nan)
-        e2e_std = np.full((n, FUTURE_FRAMES, 2), np.nan)
-        full = tracks.history_valid[rows].all(axis=1) & np.array(
-            [paths[k] is not None for k in rows], dtype=bool
-        )
-        targets = rows[full]
-        if len(targets):
-            # Last frame's arc length on the same route as a hint: the projection
-            # then searches a window around it, not the whole path.
-            hints = np.full(len(tracks), np.nan)
-            for k, agent, route in zip(rows.tolist(), ids.tolist(), obs.routes):
-                known = scene.path_s_m.get(agent)
-                if known is not None and known[0] == route:
-                    hints[k] = known[1]
-            batch, _ = batch_from_scene(
-                tracks.history_xy_m,
-                tracks.history_valid,
-                paths,
-                self.lstm.config.inputs,
-                targets,
-                hints,
-                scene.bank,
-            )
-            for agent, k, s_m in zip(ids[full].tolist(), targets.tolist(), batch.path_s_m):
-                scene.path_s_m[agent] = (str(tracks.routes[k]), float(s_m))
-            pred = self.lstm.predict(batch)
-            e2e_mean[full], e2e_std[full] = pred.mean_xy_m, pred.std_xy_m
-            det = self.detector.add(det, pred, obs.frame, ids[full])
+        slots = observation.slots
+        e2e, full = self._lstm(scene, obs, ids, slots)
         clock.lap("lstm")
-        cv = self.track_store.kalman.predict(tracks.kalman.select(rows))
-        scene.detector = det
-
-        score, switches = self._switch(scene, ids, full, obs.frame)
-        if self.config.force_plan_agents:
-            self._force_plan(scene, ids, full, obs.frame)
+        cv = self.track_store.kalman.predict(scene.tracks.kalman.select(slots))
+        score, switches = self.policy.update(scene.switching, ids, full, obs.frame, scene.detector)
         clock.lap("policy")
-
-        # The latest plans, advanced to now. New and stale plans are solved after
-        # this frame is published (plan_pending): no solve ever delays a frame, and
-        # an agent that has just switched is published from the planner one frame
-        # later (its e2e prediction until then).
-        sources = [scene.policies[a].source for a in ids.tolist()]
-        plan_mean = np.full((n, FUTURE_FRAMES, 2), np.nan)
-        plan_std = np.full((n, FUTURE_FRAMES, 2), np.nan)
-        on_plan = np.zeros(n, dtype=bool)
-        fresh, refresh = [], []
-        for i, source in enumerate(sources):
-            if source != "plan":
-                continue
-            agent = int(ids[i])
-            cached = scene.plans.get(agent)
-            if cached is None or cached[0] < scene.policies[agent].since_frame:
-                fresh.append(i)
-                continue
-            age = obs.frame - cached[0]
-            if age >= self.config.replan_every_frames:
-                refresh.append((age, i))
-            plan_mean[i] = _advanced(cached[1], age)
-            plan_std[i] = _advanced(cached[2], age, hold=True)
-            on_plan[i] = True
-        refresh.sort(reverse=True)
-        due = fresh + [i for _, i in refresh[: self.config.max_replans_per_frame]]
-        scene.pending = (
-            PendingPlans(obs.frame, rows, np.array(due), ids, paths, xy, e2e_mean, cv)
-            if due
-            else None
-        )
-        for agent in [a for a in scene.plans if scene.policies.get(a, _E2E).source != "plan"]:
-            del scene.plans[agent]
+        sources = scene.switching.sources(ids)
+        plan_mean, plan_std, on_plan = self._latest_plans(scene, obs, ids, slots, sources, e2e, cv)
         published = tuple(
-            "plan" if on_plan[i] else ("e2e" if s == "plan" else s) for i, s in enumerate(sources)
+            Source.PLAN if on_plan[i] else (Source.E2E if s is Source.PLAN else s)
+            for i, s in enumerate(sources)
         )
-        mean = np.where(on_plan[:, None, None], plan_mean, e2e_mean)
-        std = np.where(on_plan[:, None, None], plan_std, e2e_std)
-        use_cv = np.array([s == "cv" for s in published], dtype=bool)
-        mean[use_cv], std[use_cv] = cv.mean_xy_m[use_cv], cv.std_xy_m[use_cv]
+        use_cv = np.array([s is Source.CV for s in published], dtype=bool)[:, None, None]
+        use_plan = on_plan[:, None, None]
+        mean = np.where(use_cv, cv.mean_xy_m, np.where(use_plan, plan_mean, e2e.mean_xy_m))
+        std = np.where(use_cv, cv.std_xy_m, np.where(use_plan, plan_std, e2e.std_xy_m))
         clock.lap("plans")
-        pred_frame = PredFrame(
+        return FrameResult(
             scene=obs.scene,
             frame=obs.frame,
             t_send_ns=obs.t_send_ns,
-            t_recv_ns=t_recv_ns,
-            t_pub_ns=0,
             ids=obs.ids,
-            sources=published,  # type: ignore[arg-type]
+            sources=published,
             mean_xy_m=mean,
             std_xy_m=std,
-            score=np.nan_to_num(score, nan=0.0, neginf=0.0),
-            switched=tuple(bool(v) for v in on_plan),
-            since_frame=tuple(scene.policies[a].since_frame for a in ids.tolist()),
+            score=score,
+            on_plan=on_plan,
+            since_frame=scene.switching.since_frames(ids),
+            e2e_mean_xy_m=e2e.mean_xy_m,
+            e2e_std_xy_m=e2e.std_xy_m,
+            plan_mean_xy_m=plan_mean,
+            plan_std_xy_m=plan_std,
+            tracks=scene.tracks,
+            slots=slots,
+            switches=tuple(switches),
             stages_ms=clock.stages_ms,
-        )
-        return FrameResult(
-            pred_frame,
-            e2e_mean,
-            e2e_std,
-            plan_mean,
-            plan_std,
-            tracks,
-            rows,
-            tuple(switches),
-            clock.stages_ms,
-            counters,
+            counters=observation.counters,
         )
 
-    def _switch(
-        self, scene: SceneState, ids: np.ndarray, full: np.ndarray, frame: int
-    ) -> tuple[FloatArray, list[Switch]]:
-        """The switching policy (module docstring) for the frame's agents: each
-        one's alarm (its score, NaN where none) and the switches it made."""
-        det = scene.detector
-        switches: list[Switch] = []
-        policies = []
-        for i, agent in enumerate(ids.tolist()):
-            policy = scene.policies.setdefault(agent, AgentPolicy(since_frame=frame))
-            if not full[i]:
-                if policy.source != "cv":
-                    policy.source, policy.since_frame = "cv", frame
-            elif policy.source == "cv":
-                policy.source, policy.since_frame = "e2e", frame
-            policies.append(policy)
-        # Each agent's alarm: the largest statistic over its predictions made since
-        # its current source was chosen (those made before a switch have had their
-        # say: no flapping on old evidence).
-        since = np.array([p.since_frame for p in policies], dtype=np.int64)
-        row = _rows_of(ids, det.owner)
-        safe = np.maximum(row, 0)
-        current = (row >= 0) & np.isfinite(det.statistic) & (det.made_frame >= since[safe])
-        current &= full[safe]
-        alarms = np.full(len(ids), -np.inf)
-        np.maximum.at(alarms, row[current], det.statistic[current])
-        counted = np.zeros(len(ids), dtype=bool)
-        counted[row[current]] = True
-        score = np.where(counted, alarms, np.nan)
-        for i, policy in enumerate(policies):
-            if not full[i]:
+    def _lstm(
+        self, scene: SceneState, obs: ObsFrame, ids: IntArray, slots: IntArray
+    ) -> tuple[_Rows, BoolArray]:
+        """One batched LSTM pass over every agent with a full history and a path
+        (full (N,)); its predictions join the detector's outstanding ones."""
+        tracks = scene.tracks
+        paths = [scene.paths.get(r) if r is not None else None for r in tracks.routes]
+        e2e = _Rows.empty(len(ids))
+        full = tracks.history_valid[slots].all(axis=1) & np.array(
+            [paths[k] is not None for k in slots], dtype=bool
+        )
+        targets = slots[full]
+        if not len(targets):
+            return e2e, full
+        # Last frame's arc length on the same route as a hint: the projection
+        # then searches a window around it, not the whole path.
+        hints = np.full(len(tracks), np.nan)
+        for k, agent, route in zip(slots.tolist(), ids.tolist(), obs.routes):
+            known = scene.path_s_m.get(agent)
+            if known is not None and known[0] == route:
+                hints[k] = known[1]
+        batch, _ = batch_from_scene(
+            tracks.history_xy_m,
+            tracks.history_valid,
+            paths,
+            self.lstm.config.inputs,
+            targets,
+            hints,
+            scene.bank,
+        )
+        for agent, k, s_m in zip(ids[full].tolist(), targets.tolist(), batch.path_s_m):
+            scene.path_s_m[agent] = (str(tracks.routes[k]), float(s_m))
+        pred = self.lstm.predict(batch)
+        e2e.mean_xy_m[full], e2e.std_xy_m[full] = pred.mean_xy_m, pred.std_xy_m
+        scene.detector = self.detector.add(scene.detector, pred, obs.frame, ids[full])
+        return e2e, full
+
+    def _latest_plans(
+        self,
+        scene: SceneState,
+        obs: ObsFrame,
+        ids: IntArray,
+        slots: IntArray,
+        sources: tuple[Source, ...],
+        e2e: _Rows,
+        cv: Prediction,
+    ) -> tuple[FloatArray, FloatArray, BoolArray]:
+        """The latest plans of the agents on the planner, advanced to now (NaN
+        rows where none), and which agents have one (N,). New and stale plans
+        are left pending, solved after this frame is published (plan_pending):
+        no solve ever delays a frame, and an agent that has just switched is
+        published from the planner one frame later (its e2e prediction until then)."""
+        latest = _Rows.empty(len(ids))
+        on_plan = np.zeros(len(ids), dtype=bool)
+        fresh, refresh = [], []
+        for i, source in enumerate(sources):
+            if source is not Source.PLAN:
                 continue
-            agent, alarm = int(ids[i]), float(alarms[i])
-            if policy.source == "e2e" and self.detector.fires(alarm):
-                mine = np.flatnonzero(current & (row == i))
-                firing = mine[np.argmax(det.statistic[mine])]
-                policy.source, policy.since_frame, policy.regained_frames = "plan", frame, 0
-                policy.detector_steps = int(det.seen[firing])
-                switches.append(Switch(agent, frame, "plan", alarm, policy.detector_steps))
-            elif policy.source == "plan":
-                regained = counted[i] and not self.detector.fires(alarm)
-                policy.regained_frames = policy.regained_frames + 1 if regained else 0
-                if policy.regained_frames >= self.config.switch_back_frames:
-                    policy.source, policy.since_frame = "e2e", frame
-                    switches.append(Switch(agent, frame, "e2e", alarm, 0))
-        return score, switches
+            agent = int(ids[i])
+            plan = scene.plans.get(agent)
+            if plan is None or plan.made_frame < scene.switching.agents[agent].since_frame:
+                fresh.append(i)
+                continue
+            age = obs.frame - plan.made_frame
+            if age >= self.config.replan_every_frames:
+                refresh.append((age, i))
+            latest.mean_xy_m[i], latest.std_xy_m[i] = plan.as_of(obs.frame)
+            on_plan[i] = True
+        refresh.sort(reverse=True)
+        due = fresh + [i for _, i in refresh[: self.config.max_replans_per_frame]]
+        scene.pending = None
+        if due:
+            xy_m = obs.xy_m.astype(np.float64)
+            predicted = np.where(np.isnan(e2e.mean_xy_m), cv.mean_xy_m, e2e.mean_xy_m)
+            scene.pending = PendingPlans(obs.frame, np.array(due), slots, ids, xy_m, predicted)
+        agents = scene.switching.agents
+        for agent in [a for a in scene.plans if a not in agents or agents[a].source != Source.PLAN]:
+            del scene.plans[agent]
+        return latest.mean_xy_m, latest.std_xy_m, on_plan
 
     def plan_pending(self, scene_name: str) -> Counter[str]:
         """Solve the plans the scene's last predicted frame left due (new
@@ -441,93 +415,38 @@ class Pipeline:
         if scene is None or pending is None:
             return counters
         scene.pending = None
-        requests = self._plan_requests(
-            scene,
-            pending.rows,
-            pending.due,
-            pending.paths,
-            pending.xy_m,
-            pending.e2e_mean_xy_m,
-            pending.cv,
+        tracks = scene.tracks
+        slots = pending.slots
+        planned = slots[pending.due]
+        paths = [scene.paths[str(tracks.routes[k])] for k in planned]  # on the planner: a path
+        lengths, _ = boxes_or_default_m(
+            [tracks.agent_types[k] for k in slots], tracks.length_m[slots], tracks.width_m[slots]
+        )
+        requests = track_requests(
+            paths,
+            tracks.history_xy_m[planned],
+            tracks.history_valid[planned],
+            lengths[pending.due],
+            np.concatenate([pending.xy_m[:, None], pending.predicted_xy_m], axis=1),
+            lengths,
+            pending.due.tolist(),
+            self.planner.config,
         )
         plan = self.planner.plan(requests)
         for i, mean, std in zip(pending.due.tolist(), plan.mean_xy_m, plan.std_xy_m):
-            scene.plans[int(pending.ids[i])] = (pending.frame, mean, np.maximum(std, 1e-3))
+            scene.plans[int(pending.ids[i])] = Plan(pending.frame, mean, np.maximum(std, MIN_STD_M))
         counters["plans_solved"] += len(requests)
         counters["plan_fallbacks"] += sum(s.value != "optimal" for s in plan.status)
         return counters
 
-    def _force_plan(self, scene: SceneState, ids: np.ndarray, full: np.ndarray, frame: int) -> None:
-        """Hold the lowest-id agents with a full history and a route on the planner."""
-        eligible = sorted(int(a) for a in ids[full])
-        for agent in eligible[: self.config.force_plan_agents]:
-            policy = scene.policies[agent]
-            if policy.source != "plan":
-                policy.source, policy.since_frame, policy.regained_frames = "plan", frame, 0
 
-    def _plan_requests(
-        self,
-        scene: SceneState,
-        rows: np.ndarray,
-        planned: np.ndarray,
-        paths: list[ReferencePath | None],
-        xy: FloatArray,
-        e2e_mean: FloatArray,
-        cv: Prediction,
-    ) -> list[PlanRequest]:
-        config = self.planner.config
-        tracks = scene.tracks
-        others_future = np.where(np.isnan(e2e_mean), cv.mean_xy_m, e2e_mean)
-        others_xy = np.concatenate([xy[:, None], others_future], axis=1)  # (N, T + 1, 2)
-        lengths = np.where(tracks.length_m[rows] > 0, tracks.length_m[rows], 4.5)
-        requests = []
-        for i in planned:
-            k = rows[i]
-            path = paths[k]
-            assert path is not None  # on the planner only with a path (policy)
-            state = frenet_state(path, tracks.history_xy_m[k], tracks.history_valid[k], config)
-            reach = PLAN_REACH_M + 3.0 * state.v0_mps
-            near = np.hypot(*(others_xy - xy[i]).transpose(2, 0, 1)).min(axis=1) <= reach
-            others = near & (np.arange(len(rows)) != i)
-            s, valid, ahead_length = corridor_ahead(
-                path, state.s0_m, state.v0_mps, others_xy[others], lengths[others], config
-            )
-            requests.append(
-                PlanRequest(
-                    path=path,
-                    s0_m=state.s0_m,
-                    d0_m=state.d0_m,
-                    v0_mps=state.v0_mps,
-                    a0_mps2=state.a0_mps2,
-                    length_m=float(tracks.length_m[k]),
-                    ahead_s_m=s,
-                    ahead_valid=valid,
-                    ahead_length_m=ahead_length,
-                    stop_s_m=stop_to_respect(path, state, config),
-                )
-            )
-        return requests
+@dataclass(frozen=True, eq=False)
+class _Rows:
+    """Per-agent Gaussian predictions (N, F, 2), NaN rows where none."""
 
+    mean_xy_m: FloatArray
+    std_xy_m: FloatArray
 
-_E2E: Final = AgentPolicy(source="e2e")
-
-
-def _rows_of(ids: np.ndarray, owner: np.ndarray) -> np.ndarray:
-    """(P,) the row of each owner in the (N,) distinct ids, -1 where absent."""
-    if len(ids) == 0:
-        return np.full(len(owner), -1, dtype=np.int64)
-    order = np.argsort(ids, kind="stable")
-    pos = np.minimum(np.searchsorted(ids[order], owner), len(ids) - 1)
-    return np.where(ids[order][pos] == owner, order[pos], -1).astype(np.int64)
-
-
-def _advanced(plan: FloatArray, steps: int, hold: bool = False) -> FloatArray:
-    """A (F, 2) plan made `steps` frames ago as of now: its first `steps` rows
-    dropped, the end extended by its last step (constant velocity), or with
-    `hold` by repeating its last row (standard deviations)."""
-    if steps == 0:
-        return plan
-    steps = min(steps, len(plan) - 1)
-    last_step = np.zeros(2) if hold else plan[-1] - plan[-2]
-    tail = plan[-1] + last_step * np.arange(1, steps + 1)[:, None]
-    return np.concatenate([plan[steps:], tail])
+    @classmethod
+    def empty(cls, n: int) -> _Rows:
+        return cls(np.full((n, FUTURE_FRAMES, 2), np.nan), np.full((n, FUTURE_FRAMES, 2), np.nan))

@@ -73,7 +73,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from replay.maps import RoadMap
-from replay.types import FUTURE_FRAMES, AgentType
+from replay.types import FUTURE_FRAMES, AgentType, boxes_or_default_m
 
 log = logging.getLogger(__name__)
 
@@ -138,16 +138,6 @@ CLASS_RGB: Final = {
     AgentType.BICYCLE: (60, 210, 220),
     AgentType.OTHER: (200, 200, 80),
 }
-# Box drawn for an agent of unknown size (length, width), metres.
-DEFAULT_SIZE_M: Final = {
-    AgentType.CAR: (4.5, 1.8),
-    AgentType.TRUCK: (8.0, 2.5),
-    AgentType.PEDESTRIAN_BICYCLE: (1.2, 0.7),
-    AgentType.PEDESTRIAN: (0.7, 0.7),
-    AgentType.BICYCLE: (1.8, 0.6),
-    AgentType.OTHER: (4.0, 1.8),
-}
-
 DRAW_ORDER: Final = {"map": 0.0, "route": 1.0, "history": 10.0, "truth": 20.0}
 DRAW_ORDER.update({"e2e": 22.0, "plan": 24.0, "boxes": 30.0})
 
@@ -304,12 +294,7 @@ def box_outlines(
     front middle when the yaw is unknown). Unknown sizes (0, NaN) take the
     type's default."""
     types = [_agent_type(t) for t in agent_types]
-    default = np.array([DEFAULT_SIZE_M[t] for t in types], dtype=np.float64).reshape(-1, 2)
-    length = np.asarray(length_m, dtype=np.float64)
-    width = np.asarray(width_m, dtype=np.float64)
-    unknown = ~(np.isfinite(length) & np.isfinite(width) & (length > 0) & (width > 0))
-    length = np.where(unknown, default[:, 0], length)
-    width = np.where(unknown, default[:, 1], width)
+    length, width = boxes_or_default_m(types, length_m, width_m)
     yaw = np.asarray(yaw_rad, dtype=np.float64)
     known_yaw = np.isfinite(yaw)
     yaw = np.where(known_yaw, yaw, 0.0)

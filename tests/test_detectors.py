@@ -98,7 +98,7 @@ def test_bayes_window_reads_exactly_m_observations() -> None:
     assert set(np.unique(again.fire_step)) <= {5, NEVER}
 
 
-@pytest.mark.parametrize("statistic", ["bayes", "cusum"])
+@pytest.mark.parametrize("statistic", ["bayes_inc", "cusum"])
 def test_incremental_state_per_agent_matches_the_batch_statistic(statistic: str) -> None:
     """One agent with a prediction every frame (the service's case): the
     statistic of each outstanding prediction after every observation equals that
@@ -159,7 +159,7 @@ def test_sequential_detectors_fire_sooner_than_five_steps_on_early_failures() ->
     test_good = _inputs(*_gaussian_world(n, 7))
     window = BayesWindow(5)
     window.fit(train, np.zeros(n, bool))
-    for statistic in ("bayes", "cusum"):
+    for statistic in ("bayes_inc", "cusum"):
         detector = OnlineDetector(OnlineConfig(statistic=statistic))
         detector.fit(train, np.zeros(n, bool))
         bad = detector.decide(test_bad)

@@ -23,13 +23,12 @@ import pytest
 from replay.interaction import write_recording
 from replay.sources import load_source
 from replay.stream.scene import ReplayScene, scene_from_source
-from replay.stream.wire import ObsFrame
+from replay.stream.wire import ObsFrame, encode_array
 from replay.synth.dataset import generate
 from replay.synth.scenario import ScenarioConfig
 from replay.types import FUTURE_FRAMES, Recording, Track
 from service.cli import main
-from service.daemon import _forced
-from service.decision_log import DecisionLog, frame_record, pack_array, read_decision_log
+from service.decision_log import DecisionLog, frame_record, read_decision_log
 from service.models import ServiceModels, load_models
 from service.offline.evaluate import (
     EvaluationError,
@@ -37,7 +36,8 @@ from service.offline.evaluate import (
     evaluate_log,
     load_track_scene,
 )
-from service.pipeline import FrameResult, Pipeline
+from service.pipeline import FrameResult, Pipeline, PipelineConfig
+from service.policy import Policy, SwitchingConfig
 
 WINDOW_FRAMES = 130  # frames of the generated file kept
 JUMP_M = 8.0  # sideways teleport: under the track store's reused-id limit (11 m a frame)
@@ -96,9 +96,9 @@ def _truncate_and_jump(track_file: Path) -> tuple[int, int]:
 def _run(models: ServiceModels, scene: ReplayScene, policy: str, log: Path, frames: int) -> Run:
     """What the daemon does per frame (service.daemon.Service), without Zenoh."""
     detector = models.detectors["cusum"]
-    if policy != "hybrid":
-        detector = _forced(detector, policy)
-    pipeline = Pipeline(models.lstm, models.planner, detector)
+    pipeline = Pipeline(
+        models.lstm, models.planner, detector, PipelineConfig(SwitchingConfig(Policy(policy)))
+    )
     pipeline.set_map(scene.name, scene.road_map)
     header = {
         "instance": "test",
@@ -111,8 +111,8 @@ def _run(models: ServiceModels, scene: ReplayScene, policy: str, log: Path, fram
     out = []
     for index in range(min(frames, len(scene))):
         obs = scene.obs(0, index)
-        result = pipeline.process(obs, 0)
-        decisions.frame(frame_record(obs, result, result.pred, 0))
+        result = pipeline.process(obs)
+        decisions.frame(frame_record(obs, result, result.pred_frame(), 0))
         out.append((obs, result))
     decisions.close({"frames_predicted": len(out)})
     return Run(policy, log, out)
@@ -166,8 +166,8 @@ def test_e2e_only_ade_is_the_pipelines_e2e_ade_against_the_recording(world: Worl
             if future is None:
                 excluded += 1
                 continue
-            published.append(_ade(result.pred.mean_xy_m[i], future))
-            if result.pred.sources[i] == "e2e":
+            published.append(_ade(result.mean_xy_m[i], future))
+            if result.sources[i] == "e2e":
                 e2e.append(_ade(result.e2e_mean_xy_m[i], future))
     assert e2e and excluded > 0
     assert report["policy"] == "e2e" and report["complete"]
@@ -214,7 +214,7 @@ def test_the_hybrid_log_gives_the_same_e2e_numbers_and_catches_the_jump(world: W
             if f0 is not None:
                 switch = obs.frame
         future = _future(world.tracks[agent], obs.frame)
-        if f0 is None and result.pred.sources[i] == "e2e" and future is not None:
+        if f0 is None and result.sources[i] == "e2e" and future is not None:
             if _ade(result.e2e_mean_xy_m[i], future) > world.threshold_m:
                 f0 = obs.frame
     assert f0 is not None and f0 < world.jump_frame
@@ -262,9 +262,9 @@ def test_episode_delay_and_false_switch_definitions(world: World, tmp_path: Path
                 "frame": f,
                 "ids": [agent],
                 "source": [source],
-                "mean": pack_array(mean[None]),
+                "mean": encode_array(mean[None]),
                 "e2e_ids": [agent] if source != "e2e" else [],
-                "e2e_mean": pack_array(
+                "e2e_mean": encode_array(
                     (future + 0.1)[None] if source != "e2e" else np.zeros((0, 30, 2))
                 ),
                 "switches": [[agent, "plan", 9.0, 3]] if source == "plan" != previous else [],

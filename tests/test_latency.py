@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from service.bench.latency import LatencyConfig, run_latency
+from service.bench.latency import run_latency
+from service.bench.latency_config import LatencyConfig
 from service.bench.latency_report import format_table
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -21,11 +21,10 @@ import pytest
 import rerun as rr
 
 from replay.maps import Boundary, RoadMap, Route
-from replay.types import AgentType
+from replay.types import DEFAULT_BOX_M, AgentType
 from service.rerun_log import (
     AGENT_BOXES,
     AGENT_HISTORY,
-    DEFAULT_SIZE_M,
     E2E_MEAN,
     E2E_STD,
     EVENTS,
@@ -362,7 +361,7 @@ def test_box_outline_geometry(case: tuple[Any, ...]) -> None:
     np.testing.assert_allclose(out[0, 1], front_left, atol=1e-12)
     np.testing.assert_allclose(out[0, 5], out[0, 0])  # closed
     np.testing.assert_allclose(out[0, 6], last, atol=1e-12)
-    assert DEFAULT_SIZE_M[AgentType.TRUCK] == (8.0, 2.5)
+    assert DEFAULT_BOX_M[AgentType.TRUCK] == (8.0, 2.5)
 
 
 def test_close_is_idempotent_and_final(tmp_path: Path) -> None:

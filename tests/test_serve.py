@@ -21,9 +21,9 @@ import zenoh
 
 from replay.stream.publisher import ReplayPublisher
 from replay.stream.scene import ReplayScene, synthetic_scene
-from replay.stream.wire import decode_pred, encode_obs, keys, status_key
+from replay.stream.wire import decode_array, decode_pred, encode_obs, keys, status_key
 from service.daemon import ServeConfig, Service
-from service.decision_log import read_decision_log, unpack_array
+from service.decision_log import read_decision_log
 from service.models import load_models
 from service.zenoh_session import free_port, loopback_config
 
@@ -136,7 +136,7 @@ def test_a_replay_is_predicted_end_to_end(
     assert records[0]["kind"] == "header" and records[-1]["kind"] == "end"
     logged = [r for r in records if r["kind"] == "frame"]
     assert [r["frame"] for r in logged] == frames
-    np.testing.assert_allclose(unpack_array(logged[-1]["mean"]), preds[-1].mean_xy_m)
+    np.testing.assert_allclose(decode_array(logged[-1]["mean"], "mean"), preds[-1].mean_xy_m)
 
 
 def _veering(scene: ReplayScene, track_index: int, start_row: int) -> ReplayScene:

@@ -28,7 +28,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import Enum
-from typing import TypedDict
+from typing import Final, TypedDict
 
 import numpy as np
 
@@ -260,3 +260,50 @@ def target_requests(
     for scene in scenes:
         scene.roll_out_idm()
     return [scene.target_request() for scene in scenes]
+
+
+# Neighbours farther than this plus 3 s at the planned agent's speed cannot matter.
+TRACK_REACH_M: Final = 30.0
+
+
+def track_requests(
+    paths: Sequence[ReferencePath],
+    history_xy_m: FloatArray,
+    history_valid: BoolArray,
+    length_m: FloatArray,
+    scene_xy_m: FloatArray,
+    scene_length_m: FloatArray,
+    scene_rows: Sequence[int],
+    config: PlannerConfig,
+) -> list[PlanRequest]:
+    """One PlanRequest per tracked agent to plan (P of them), from what a live
+    service has instead of Samples: each agent's path, history (P, H, 2) with
+    validity (P, H) and length (P,); and every agent of the scene now and as
+    predicted (N, T + 1, 2) with lengths (N,), where agent p is row
+    scene_rows[p]. Each agent's corridor holds the scene's other agents within
+    TRACK_REACH_M plus 3 s at its speed."""
+    requests = []
+    for p, path in enumerate(paths):
+        own = scene_rows[p]
+        state = frenet_state(path, history_xy_m[p], history_valid[p], config)
+        reach_m = TRACK_REACH_M + 3.0 * state.v0_mps
+        gaps_m = np.hypot(*(scene_xy_m - scene_xy_m[own, 0]).transpose(2, 0, 1)).min(axis=1)
+        others = (gaps_m <= reach_m) & (np.arange(len(scene_xy_m)) != own)
+        s, valid, ahead_length = corridor_ahead(
+            path, state.s0_m, state.v0_mps, scene_xy_m[others], scene_length_m[others], config
+        )
+        requests.append(
+            PlanRequest(
+                path=path,
+                s0_m=state.s0_m,
+                d0_m=state.d0_m,
+                v0_mps=state.v0_mps,
+                a0_mps2=state.a0_mps2,
+                length_m=float(length_m[p]),
+                ahead_s_m=s,
+                ahead_valid=valid,
+                ahead_length_m=ahead_length,
+                stop_s_m=stop_to_respect(path, state, config),
+            )
+        )
+    return requests

@@ -473,7 +473,9 @@ class MapFrame:
 _DTYPES: Final[dict[str, np.dtype[Any]]] = {"f4": np.dtype("<f4"), "u1": np.dtype("u1")}
 
 
-def _array(a: np.ndarray, dtype: Literal["f4", "u1"]) -> dict[str, Any]:
+def encode_array(a: np.ndarray, dtype: Literal["f4", "u1"] = "f4") -> dict[str, Any]:
+    """The wire's array map (module docstring) of `a` as `dtype`; the decision
+    log stores its arrays the same way."""
     data = np.ascontiguousarray(a, dtype=_DTYPES[dtype])
     return {"dtype": dtype, "shape": list(data.shape), "data": data.tobytes()}
 
@@ -498,11 +500,11 @@ def encode_obs(obs: ObsFrame, t_send_ns: int | None = None) -> bytes:
     doc["agents"] = {
         "id": list(obs.ids),
         "type": [t.value for t in obs.agent_types],
-        "xy": _array(obs.xy_m, "f4"),
-        "vxy": _array(obs.velocity_mps, "f4"),
-        "yaw": _array(obs.yaw_rad, "f4"),
-        "length": _array(obs.length_m, "f4"),
-        "width": _array(obs.width_m, "f4"),
+        "xy": encode_array(obs.xy_m, "f4"),
+        "vxy": encode_array(obs.velocity_mps, "f4"),
+        "yaw": encode_array(obs.yaw_rad, "f4"),
+        "length": encode_array(obs.length_m, "f4"),
+        "width": encode_array(obs.width_m, "f4"),
         "route": list(obs.routes),
     }
     return _pack(doc, MAX_MESSAGE_BYTES)
@@ -512,8 +514,8 @@ def encode_truth(truth: TruthFrame) -> bytes:
     doc = _head("truth", truth.scene, truth.frame)
     doc["agents"] = {
         "id": list(truth.ids),
-        "future_xy": _array(truth.future_xy_m, "f4"),
-        "future_valid": _array(truth.future_valid, "u1"),
+        "future_xy": encode_array(truth.future_xy_m, "f4"),
+        "future_valid": encode_array(truth.future_valid, "u1"),
     }
     return _pack(doc, MAX_MESSAGE_BYTES)
 
@@ -527,9 +529,9 @@ def encode_pred(pred: PredFrame, t_pub_ns: int | None = None) -> bytes:
     doc["agents"] = {
         "id": list(pred.ids),
         "source": [s.value for s in pred.sources],
-        "mean": _array(pred.mean_xy_m, "f4"),
-        "std": _array(pred.std_xy_m, "f4"),
-        "score": _array(pred.score, "f4"),
+        "mean": encode_array(pred.mean_xy_m, "f4"),
+        "std": encode_array(pred.std_xy_m, "f4"),
+        "score": encode_array(pred.score, "f4"),
         "switched": list(pred.switched),
         "since_frame": list(pred.since_frame),
     }
@@ -635,8 +637,17 @@ def _agents(doc: Mapping[str, Any], required: frozenset[str]) -> tuple[dict[str,
 def _wire_array(
     agents: Mapping[str, Any], name: str, dtype: Literal["f4", "u1"], shape: tuple[int, ...]
 ) -> np.ndarray:
-    where = f"agents.{name}"
-    value = agents[name]
+    return decode_array(agents[name], f"agents.{name}", dtype, shape)
+
+
+def decode_array(
+    value: object,
+    where: str,
+    dtype: Literal["f4", "u1"] = "f4",
+    shape: tuple[int, ...] | None = None,
+) -> np.ndarray:
+    """The read-only array an array map holds (`shape` checked where given),
+    or WireError naming `where`."""
     if not isinstance(value, dict):
         raise WireError("schema", f"{where}: want an array map, got {type(value).__name__}")
     _fields(value, f"{where}.", frozenset({"dtype", "shape", "data"}))
@@ -644,18 +655,18 @@ def _wire_array(
         raise WireError("schema", f"{where}.dtype: {value['dtype']!r}, want {dtype!r}")
     dims = value["shape"]
     if not isinstance(dims, list) or not all(
-        isinstance(d, int) and not isinstance(d, bool) for d in dims
+        isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in dims
     ):
-        raise WireError("schema", f"{where}.shape: want a list of ints")
-    if tuple(dims) != shape:
+        raise WireError("schema", f"{where}.shape: want a list of ints >= 0")
+    if shape is not None and tuple(dims) != shape:
         raise WireError("shape", f"{where}.shape: {dims}, want {list(shape)}")
     data = value["data"]
     if not isinstance(data, bytes):
         raise WireError("schema", f"{where}.data: want bin, got {type(data).__name__}")
-    want = math.prod(shape) * _DTYPES[dtype].itemsize
+    want = math.prod(dims) * _DTYPES[dtype].itemsize
     if len(data) != want:
         raise WireError("shape", f"{where}.data: {len(data)} bytes, want {want}")
-    return np.frombuffer(data, dtype=_DTYPES[dtype]).reshape(shape)
+    return np.frombuffer(data, dtype=_DTYPES[dtype]).reshape(dims)
 
 
 _OBS_AGENTS: Final = frozenset({"type", "xy", "vxy", "yaw", "length", "width", "route"})

@@ -40,7 +40,6 @@ What is measured, and the output: `service.bench.latency_report`.
 
 from __future__ import annotations
 
-import math
 import multiprocessing
 import os
 import sys
@@ -54,9 +53,9 @@ from typing import TYPE_CHECKING, Any, Final, TextIO
 import zenoh
 
 from replay.types import FRAME_PERIOD_MS
+from service.bench.latency_config import LatencyConfig
 from service.bench.latency_report import NS_PER_MS, Sent, analyse, write_outputs
 from service.bench.latency_scene import latency_scene
-from service.models import DEFAULT_MODELS_DIR
 from service.zenoh_session import free_port, loopback_config
 
 if TYPE_CHECKING:
@@ -64,53 +63,6 @@ if TYPE_CHECKING:
 
 ECHO_PREFIX: Final = "latency-echo"
 ECHO_FRAMES_AT_SPEED_0: Final = 100
-
-
-@dataclass(frozen=True)
-class LatencyConfig:
-    """One latency run (module docstring). `out` None writes no files."""
-
-    agents: int = 50
-    speed: float = 1.0
-    seconds: float = 20.0
-    planner_agents: int = 5
-    out: Path | None = Path("runs/latency")
-    models_dir: Path = DEFAULT_MODELS_DIR
-    work_dir: Path = Path("runs")
-    policy: str = "hybrid"
-    detector: str = "cusum"
-    lead_in_s: float = 3.0
-    seed: int = 0
-    torch_threads: int = 1
-    ready_timeout_s: float = 120.0
-    drain_timeout_s: float = 30.0
-
-    def __post_init__(self) -> None:
-        if self.agents < 1:
-            raise ValueError(f"agents must be >= 1, got {self.agents}")
-        if not (math.isfinite(self.speed) and self.speed >= 0):
-            raise ValueError(f"speed must be finite and >= 0, got {self.speed:g}")
-        if not (math.isfinite(self.seconds) and self.seconds > 0):
-            raise ValueError(f"seconds must be > 0, got {self.seconds:g}")
-        if not 0 <= self.planner_agents <= self.agents:
-            raise ValueError(f"planner_agents must be in [0, agents], got {self.planner_agents}")
-        if not (math.isfinite(self.lead_in_s) and self.lead_in_s >= 0):
-            raise ValueError(f"lead_in_s must be >= 0, got {self.lead_in_s:g}")
-        if self.torch_threads < 1:
-            raise ValueError(f"torch_threads must be >= 1, got {self.torch_threads}")
-
-    @property
-    def measured_frames(self) -> int:
-        return max(round(self.seconds * 1000 / FRAME_PERIOD_MS), 1)
-
-    @property
-    def lead_in_frames(self) -> int:
-        return round(self.lead_in_s * 1000 / FRAME_PERIOD_MS)
-
-    @property
-    def stem(self) -> str:
-        """The output files' name: latency_<N>agents_speed<X>."""
-        return f"latency_{self.agents}agents_speed{self.speed:g}"
 
 
 # ---------------------------------------------------------------- child processes
@@ -368,8 +320,8 @@ def run_latency(config: LatencyConfig, log: TextIO | None = sys.stderr) -> dict[
             "prefix": "hp",
             "instance": f"latency-{os.getpid()}",
             "scenes": scene.name,
-            "detector": config.detector,
-            "policy": config.policy,
+            "detector": config.detector.value,
+            "policy": config.policy.value,
             # every prediction reaches the probe (DROP may lose one on a loaded
             # machine); the latency is the same while Zenoh's queue has room
             "block_when_congested": True,

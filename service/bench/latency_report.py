@@ -24,11 +24,11 @@ from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 
-from service.daemon import percentiles
+from service.stats import percentiles
 
 if TYPE_CHECKING:
     from replay.stream.scene import ReplayScene
-    from service.bench.latency import LatencyConfig
+    from service.bench.latency_config import LatencyConfig
 
 STAGES: Final = ("queue", "tracks", "detector", "lstm", "policy", "plans", "service")
 # Benchmark targets (issue 5): ratios to the echo, absolute p99, freshness.

@@ -16,9 +16,11 @@ from pathlib import Path
 from typing import Any
 
 from service.bench.latency_scene import latency_scene
-from service.daemon import SERVICE_PLANNER, percentiles
+from service.daemon import SERVICE_PLANNER
 from service.models import load_models
-from service.pipeline import Pipeline, PolicyConfig
+from service.pipeline import Pipeline, PipelineConfig
+from service.policy import SwitchingConfig
+from service.stats import percentiles
 
 
 def _pass(
@@ -31,7 +33,7 @@ def _pass(
         models.lstm,
         PlanningPredictor(SERVICE_PLANNER, models.planner.weights),
         models.detectors["cusum"],
-        PolicyConfig(force_plan_agents=planner_agents),
+        PipelineConfig(SwitchingConfig(force_plan_agents=planner_agents)),
     )
     pipeline.warm_up()
     pipeline.set_map(scene.name, scene.road_map)
@@ -39,7 +41,7 @@ def _pass(
     for index in range(len(scene)):
         obs = scene.obs(0, index)
         started = time.perf_counter()
-        result = pipeline.predict(obs, pipeline.observe(obs), 0)
+        result = pipeline.predict(obs, pipeline.observe(obs))
         frame_ms = (time.perf_counter() - started) * 1e3
         pipeline.plan_pending(obs.scene)
         if index >= lead_in:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from service.cli import HelpFormatter
 from service.errors import UserError
+from service.policy import Policy
 
 DESCRIPTION = """\
 Run the whole system once on generated data, on this machine: make sure the
@@ -39,7 +40,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--minutes", type=float, default=1.5, help="minutes of generated traffic")
     p.add_argument("--seed", type=int, default=7, help="scenario seed")
     p.add_argument("--speed", type=float, default=2.0, help="replay speed (x 10 Hz), > 0")
-    p.add_argument("--policy", choices=("hybrid", "e2e", "plan"), default="hybrid")
+    p.add_argument("--policy", choices=[p.value for p in Policy], default="hybrid")
     p.set_defaults(run=run)
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from service.cli import HelpFormatter
 from service.errors import UserError
+from service.policy import Policy
 
 DESCRIPTION = """\
 Run a replay, the service (in a process of its own) and a probe on loopback
@@ -57,7 +58,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--models", type=Path, default=Path("runs/service-models"), help="models folder")
     p.add_argument("--work", type=Path, default=Path("runs"), help="generated data for training")
     p.add_argument(
-        "--policy", choices=("hybrid", "e2e", "plan"), default="hybrid", help="switching"
+        "--policy", choices=[p.value for p in Policy], default="hybrid", help="switching"
     )
     p.add_argument(
         "--lead-in", type=float, default=3.0, metavar="SECONDS", help="warm-up, unmeasured"
@@ -68,7 +69,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.bench.latency import LatencyConfig, run_latency
+    from service.bench.latency import run_latency
+    from service.bench.latency_config import LatencyConfig
     from service.bench.latency_report import format_table
 
     if args.seed < 0:

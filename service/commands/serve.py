@@ -8,8 +8,10 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from detectors.online import Statistic
 from service.cli import HelpFormatter
 from service.errors import UserError
+from service.policy import Policy
 from service.zenoh_session import add_zenoh_arguments, open_session
 
 DESCRIPTION = """\
@@ -65,8 +67,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--prefix", default=None, help="key prefix (default hp)")
     p.add_argument("--instance", default=None, help="instance name (default HOST-PID)")
     p.add_argument("--scenes", default=None, metavar="KEYEXPR", help="scenes to serve (default *)")
-    p.add_argument("--detector", choices=("cusum", "bayes"), default=None, help="online detector")
-    p.add_argument("--policy", choices=("hybrid", "e2e", "plan"), default=None, help="switching")
+    p.add_argument(
+        "--detector", choices=[s.value for s in Statistic], default=None, help="online detector"
+    )
+    p.add_argument("--policy", choices=[p.value for p in Policy], default=None, help="switching")
     p.add_argument("--switch-back-frames", type=int, default=None, help="frames to regain e2e")
     add_zenoh_arguments(p)
     p.set_defaults(run=run)

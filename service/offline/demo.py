@@ -27,7 +27,8 @@ import zenoh
 
 from replay.files import atomic_write_text
 from replay.stream.wire import status_key
-from service.daemon import percentiles
+from service.policy import Policy
+from service.stats import percentiles
 from service.zenoh_session import free_port, loopback_config
 
 
@@ -40,7 +41,7 @@ class DemoConfig:
     minutes: float = 1.5
     seed: int = 7
     speed: float = 2.0
-    policy: str = "hybrid"
+    policy: Policy = Policy.HYBRID
 
 
 def run_demo(config: DemoConfig, log: TextIO | None = sys.stderr) -> dict[str, Any]:
@@ -90,7 +91,7 @@ def run_demo(config: DemoConfig, log: TextIO | None = sys.stderr) -> dict[str, A
             "--instance",
             instance,
             "--policy",
-            config.policy,
+            Policy(config.policy).value,
             "--listen",
             f"tcp/127.0.0.1:{port}",
         ],

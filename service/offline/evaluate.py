@@ -62,13 +62,14 @@ import numpy as np
 from predictors.prediction import ade_m, fde_m
 from replay.sources import load_source
 from replay.stream.scene import ReplayScene, scene_from_source
-from replay.types import FRAME_PERIOD_MS, FUTURE_FRAMES
-from service.decision_log import read_decision_log, unpack_array
+from replay.stream.wire import decode_array
+from replay.types import FRAME_PERIOD_MS, FUTURE_FRAMES, Source
+from service.decision_log import read_decision_log
 
 REPORT_VERSION: Final = 1
 HORIZON: Final = FUTURE_FRAMES
 MISMATCH_STEP_M: Final = 10.0
-SOURCES: Final = ("e2e", "plan", "cv")
+SOURCES: Final = tuple(s.value for s in Source)  # the published sources, by code
 VERDICTS: Final = ("true", "false", "unjudged")
 
 
@@ -152,9 +153,9 @@ def _join_record(
     try:
         ids = np.asarray(rec["ids"], dtype=np.int64)
         sources = list(rec["source"])
-        mean = unpack_array(rec["mean"]).astype(np.float64)
+        mean = decode_array(rec["mean"], "mean").astype(np.float64)
         e2e_ids = list(rec["e2e_ids"])
-        e2e_rows = unpack_array(rec["e2e_mean"]).astype(np.float64)
+        e2e_rows = decode_array(rec["e2e_mean"], "e2e_mean").astype(np.float64)
         frame = int(rec["frame"])
     except (KeyError, TypeError, ValueError) as exc:
         raise EvaluationError(f"{where}: malformed frame record ({exc!r})") from None
