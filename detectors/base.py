@@ -13,14 +13,14 @@ sample's current frame, and says for each whether to switch to the planner
   crosses the threshold);
 - NEVER (-1) where a detector does not fire within the horizon.
 
-Labels (DESIGN.md section 4): a sample is a switch case when the e2e ADE exceeds
+Labels: a sample is a switch case when the e2e ADE exceeds
 the training mean + 2 std of the training ADE.
 
 Thresholds are tuned on training data only, one rule for every detector: the
 threshold is the (1 - FALSE_ALARM_TARGET) quantile of the detector's score over
 the training samples that are *not* switch cases, so every detector raises the
 same share of false alarms on training data and switch delays compare at an
-equal false-alarm rate (the comparison DESIGN.md section 6 asks for).
+equal false-alarm rate.
 """
 
 from __future__ import annotations

@@ -163,8 +163,8 @@ class ReferencePath:
         spacing_m: float = PATH_SPACING_M,
         extension_m: float = PATH_EXTENSION_M,
     ) -> ReferencePath:
-        """An agent's own full track as its reference path (real files, DESIGN.md
-        section 2): smoothed, resampled every `spacing_m`, extended straight at both
+        """An agent's own full track as its reference path (real files without a
+        map): smoothed, resampled every `spacing_m`, extended straight at both
         ends. A track that moves less than one spacing (a parked car) becomes a
         straight line through its mean position along `heading_rad`."""
         xy = np.asarray(xy_m, dtype=np.float64)

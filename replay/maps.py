@@ -62,7 +62,7 @@ class Route:
         return float(arc_length_m(self.xy_m)[-1])
 
     def reference_path(self) -> ReferencePath:
-        """The route's centreline as a reference path (generated data, DESIGN.md section 2)."""
+        """The route's centreline as a reference path (generated data)."""
         return ReferencePath.from_polyline(
             self.route_id, self.xy_m, self.speed_limit_mps, self.stop_s_m
         )

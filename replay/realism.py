@@ -1,7 +1,7 @@
 """Motion statistics that compare a track file with real recordings.
 
 Measured the way the reference figures for real INTERACTION roundabouts and
-intersections were (issue 2): positions smoothed by a 3-frame centred moving
+intersections were: positions smoothed by a 3-frame centred moving
 average, speed and its derivatives by finite differences at 10 Hz, longitudinal
 acceleration and jerk along the direction of travel, yaw rate from the heading
 of the smoothed displacement and only while moving faster than 2 m/s.
@@ -21,7 +21,8 @@ from replay.types import FRAME_PERIOD_S, Track
 QUANTILES: Final = (5, 25, 50, 75, 95)
 YAW_MIN_SPEED_MPS: Final = 2.0
 
-# 5/25/50/75/95 % quantiles on real recordings, as given in issue 2 (low, high).
+# 5/25/50/75/95 % quantiles measured on real INTERACTION roundabout and
+# intersection recordings: the range (low, high) over those recordings.
 REFERENCE: Final[dict[str, tuple[tuple[float, float], ...]]] = {
     "speed_mps": ((0, 0), (2.6, 4.4), (5.0, 5.9), (6.7, 7.2), (8.6, 9.4)),
     "accel_mps2": ((-1.2, -1.2), (-0.3, -0.3), (0.0, 0.0), (0.5, 0.5), (1.2, 1.2)),

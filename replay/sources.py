@@ -1,6 +1,6 @@
 """A track file together with the reference path of every track in it.
 
-Two kinds of file, one result (DESIGN.md section 2):
+Two kinds of file, one result:
 - a generated file `.../vehicle_tracks_<seed>.csv` with `map.json` and
   `routes_<seed>.csv` beside it: each track follows its route's centreline;
 - any other INTERACTION file: each track's reference path is its own full

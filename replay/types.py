@@ -2,7 +2,7 @@
 
 Shape contracts are stated in each class docstring. Positions are world metres
 (float64 in this layer, where absolute map coordinates of a few kilometres must
-keep millimetres); models and the wire use float32 (DESIGN.md section 7).
+keep millimetres); models and the wire use float32.
 Validity is an explicit boolean mask, never a magic value.
 """
 

@@ -1,4 +1,4 @@
-"""Rerun recording of the streaming service (DESIGN.md section 5): the map, the
+"""Rerun recording of the streaming service: the map, the
 agents, their histories, the e2e and planner predictions with their uncertainty,
 the ground truth when the replay knows it, detector scores, switch events and
 per-stage latency; to an `.rrd` file, a live viewer, or both, with a blueprint.

@@ -1,7 +1,7 @@
 """Model files: weights only, plus JSON metadata, written atomically.
 
 One file holds a dict of plain data that torch.load(weights_only=True) reads
-without executing code (DESIGN.md section 7):
+without executing code:
 
     {"format": "hybrid-predict/social-lstm", "format_version": 1,
      "metadata_json": "<JSON text>", "state_dict": {name: tensor}}

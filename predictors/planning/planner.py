@@ -1,4 +1,4 @@
-"""The planning-based predictor (paper Appendix A; DESIGN.md section 3).
+"""The planning-based predictor (the paper's Appendix A).
 
 Each agent's future is planned along its reference path: the decision variable
 is x (T,), the arc length travelled at steps 1..T, and the prediction minimises

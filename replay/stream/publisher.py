@@ -1,5 +1,5 @@
 """The replay publisher: a recording sent over Zenoh as paced obs messages
-(replay.stream.wire), the streaming service's input (DESIGN.md sections 1 and 5).
+(replay.stream.wire), the streaming service's input.
 What is sent is a `ReplayScene` (replay.stream.scene: the tracks, wire ids,
 routes and map, and the frame and id offsets of each pass with `loop`).
 

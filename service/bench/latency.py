@@ -1,4 +1,4 @@
-"""End-to-end latency of the service against a bare Zenoh echo (DESIGN.md section 6).
+"""End-to-end latency of the service against a bare Zenoh echo.
 
 One run, on loopback (multicast scouting off), three processes:
 

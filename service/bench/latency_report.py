@@ -31,7 +31,7 @@ if TYPE_CHECKING:
     from service.bench.latency_config import LatencyConfig
 
 STAGES: Final = ("queue", "tracks", "detector", "lstm", "policy", "plans", "service")
-# Benchmark targets (issue 5): ratios to the echo, absolute p99, freshness.
+# Benchmark targets: ratios to the echo, absolute p99, freshness.
 TARGET_P50_RATIO: Final = 4.0
 TARGET_P99_RATIO: Final = 5.0
 TARGET_P99_MS: Final = 10.0

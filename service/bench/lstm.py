@@ -1,4 +1,4 @@
-"""Predictor benchmarks (DESIGN.md section 6: batched vs per-agent LSTM).
+"""Predictor benchmarks (batched vs per-agent LSTM).
 
 `bench_lstm` measures, in one run on one torch thread, a frame of N agents
 (default 50) whose neighbours are the other agents within 30 m: building the

@@ -1,4 +1,4 @@
-"""Planner benchmarks (DESIGN.md section 6): parametrised vs rebuilt cvxpy problem,
+"""Planner benchmarks: parametrised vs rebuilt cvxpy problem,
 the stacked solve, and the IRL fit, measured in one run on this machine.
 
 The agents are constructed in the run itself (seeded): a mix of free-road agents,
