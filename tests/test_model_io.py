@@ -59,7 +59,7 @@ def test_round_trip_keeps_weights_predictions_and_metadata(
     assert loaded.predict_members(batch).mean_xy_m.tolist() == (
         model.predict_members(batch).mean_xy_m.tolist()
     )
-    assert not list(tmp_path.rglob("*.tmp"))  # no temporary left behind
+    assert not list(tmp_path.rglob("*.part"))  # no temporary (replay.files) left behind
 
 
 def test_the_file_is_weights_only_with_json_metadata(tmp_path: Path) -> None:
@@ -89,7 +89,7 @@ def test_weights_files_of_any_format_round_trip_and_check_format_and_version(
         read_weights_file(path, "test/other", format_version=3)
     with pytest.raises(ModelFileError, match="file format version 3, this code reads 1"):
         read_weights_file(path, "test/format")
-    assert not list(tmp_path.rglob("*.tmp"))
+    assert not list(tmp_path.rglob("*.part"))
 
 
 def test_expected_config_mismatch_names_the_field(tmp_path: Path) -> None:
