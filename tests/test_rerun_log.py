@@ -22,6 +22,7 @@ import rerun as rr
 
 from replay.maps import Boundary, RoadMap, Route
 from replay.types import DEFAULT_BOX_M, AgentType
+from service.bench.rerun import bench_rerun
 from service.rerun_log import (
     AGENT_BOXES,
     AGENT_HISTORY,
@@ -35,7 +36,6 @@ from service.rerun_log import (
     TRUTH,
     FrameLog,
     RerunLog,
-    bench_rerun,
     box_outlines,
     scene_path,
 )
@@ -402,7 +402,8 @@ def test_a_crash_leaves_only_the_part_file(tmp_path: Path) -> None:
     script = (
         "import os, sys\n"
         "from pathlib import Path\n"
-        "from service.rerun_log import RerunLog, synthetic_frames\n"
+        "from service.bench.rerun import synthetic_frames\n"
+        "from service.rerun_log import RerunLog\n"
         "log = RerunLog(save_path=Path(sys.argv[1]))\n"
         "for f in synthetic_frames(5, 20): log.log_frame(f)\n"
         "os._exit(3)\n"
