@@ -100,7 +100,11 @@ class TrackStore:
         hist = np.roll(tracks.history_xy_m, -shift, axis=1)
         valid = np.roll(tracks.history_valid, -shift, axis=1)
         valid[:, -shift:] = False
-        kalman = self.kalman.advance(tracks.kalman, gap) if len(tracks) else tracks.kalman
+        # A track unseen for more than drop_after_frames is forgotten below, so the
+        # filters never need more steps than that: the work is bounded whatever
+        # the frame ids say (a frame id 2**62 ahead costs what a gap of 11 does).
+        steps = min(gap, cfg.drop_after_frames + 1)
+        kalman = self.kalman.advance(tracks.kalman, steps) if len(tracks) else tracks.kalman
         slot = tracks.slot_of()
         found = np.array([slot.get(i, -1) for i in ids.tolist()], dtype=np.int64)
         # A known id that changed type or jumped further than it could have moved

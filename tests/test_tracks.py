@@ -76,3 +76,20 @@ def test_a_reused_id_starts_a_new_track() -> None:
     assert tracks.history_valid[_row(tracks, 3)].sum() == 6
     assert tracks.agent_types[_row(tracks, 5)] is PED and tracks.routes[_row(tracks, 5)] is None
     np.testing.assert_allclose(tracks.kalman.xy_m[_row(tracks, 4)], [40.0, 0.0])
+
+
+def test_a_frame_far_ahead_costs_a_bounded_update() -> None:
+    """Frame ids come off the wire: a jump of 2**62 frames must not step the
+    filters 2**62 times (it took forever). After the gap the old history is
+    gone, as after any long gap; an agent absent from the far frame is forgotten."""
+    store, tracks = TrackStore(), SceneTracks()
+    for frame in range(3):
+        tracks, _ = _update(store, tracks, frame, {7: (1.0 * frame, 0.0, CAR, "r1")})
+    far = 2**62
+    tracks, _ = _update(store, tracks, 3, {7: (3.0, 0.0, CAR, "r1"), 8: (0.0, 9.0, CAR, None)})
+    tracks, update = _update(store, tracks, far, {7: (4.0, 0.0, CAR, "r1")})
+    assert update.dropped == (8,) and update.new.tolist() == [False]
+    assert tracks.frame == far and tracks.history_valid[_row(tracks, 7)].tolist() == (
+        [False] * (HISTORY_FRAMES - 1) + [True]
+    )
+    assert np.all(np.isfinite(tracks.kalman.mean))
