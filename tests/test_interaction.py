@@ -1067,3 +1067,103 @@ def test_inspect_reports_a_bad_file_without_raising(tmp_path: Path) -> None:
 def test_inspect_reports_an_unreadable_path_without_raising(tmp_path: Path, name: str) -> None:
     info = inspect_file(tmp_path / name)
     assert info["format"] is None and len(info["errors"]) == 1
+
+
+# ---------------------------------------------------------------------------- big files
+
+BIG_ROWS = 40_000  # about 2.5 MB: several of pyarrow's blocks
+
+
+def _big_rows() -> list[str]:
+    """BIG_ROWS canonical vehicle rows, 100 frames per track."""
+    return [
+        f"{i // 100},{i % 100 + 1},{100 * (i % 100 + 1)},car,{i % 100:.3f},0.000,1.000,0.000,"
+        "0.000,4.50,1.80"
+        for i in range(BIG_ROWS)
+    ]
+
+
+def test_big_crlf_file_with_trailing_blank_lines_reads_every_row(tmp_path: Path) -> None:
+    text = "\ufeff" + "\r\n".join([V, *_big_rows()]) + "\r\n\r\n \t\r\n\r\n"
+    rec = read_recording(write(tmp_path, text))
+    assert len(rec.tracks) == BIG_ROWS // 100
+    assert sum(len(t) for t in rec.tracks) == BIG_ROWS
+    last = rec.tracks[-1]
+    assert last.key == AgentKey(None, BIG_ROWS // 100 - 1)
+    assert (int(last.frame_ids[-1]), float(last.xy_m[-1, 0])) == (100, 99.0)
+
+
+BIG_FAULTS = {  # row index -> its replacement, and the fault (line = index + 2)
+    "empty-line-first": ({0: ""}, 2, None, "empty line between rows"),
+    "empty-line-late": ({BIG_ROWS - 3: ""}, BIG_ROWS - 1, None, "empty line between rows"),
+    "blank-line-late": ({30_000: " \t"}, 30_002, None, "empty line between rows"),
+    "empty-line-after-a-bad-value": (
+        {100: "1,1,100,car,abc,0,0,0,0,4.5,1.8", 30_000: ""},
+        30_002,
+        None,
+        "empty line between rows",
+    ),
+    "too-few-fields-late": ({35_000: "350,1,100,car,0,0,0,0,0,4.5"}, 35_002, None, "10 fields"),
+    "bad-value-late": ({25_000: "250,1,100,car,0,0,0,x1,0,4.5,1.8"}, 25_002, "vy", "'x1'"),
+    "fractional-id-last-row": (
+        {BIG_ROWS - 1: "1.5,1,100,car,0,0,0,0,0,4.5,1.8"},
+        BIG_ROWS + 1,
+        "track_id",
+        "'1.5' is not an integer",
+    ),
+    "duplicate-frame-late": (
+        {BIG_ROWS - 2: "399,100,10000,car,0,0,0,0,0,4.5,1.8"},
+        BIG_ROWS + 1,
+        "frame_id",
+        f"track 399 frame 100 already on line {BIG_ROWS}",
+    ),
+}
+
+
+@pytest.mark.parametrize(
+    ("changes", "line", "column_name", "reason"), list(BIG_FAULTS.values()), ids=list(BIG_FAULTS)
+)
+def test_big_crlf_file_faults_name_their_line(
+    tmp_path: Path, changes: dict[int, str], line: int, column_name: str | None, reason: str
+) -> None:
+    rows = _big_rows()
+    for i, row in changes.items():
+        rows[i] = row
+    path = write(tmp_path, "\r\n".join([V, *rows]) + "\r\n\r\n")
+    with pytest.raises(TrackFileError) as caught:
+        read_recording(path)
+    assert (caught.value.line, caught.value.column_name) == (line, column_name), str(caught.value)
+    assert reason in str(caught.value)
+
+
+def test_a_row_longer_than_a_pyarrow_block_reads(tmp_path: Path) -> None:
+    rows = VEHICLE.splitlines()
+    note = ["note"] + ["x" * (3 << 20)] + [""] * (len(rows) - 2)
+    text = lines(*(f"{row},{n}" for row, n in zip(rows, note)))
+    rec = read_recording(write(tmp_path, text))
+    assert rec.tracks == read_recording(write(tmp_path, VEHICLE, "canonical.csv")).tracks
+    assert rec.extra_columns == ("note",)
+
+
+def test_quoted_fields_read_as_unquoted(tmp_path: Path) -> None:
+    text = lines(
+        '"track_id",frame_id,timestamp_ms,agent_type,x,y,vx,vy',
+        '"1",5,500,"pedestrian/bicycle",990.500,1001.250,0.500,1.000',
+        '1,"6",600,pedestrian/bicycle,"990.550",1001.350,0.500,1.000',
+        '3,6,600,pedestrian/bicycle,980.000,1000.000,-1.200,"0.000"',
+    )
+    want = read_recording(write(tmp_path, PEDESTRIAN, "canonical.csv"))
+    assert read_recording(write(tmp_path, text)) == want
+
+
+def test_fields_padded_with_any_whitespace_str_strip_removes_read(tmp_path: Path) -> None:
+    # no-break space, ideographic space, information separator: str.strip() removes
+    # them all (float() refuses the last); the value is what is left
+    text = lines(
+        P,
+        "\xa0P1,5,500,pedestrian/bicycle,990.500\u3000,1001.250,0.500,1.000",
+        "P1 ,6,600,pedestrian/bicycle,990.550,\xa01001.350,0.500\x1c,1.000",
+        "P12,6,600,pedestrian/bicycle,980.000,1000.000,\x1f-1.200,0.000",
+    )
+    want = read_recording(write(tmp_path, PEDESTRIAN_PREFIXED, "canonical.csv"))
+    assert read_recording(write(tmp_path, text)) == want
