@@ -1,4 +1,5 @@
-"""The paper's three experiments as train / validation / test sample sets.
+"""The paper's three experiments as train / validation / test sample sets, in one
+table (`EXPERIMENTS`, one `Experiment` each):
 
 - I   (new exits): roundabout; train on targets leaving by one exit, test on all.
 - II  (new maps): train on the roundabout (all exits), test on the other maps.
@@ -7,8 +8,10 @@
        every observed history; velocities are then finite differences of the
        noisy positions, as a sensor would give them.
 
-Training and test data come from different generated runs (seeds) or, for real
-files, from the files given as --train and --test. The validation set is drawn
+Training and test data come from different generated runs (seeds): of each
+map's runs in seed order, all but the last are training runs and the last is
+the test run. For real files, they are the files given as --train and --test.
+`subsample` caps a set at a deterministic subset. The validation set is drawn
 from the training distribution: of each training source's targets, one in
 `VAL_EVERY` by rank of its key is held out (stable, independent of where the
 files lie, and never sharing a target with training).
@@ -16,7 +19,7 @@ files lie, and never sharing a target with training).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Final
 
@@ -31,6 +34,92 @@ NOISE_MEAN_M: Final = 0.5
 NOISE_STD_M: Final = 0.1
 
 
+@dataclass(frozen=True)
+class Experiment:
+    """One of the paper's experiments: which generated runs train and which test
+    (module docstring: each map's last run is its test run, the others its
+    training runs), and whether the test histories get noise."""
+
+    number: int
+    description: str
+    train_maps: tuple[str, ...] | None  # the maps whose training runs train; None: every map
+    # test on every run of the maps not trained on (they are new, so all their
+    # runs are unseen); else on the test runs of the maps trained on
+    test_other_maps: bool = False
+    one_exit: bool = False  # train only on targets leaving the one training map by one exit
+    noisy_test: bool = False  # add_history_noise / noisy_observations on the test split
+
+    def samples(
+        self,
+        runs: Mapping[str, Sequence[TrackSource]],
+        config: SampleConfig,
+        train_exit: str | None = None,
+    ) -> tuple[list[Sample], list[Sample], list[Sample], str]:
+        """(train, validation, test, description) from `runs` (map name -> its
+        runs in seed order); `train_exit` picks the exit of a one-exit experiment
+        (the first in sorted order by default)."""
+        for name, sources in runs.items():
+            if len(sources) < 2:
+                raise ValueError(f"map {name} needs >= 2 runs (train, test), has {len(sources)}")
+        missing = sorted(set(self.train_maps or ()) - set(runs))
+        if missing:
+            raise ValueError(f"experiment {self.number} trains on {missing}, not in the data")
+        trained = [name for name in runs if self.train_maps is None or name in self.train_maps]
+        train_runs = [s for name in trained for s in runs[name][:-1]]
+        if self.test_other_maps:
+            test_runs = [s for name, ss in runs.items() if name not in trained for s in ss]
+        else:
+            test_runs = [runs[name][-1] for name in trained]
+        description = self.description
+        keep: Callable[[Sample], bool] = _every
+        if self.one_exit:
+            if len(trained) != 1:
+                raise ValueError(f"experiment {self.number}: one exit of one map, got {trained}")
+            first = train_runs[0]
+            assert first.road_map is not None  # generated runs have their maps
+            exits = sorted({r.exit for r in first.road_map.routes.values()})
+            chosen = train_exit or exits[0]
+            if chosen not in exits:
+                raise ValueError(f"unknown exit {chosen!r}; the {trained[0]}'s exits: {exits}")
+
+            def by_exit(sample: Sample) -> bool:
+                return route_exit(first, sample.route_id) == chosen
+
+            keep = by_exit
+            description = f"{description} (training exit {chosen})"
+        train, val = split_train_val(train_runs, config, keep)
+        return train, val, all_samples(test_runs, config), description
+
+
+def _every(sample: Sample) -> bool:
+    return True
+
+
+EXPERIMENTS: Final[dict[int, Experiment]] = {
+    e.number: e
+    for e in (
+        Experiment(
+            1,
+            "new exits: roundabout, train on one exit, test on all",
+            train_maps=("roundabout",),
+            one_exit=True,
+        ),
+        Experiment(
+            2,
+            "new maps: train on the roundabout, test on the intersection and the merge",
+            train_maps=("roundabout",),
+            test_other_maps=True,
+        ),
+        Experiment(
+            3,
+            "noise: train on all maps, test with N(0.5 m, 0.1 m) noise on the history",
+            train_maps=None,
+            noisy_test=True,
+        ),
+    )
+}
+
+
 @dataclass(frozen=True, eq=False)
 class ExperimentData:
     """The three sample sets of one experiment and what they are."""
@@ -41,8 +130,22 @@ class ExperimentData:
     val: list[Sample]
     test: list[Sample]
 
+    @property
+    def noisy_test(self) -> bool:
+        """Whether the test split's histories and later observations are noisy."""
+        return EXPERIMENTS[self.experiment].noisy_test
+
     def sizes(self) -> dict[str, int]:
         return {"train": len(self.train), "val": len(self.val), "test": len(self.test)}
+
+
+def subsample(samples: list[Sample], limit: int | None, seed: int) -> list[Sample]:
+    """A deterministic subset of at most `limit` samples (all for None), in the
+    original order."""
+    if limit is None or len(samples) <= limit:
+        return samples
+    keep = np.sort(np.random.default_rng(seed).choice(len(samples), limit, replace=False))
+    return [samples[i] for i in keep]
 
 
 def split_train_val(

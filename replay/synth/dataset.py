@@ -15,12 +15,16 @@ quarter of them) and II (train on the whole roundabout, about the 40 000 samples
 of the paper's experiment II), plus the intersection and the merge as the new
 maps of experiment II and the rest of experiment III. `quick` is a small one
 (two short runs per map) for trying things out and for tests.
+
+`generated_sources(work_dir, preset)` is a preset's runs as track sources, made
+on first use under WORK/data/<preset>-<preset_fingerprint>, so a cache never
+holds files from other scenarios or another version of the generator.
 """
 
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
@@ -28,6 +32,7 @@ from typing import Final
 from replay.interaction import write_recording
 from replay.maps import save_assignment, save_map
 from replay.samples import count_windows
+from replay.sources import TrackSource, load_source
 from replay.synth.scenario import ScenarioConfig
 from replay.synth.simulate import simulate
 
@@ -48,6 +53,9 @@ class RunFiles:
             folder / "map.json",
             folder / f"routes_{seed:03d}.csv",
         )
+
+    def complete(self) -> bool:
+        return self.tracks.exists() and self.road_map.exists() and self.routes.exists()
 
 
 @dataclass(frozen=True)
@@ -117,3 +125,30 @@ def generate_preset(
         if progress is not None:
             progress(summary)
     return out
+
+
+def preset_dir(work_dir: Path, name: str) -> Path:
+    """Where `generated_sources` keeps a preset's runs (module docstring)."""
+    return Path(work_dir) / "data" / f"{name}-{preset_fingerprint(name)}"
+
+
+def generated_sources(
+    work_dir: Path,
+    name: str,
+    progress: Callable[[Sequence[ScenarioConfig]], Iterable[ScenarioConfig]] | None = None,
+) -> dict[str, list[TrackSource]]:
+    """map name -> the preset's runs of that map in seed order, generating the
+    runs not on disk yet first. `progress` wraps the runs to generate (a
+    progress bar's iterator; never called when none is missing)."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; presets: {', '.join(PRESETS)}")
+    data_dir = preset_dir(work_dir, name)
+    runs = PRESETS[name]
+    missing = [c for c in runs if not RunFiles.of(data_dir, c.map_name, c.seed).complete()]
+    for config in progress(missing) if progress is not None and missing else missing:
+        generate(config, data_dir)
+    by_map: dict[str, list[TrackSource]] = {}
+    for config in runs:
+        files = RunFiles.of(data_dir, config.map_name, config.seed)
+        by_map.setdefault(config.map_name, []).append(load_source(files.tracks))
+    return by_map
