@@ -303,20 +303,31 @@ def score_in_chunks(
 
 # ---- progress lines ---------------------------------------------------------
 
+# Where a detector's progress lines go: a callable taking each line. The
+# service's reporter implements it (service.console.Console.line); detectors
+# never print themselves.
+ProgressLines = Callable[[str], None]
 
-def progress_stream(progress: bool | TextIO) -> TextIO | None:
-    """stderr for True, nothing for False, else the given stream."""
-    if progress is True:
-        return sys.stderr
+
+def progress_stream(progress: bool | TextIO | ProgressLines) -> ProgressLines | None:
+    """The line sink of a detector's `progress` setting: a line sink as given, a
+    writer to the given text stream (stderr for True), or None (False)."""
     if progress is False:
         return None
-    return progress
+    if callable(progress):
+        return progress
+    stream: TextIO = sys.stderr if progress is True else progress
 
-
-def progress_line(stream: TextIO | None, text: str) -> None:
-    if stream is not None:
+    def write(text: str) -> None:
         stream.write(text + "\n")
         stream.flush()
+
+    return write
+
+
+def progress_line(sink: ProgressLines | None, text: str) -> None:
+    if sink is not None:
+        sink(text)
 
 
 # ---- model files ------------------------------------------------------------

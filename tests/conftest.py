@@ -17,11 +17,13 @@ def service_models_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A models folder (service.models) trained on two minutes of generated
     roundabout and merge traffic: a real LSTM (a few epochs), a real IRL fit and
     fitted online detectors, in about 20 s."""
-    from service.models import TrainingRecipe, train_models
+    from dataclasses import replace
+
+    from service.offline.training import QUICK, train_models
 
     root = tmp_path_factory.mktemp("service-models")
     with pytest.MonkeyPatch.context() as patch:
         patch.setitem(dataset.PRESETS, "quick", TINY_RUNS)
-        recipe = TrainingRecipe(max_train_samples=1500, irl_samples=300, max_epochs=4)
+        recipe = replace(QUICK, max_train_samples=1500, irl_samples=300).with_max_epochs(4)
         train_models(root / "models", root / "work", recipe, log=None)
     return root / "models"

@@ -161,3 +161,42 @@ def test_generated_data_is_cached_per_preset_content(monkeypatch: pytest.MonkeyP
     longer = tuple(ScenarioConfig(m, 2.0, seed) for m in MAPS for seed in (0, 1))
     monkeypatch.setitem(dataset.PRESETS, "quick", longer)
     assert dataset.preset_fingerprint("quick") != before
+
+
+def test_cached_model_reuses_a_matching_file_and_says_why_it_rebuilds(tmp_path: Path) -> None:
+    import io
+
+    from service.console import Console
+    from service.offline.training import cached_model
+
+    path = tmp_path / "model.json"
+    built: list[str] = []
+
+    def load(p: Path) -> tuple[str, str]:
+        doc = json.loads(p.read_text())  # a bad file raises ValueError
+        return doc["model"], doc["fingerprint"]
+
+    def build(fingerprint: str):
+        def make() -> tuple[str, object]:
+            built.append(fingerprint)
+            model = f"model of {fingerprint}"
+            return model, lambda p: p.write_text(
+                json.dumps({"model": model, "fingerprint": fingerprint})
+            )
+
+        return make
+
+    def get(fingerprint: str) -> tuple[str, str]:
+        log = io.StringIO()
+        model = cached_model(path, fingerprint, load, build(fingerprint), Console(log), "the model")
+        return model, log.getvalue()
+
+    assert get("a") == ("model of a", "")  # no file: built and saved, nothing to explain
+    model, said = get("a")
+    assert model == "model of a" and built == ["a"] and "reusing" in said
+    model, said = get("b")
+    assert model == "model of b" and built == ["a", "b"] and "other training data" in said
+    path.write_text("{not json")
+    model, said = get("b")
+    assert model == "model of b" and built == ["a", "b", "b"] and "unusable" in said
+    assert get("b")[1].startswith("the model: reusing")

@@ -353,17 +353,20 @@ def test_early_stopping_keeps_the_best_epoch(samples: list, val_samples: list) -
 def test_progress_is_written_to_the_stream(samples: list, val_samples: list) -> None:
     import io
 
-    stream = io.StringIO()
+    from service.console import Console
+
+    stream = io.StringIO()  # not a terminal: one line per epoch, no bar
     train_lstm(
         samples[:40],
         val_samples,
         SMALL,
         seed=0,
         train_config=TrainConfig(max_epochs=2, patience_epochs=2),
-        progress=stream,
+        progress=Console(stream).training(),
     )
     lines = stream.getvalue().splitlines()
     assert len(lines) == 2 and all("val nll" in line and "ade" in line for line in lines)
+    assert lines[0].startswith("lstm epoch 1/2 ") and lines[1].startswith("lstm epoch 2/2 ")
 
 
 # ---- ensemble ---------------------------------------------------------------------------

@@ -12,7 +12,7 @@ disagreement E = max(var x_F, var y_F) that the ensemble detector thresholds.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Final, TextIO
+from typing import Final
 
 import numpy as np
 import torch
@@ -23,6 +23,7 @@ from predictors.lstm.training import (
     DEFAULT_TRAIN,
     TrainConfig,
     TrainingMetrics,
+    TrainingProgress,
     train_lstm_on_batches,
 )
 from replay.samples import sample_fingerprint
@@ -75,11 +76,12 @@ def train_ensemble(
     seed: int = 0,
     members: int = ENSEMBLE_MEMBERS,
     train_config: TrainConfig = DEFAULT_TRAIN,
-    progress: bool | TextIO = True,
+    progress: TrainingProgress | None = None,
 ) -> tuple[SocialLstm, list[TrainingMetrics]]:
     """Train `members` social LSTMs with seeds member_seeds(seed, members) on the
     same data (each early-stopped on `val_samples`) and stack them. Returns the
-    stacked model and each member's metrics."""
+    stacked model and each member's metrics. `progress` reports every member's
+    run in turn."""
     if members < 2:
         raise ValueError(f"an ensemble needs at least 2 members, got {members}")
     config = config or LstmConfig()

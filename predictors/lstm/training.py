@@ -3,20 +3,20 @@
 Adam on minibatches in a seeded order, gradient-norm clipping, per-epoch
 validation (NLL and ADE / FDE of the mean, metres), early stopping on the
 validation ADE with patience; the returned model holds the weights of the best
-validation epoch. For a fixed seed the result is deterministic on CPU (same
-machine, same torch thread count): the seed fixes the initialisation and the
-data order, torch's global RNG is restored afterwards, and no other randomness
-is used.
+validation epoch. Progress goes to an optional `TrainingProgress` (drawn as a
+bar with ETA by service.console; predictors never print). For a fixed seed the
+result is deterministic on CPU (same machine, same torch thread count): the
+seed fixes the initialisation and the data order, torch's global RNG is
+restored afterwards, and no other randomness is used.
 """
 
 from __future__ import annotations
 
 import math
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from typing import Any, Final, TextIO
+from typing import Any, Final, Protocol
 
 import torch
 
@@ -152,52 +152,19 @@ def evaluate(model: SocialLstm, batch: AgentBatch) -> Evaluation:
     return Evaluation(nll_sum / n, ade_sum / n, fde_sum / n)
 
 
-class Progress:
-    """A progress bar on a text stream (stderr by default): redrawn in place on a
-    terminal, one line per epoch otherwise; silent when disabled."""
+class TrainingProgress(Protocol):
+    """Where a training run reports, in this order: `start` once, `batch` after
+    every optimiser step, `epoch` after every validation, `stop` once at the end
+    (also when training raises). One object may report several runs in turn (an
+    ensemble's members). service.console.Console.training() draws it."""
 
-    def __init__(self, stream: TextIO | None, label: str, total_epochs: int) -> None:
-        self.stream, self.label, self.total = stream, label, total_epochs
-        self.tty = bool(stream is not None and getattr(stream, "isatty", lambda: False)())
-        self._last = 0.0
+    def start(self, label: str, max_epochs: int, batches_per_epoch: int) -> None: ...
 
-    def batch(self, epoch: int, done: int, total: int, loss: float) -> None:
-        if self.stream is None or not self.tty:
-            return
-        now = time.perf_counter()
-        if now - self._last < 0.1 and done < total:
-            return
-        self._last = now
-        width = 24
-        filled = int(width * done / max(total, 1))
-        self.stream.write(
-            f"\r{self.label} epoch {epoch + 1}/{self.total} "
-            f"[{'#' * filled}{'.' * (width - filled)}] {done}/{total} nll {loss:8.2f}"
-        )
-        self.stream.flush()
+    def batch(self, epoch: int, done: int, total: int, mean_loss: float) -> None: ...
 
-    def epoch(self, m: EpochMetrics, best: bool) -> None:
-        if self.stream is None:
-            return
-        prefix = "\r" if self.tty else ""
-        self.stream.write(
-            f"{prefix}{self.label} epoch {m.epoch + 1}/{self.total} train nll {m.train_nll:8.2f} "
-            f"val nll {m.val_nll:8.2f} ade {m.val_ade_m:.3f} m fde {m.val_fde_m:.3f} m "
-            f"({m.seconds:.1f} s){' *' if best else ''}\x1b[K\n"
-            if self.tty
-            else f"{self.label} epoch {m.epoch + 1}/{self.total} train nll {m.train_nll:.2f} "
-            f"val nll {m.val_nll:.2f} ade {m.val_ade_m:.3f} m fde {m.val_fde_m:.3f} m "
-            f"({m.seconds:.1f} s){' *' if best else ''}\n"
-        )
-        self.stream.flush()
+    def epoch(self, metrics: EpochMetrics, best: bool) -> None: ...
 
-
-def _stream(progress: bool | TextIO) -> TextIO | None:
-    if progress is True:
-        return sys.stderr
-    if progress is False:
-        return None
-    return progress
+    def stop(self) -> None: ...
 
 
 def train_lstm(
@@ -206,11 +173,11 @@ def train_lstm(
     config: LstmConfig | None = None,
     seed: int = 0,
     train_config: TrainConfig = DEFAULT_TRAIN,
-    progress: bool | TextIO = True,
+    progress: TrainingProgress | None = None,
 ) -> tuple[SocialLstm, TrainingMetrics]:
     """Train one social LSTM on `train_samples`, early-stopped on `val_samples`.
 
-    progress: True for a bar on stderr, False for none, or a text stream.
+    progress: where to report epochs and batches (None or False: nowhere).
     Returns the model (best validation epoch's weights, eval mode) and metrics.
     """
     config = config or LstmConfig()
@@ -235,7 +202,7 @@ def train_lstm_on_batches(
     config: LstmConfig,
     seed: int,
     train_config: TrainConfig = DEFAULT_TRAIN,
-    progress: bool | TextIO = True,
+    progress: TrainingProgress | None = None,
     fingerprint: str = "",
     normalisation: Normalisation | None = None,
     label: str = "lstm",
@@ -252,17 +219,19 @@ def train_lstm_on_batches(
         )
     tc = train_config
     norm = normalisation or Normalisation.fit(train_batch)
-    stream = _stream(progress)
-    bar = Progress(stream, label, tc.max_epochs)
+    # `or`: older callers pass False for "no progress"
+    sink: TrainingProgress = progress or _Silent()
+    sink.start(label, tc.max_epochs, math.ceil(len(train_batch) / tc.batch_size))
     start_time = time.perf_counter()
     previous_threads = torch.get_num_threads()
     if tc.torch_threads:
         torch.set_num_threads(tc.torch_threads)
     try:
         with torch.random.fork_rng(devices=[]):
-            model, epochs, best_epoch = _fit(train_batch, val_batch, config, norm, seed, tc, bar)
+            model, epochs, best_epoch = _fit(train_batch, val_batch, config, norm, seed, tc, sink)
     finally:
         torch.set_num_threads(previous_threads)
+        sink.stop()
     result = TrainingMetrics(
         seed=seed,
         train_samples=len(train_batch),
@@ -284,7 +253,7 @@ def _fit(
     norm: Normalisation,
     seed: int,
     tc: TrainConfig,
-    bar: Progress,
+    progress: TrainingProgress,
 ) -> tuple[SocialLstm, list[EpochMetrics], int]:
     """The training loop (inside the caller's forked RNG): returns the model with
     the best epoch's weights, every epoch's metrics and the best epoch."""
@@ -314,7 +283,7 @@ def _fit(
             torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip_norm)
             optimiser.step()
             total += float(loss.detach()) * len(part)
-            bar.batch(epoch, j + 1, n_batches, total / min((j + 1) * tc.batch_size, n))
+            progress.batch(epoch, j + 1, n_batches, total / min((j + 1) * tc.batch_size, n))
         scheduler.step()
         model.eval()
         val = evaluate(model, val_batch)
@@ -328,9 +297,25 @@ def _fit(
             best_state = {k: v.clone() for k, v in model.state_dict().items()}
         else:
             stale += 1
-        bar.epoch(metrics, improved)
+        progress.epoch(metrics, improved)
         if stale >= tc.patience_epochs:
             break
     model.load_state_dict(best_state)
     model.eval()
     return model, epochs, best_epoch
+
+
+class _Silent:
+    """A TrainingProgress that reports nowhere."""
+
+    def start(self, label: str, max_epochs: int, batches_per_epoch: int) -> None:
+        pass
+
+    def batch(self, epoch: int, done: int, total: int, mean_loss: float) -> None:
+        pass
+
+    def epoch(self, metrics: EpochMetrics, best: bool) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass

@@ -5,8 +5,12 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from replay.sources import TrackSource
+if TYPE_CHECKING:
+    from replay.sources import TrackSource
+    from service.console import Console
+    from service.offline.training import TrainingRecipe
 
 DESCRIPTION = """\
 Train one model on INTERACTION track files (generated or real). The tracks are
@@ -17,6 +21,10 @@ no --data, the generated 'experiments' dataset (all maps; 'quick' with
   lstm      the social LSTM (negative log-likelihood, early stopping on validation ADE)
   ensemble  --members social LSTMs with different seeds and data order
   irl       the planner's cost weights by maximum-entropy IRL
+
+The training recipe is service.offline.training's QUICK with --quick, else FULL
+(its data and LSTM schedule); every sample of the data is used, and irl fits on
+at most 5000 of them (FULL's cap, with or without --quick).
 
 A model file holds weights only (loaded with weights_only=True) plus JSON metadata.
 
@@ -29,7 +37,6 @@ DEFAULT_OUT = {
     "ensemble": Path("runs/models/default/ensemble.pt"),
     "irl": Path("runs/models/default/planner_weights.json"),
 }
-IRL_MAX_SAMPLES = 5000
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -58,14 +65,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         k.set_defaults(run=run, command=f"train {kind}")
 
 
-def _sources(args: argparse.Namespace) -> list[TrackSource]:
+def _sources(
+    args: argparse.Namespace, recipe: TrainingRecipe, console: Console
+) -> list[TrackSource]:
     from replay.sources import load_source
     from service.errors import UserError
-    from service.offline.experiment import generated_sources
+    from service.offline.training import generated
 
     if not args.data:
-        preset = "quick" if args.quick else "experiments"
-        return [s for runs in generated_sources(args.work, preset).values() for s in runs]
+        return [s for runs in generated(args.work, recipe.preset, console).values() for s in runs]
     for path in args.data:
         if not path.is_file():
             raise UserError(f"no such track file: {path}")
@@ -73,44 +81,56 @@ def _sources(args: argparse.Namespace) -> list[TrackSource]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     from replay.samples import SampleConfig
-    from replay.splits import split_train_val
+    from replay.splits import split_train_val, subsample
+    from service.console import Console
     from service.errors import UserError
+    from service.offline.training import FULL, QUICK
 
     if args.kind == "ensemble" and args.members < 2:
         raise UserError(f"--members must be >= 2, got {args.members}")
+    console = Console(sys.stderr)
+    recipe = replace(QUICK if args.quick else FULL, seed=args.seed)
     try:
-        train, val = split_train_val(_sources(args), SampleConfig())
+        # every sample: this command applies none of the recipe's caps
+        train, val = split_train_val(_sources(args, recipe, console), SampleConfig())
     except ValueError as exc:
         raise UserError(str(exc)) from None
     if not train or not val:
         raise UserError(f"too little data: {len(train)} training, {len(val)} validation samples")
-    print(f"{len(train)} training, {len(val)} validation samples", file=sys.stderr)
+    console.say(f"{len(train)} training, {len(val)} validation samples")
     if args.kind == "irl":
-        from predictors.planning.irl import IrlConfig, fit_irl
-        from service.offline.experiment import subsample
+        from service.offline.training import fit_planner_cost
 
-        result = fit_irl(subsample(train, IRL_MAX_SAMPLES, args.seed), IrlConfig())
+        # FULL's demonstration cap with or without --quick, drawn with the seed
+        # itself: what this command has always fitted on
+        result = fit_planner_cost(subsample(train, FULL.irl_samples, args.seed), console)
         result.save(args.out)
         print(f"theta {result.theta.tolist()}; log-likelihood {result.training_log_likelihood:.2f}")
     else:
         from predictors.lstm.ensemble import train_ensemble
         from predictors.lstm.model_io import save_trained
-        from predictors.lstm.training import DEFAULT_TRAIN, QUICK_TRAIN, train_lstm
+        from service.offline.training import train_social_lstm
 
-        schedule = QUICK_TRAIN if args.quick else DEFAULT_TRAIN
         if args.kind == "lstm":
-            model, metrics = train_lstm(train, val, seed=args.seed, train_config=schedule)
+            model, metrics = train_social_lstm(train, val, recipe, console)
             save_trained(args.out, model, metrics)
             print(
                 f"validation ADE {metrics.best_val_ade_m:.3f} m, FDE {metrics.best_val_fde_m:.3f} m"
             )
         else:
             model, runs = train_ensemble(
-                train, val, seed=args.seed, members=args.members, train_config=schedule
+                train,
+                val,
+                seed=recipe.seed,
+                members=args.members,
+                train_config=recipe.schedule,
+                progress=console.training(),
             )
             save_trained(args.out, model, runs)
             ades = ", ".join(f"{r.best_val_ade_m:.3f}" for r in runs)
             print(f"validation ADE per member: {ades} m")
-    print(f"wrote {args.out}", file=sys.stderr)
+    console.say(f"wrote {args.out}")
     return 0

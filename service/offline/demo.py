@@ -50,8 +50,8 @@ def run_demo(config: DemoConfig, log: TextIO | None = sys.stderr) -> dict[str, A
     from replay.stream.scene import scene_from_source
     from replay.synth.dataset import RunFiles
     from replay.synth.scenario import ScenarioConfig
-    from service.models import ensure_models
     from service.offline.evaluate import evaluate, format_table, load_track_scene
+    from service.offline.training import ensure_models
 
     started = time.perf_counter()
 

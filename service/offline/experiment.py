@@ -1,19 +1,23 @@
 """The paper's experiments I-III: data splits, models (trained or reused), rows.
 
 `run_experiment` builds the experiment's train / validation / test samples
-(replay.splits), trains the social LSTM and fits the planner's cost by IRL on
-the training split only (or reuses models cached for exactly that training
-data), predicts every validation and test sample with each method and writes
-`results.json` (atomically) with one row per method:
+(replay.splits.EXPERIMENTS, one entry per experiment), trains the social LSTM
+and fits the planner's cost by IRL on the training split only, by the training
+recipe (service.offline.training: QUICK with --quick, else FULL), or reuses the
+models cached for exactly that training data (training.cached_model); then it
+predicts every validation and test sample with each predictor and writes
+`results.json` (atomically) with one row per predictor (named by its `name`)
+and per detector:
 
     {"experiment": 1, "quick": bool, "sizes": {...}, "rows": [
         {"method": "e2e", "val_ade": .., "test_ade": .., "val_fde": .., "test_fde": ..,
          "val_acc": null, "test_acc": null}, ...]}
 
 Generated data lives in WORK/data/<preset>-<fingerprint of the preset and the
-generator's code>, made on first use. Per map, the run with the highest seed is
-the test run and the others are the training runs (validation = 1 track in 5
-of them held out). Real files: `--train` and `--test` name them.
+generator's code>, made on first use (replay.synth.dataset.generated_sources).
+Per map, the run with the highest seed is the test run and the others are the
+training runs (validation = 1 track in 5 of them held out). Real files:
+`--train` and `--test` name them.
 """
 
 from __future__ import annotations
@@ -23,33 +27,49 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from enum import Enum
 from pathlib import Path
-from typing import Any, Final, TextIO
+from typing import TYPE_CHECKING, Any, Final, TextIO
 
 import numpy as np
 
 from predictors.kalman import CvPredictor
-from predictors.prediction import ade_m, fde_m
-from replay.maps import atomic_write_text
+from predictors.prediction import Predictor, ade_m, fde_m
+from replay.files import atomic_write_text
 from replay.samples import SampleConfig, sample_fingerprint
-from replay.sources import TrackSource, load_source
+from replay.sources import load_source
 from replay.splits import (
+    EXPERIMENTS,
     ExperimentData,
     add_history_noise,
     all_samples,
-    route_exit,
     split_train_val,
 )
-from replay.types import Sample
+from service.console import Console
+from service.offline.training import (
+    FULL,
+    QUICK,
+    TrainingRecipe,
+    cached_model,
+    fit_planner_cost,
+    generated,
+    train_social_lstm,
+)
 
-EXPERIMENTS: Final = {
-    1: "new exits: roundabout, train on one exit, test on all",
-    2: "new maps: train on the roundabout, test on the intersection and the merge",
-    3: "noise: train on all maps, test with N(0.5 m, 0.1 m) noise on the history",
-}
-QUICK_LIMITS: Final = {"train": 8000, "val": 1500, "test": 1500}
-FULL_LIMITS: Final = {"train": 60000, "val": 5000, "test": 5000}
-IRL_LIMITS: Final = {True: 1500, False: 5000}  # demonstrations for the IRL fit, by --quick
+if TYPE_CHECKING:
+    from predictors.lstm.social_lstm import SocialLstm
+    from predictors.planning.planner import PlanningPredictor
+
+# run_experiment's stages, in order (its progress bar)
+STAGES: Final = (
+    "data",
+    "social LSTM",
+    "planner's cost",
+    "ensemble",
+    "predictions",
+    "detectors",
+    "figures",
+)
 
 
 @dataclass(frozen=True)
@@ -65,8 +85,8 @@ class ExperimentConfig:
     train_files: tuple[Path, ...] = ()
     test_files: tuple[Path, ...] = ()
     sample_config: SampleConfig = field(default_factory=SampleConfig)
-    max_samples: dict[str, int] | None = None  # overrides QUICK_LIMITS / FULL_LIMITS
-    max_epochs: int | None = None  # overrides the training schedule's
+    max_samples: dict[str, int] | None = None  # overrides the recipe's caps (train, val, test)
+    max_epochs: int | None = None  # overrides the recipe's LSTM schedule's
 
     def __post_init__(self) -> None:
         if self.experiment not in EXPERIMENTS:
@@ -75,153 +95,99 @@ class ExperimentConfig:
             )
         if bool(self.train_files) != bool(self.test_files):
             raise ValueError("give both --train and --test files, or neither")
+        QUICK.with_caps(self.max_samples)  # unknown cap names fail here, not mid-run
+
+    @property
+    def recipe(self) -> TrainingRecipe:
+        """QUICK with --quick, else FULL, with this run's seed and overrides."""
+        base = QUICK if self.quick else FULL
+        return (
+            replace(base, seed=self.seed)
+            .with_caps(self.max_samples)
+            .with_max_epochs(self.max_epochs)
+        )
 
     @property
     def preset(self) -> str:
-        return "quick" if self.quick else "experiments"
-
-    @property
-    def limits(self) -> dict[str, int]:
-        base = QUICK_LIMITS if self.quick else FULL_LIMITS
-        return {**base, **(self.max_samples or {})}
+        return self.recipe.preset
 
 
-def subsample(samples: list[Sample], limit: int, seed: int) -> list[Sample]:
-    """A deterministic subset of at most `limit` samples, in the original order."""
-    if len(samples) <= limit:
-        return samples
-    keep = np.sort(np.random.default_rng(seed).choice(len(samples), limit, replace=False))
-    return [samples[i] for i in keep]
-
-
-def generated_sources(work_dir: Path, preset: str) -> dict[str, list[TrackSource]]:
-    """map name -> its runs in seed order, generating the preset on first use."""
-    from replay.synth.dataset import PRESETS, RunFiles, generate, preset_fingerprint
-
-    data_dir = work_dir / "data" / f"{preset}-{preset_fingerprint(preset)}"
-    by_map: dict[str, list[TrackSource]] = {}
-    for config in PRESETS[preset]:
-        files = RunFiles.of(data_dir, config.map_name, config.seed)
-        if not (files.tracks.exists() and files.road_map.exists() and files.routes.exists()):
-            print(f"generating {config.map_name} seed {config.seed} ...", file=sys.stderr)
-            generate(config, data_dir)
-        by_map.setdefault(config.map_name, []).append(load_source(files.tracks))
-    return by_map
-
-
-def build_experiment(config: ExperimentConfig) -> ExperimentData:
-    """The experiment's three sample sets (module docstring), subsampled to the limits."""
+def build_experiment(
+    config: ExperimentConfig, log: Console | TextIO | None = None
+) -> ExperimentData:
+    """The experiment's three sample sets (module docstring), within the recipe's caps."""
+    console = Console.of(log)
+    spec = EXPERIMENTS[config.experiment]
+    recipe = config.recipe
     sc = config.sample_config
-    exp = config.experiment
     if config.train_files:
         train, val = split_train_val([load_source(p) for p in config.train_files], sc)
         test = all_samples([load_source(p) for p in config.test_files], sc)
-        description = f"{EXPERIMENTS[exp]} (real files)"
+        description = f"{spec.description} (real files)"
     else:
-        runs = generated_sources(config.work_dir, config.preset)
-        for name, sources in runs.items():
-            if len(sources) < 2:
-                raise ValueError(
-                    f"preset {config.preset}: map {name} needs >= 2 runs (train, test)"
-                )
-        train_runs = {name: sources[:-1] for name, sources in runs.items()}
-        test_runs = {name: sources[-1:] for name, sources in runs.items()}
-        if exp == 1:
-            roundabout = train_runs["roundabout"]
-            exits = sorted({r.exit for r in roundabout[0].road_map.routes.values()})  # type: ignore[union-attr]
-            chosen = config.train_exit or exits[0]
-            if chosen not in exits:
-                raise ValueError(f"unknown exit {chosen!r}; the roundabout's exits: {exits}")
-
-            def keep(sample: Sample) -> bool:
-                return route_exit(roundabout[0], sample.route_id) == chosen
-
-            train, val = split_train_val(roundabout, sc, keep)
-            test = all_samples(test_runs["roundabout"], sc)
-            description = f"{EXPERIMENTS[exp]} (training exit {chosen})"
-        elif exp == 2:
-            train, val = split_train_val(train_runs["roundabout"], sc)
-            test = all_samples(
-                [s for name, ss in runs.items() if name != "roundabout" for s in ss], sc
-            )
-            description = EXPERIMENTS[exp]
-        else:
-            train, val = split_train_val([s for ss in train_runs.values() for s in ss], sc)
-            test = all_samples([s for ss in test_runs.values() for s in ss], sc)
-            description = EXPERIMENTS[exp]
-    limits = config.limits
-    train = subsample(train, limits["train"], config.seed)
-    val = subsample(val, limits["val"], config.seed + 1)
-    test = subsample(test, limits["test"], config.seed + 2)
-    if exp == 3:
+        runs = generated(config.work_dir, recipe.preset, console)
+        try:
+            train, val, test, description = spec.samples(runs, sc, config.train_exit)
+        except ValueError as exc:
+            raise ValueError(f"preset {recipe.preset}: {exc}") from None
+    train, val, test = recipe.capped(train, val, test)
+    if spec.noisy_test:
         test = add_history_noise(test, seed=config.seed + 3)
     if not train or not val or not test:
         raise ValueError(
-            f"experiment {exp}: empty split (train {len(train)}, val {len(val)}, test {len(test)})"
+            f"experiment {spec.number}: empty split "
+            f"(train {len(train)}, val {len(val)}, test {len(test)})"
         )
-    return ExperimentData(exp, description, train, val, test)
+    return ExperimentData(spec.number, description, train, val, test)
 
 
-def _log(stream: TextIO | None, text: str) -> None:
-    if stream is not None:
-        print(text, file=stream, flush=True)
-
-
-def trained_lstm(config: ExperimentConfig, data: ExperimentData, log: TextIO | None) -> Any:
+def trained_lstm(config: ExperimentConfig, data: ExperimentData, console: Console) -> SocialLstm:
     """The experiment's social LSTM: reused when a cached file was trained on
     exactly this training split (same data fingerprint), else trained and saved."""
-    from predictors.lstm.model_io import ModelFileError, load_model, save_trained
-    from predictors.lstm.training import DEFAULT_TRAIN, QUICK_TRAIN, train_lstm
+    from predictors.lstm.model_io import load_model, save_trained
+
+    def load(path: Path) -> tuple[SocialLstm, str]:
+        model, meta = load_model(path)
+        return model, meta.data_fingerprint
+
+    def build() -> tuple[SocialLstm, Callable[[Path], None]]:
+        model, metrics = train_social_lstm(data.train, data.val, config.recipe, console)
+
+        def save(path: Path) -> None:
+            save_trained(path, model, metrics)
+
+        return model, save
 
     path = model_dir(config) / "lstm.pt"
     fingerprint = sample_fingerprint(data.train)
-    if path.exists():
-        try:
-            model, meta = load_model(path)
-            if meta.data_fingerprint == fingerprint:
-                _log(log, f"reusing {path}")
-                return model
-        except ModelFileError as exc:
-            _log(log, f"retraining: {exc}")
-    _log(log, f"training the social LSTM on {len(data.train)} samples ...")
-    schedule = QUICK_TRAIN if config.quick else DEFAULT_TRAIN
-    if config.max_epochs is not None:
-        schedule = replace(schedule, max_epochs=config.max_epochs)
-    model, metrics = train_lstm(
-        data.train, data.val, seed=config.seed, train_config=schedule, progress=log is not None
-    )
-    save_trained(path, model, metrics)
-    return model
+    return cached_model(path, fingerprint, load, build, console, "the social LSTM")
 
 
-def fitted_planner(config: ExperimentConfig, data: ExperimentData, log: TextIO | None) -> Any:
-    """The planning-based predictor with theta fitted by max-ent IRL on (a subset
-    of) the training split, reused when cached for exactly that subset."""
-    from predictors.planning.irl import IrlConfig, fit_irl, load_weights
+def fitted_planner(
+    config: ExperimentConfig, data: ExperimentData, console: Console
+) -> PlanningPredictor:
+    """The planning-based predictor with theta fitted by max-ent IRL on the
+    recipe's demonstrations from the training split, reused when cached for
+    exactly those samples."""
+    from predictors.planning.config import CostWeights
+    from predictors.planning.irl import load_weights
     from predictors.planning.planner import PlanningPredictor
 
-    demos = subsample(
-        data.train, min(IRL_LIMITS[config.quick], config.limits["train"]), config.seed + 4
-    )
+    demos = config.recipe.irl_demonstrations(data.train)
+
+    def load(path: Path) -> tuple[CostWeights, str]:
+        weights, meta = load_weights(path)
+        return weights, str(meta.get("data_fingerprint", ""))
+
+    def build() -> tuple[CostWeights, Callable[[Path], None]]:
+        result = fit_planner_cost(demos, console)
+        return result.weights, result.save
+
     path = model_dir(config) / "planner_weights.json"
-    fingerprint = sample_fingerprint(demos)
-    if path.exists():
-        try:
-            weights, meta = load_weights(path)
-            if meta.get("data_fingerprint") == fingerprint:
-                _log(log, f"reusing {path}")
-                return PlanningPredictor(None, weights)
-        except ValueError as exc:
-            _log(log, f"refitting: {exc}")
-    _log(log, f"fitting the planner's cost by max-ent IRL on {len(demos)} samples ...")
-    result = fit_irl(demos, IrlConfig())
-    result.save(path)
-    _log(
-        log,
-        f"IRL: {result.fit_time_s:.1f} s fit, {result.feature_time_s:.1f} s features, "
-        f"theta {np.round(result.theta, 4).tolist()}",
+    weights = cached_model(
+        path, sample_fingerprint(demos), load, build, console, "the planner's cost"
     )
-    return PlanningPredictor(None, result.weights)
+    return PlanningPredictor(None, weights)
 
 
 def model_dir(config: ExperimentConfig) -> Path:
@@ -229,24 +195,24 @@ def model_dir(config: ExperimentConfig) -> Path:
     return config.work_dir / "models" / f"exp{config.experiment}-{kind}"
 
 
-@dataclass(frozen=True)
-class Method:
-    """A row of the table: a name and how it predicts a list of samples."""
-
-    name: str
-    predict: Callable[[Sequence[Sample]], Any]  # -> an object with mean_xy_m (B, F, 2)
+def row_name(predictor: Predictor) -> str:
+    """A predictor's row in the table: its `name` (replay.types.Source for the three)."""
+    name = predictor.name
+    return str(name.value) if isinstance(name, Enum) else str(name)
 
 
-def method_means(
-    methods: Sequence[Method], data: ExperimentData, log: TextIO | None
+def predictor_means(
+    predictors: Sequence[Predictor], data: ExperimentData, console: Console
 ) -> dict[str, dict[str, np.ndarray]]:
-    """method -> split ("val", "test") -> predicted means (B, F, 2)."""
+    """predictor's row name -> split ("val", "test") -> predicted means (B, F, 2)."""
     means: dict[str, dict[str, np.ndarray]] = {}
-    for method in methods:
+    for predictor in predictors:
+        name = row_name(predictor)
         for split, samples in (("val", data.val), ("test", data.test)):
             started = time.perf_counter()
-            means.setdefault(method.name, {})[split] = np.asarray(method.predict(samples).mean_xy_m)
-            _log(log, f"{method.name} {split}: {time.perf_counter() - started:.1f} s")
+            prediction = predictor.predict_samples(samples)
+            means.setdefault(name, {})[split] = np.asarray(prediction.mean_xy_m)
+            console.say(f"{name} {split}: {time.perf_counter() - started:.1f} s")
     return means
 
 
@@ -304,38 +270,57 @@ def format_table(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def run_experiment(config: ExperimentConfig, log: TextIO | None = sys.stderr) -> dict[str, Any]:
+def run_experiment(
+    config: ExperimentConfig, log: Console | TextIO | None = sys.stderr
+) -> dict[str, Any]:
     """Build the data, get the models, fill the predictor and detector rows,
-    draw the figures, write results.json; return it."""
+    draw the figures, write results.json; return it. Progress (a bar over
+    STAGES, status lines) goes to `log`."""
     from service.offline.experiment_detectors import detector_results, trained_ensemble
     from service.offline.figures import write_figures
 
-    started = time.perf_counter()
-    data = build_experiment(config)
-    _log(log, f"experiment {config.experiment}: {data.description}; samples {data.sizes()}")
-    lstm = trained_lstm(config, data, log)
-    planner = fitted_planner(config, data, log)
-    ensemble = trained_ensemble(
-        model_dir(config) / "ensemble.pt", data, lstm, config.quick, config.seed, log
-    )
-    methods = [
-        Method("e2e", lstm.predict_samples),
-        Method("plan", planner.predict),
-        Method("cv", CvPredictor().predict_samples),
-    ]
-    means = method_means(methods, data, log)
-    detected = detector_results(
-        data, lstm, ensemble, planner, model_dir(config), config.seed, log, means["plan"]
-    )
-    results = {
-        "experiment": config.experiment,
-        "description": data.description,
-        "quick": config.quick,
-        "sizes": data.sizes(),
-        "switch_threshold_m": detected.label_threshold_m,
-        "rows": method_rows(means, data) + detected.rows,
-    }
-    results["figures"] = write_figures(config.out_dir, detected)
-    results["seconds"] = round(time.perf_counter() - started, 1)
+    console = Console.of(log)
+    stage = iter(STAGES)
+    with console.bar(len(STAGES), f"experiment {config.experiment}", "stage") as stages:
+
+        def done() -> None:
+            stages.update(note=next(stage))
+
+        data = build_experiment(config, console)
+        console.say(f"experiment {config.experiment}: {data.description}; samples {data.sizes()}")
+        done()
+        lstm = trained_lstm(config, data, console)
+        done()
+        planner = fitted_planner(config, data, console)
+        done()
+        ensemble = trained_ensemble(
+            model_dir(config) / "ensemble.pt", data, lstm, config.recipe, console
+        )
+        done()
+        predictors: list[Predictor] = [lstm, planner, CvPredictor()]
+        means = predictor_means(predictors, data, console)
+        done()
+        detected = detector_results(
+            data,
+            lstm,
+            ensemble,
+            planner,
+            model_dir(config),
+            config.seed,
+            console,
+            means[row_name(planner)],
+        )
+        done()
+        results = {
+            "experiment": config.experiment,
+            "description": data.description,
+            "quick": config.quick,
+            "sizes": data.sizes(),
+            "switch_threshold_m": detected.label_threshold_m,
+            "rows": method_rows(means, data) + detected.rows,
+        }
+        results["figures"] = write_figures(config.out_dir, detected)
+        done()
+    results["seconds"] = round(console.elapsed_s(), 1)
     atomic_write_text(config.out_dir / "results.json", json.dumps(results, indent=1) + "\n")
     return results

@@ -1,4 +1,4 @@
-"""The detector rows of the paper's tables (issue 4), added to run_experiment's.
+"""The detector rows of the paper's tables, added to run_experiment's.
 
 Every detector is fitted on the training split only: its inputs are the social
 LSTM's predictions of the training samples, the ensemble's member predictions
@@ -14,7 +14,7 @@ import hashlib
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -30,61 +30,70 @@ from detectors.base import (
 )
 from detectors.ensemble import EnsembleDetector
 from detectors.evaluation import SplitOutcome, detector_row, oracle_decisions
-from detectors.online import BayesWindow, OnlineConfig, OnlineDetector
-from predictors.prediction import ade_m
+from detectors.online import BayesWindow, OnlineConfig, OnlineDetector, Statistic
+from predictors.lstm.social_lstm import SocialLstm
+from predictors.prediction import Predictor, ade_m
 from replay.samples import Observed, sample_fingerprint
 from replay.splits import ExperimentData, noisy_observations
 from replay.types import Sample
-from service.offline.experiment import _log
+from service.console import Console
+from service.offline.training import TrainingRecipe, cached_model
 
 ENSEMBLE_MEMBERS = 5
 COMBINATION = ("classifier", "bayes_inc")  # the paper's recommendation: first to fire
 
 
 def trained_ensemble(
-    path: Path, data: ExperimentData, lstm: Any, quick: bool, seed: int, log: TextIO | None
-) -> Any:
+    path: Path,
+    data: ExperimentData,
+    lstm: SocialLstm,
+    recipe: TrainingRecipe,
+    console: Console,
+) -> SocialLstm:
     """The e2e LSTM plus ENSEMBLE_MEMBERS - 1 more members trained on the same
-    split with their own seeds, stacked; cached like the LSTM."""
+    split with their own seeds (the recipe's ensemble schedule), stacked;
+    cached like the LSTM."""
     from predictors.lstm.batch import batch_from_samples
     from predictors.lstm.ensemble import member_seeds, stack_members
     from predictors.lstm.model_io import ModelFileError, load_model, save_model
-    from predictors.lstm.training import QUICK_TRAIN, train_lstm_on_batches
+    from predictors.lstm.training import train_lstm_on_batches
 
     fingerprint = sample_fingerprint(data.train)
-    if path.exists():
-        try:
-            model, meta = load_model(path)
-            if meta.data_fingerprint == fingerprint and model.members == ENSEMBLE_MEMBERS:
-                _log(log, f"reusing {path}")
-                return model
-        except ModelFileError as exc:
-            _log(log, f"retraining the ensemble: {exc}")
-    # The extra members are a detector's baseline, not the predictor: a short
-    # schedule keeps full runs within their budget (4 more full trainings of the
-    # largest split would take over an hour on two cores).
-    schedule = replace(QUICK_TRAIN, max_epochs=8 if quick else 12)
-    _log(log, f"training {ENSEMBLE_MEMBERS - 1} more ensemble members ...")
-    train_batch = batch_from_samples(data.train, lstm.config.inputs)
-    val_batch = batch_from_samples(data.val, lstm.config.inputs)
-    seeds = member_seeds(seed, ENSEMBLE_MEMBERS)[1:]
-    members = [lstm]
-    for j, member_seed in enumerate(seeds):
-        model, _ = train_lstm_on_batches(
-            train_batch,
-            val_batch,
-            lstm.config,
-            member_seed,
-            schedule,
-            log if log is not None else False,
-            fingerprint=fingerprint,
-            normalisation=lstm.normalisation,
-            label=f"ensemble {j + 2}/{ENSEMBLE_MEMBERS}",
-        )
-        members.append(model)
-    stacked = stack_members(members)
-    save_model(path, stacked, data_fingerprint=fingerprint, seeds=[seed, *seeds])
-    return stacked
+
+    def load(path: Path) -> tuple[SocialLstm, str]:
+        model, meta = load_model(path)
+        if model.members != ENSEMBLE_MEMBERS:
+            raise ModelFileError(f"{path}: {model.members} members, want {ENSEMBLE_MEMBERS}")
+        return model, meta.data_fingerprint
+
+    def build() -> tuple[SocialLstm, Callable[[Path], None]]:
+        console.say(f"training {ENSEMBLE_MEMBERS - 1} more ensemble members")
+        train_batch = batch_from_samples(data.train, lstm.config.inputs)
+        val_batch = batch_from_samples(data.val, lstm.config.inputs)
+        seeds = member_seeds(recipe.seed, ENSEMBLE_MEMBERS)[1:]
+        progress = console.training()
+        members = [lstm]
+        for j, member_seed in enumerate(seeds):
+            model, _ = train_lstm_on_batches(
+                train_batch,
+                val_batch,
+                lstm.config,
+                member_seed,
+                recipe.ensemble_schedule,
+                progress,
+                fingerprint=fingerprint,
+                normalisation=lstm.normalisation,
+                label=f"ensemble {j + 2}/{ENSEMBLE_MEMBERS}",
+            )
+            members.append(model)
+        stacked = stack_members(members)
+
+        def save(path: Path) -> None:
+            save_model(path, stacked, data_fingerprint=fingerprint, seeds=[recipe.seed, *seeds])
+
+        return stacked, save
+
+    return cached_model(path, fingerprint, load, build, console, "the ensemble")
 
 
 @dataclass(frozen=True)
@@ -104,7 +113,9 @@ def _fitted(detector: Detector) -> Callable[[DetectorInputs, np.ndarray, Path], 
     return make
 
 
-def _cached(kind: str, seed: int) -> Callable[[DetectorInputs, np.ndarray, Path], Detector]:
+def _cached(
+    kind: str, seed: int, console: Console
+) -> Callable[[DetectorInputs, np.ndarray, Path], Detector]:
     """The GAN or the classifier, fitted once per training split and e2e model
     (the key hashes the samples and the e2e predictions of them) and cached."""
 
@@ -115,33 +126,35 @@ def _cached(kind: str, seed: int) -> Callable[[DetectorInputs, np.ndarray, Path]
         cls: type[GanDetector] | type[ClassifierDetector] = (
             GanDetector if kind == "gan" else ClassifierDetector
         )
-        path = cache / f"{kind}.pt"
         digest = hashlib.sha256(np.ascontiguousarray(train.e2e.mean_xy_m).tobytes())
         fingerprint = f"{sample_fingerprint(train.samples)}-{digest.hexdigest()[:16]}"
-        if path.exists():
-            try:
-                cached = cls.load(path)
-                if cached.data_fingerprint == fingerprint:
-                    return cached
-            except ValueError:
-                pass
-        detector = cls(seed=seed)
-        detector.fit(train, switch)
-        detector.save(path, data_fingerprint=fingerprint)
-        return detector
+
+        def load(path: Path) -> tuple[Detector, str]:
+            cached = cls.load(path)
+            return cached, cached.data_fingerprint
+
+        def build() -> tuple[Detector, Callable[[Path], None]]:
+            detector = cls(seed=seed)
+            detector.fit(train, switch)
+            return detector, lambda path: detector.save(path, data_fingerprint=fingerprint)
+
+        what = "the GAN" if kind == "gan" else "the classifier"
+        return cached_model(cache / f"{kind}.pt", fingerprint, load, build, console, what)
 
     return make
 
 
-def detector_specs(seed: int) -> list[DetectorSpec]:
+def detector_specs(seed: int, console: Console) -> list[DetectorSpec]:
     return [
         DetectorSpec("ensemble", _fitted(EnsembleDetector())),
-        DetectorSpec("gan", _cached("gan", seed)),
-        DetectorSpec("classifier", _cached("classifier", seed)),
+        DetectorSpec("gan", _cached("gan", seed, console)),
+        DetectorSpec("classifier", _cached("classifier", seed, console)),
         DetectorSpec("bayes30", _fitted(BayesWindow(30))),
         DetectorSpec("bayes5", _fitted(BayesWindow(5))),
-        DetectorSpec("bayes_inc", _fitted(OnlineDetector(OnlineConfig(statistic="bayes")))),
-        DetectorSpec("cusum", _fitted(OnlineDetector(OnlineConfig(statistic="cusum")))),
+        *(
+            DetectorSpec(s.value, _fitted(OnlineDetector(OnlineConfig(statistic=s))))
+            for s in Statistic
+        ),
     ]
 
 
@@ -163,18 +176,19 @@ class DetectorResults:
 
 def detector_results(
     data: ExperimentData,
-    lstm: Any,
-    ensemble: Any,
-    planner: Any,
+    lstm: SocialLstm,
+    ensemble: SocialLstm,
+    planner: Predictor,
     cache: Path,
     seed: int,
-    log: TextIO | None = sys.stderr,
+    log: Console | TextIO | None = sys.stderr,
     plan_means: dict[str, np.ndarray] | None = None,
 ) -> DetectorResults:
     """Fit every detector on the training split, decide on validation and test,
     and score them (module docstring). `plan_means` reuses the planner's
     predictions of the validation and test samples where already made."""
-    noisy_test = data.experiment == 3
+    console = Console.of(log)
+    noisy_test = data.noisy_test
     inputs: dict[str, DetectorInputs] = {}
     observed: dict[str, list[Observed]] = {}
     for split, samples in (("train", data.train), ("val", data.val), ("test", data.test)):
@@ -193,7 +207,7 @@ def detector_results(
         split_samples = inputs[split].samples
         plan = (plan_means or {}).get(split)
         if plan is None:
-            plan = np.asarray(planner.predict(split_samples).mean_xy_m)
+            plan = np.asarray(planner.predict_samples(split_samples).mean_xy_m)
         splits[split] = SplitOutcome(
             split_samples,
             observed[split],
@@ -203,17 +217,16 @@ def detector_results(
             switch_labels(inputs[split], threshold),
             planner,
         )
-    _log(
-        log,
+    console.say(
         f"switch cases: ADE > {threshold:.3f} m; train {train_switch.mean():.1%}, "
         + ", ".join(f"{k} {v.switch.mean():.1%}" for k, v in splits.items()),
     )
     decisions: dict[str, dict[str, Decisions]] = {}
-    for spec in detector_specs(seed):
+    for spec in detector_specs(seed, console):
         started = time.perf_counter()
         detector = spec.make(inputs["train"], train_switch, cache)
         decisions[spec.name] = {split: detector.decide(inputs[split]) for split in splits}
-        _log(log, f"{spec.name}: {time.perf_counter() - started:.1f} s")
+        console.say(f"{spec.name}: {time.perf_counter() - started:.1f} s")
     combined = "+".join(COMBINATION)
     decisions[combined] = {
         split: combine_first([decisions[name][split] for name in COMBINATION]) for split in splits
@@ -226,5 +239,5 @@ def detector_results(
         if name == "oracle":
             row.update({k: None for k in row if k.endswith("_acc")})
         rows.append(row)
-        _log(log, f"{name} rows: {time.perf_counter() - started:.1f} s")
+        console.say(f"{name} rows: {time.perf_counter() - started:.1f} s")
     return DetectorResults(rows, decisions, splits, threshold)

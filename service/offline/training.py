@@ -1,0 +1,289 @@
+"""The one training recipe, the one model cache, and the service's models.
+
+Recipe. A `TrainingRecipe` says how models are trained: the generated dataset,
+the social LSTM's schedule, the sample caps, the number of demonstrations for
+the planner's max-ent IRL fit, the schedule of the ensemble detector's extra
+members and the seed. Two presets:
+
+    preset  data          LSTM schedule   caps train/val/test   IRL   ensemble members
+    QUICK   `quick`       QUICK_TRAIN     8000 / 1500 / 1500    1500  QUICK_TRAIN, 8 epochs
+    FULL    `experiments` DEFAULT_TRAIN   60000 / 5000 / 5000   5000  QUICK_TRAIN, 12 epochs
+
+used by
+- `hybrid-predict experiment` (service.offline.experiment): QUICK with --quick,
+  else FULL;
+- the service's models, trained on first use by `serve`, `demo` and `bench`
+  (`ensure_models`, `train_models`: all maps of the data, no test split): QUICK;
+- `hybrid-predict train` (service.commands.train): the data and the LSTM
+  schedule of QUICK with --quick, else FULL's; it trains on every sample (no
+  caps) and `train irl` fits on at most FULL's 5000 demonstrations either way.
+
+Seeds: the recipe's seed trains the LSTM and draws the training subset;
+seed + 1 the validation subset, seed + 2 the test subset, seed + 4 the IRL
+demonstrations (seed + 3 is experiment III's history noise, seed + 5 its
+noisy observations).
+
+Cache. `cached_model(path, fingerprint, load, build, console, what)` reuses the
+model file at `path` when it was made for exactly this training data, and
+otherwise builds the model, saves it there and says why it did not reuse it.
+The experiments' social LSTM, planner cost, ensemble, GAN and classifier all
+go through it.
+
+Service models. The folder service.models loads (DIR/lstm.pt,
+DIR/planner_weights.json, DIR/detector.json, DIR/manifest.json) is written by
+`train_models` with replay.files.atomic_folder: under a temporary name,
+renamed when complete, so a folder that exists holds a whole, consistent set.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Final, TextIO, TypeVar
+
+import numpy as np
+
+from predictors.lstm.training import DEFAULT_TRAIN, QUICK_TRAIN, TrainConfig
+from replay.splits import subsample
+from replay.types import Sample
+from service.console import Console
+from service.models import MANIFEST_VERSION, ServiceModels, load_models
+
+if TYPE_CHECKING:
+    from predictors.lstm.social_lstm import SocialLstm
+    from predictors.lstm.training import TrainingMetrics
+    from predictors.planning.irl import IrlResult
+    from replay.sources import TrackSource
+    from replay.synth.scenario import ScenarioConfig
+
+T = TypeVar("T")
+
+# The service's online detectors, per prediction: an agent's alarm is the
+# largest statistic over its ~30 outstanding predictions, which raises more
+# false alarms per agent than the per-sample rate the experiment tables use (5 %).
+SERVICE_FALSE_ALARM_TARGET: Final = 0.01
+
+
+@dataclass(frozen=True)
+class TrainingRecipe:
+    """How the models are trained (module docstring). A cap of None keeps every
+    sample."""
+
+    preset: str  # the generated dataset (replay.synth.dataset.PRESETS)
+    schedule: TrainConfig  # the social LSTM's
+    max_train_samples: int | None
+    max_val_samples: int | None
+    max_test_samples: int | None  # experiments only
+    irl_samples: int  # demonstrations (training samples) for the planner's IRL fit
+    ensemble_schedule: TrainConfig  # the ensemble detector's extra members (experiments)
+    seed: int = 0
+
+    def with_max_epochs(self, max_epochs: int | None) -> TrainingRecipe:
+        """The recipe with the LSTM schedule cut to `max_epochs` (None: as it is)."""
+        if max_epochs is None:
+            return self
+        return replace(self, schedule=replace(self.schedule, max_epochs=max_epochs))
+
+    def with_caps(self, caps: Mapping[str, int] | None) -> TrainingRecipe:
+        """The recipe with the caps named in `caps` ("train", "val", "test") replaced."""
+        caps = dict(caps or {})
+        unknown = sorted(set(caps) - {"train", "val", "test"})
+        if unknown:
+            raise ValueError(f"unknown sample caps {unknown}; caps are train, val and test")
+        return replace(
+            self,
+            max_train_samples=caps.get("train", self.max_train_samples),
+            max_val_samples=caps.get("val", self.max_val_samples),
+            max_test_samples=caps.get("test", self.max_test_samples),
+        )
+
+    def capped(
+        self, train: list[Sample], val: list[Sample], test: list[Sample] | None = None
+    ) -> tuple[list[Sample], list[Sample], list[Sample]]:
+        """The deterministic subsets of the three splits within the caps."""
+        return (
+            subsample(train, self.max_train_samples, self.seed),
+            subsample(val, self.max_val_samples, self.seed + 1),
+            subsample(test or [], self.max_test_samples, self.seed + 2),
+        )
+
+    def irl_demonstrations(self, train: list[Sample]) -> list[Sample]:
+        """The training samples the planner's cost is fitted on."""
+        return subsample(train, self.irl_samples, self.seed + 4)
+
+
+QUICK: Final = TrainingRecipe(
+    preset="quick",
+    schedule=QUICK_TRAIN,
+    max_train_samples=8000,
+    max_val_samples=1500,
+    max_test_samples=1500,
+    irl_samples=1500,
+    # The extra members are a detector's baseline, not the predictor: a short
+    # schedule keeps runs within their budget (4 more full trainings of the
+    # largest split would take over an hour on two cores).
+    ensemble_schedule=replace(QUICK_TRAIN, max_epochs=8),
+)
+FULL: Final = TrainingRecipe(
+    preset="experiments",
+    schedule=DEFAULT_TRAIN,
+    max_train_samples=60000,
+    max_val_samples=5000,
+    max_test_samples=5000,
+    irl_samples=5000,
+    ensemble_schedule=replace(QUICK_TRAIN, max_epochs=12),
+)
+
+
+# ---- steps ------------------------------------------------------------------
+
+
+def generated(work_dir: Path, preset: str, console: Console) -> dict[str, list[TrackSource]]:
+    """replay.synth.dataset.generated_sources with a bar over the runs it generates."""
+    from replay.synth.dataset import generated_sources
+
+    def run_name(config: ScenarioConfig) -> str:
+        return f"{config.map_name} seed {config.seed}"
+
+    def progress(runs: Sequence[ScenarioConfig]) -> Iterator[ScenarioConfig]:
+        return console.each(runs, f"generating {preset}", "run", run_name)
+
+    return generated_sources(work_dir, preset, progress)
+
+
+def train_social_lstm(
+    train: list[Sample], val: list[Sample], recipe: TrainingRecipe, console: Console
+) -> tuple[SocialLstm, TrainingMetrics]:
+    """The social LSTM by the recipe's schedule and seed."""
+    from predictors.lstm.training import train_lstm
+
+    console.say(f"training the social LSTM on {len(train)} samples")
+    return train_lstm(
+        train, val, seed=recipe.seed, train_config=recipe.schedule, progress=console.training()
+    )
+
+
+def fit_planner_cost(demos: list[Sample], console: Console) -> IrlResult:
+    """The planner's cost weights by max-ent IRL on `demos`."""
+    from predictors.planning.irl import IrlConfig, fit_irl
+
+    console.say(f"fitting the planner's cost by max-ent IRL on {len(demos)} samples")
+    result = fit_irl(demos, IrlConfig())
+    console.say(
+        f"IRL: {result.fit_time_s:.1f} s fit, {result.feature_time_s:.1f} s features, "
+        f"theta {np.round(result.theta, 4).tolist()}"
+    )
+    return result
+
+
+# ---- the model cache ----------------------------------------------------------
+
+
+def cached_model(
+    path: Path,
+    fingerprint: str,
+    load: Callable[[Path], tuple[T, str]],
+    build: Callable[[], tuple[T, Callable[[Path], None]]],
+    console: Console,
+    what: str,
+) -> T:
+    """`what`, reused from `path` when the file there was made for `fingerprint`
+    (of the training data), else built and saved to `path`.
+
+    load(path): the model and the fingerprint it was made for; raises
+    ValueError (or OSError) for a file it cannot use. build(): the model and
+    how to save it (a function of the path). Why a file is not reused is said
+    on `console`."""
+    if path.exists():
+        try:
+            model, made_for = load(path)
+        except (ValueError, OSError) as exc:
+            console.say(f"{what}: rebuilding, {path} is unusable: {exc}")
+        else:
+            if made_for == fingerprint:
+                console.say(f"{what}: reusing {path}")
+                return model
+            console.say(
+                f"{what}: rebuilding, {path} was made for other training data "
+                f"(fingerprint {made_for or 'none'}, this data's {fingerprint})"
+            )
+    model, save = build()
+    save(path)
+    return model
+
+
+# ---- the service's models -------------------------------------------------------
+
+
+def train_models(
+    models_dir: Path,
+    work_dir: Path,
+    recipe: TrainingRecipe = QUICK,
+    log: Console | TextIO | None = sys.stderr,
+) -> ServiceModels:
+    """Train the LSTM, fit the planner's cost and the online detectors on the
+    recipe's generated data (all maps), and write `models_dir` atomically."""
+    from detectors.base import DetectorInputs, switch_labels, switch_threshold_m
+    from detectors.online import OnlineConfig, OnlineDetector, Statistic
+    from predictors.lstm.model_io import save_trained
+    from predictors.planning.planner import PlanningPredictor
+    from predictors.prediction import ade_m
+    from replay.files import atomic_folder
+    from replay.samples import SampleConfig
+    from replay.splits import split_train_val
+
+    console = Console.of(log, "models")
+    sources = [s for runs in generated(work_dir, recipe.preset, console).values() for s in runs]
+    train, val, _ = recipe.capped(*split_train_val(sources, SampleConfig()))
+    lstm, metrics = train_social_lstm(train, val, recipe, console)
+    irl = fit_planner_cost(recipe.irl_demonstrations(train), console)
+    console.say("fitting the online detectors")
+    e2e = lstm.predict_samples(train)
+    truth = np.stack([s.future_xy_m for s in train])
+    inputs = DetectorInputs(train, e2e, truth)
+    threshold_m = switch_threshold_m(ade_m(e2e, truth))
+    switch = switch_labels(inputs, threshold_m)
+    detectors = {}
+    for statistic in Statistic:
+        detector = OnlineDetector(
+            OnlineConfig(statistic=statistic, false_alarm_target=SERVICE_FALSE_ALARM_TARGET)
+        )
+        detector.fit(inputs, switch)
+        detectors[statistic.value] = detector
+    manifest = {
+        "version": MANIFEST_VERSION,
+        "recipe": asdict(recipe),
+        "false_alarm_target": SERVICE_FALSE_ALARM_TARGET,
+        "train_samples": len(train),
+        "val_samples": len(val),
+        "val_ade_m": metrics.best.val_ade_m,
+        "switch_threshold_m": threshold_m,
+        "seconds": round(console.elapsed_s(), 1),
+    }
+    with atomic_folder(models_dir) as tmp:
+        save_trained(tmp / "lstm.pt", lstm, metrics)
+        irl.save(tmp / "planner_weights.json")
+        (tmp / "detector.json").write_text(
+            json.dumps({k: d.to_json() for k, d in detectors.items()}, indent=1)
+        )
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    console.say(f"wrote {models_dir}")
+    return ServiceModels(lstm, PlanningPredictor(None, irl.weights), detectors, manifest)
+
+
+def ensure_models(
+    models_dir: Path,
+    work_dir: Path,
+    recipe: TrainingRecipe = QUICK,
+    log: Console | TextIO | None = sys.stderr,
+) -> ServiceModels:
+    """Load the folder's models, training them first when the folder is absent.
+    A folder that exists but is broken is an error, never silently replaced."""
+    if not models_dir.exists():
+        console = Console.of(log, "models")
+        console.say(f"{models_dir} does not exist; training the default models")
+        return train_models(models_dir, work_dir, recipe, console)
+    return load_models(models_dir)
