@@ -173,6 +173,10 @@ class Service:
                 },
             )
         )
+        if self.decisions is not None and self.decisions.kept_path is not None:
+            self._say(
+                f"kept the decision log of a run that did not close as {self.decisions.kept_path}"
+            )
         self.counters: Counter[str] = Counter()
         self.rejected: Counter[str] = Counter()
         self.latency = LatencyWindow()
@@ -300,6 +304,8 @@ class Service:
             with self._cond:
                 while not self._pending and not self._stop.is_set():
                     self._cond.wait(0.2)
+                    if self.decisions is not None:
+                        self.decisions.flush_if_due()
                 if self._stop.is_set():
                     self.counters["unprocessed_at_exit"] += len(self._pending)
                     self._pending = []

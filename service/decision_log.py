@@ -17,7 +17,10 @@ shape and raw little-endian bytes), read back with `decode_array`. Version 1
 logs (arrays without a dtype, 0 for "no score") are refused with their version.
 The file is written as PATH.part, flushed at least every `flush_every_s`, and
 renamed to PATH by `close()` after the end record: a PATH that exists is
-complete; a crash leaves PATH.part, readable up to its last whole record.
+complete; a crash leaves PATH.part, readable up to its last whole record,
+and losing at most the records of the last `flush_every_s`. The next start
+keeps it as PATH.crashed-<time>.part (never truncated; `kept_path` names it)
+and writes a new PATH.part.
 """
 
 from __future__ import annotations
@@ -75,7 +78,8 @@ class DecisionLog:
         if not self.path.parent.is_dir():
             raise ValueError(f"decision log {self.path}: folder {self.path.parent} does not exist")
         self.part_path = self.path.with_name(self.path.name + ".part")
-        self._file: BinaryIO | None = open(self.part_path, "wb")  # noqa: SIM115
+        self.kept_path = _keep_crashed(self.part_path)
+        self._file: BinaryIO | None = open(self.part_path, "xb")  # noqa: SIM115
         self._packer = msgpack.Packer(use_bin_type=True)
         self.frames = 0
         self._flush_every_s = flush_every_s
@@ -86,7 +90,13 @@ class DecisionLog:
         if self._file is None:
             raise ValueError(f"decision log {self.path} is closed")
         self._file.write(self._packer.pack(record))
-        if time.monotonic() - self._last_flush >= self._flush_every_s:
+        self.flush_if_due()
+
+    def flush_if_due(self) -> None:
+        """Hand the buffered records to the OS if the last flush is older than
+        `flush_every_s` (the service also calls it while idle, so that a record
+        never waits in the buffer for the next one)."""
+        if self._file is not None and time.monotonic() - self._last_flush >= self._flush_every_s:
             self._file.flush()
             self._last_flush = time.monotonic()
 
@@ -104,6 +114,23 @@ class DecisionLog:
         self._file.close()
         self._file = None
         os.replace(self.part_path, self.path)
+
+
+def _keep_crashed(part_path: Path) -> Path | None:
+    """A PATH.part left by a run that never closed (a crash, a SIGKILL) is
+    renamed PATH.crashed-<its modification time>.part, never truncated: it stays
+    readable up to its last whole record. Returns the new name, or None."""
+    if not part_path.exists():
+        return None
+    stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(part_path.stat().st_mtime))
+    stem = part_path.name[: -len(".part")]
+    kept = part_path.with_name(f"{stem}.crashed-{stamp}.part")
+    n = 1
+    while kept.exists():
+        n += 1
+        kept = part_path.with_name(f"{stem}.crashed-{stamp}-{n}.part")
+    os.replace(part_path, kept)
+    return kept
 
 
 def read_decision_log(path: Path) -> Iterator[dict[str, Any]]:
