@@ -27,7 +27,7 @@ INSPECT_KEYS = (
 
 DATA_DESCRIPTION = """\
 Inspect and summarise INTERACTION track files (vehicle, pedestrian/bicycle and
-prediction-challenge variants; see replay/interaction.py for what is accepted).
+prediction-challenge variants; see replay/interaction/ for what is accepted).
 
 examples:
   hybrid-predict data inspect runs/roundabout/tracks.csv
