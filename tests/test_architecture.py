@@ -9,6 +9,7 @@ TYPE_CHECKING (a cycle of types is still a cycle for a reader).
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -117,3 +118,30 @@ def test_library_modules_never_import_the_command_line() -> None:
         if dep.startswith(("service.commands", "service.cli"))
     )
     assert offending == []
+
+
+def _layout_rows() -> dict[str, str]:
+    """folder -> its row's text, from the README's layout table."""
+    lines = (ROOT / "README.md").read_text().splitlines()
+    start = lines.index("| folder | owns |")
+    rows = {}
+    for line in lines[start + 2 :]:
+        if not line.startswith("|"):
+            break
+        folder, owns = (cell.strip() for cell in line.strip("|").split("|", 1))
+        rows[folder.strip("`").rstrip("/")] = owns
+    return rows
+
+
+def test_the_readme_layout_table_names_every_package_and_only_what_exists() -> None:
+    rows = _layout_rows()
+    packages = {
+        str(p.parent.relative_to(ROOT))
+        for package in PACKAGES
+        for p in (ROOT / package).rglob("__init__.py")
+    }
+    assert packages | {"tests"} == set(rows)
+    for folder, owns in rows.items():
+        for name in re.findall(r"`([\w/]+\.py)`", owns):
+            path = ROOT / name if "/" in name else ROOT / folder / name
+            assert path.is_file(), f"README layout: {folder}/ names {name}, which does not exist"
