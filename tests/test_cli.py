@@ -41,3 +41,9 @@ def test_no_subcommand_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> N
     with pytest.raises(SystemExit) as stop:
         main([])
     assert stop.value.code == 2
+
+
+def test_bench_io_reads_a_file_back_and_logs_to_rerun(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "io", "--rows", "3000", "--repeats", "1", "--frames", "5"]) == 0
+    out = capsys.readouterr().out
+    assert "INTERACTION file of 3000 rows" in out and "ms per frame of 50 agents" in out

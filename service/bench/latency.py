@@ -56,6 +56,7 @@ from replay.types import FRAME_PERIOD_MS
 from service.bench.latency_config import LatencyConfig
 from service.bench.latency_report import NS_PER_MS, Sent, analyse, write_outputs
 from service.bench.latency_scene import latency_scene
+from service.console import Console
 from service.zenoh_session import free_port, loopback_config
 
 if TYPE_CHECKING:
@@ -278,11 +279,8 @@ def run_latency(config: LatencyConfig, log: TextIO | None = sys.stderr) -> dict[
     `config.out`, also written there as JSON and a PNG (`result["files"]`)."""
     from replay.stream.wire import encode_map, keys
 
-    started = time.perf_counter()
-
-    def say(text: str) -> None:
-        if log is not None:
-            print(f"latency: {text} ({time.perf_counter() - started:.1f} s)", file=log, flush=True)
+    console = Console(log, "latency")
+    say = console.say
 
     if not config.models_dir.exists():
         from service.offline.training import ensure_models
@@ -342,7 +340,7 @@ def run_latency(config: LatencyConfig, log: TextIO | None = sys.stderr) -> dict[
         children.append(echo)
         echo.expect("ready", config.ready_timeout_s)
         service.expect("ready", config.ready_timeout_s)
-        timings["start"] = time.perf_counter() - started
+        timings["start"] = console.elapsed_s()
         say("service and echo ready")
         # BLOCK in every mode: it only holds the sender while Zenoh's queue is full,
         # which the service's callback (it queues and returns) empties at once; DROP
@@ -370,7 +368,7 @@ def run_latency(config: LatencyConfig, log: TextIO | None = sys.stderr) -> dict[
             echo_sent += e
             if not probe.wait_for_frame(sent[-1].frame, config.drain_timeout_s):
                 say("the lead-in's last frame was not predicted in time; measuring anyway")
-        timings["lead_in"] = time.perf_counter() - started - timings["start"]
+        timings["lead_in"] = console.elapsed_s() - timings["start"]
         say(f"lead-in done ({lead} frames); measuring {measured} frames")
         t_measure = time.perf_counter()
         frames = range(lead, lead + measured)

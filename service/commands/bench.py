@@ -5,6 +5,7 @@ bench predictors   batched vs per-agent LSTM, parametrised vs rebuilt cvxpy prob
                    stacked planner solves, IRL fit time
 bench pipeline     the service's per-frame stages in one process, back to back and
                    paused between frames
+bench io           reading an INTERACTION track file, logging frames to Rerun
 """
 
 from __future__ import annotations
@@ -26,6 +27,18 @@ examples:
   hybrid-predict bench synth
   hybrid-predict bench predictors
   hybrid-predict bench pipeline
+  hybrid-predict bench io
+"""
+
+IO_DESCRIPTION = """\
+Time the two file paths of the project on this machine: reading an
+INTERACTION vehicle file of --rows rows (written first to a temporary folder,
+read --repeats times: best and median seconds, rows per second), and logging
+--frames synthetic frames of --agents agents to a Rerun .rrd file (ms per
+frame, batched score columns included).
+
+example:
+  hybrid-predict bench io --rows 1000000 --agents 50
 """
 
 PIPELINE_DESCRIPTION = """\
@@ -105,6 +118,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pipe.add_argument("--work", type=Path, default=Path("runs"), help="data to train them on")
     pipe.add_argument("--json", action="store_true", help="print one JSON object")
     pipe.set_defaults(run=run_pipeline)
+    io = sub.add_parser(
+        "io",
+        help="track-file reading and Rerun logging speed",
+        description=IO_DESCRIPTION,
+        formatter_class=HelpFormatter,
+    )
+    io.add_argument("--rows", type=int, default=1_000_000, help="rows of the track file")
+    io.add_argument("--repeats", type=int, default=3, help="timed reads")
+    io.add_argument("--agents", type=int, default=50, help="agents per Rerun frame")
+    io.add_argument("--frames", type=int, default=200, help="Rerun frames")
+    io.set_defaults(run=run_io)
 
 
 @contextmanager
@@ -219,4 +243,20 @@ def run_pipeline(args: argparse.Namespace) -> int:
               f"{cold[name]['p50']:11.2f}{cold[name]['p99']:11.2f}")  # fmt: skip
     r = result["paused_over_back_to_back"]
     print(f"  a frame paused / back to back: p50 {r['p50']:.2f}x, p99 {r['p99']:.2f}x")
+    return 0
+
+
+def run_io(args: argparse.Namespace) -> int:
+    from service.bench.interaction import bench_read_interaction
+    from service.bench.rerun import bench_rerun
+
+    if args.rows < 1 or args.repeats < 1 or args.agents < 1 or args.frames < 1:
+        raise UserError("--rows, --repeats, --agents and --frames must be >= 1")
+    read = bench_read_interaction(args.rows, args.repeats)
+    print(f"bench io: INTERACTION file of {args.rows} rows ({read['file_mb']:.1f} MB): "
+          f"read best {read['read_best_s']:.2f} s, median {read['read_median_s']:.2f} s "
+          f"({args.rows / read['read_best_s'] / 1e6:.2f} M rows/s); written in "
+          f"{read['write_s']:.2f} s")  # fmt: skip
+    rerun_ms = bench_rerun(args.agents, args.frames)
+    print(f"  Rerun: {rerun_ms:.2f} ms per frame of {args.agents} agents ({args.frames} frames)")
     return 0

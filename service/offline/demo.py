@@ -50,14 +50,12 @@ def run_demo(config: DemoConfig, log: TextIO | None = sys.stderr) -> dict[str, A
     from replay.stream.scene import scene_from_source
     from replay.synth.dataset import RunFiles
     from replay.synth.scenario import ScenarioConfig
+    from service.console import Console
     from service.offline.evaluate import evaluate, format_table, load_track_scene
     from service.offline.training import ensure_models
 
-    started = time.perf_counter()
-
-    def say(text: str) -> None:
-        if log is not None:
-            print(f"demo: {text} ({time.perf_counter() - started:.0f} s)", file=log, flush=True)
+    console = Console(log, "demo")
+    say = console.say
 
     out = config.out_dir
     out.mkdir(parents=True, exist_ok=True)
@@ -140,7 +138,7 @@ def run_demo(config: DemoConfig, log: TextIO | None = sys.stderr) -> dict[str, A
         "serve": serve_err.strip().splitlines()[-1] if serve_err.strip() else "",
         "evaluation": report,
         "files": {"recording": str(rrd), "decisions": str(decisions), "tracks": str(files.tracks)},
-        "seconds": round(time.perf_counter() - started, 1),
+        "seconds": round(console.elapsed_s(), 1),
     }
     atomic_write_text(out / "demo.json", json.dumps(result, indent=1, default=float) + "\n")
     result["table"] = format_table(report)

@@ -31,6 +31,7 @@ from detectors.base import (
 from detectors.ensemble import EnsembleDetector
 from detectors.evaluation import SplitOutcome, detector_row, oracle_decisions
 from detectors.online import BayesWindow, OnlineConfig, OnlineDetector, Statistic
+from predictors.lstm.ensemble import ENSEMBLE_MEMBERS
 from predictors.lstm.social_lstm import SocialLstm
 from predictors.prediction import Predictor, ade_m
 from replay.samples import Observed, sample_fingerprint
@@ -39,8 +40,7 @@ from replay.types import Sample
 from service.console import Console
 from service.offline.training import TrainingRecipe, cached_model
 
-ENSEMBLE_MEMBERS = 5
-COMBINATION = ("classifier", "bayes_inc")  # the paper's recommendation: first to fire
+COMBINATION = ("classifier", Statistic.BAYES_INC.value)  # the paper's recommendation: first to fire
 
 
 def trained_ensemble(
