@@ -17,41 +17,35 @@ from __future__ import annotations
 import os
 import secrets
 import shutil
-from collections.abc import Iterable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
-from typing import IO, BinaryIO, TextIO
+from typing import IO, BinaryIO, TextIO, TypeVar
+
+Handle = TypeVar("Handle", TextIO, BinaryIO)
 
 
 def _temporary_name(path: Path) -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.part")
 
 
-@contextmanager
-def atomic_text_file(path: Path | str) -> Iterator[TextIO]:
+def atomic_text_file(path: Path | str) -> AbstractContextManager[TextIO]:
     """A text file (UTF-8, no newline translation) that becomes `path` when the
     block ends without an error (module docstring)."""
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _temporary_name(target)
-    try:
-        with open(tmp, "x", encoding="utf-8", newline="") as handle:
-            yield handle
-            _sync(handle)
-        os.replace(tmp, target)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    return _atomic(Path(path), lambda tmp: open(tmp, "x", encoding="utf-8", newline=""))
+
+
+def atomic_binary_file(path: Path | str) -> AbstractContextManager[BinaryIO]:
+    """A binary file that becomes `path` when the block ends without an error."""
+    return _atomic(Path(path), lambda tmp: open(tmp, "xb"))
 
 
 @contextmanager
-def atomic_binary_file(path: Path | str) -> Iterator[BinaryIO]:
-    """A binary file that becomes `path` when the block ends without an error."""
-    target = Path(path)
+def _atomic(target: Path, open_new: Callable[[Path], Handle]) -> Iterator[Handle]:
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = _temporary_name(target)
     try:
-        with open(tmp, "xb") as handle:
+        with open_new(tmp) as handle:
             yield handle
             _sync(handle)
         os.replace(tmp, target)

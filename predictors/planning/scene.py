@@ -189,8 +189,7 @@ class _Scene:
         out = []
         for a in self.agents:
             if a.model is NeighbourModel.COST and a.path is not None and a.state is not None:
-                stop = stop_to_respect(a.path, a.state, self.config)
-                out.append((a, self._request(a.path, a.state, a.length_m, None, stop)))
+                out.append((a, request_on_path(a.path, a.state, a.length_m, None, self.config)))
         return out
 
     def set_prediction(self, agent: _Agent, x_m: FloatArray) -> None:
@@ -202,38 +201,40 @@ class _Scene:
         for a in self.agents:
             if a.model is not NeighbourModel.IDM or a.path is None or a.state is None:
                 continue
-            others, lengths = self._others(a)
-            stop = stop_to_respect(a.path, a.state, self.config)
-            request = self._request(a.path, a.state, a.length_m, (others, lengths), stop)
+            others = self._others(a)
+            request = request_on_path(a.path, a.state, a.length_m, others, self.config)
             self.set_prediction(a, feature_terms([request], self.config).idm_s_m[0])
 
     def target_request(self) -> PlanRequest:
         path = self.sample.reference_path
-        stop = stop_to_respect(path, self.state, self.config)
-        return self._request(path, self.state, self.sample.length_m, self._others(None), stop)
+        others = self._others(None)
+        return request_on_path(path, self.state, self.sample.length_m, others, self.config)
 
-    def _request(
-        self,
-        path: ReferencePath,
-        state: FrenetState,
-        length_m: float,
-        others: tuple[FloatArray, FloatArray] | None,
-        stop_s_m: float | None,
-    ) -> PlanRequest:
-        kw: _Ahead = {}
-        if others is not None:
-            s, valid, lengths = corridor_ahead(path, state.s0_m, state.v0_mps, *others, self.config)
-            kw = _Ahead(ahead_s_m=s, ahead_valid=valid, ahead_length_m=lengths)
-        return PlanRequest(
-            path=path,
-            s0_m=state.s0_m,
-            d0_m=state.d0_m,
-            v0_mps=state.v0_mps,
-            a0_mps2=state.a0_mps2,
-            length_m=length_m,
-            stop_s_m=stop_s_m,
-            **kw,
-        )
+
+def request_on_path(
+    path: ReferencePath,
+    state: FrenetState,
+    length_m: float,
+    others: tuple[FloatArray, FloatArray] | None,
+    config: PlannerConfig,
+) -> PlanRequest:
+    """The PlanRequest of an agent in `state` on `path`: the stop line it must
+    still respect and, where `others` (M tracks (M, T + 1, 2) and their lengths
+    (M,)) are given, those of them in its corridor ahead."""
+    kw: _Ahead = {}
+    if others is not None:
+        s, valid, lengths = corridor_ahead(path, state.s0_m, state.v0_mps, *others, config)
+        kw = _Ahead(ahead_s_m=s, ahead_valid=valid, ahead_length_m=lengths)
+    return PlanRequest(
+        path=path,
+        s0_m=state.s0_m,
+        d0_m=state.d0_m,
+        v0_mps=state.v0_mps,
+        a0_mps2=state.a0_mps2,
+        length_m=length_m,
+        stop_s_m=stop_to_respect(path, state, config),
+        **kw,
+    )
 
 
 def neighbour_models(sample: Sample, config: PlannerConfig) -> dict[AgentKey, NeighbourModel]:
@@ -288,22 +289,7 @@ def track_requests(
         state = frenet_state(path, history_xy_m[p], history_valid[p], config)
         reach_m = TRACK_REACH_M + 3.0 * state.v0_mps
         gaps_m = np.hypot(*(scene_xy_m - scene_xy_m[own, 0]).transpose(2, 0, 1)).min(axis=1)
-        others = (gaps_m <= reach_m) & (np.arange(len(scene_xy_m)) != own)
-        s, valid, ahead_length = corridor_ahead(
-            path, state.s0_m, state.v0_mps, scene_xy_m[others], scene_length_m[others], config
-        )
-        requests.append(
-            PlanRequest(
-                path=path,
-                s0_m=state.s0_m,
-                d0_m=state.d0_m,
-                v0_mps=state.v0_mps,
-                a0_mps2=state.a0_mps2,
-                length_m=float(length_m[p]),
-                ahead_s_m=s,
-                ahead_valid=valid,
-                ahead_length_m=ahead_length,
-                stop_s_m=stop_to_respect(path, state, config),
-            )
-        )
+        near = (gaps_m <= reach_m) & (np.arange(len(scene_xy_m)) != own)
+        others = (scene_xy_m[near], scene_length_m[near])
+        requests.append(request_on_path(path, state, float(length_m[p]), others, config))
     return requests
