@@ -63,6 +63,14 @@ from service.models import ServiceModels
 from service.pipeline import FrameResult, Pipeline, PipelineConfig
 from service.policy import Policy, SwitchingConfig
 from service.stats import LATENCY_WINDOW, LatencyWindow
+from service.streams import (
+    MAX_FRAME_JUMP,
+    MAX_SCENES,
+    SCENE_IDLE_S,
+    Refused,
+    StreamBook,
+    StreamConfig,
+)
 
 # The planner as the service runs it: stacks of up to 8 agents (a padded slot
 # costs solver time), stacked from 2 agents on, a tolerance of 1e-4 (a tenth of
@@ -71,6 +79,7 @@ from service.stats import LATENCY_WINDOW, LatencyWindow
 SERVICE_PLANNER: Final = PlannerConfig(
     slots=8, stack_min_agents=2, eps=1e-4, max_iter=2000, time_limit_s=0.02
 )
+HELD_FRAMES: Final = 20  # per scene waiting for its map (2 s at 10 Hz); older ones are dropped
 PUBLISH_GRACE_S: Final = 0.002  # between a publication and the planner (_let_the_prediction_leave)
 
 
@@ -96,6 +105,11 @@ class ServeConfig:
     status_period_s: float = 1.0
     map_query_timeout_s: float = 2.0
     log_every_s: float = 10.0
+    # service.streams: scenes open at once, seconds without a frame before a
+    # scene is closed, frames ahead a jump is held back until confirmed
+    max_scenes: int = MAX_SCENES
+    scene_idle_s: float = SCENE_IDLE_S
+    max_frame_jump: int = MAX_FRAME_JUMP
 
     def __post_init__(self) -> None:
         check_name(self.instance, "instance")
@@ -116,6 +130,7 @@ class ServeConfig:
                 ) from None
         if self.switch_back_frames < 1 or self.status_period_s <= 0:
             raise ValueError("switch_back_frames must be >= 1 and status_period_s > 0")
+        StreamConfig(self.max_scenes, self.scene_idle_s, self.max_frame_jump)  # checks them
 
     @classmethod
     def from_json(cls, doc: Any, source: str) -> ServeConfig:
@@ -179,6 +194,7 @@ class Service:
             )
         self.counters: Counter[str] = Counter()
         self.rejected: Counter[str] = Counter()
+        self.sink_errors: Counter[str] = Counter()  # by sink: "rerun", "decision_log"
         self.latency = LatencyWindow()
         self.detector_steps: deque[int] = deque(maxlen=LATENCY_WINDOW)
         self.sources_now: dict[str, Counter[str]] = {}
@@ -186,8 +202,16 @@ class Service:
         self._cond = threading.Condition()
         self._stop = threading.Event()
         self._done = threading.Event()
-        self._last_accepted: dict[str, int] = {}
+        self.streams = StreamBook(
+            StreamConfig(config.max_scenes, config.scene_idle_s, config.max_frame_jump)
+        )
+        self._maps_in: list[bytes] = []  # map payloads (publications, replies) for the worker
+        self._map_queries: dict[str, tuple[Any, float]] = {}  # scene -> (replies, deadline)
         self._map_asked: dict[str, float] = {}
+        # frames of a scene whose map is on its way, held (at most HELD_FRAMES)
+        self._held: dict[str, list[tuple[ObsFrame, int]]] = {}
+        self._released: list[tuple[ObsFrame, int]] = []
+        self._last_idle_check_s = time.monotonic()
         self._truth: dict[tuple[str, int], TruthFrame] = {}
         self._logged: dict[str, float] = {}
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -241,10 +265,36 @@ class Service:
             pub.undeclare()
         if self.rerun is not None:
             self.rerun.close()
+            if self.rerun.failure is not None:
+                self._sink_failed("rerun", self.rerun.failure)
         if self.decisions is not None:
-            self.decisions.close(dict(self.counters) | {"rejected": dict(self.rejected)})
+            end = dict(self.counters) | {"rejected": dict(self.rejected)}
+            self._sink("decision_log", self.decisions.close, end)
+        status["sink_errors"] = dict(self.sink_errors)
         self._done.set()
         return status
+
+    # ---- sinks: a failing file never stops the predictions -----------------------
+
+    def _sink(self, name: str, write: Any, *args: Any) -> None:
+        """Run one write to a sink; an OSError (full or read-only disk...) is
+        counted, said once, and that sink is given up: its file stays under its
+        temporary name (.part), never renamed as if complete."""
+        try:
+            write(*args)
+        except OSError as exc:
+            self._sink_failed(name, str(exc))
+
+    def _sink_failed(self, name: str, why: str) -> None:
+        self.sink_errors[name] += 1
+        if self.sink_errors[name] > 1:
+            return
+        if name == "decision_log" and self.decisions is not None:
+            kept = self.decisions.abandon()
+            self.decisions = None
+            self._say(f"decision log: cannot write ({why}); stopped, kept {kept} as it is")
+        elif name == "rerun" and self.rerun is not None:
+            self._say(f"Rerun recording: {why}")
 
     def run_until_signal(self) -> dict[str, Any]:
         """Serve until SIGINT or SIGTERM (main thread only), then stop."""
@@ -282,48 +332,130 @@ class Service:
                 self._truth.pop(next(iter(self._truth)))
 
     def _on_map(self, sample: zenoh.Sample) -> None:
-        self._accept_map(sample.payload.to_bytes())
-
-    def _accept_map(self, payload: bytes) -> bool:
-        try:
-            frame = decode_map(payload)
-        except WireError as exc:
-            self._reject(f"map_{exc.reason}", exc.detail)
-            return False
         with self._cond:
+            self._maps_in.append(sample.payload.to_bytes())
+            self._cond.notify()
+
+    # ---- maps (the worker's) ------------------------------------------------------
+
+    def _take_maps(self) -> None:
+        """Decode the maps that arrived and offer them to their streams
+        (service.streams: only a streamed scene's, only with its epoch)."""
+        with self._cond:
+            payloads, self._maps_in = self._maps_in, []
+        for payload in payloads:
+            try:
+                frame = decode_map(payload)
+            except WireError as exc:
+                self._reject(f"map_{exc.reason}", exc.detail)
+                continue
+            try:
+                new = self.streams.offer_map(frame.scene, frame.epoch, frame.road_map)
+            except Refused as refused:
+                if refused.reason == "maps_unsolicited":  # published before its stream
+                    self.counters["maps_unsolicited"] += 1
+                else:
+                    self._reject(refused.reason, refused.detail)
+                continue
+            if not new:
+                self.counters["maps_repeated"] += 1
+                continue
+            self._map_queries.pop(frame.scene, None)
+            self._released += self._held.pop(frame.scene, [])
             self.pipeline.set_map(frame.scene, frame.road_map)
-        if self.rerun is not None:
-            self.rerun.log_map(frame.scene, frame.road_map)
-        self._say(f"map of {frame.scene}: {len(frame.road_map.routes)} routes")
-        return True
+            if self.rerun is not None:
+                self._sink("rerun", self.rerun.log_map, frame.scene, frame.road_map)
+            self._say(f"map of {frame.scene}: {len(frame.road_map.routes)} routes")
+
+    def _ask_map(self, scene: str) -> None:
+        """Query the scene's map without waiting: the replies are polled by
+        `_poll_map_queries` between frames, so a publisher that never answers
+        holds up no frame of any scene. At most one query per scene a second."""
+        now = time.monotonic()
+        if scene in self._map_queries or now - self._map_asked.get(scene, -1e9) < 1.0:
+            return
+        self._map_asked[scene] = now
+        timeout_s = self.config.map_query_timeout_s
+        try:
+            replies = self.session.get(keys(self.config.prefix, scene).map, timeout=timeout_s)
+        except zenoh.ZError as exc:
+            self._say_rate_limited("map_query", f"map query for {scene} failed: {exc}")
+            return
+        self._map_queries[scene] = (replies, now + timeout_s + 0.5)
+
+    def _poll_map_queries(self) -> None:
+        now = time.monotonic()
+        for scene, (replies, deadline) in list(self._map_queries.items()):
+            try:
+                while (reply := replies.try_recv()) is not None:
+                    if reply.ok is not None:
+                        with self._cond:
+                            self._maps_in.append(reply.ok.payload.to_bytes())
+            except zenoh.ZError:  # every reply is in: the query is over
+                deadline = now
+            if now >= deadline:
+                del self._map_queries[scene]
+        self._take_maps()
+        for scene in [s for s in self._held if s not in self._map_queries]:
+            for obs, _ in self._held.pop(scene):  # nobody answered with its map
+                self._reject("unknown_scene", f"{scene}: no map for frame {obs.frame}")
+
+    def _close_idle(self) -> None:
+        now = time.monotonic()
+        if now - self._last_idle_check_s < 1.0:
+            return
+        self._last_idle_check_s = now
+        for scene in self.streams.close_idle(now):
+            self.pipeline.drop(scene)
+            self._map_queries.pop(scene, None)
+            self._map_asked.pop(scene, None)
+            self.sources_now.pop(scene, None)
+            pub = self._publishers.pop(scene, None)
+            if pub is not None:
+                pub.undeclare()
+            with self._cond:
+                for key in [k for k in self._truth if k[0] == scene]:
+                    del self._truth[key]
+            self.counters["scenes_closed_idle"] += 1
 
     # ---- the worker -------------------------------------------------------------
 
     def _work(self) -> None:
         while True:
             with self._cond:
-                while not self._pending and not self._stop.is_set():
-                    self._cond.wait(0.2)
+                while not self._pending and not self._maps_in and not self._stop.is_set():
+                    self._cond.wait(0.05 if self._map_queries else 0.2)
+                    if self._map_queries:
+                        break
                     if self.decisions is not None:
-                        self.decisions.flush_if_due()
+                        self._sink("decision_log", self.decisions.flush_if_due)
                 if self._stop.is_set():
                     self.counters["unprocessed_at_exit"] += len(self._pending)
                     self._pending = []
                     return
                 batch, self._pending = self._pending, []
-            try:
-                self._handle(batch)
-            except Exception as exc:  # a bug must not kill the daemon: count, say, go on
-                self.counters["internal_errors"] += 1
-                self._say_rate_limited("internal_error", f"internal error: {exc!r}")
+            self._guarded(self._poll_map_queries)
+            self._guarded(self._close_idle)
+            self._guarded(self._handle, batch)
+
+    def _guarded(self, step: Any, *args: Any) -> None:
+        """Run one step of the worker; a bug must not kill the daemon: count, say, go on."""
+        try:
+            step(*args)
+        except Exception as exc:
+            self.counters["internal_errors"] += 1
+            self._say_rate_limited("internal_errors", f"internal error: {exc!r}")
 
     def _handle(self, batch: list[tuple[str, bytes, int]]) -> None:
         by_scene: dict[str, list[tuple[ObsFrame, int]]] = {}
+        released, self._released = self._released, []
+        for obs, t_recv in released:
+            by_scene.setdefault(obs.scene, []).append((obs, t_recv))
         for key, payload, t_recv in batch:
             self.counters["frames_in"] += 1
-            obs = self._validate(key, payload)
-            if obs is not None:
-                by_scene.setdefault(obs.scene, []).append((obs, t_recv))
+            valid = self._validate(key, payload, t_recv)
+            if valid is not None:
+                by_scene.setdefault(valid.scene, []).append((valid, t_recv))
         for frames in by_scene.values():
             for obs, _ in frames[:-1]:
                 self.pipeline.observe(obs)
@@ -347,7 +479,7 @@ class Service:
             if not self._pending and not self._stop.is_set():
                 self._cond.wait(PUBLISH_GRACE_S)
 
-    def _validate(self, key: str, payload: bytes) -> ObsFrame | None:
+    def _validate(self, key: str, payload: bytes, t_recv: int) -> ObsFrame | None:
         scene = scene_of(self.config.prefix, key)
         try:
             obs = decode_obs(payload)
@@ -357,31 +489,30 @@ class Service:
         if obs.scene != scene:
             self._reject("scene_mismatch", f"{key}: message names scene {obs.scene!r}")
             return None
-        if (
-            obs.scene not in self.pipeline.scenes
-            or self.pipeline.scenes[obs.scene].road_map is None
-        ):
-            if not self._fetch_map(obs.scene):
-                self._reject("unknown_scene", f"{key}: no map for scene {obs.scene!r} (yet)")
-                return None
-        last = self._last_accepted.get(obs.scene, -1)
-        if obs.frame <= last:
-            reason = "duplicate_frame" if obs.frame == last else "out_of_order"
-            self._reject(reason, f"{key}: frame {obs.frame} after frame {last}")
+        known = obs.scene in self.streams.scenes
+        try:
+            admission = self.streams.admit(obs.scene, obs.epoch, obs.frame, time.monotonic())
+        except Refused as refused:
+            self._reject(refused.reason, f"{key}: {refused.detail}")
             return None
-        self._last_accepted[obs.scene] = obs.frame
+        if admission.restarted:
+            self.pipeline.restart(obs.scene)
+            if known:
+                self.counters["streams_restarted"] += 1
+                self._say(f"{obs.scene}: a new stream (epoch {obs.epoch}) from frame {obs.frame}")
+        if self.streams.wants_map(obs.scene) is not None:
+            self._ask_map(obs.scene)
+        if not self.streams.scenes[obs.scene].has_map:
+            if obs.scene not in self._map_queries:
+                self._reject("unknown_scene", f"{key}: no map for scene {obs.scene!r}")
+                return None
+            held = self._held.setdefault(obs.scene, [])
+            held.append((obs, t_recv))
+            if len(held) > HELD_FRAMES:
+                old, _ = held.pop(0)
+                self._reject("map_pending", f"{key}: frame {old.frame} waited too long for its map")
+            return None
         return obs
-
-    def _fetch_map(self, scene: str) -> bool:
-        now = time.monotonic()
-        if now - self._map_asked.get(scene, -1e9) < 1.0:
-            return False
-        self._map_asked[scene] = now
-        key = keys(self.config.prefix, scene).map
-        for reply in self.session.get(key, timeout=self.config.map_query_timeout_s):
-            if reply.ok is not None and self._accept_map(reply.ok.payload.to_bytes()):
-                return True
-        return False
 
     def _publish(self, obs: ObsFrame, result: FrameResult, t_recv: int, t_start: int) -> None:
         pub = self._publishers.get(obs.scene)
@@ -424,7 +555,7 @@ class Service:
         if self.rerun is not None:
             self._log_rerun(obs, result, events)
         if self.decisions is not None:
-            self.decisions.frame(frame_record(obs, result, pred, t_pub))
+            self._sink("decision_log", self.decisions.frame, frame_record(obs, result, pred, t_pub))
 
     def _log_rerun(self, obs: ObsFrame, result: FrameResult, events: tuple[str, ...]) -> None:
         from service.rerun_log import FrameLog
@@ -442,7 +573,9 @@ class Service:
                     truth_xy[i] = np.where(
                         truth.future_valid[j][:, None], truth.future_xy_m[j], np.nan
                     )
-        self.rerun.log_frame(
+        self._sink(
+            "rerun",
+            self.rerun.log_frame,
             FrameLog(
                 scene=obs.scene,
                 frame=obs.frame,
@@ -463,7 +596,7 @@ class Service:
                 switch_events=events,
                 stages_ms=dict(result.stages_ms),
                 truth_xy_m=truth_xy,
-            )
+            ),
         )
 
     # ---- status and logging ---------------------------------------------------
@@ -495,6 +628,9 @@ class Service:
                 "n": int(steps.size),
             },
             "latency_ms": self.latency.summary(),
+            "frames_missing": self.streams.frames_missing,
+            "scenes_open": len(self.streams.scenes),
+            "sink_errors": dict(self.sink_errors),
         }
 
     def _report(self) -> None:

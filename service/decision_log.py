@@ -104,6 +104,18 @@ class DecisionLog:
         self._write({"kind": "frame", **record})
         self.frames += 1
 
+    def abandon(self) -> Path:
+        """Stop writing after a write failed: the file is closed as it is and
+        stays PATH.part (readable up to its last whole record), never renamed
+        to PATH. Returns its path."""
+        if self._file is not None:
+            try:
+                self._file.close()
+            except OSError:
+                pass  # the buffered tail could not be written either
+            self._file = None
+        return self.part_path
+
     def close(self, counters: dict[str, Any] | None = None) -> None:
         """Write the end record, flush, fsync, rename PATH.part -> PATH. Idempotent."""
         if self._file is None:

@@ -154,6 +154,7 @@ class FrameResult:
 
     scene: str
     frame: int
+    epoch: int
     t_send_ns: int
     ids: tuple[int, ...]
     sources: tuple[Source, ...]
@@ -190,6 +191,7 @@ class FrameResult:
             switched=tuple(bool(v) for v in self.on_plan),
             since_frame=self.since_frame,
             stages_ms=self.stages_ms if stages_ms is None else stages_ms,
+            epoch=self.epoch,
         )
 
 
@@ -228,6 +230,18 @@ class Pipeline:
         request = PlanRequest(path=path, s0_m=20.0, d0_m=0.0, v0_mps=8.0)
         self.planner.plan([request])
         self.planner.plan([request] * n)
+
+    def restart(self, scene: str) -> None:
+        """Start a scene anew (a new stream): no tracks, detector state,
+        switching state or plans; its map stays until a new one is set."""
+        old = self.scenes.get(scene)
+        state = self.scenes[scene] = SceneState(scene)
+        if old is not None:
+            state.road_map, state.paths, state.bank = old.road_map, old.paths, old.bank
+
+    def drop(self, scene: str) -> None:
+        """Forget a scene (its stream has closed)."""
+        self.scenes.pop(scene, None)
 
     def set_map(self, scene: str, road_map: RoadMap) -> None:
         state = self.scenes.setdefault(scene, SceneState(scene))
@@ -306,6 +320,7 @@ class Pipeline:
         return FrameResult(
             scene=obs.scene,
             frame=obs.frame,
+            epoch=obs.epoch,
             t_send_ns=obs.t_send_ns,
             ids=obs.ids,
             sources=published,

@@ -60,7 +60,9 @@ from __future__ import annotations
 import logging
 import math
 import os
+import socket
 import tempfile
+import urllib.parse
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -78,6 +80,8 @@ log = logging.getLogger(__name__)
 
 # How long close() waits for the sinks to take everything, seconds.
 FLUSH_TIMEOUT_S: Final = 10.0
+VIEWER_FLUSH_S: Final = 1.5  # close with a viewer: shutdown stays under 2 s
+VIEWER_PROBE_S: Final = 1.0
 
 # -- entity paths -------------------------------------------------------------------
 
@@ -313,6 +317,20 @@ def _agent_type(value: str) -> AgentType:
     return _TYPE_BY_VALUE.get(value, AgentType.OTHER)
 
 
+def _reachable(url: str) -> bool:
+    """Whether something accepts a TCP connection at the URL's host and port
+    within VIEWER_PROBE_S (a viewer URL: rerun+http://HOST:PORT/proxy)."""
+    parsed = urllib.parse.urlsplit(url.removeprefix("rerun+"))
+    host, port = parsed.hostname, parsed.port or 9876
+    if host is None:
+        return False
+    try:
+        with socket.create_connection((host, port), timeout=VIEWER_PROBE_S):
+            return True
+    except OSError:
+        return False
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
@@ -414,6 +432,12 @@ class RerunLog:
                 os.close(fd)
             self._part_path = Path(part)
         self.scalar_batch_frames = scalar_batch_frames
+        self.failure: str | None = None  # why the file could not be completed (close)
+        self.viewer_unreachable = connect_url is not None and not _reachable(connect_url)
+        # A viewer gets a short flush at close (one that went away costs Rerun's
+        # connection timeouts otherwise); a file alone is flushed to the end.
+        with_viewer = connect_url is not None and not self.viewer_unreachable
+        self._flush_timeout_s = VIEWER_FLUSH_S if with_viewer else FLUSH_TIMEOUT_S
         self._rec = rr.RecordingStream(app_id, recording_id=recording_id)
         self._rec.set_log_tick_enabled(False)
         self._rec.set_log_time_enabled(False)
@@ -423,12 +447,16 @@ class RerunLog:
                 sinks.append(rr.FileSink(str(self._part_path)))
             if connect_url is not None:
                 try:
-                    sinks.append(rr.GrpcSink(connect_url))
+                    viewer = rr.GrpcSink(connect_url)
                 except RuntimeError as exc:
                     raise ValueError(
                         f"Rerun viewer URL {connect_url!r}: {exc} "
                         "(e.g. rerun+http://127.0.0.1:9876/proxy)"
                     ) from None
+                if self.viewer_unreachable:
+                    log.warning("Rerun: no viewer answers at %s; going on without it", connect_url)
+                else:
+                    sinks.append(viewer)
             rr.set_sinks(*sinks, recording=self._rec)
         except BaseException:
             if self._part_path is not None:
@@ -478,13 +506,22 @@ class RerunLog:
         self._closed = True
         try:
             self._send_scalars()
-            self._rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
-        except RuntimeError as exc:  # the gRPC sink: viewer gone or never there
+            self._rec.flush(timeout_sec=self._flush_timeout_s)
+        except RuntimeError as exc:
+            # Rerun's file writer stops on a write error (a full disk) and says
+            # so here; anything else is the gRPC sink (viewer gone or never there).
+            if self._part_path is not None and "file" in str(exc).lower():
+                self.failure = f"cannot write {self.save_path} ({exc})"
             log.warning("Rerun: %s", exc)
         finally:
             self._rec.disconnect()  # closes the file sink: footer written
             if self._part_path is not None and self.save_path is not None:
-                os.replace(self._part_path, self.save_path)
+                if self.failure is None:
+                    os.replace(self._part_path, self.save_path)
+                else:  # incomplete: visible as such, never under the final name
+                    kept = self.save_path.with_name(self.save_path.name + ".part")
+                    os.replace(self._part_path, kept)
+                    self.failure += f"; the incomplete recording is {kept}"
 
     def _check_open(self) -> None:
         if self._closed:

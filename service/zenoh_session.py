@@ -4,8 +4,15 @@ Every networked command takes the same options (`add_zenoh_arguments`):
 `--zenoh-config FILE` is a Zenoh JSON5 configuration passed to Zenoh as is, so
 TLS, authentication and access control are Zenoh's own; `--mode`, `--connect`
 and `--listen` override the file's values (a `--connect` or `--listen` given
-replaces the file's whole endpoint list). Without any option the session is
-Zenoh's default peer, which finds others by multicast scouting.
+replaces the file's whole endpoint list).
+
+Closed by default: a session talks only to the endpoints it is given.
+Multicast scouting is off unless `--discovery` is given (a config file that
+enables it needs `--discovery` too), and a session listens only where
+`--listen` (or the file) says. With no endpoint at all, the service listens
+on DEFAULT_ENDPOINT (tcp/127.0.0.1:7447, this machine only) and the other
+commands connect to it, so `serve` and `replay` in two shells find each other
+and nothing else does.
 
 `loopback_config(port, listen)` is the one-machine setup of the tests and of
 commands that run a publisher and a service in one process: multicast scouting
@@ -19,18 +26,23 @@ import json
 import re
 import socket
 from pathlib import Path
-from typing import Final
+from typing import Final, Literal
 
 import zenoh
 
 from service.errors import UserError
 
 MODES: Final = ("peer", "client", "router")
+DEFAULT_ENDPOINT: Final = "tcp/127.0.0.1:7447"
+EndpointRole = Literal["listen", "connect"]
 _RUST_LOCATION = re.compile(r"\s+at /\S+\.rs:\d+\.?")
 _JSON5_MESSAGE = re.compile(r'Json5Err\(Message \{ msg: "(?P<msg>.*)", location: .*\}\)', re.S)
 
 
-def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+def add_zenoh_arguments(parser: argparse.ArgumentParser, default_role: EndpointRole) -> None:
+    """The options of the module docstring; `default_role` says what the
+    command does with DEFAULT_ENDPOINT when given no endpoint."""
+    parser.set_defaults(zenoh_default_role=default_role)
     group = parser.add_argument_group("zenoh")
     group.add_argument(
         "--mode",
@@ -60,6 +72,12 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
         help="Zenoh JSON5 configuration (TLS, auth, access control...); "
         "the options above override it",
     )
+    group.add_argument(
+        "--discovery",
+        action="store_true",
+        help="find other Zenoh sessions by multicast scouting (off by default: only "
+        f"the endpoints given are used; with none, {default_role} on {DEFAULT_ENDPOINT})",
+    )
 
 
 def zenoh_error_text(exc: BaseException) -> str:
@@ -69,7 +87,7 @@ def zenoh_error_text(exc: BaseException) -> str:
     return match["msg"] if match else text
 
 
-def _insert(config: zenoh.Config, key: str, value: str | list[str], option: str) -> None:
+def _insert(config: zenoh.Config, key: str, value: str | list[str] | bool, option: str) -> None:
     try:
         config.insert_json5(key, json.dumps(value))
     except zenoh.ZError as exc:
@@ -95,10 +113,20 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
             raise UserError(f"--zenoh-config {path}: {zenoh_error_text(exc)}") from None
     if getattr(args, "mode", None) is not None:
         _insert(config, "mode", args.mode, "--mode")
-    if getattr(args, "connect", None):
-        _insert(config, "connect/endpoints", list(args.connect), "--connect")
-    if getattr(args, "listen", None):
-        _insert(config, "listen/endpoints", list(args.listen), "--listen")
+    connect, listen = getattr(args, "connect", None), getattr(args, "listen", None)
+    if path is None and not connect and not listen:
+        if getattr(args, "zenoh_default_role", "connect") == "connect":
+            connect = [DEFAULT_ENDPOINT]
+        else:
+            listen = [DEFAULT_ENDPOINT]
+    if connect:
+        _insert(config, "connect/endpoints", list(connect), "--connect")
+    if listen:
+        _insert(config, "listen/endpoints", list(listen), "--listen")
+    elif path is None:
+        _insert(config, "listen/endpoints", [], "--listen")  # Zenoh's peer would listen on all
+    if not getattr(args, "discovery", False):
+        _insert(config, "scouting/multicast/enabled", False, "--discovery")
     return config
 
 

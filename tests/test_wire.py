@@ -169,6 +169,19 @@ def test_unknown_scores_and_sizes_travel_as_nan() -> None:
     np.testing.assert_array_equal(np.isnan(got.width_m), [True, False, True])
 
 
+def test_every_message_carries_its_stream_epoch() -> None:
+    obs = ObsFrame(**{**make_obs().__dict__, "epoch": 2**62})
+    assert decode_obs(encode_obs(obs)).epoch == 2**62
+    truth = TruthFrame(**{**make_truth().__dict__, "epoch": 5})
+    assert decode_truth(encode_truth(truth)).epoch == 5
+    pred = PredFrame(**{**make_pred().__dict__, "epoch": 6})
+    assert decode_pred(encode_pred(pred)).epoch == 6
+    road = MapFrame(**{**make_map().__dict__, "epoch": 7})
+    assert decode_map(encode_map(road)).epoch == 7
+    with pytest.raises(WireError, match="epoch"):
+        ObsFrame(**{**make_obs().__dict__, "epoch": -1})
+
+
 def test_pred_sources_decode_to_the_source_enum() -> None:
     back = decode_pred(encode_pred(make_pred()))
     assert all(isinstance(s, Source) for s in back.sources)
@@ -294,6 +307,8 @@ def _truncate_data(path: str) -> Mutation:
 OBS_REJECTIONS: dict[str, tuple[Mutation, str, str]] = {
     "version 1 (sizes and scores as 0)": (_set("v", 1), "version", "v"),
     "next version": (_set("v", WIRE_VERSION + 1), "version", "v"),
+    "epoch missing": (_delete("epoch"), "schema", "epoch"),
+    "epoch negative": (_set("epoch", -3), "range", "epoch"),
     "version missing": (_delete("v"), "version", "v"),
     "version as str": (_set("v", "1"), "version", "v"),
     "version as bool": (_set("v", True), "version", "v"),

@@ -25,6 +25,7 @@ agent's first frame, where there is no previous position). Truth stays clean.
 from __future__ import annotations
 
 import math
+import secrets
 import threading
 import time
 from dataclasses import dataclass, field
@@ -102,6 +103,7 @@ class ReplayPublisher:
         truth: bool = False,
         liveliness: bool = True,
         drop_when_congested: bool = False,
+        epoch: int | None = None,
     ) -> None:
         if not (math.isfinite(speed) and speed >= 0):
             raise ValueError(f"speed must be finite and >= 0, got {speed}")
@@ -118,17 +120,20 @@ class ReplayPublisher:
         self.truth = truth
         self.liveliness = liveliness
         self.drop_when_congested = drop_when_congested and speed > 0
+        # A fresh stream epoch per publisher: a receiver starts the scene anew
+        # when a restarted replay sends frame ids it has already seen.
+        self.epoch = secrets.randbits(63) if epoch is None else epoch
         self._rng = np.random.default_rng(noise_seed)
         self._previous: dict[int, tuple[int, FloatArray]] = {}  # noisy: wire id -> (frame, xy)
         period_ns = 0 if speed == 0 else round(FRAME_PERIOD_MS * _NS_PER_MS / speed)
         self.stats = ReplayStats(scene.name, period_ns)
-        self._map_payload = encode_map(scene.map_frame())
+        self._map_payload = encode_map(scene.map_frame(self.epoch))
         self._queryable: zenoh.Queryable[Any] | None = None
 
     # -- frames
 
     def _noisy_obs(self, loop: int, index: int) -> ObsFrame:
-        clean = self.scene.obs(loop, index)
+        clean = self.scene.obs(loop, index, epoch=self.epoch)
         if self.noise is None:
             return clean
         mean, std = self.noise
@@ -144,7 +149,9 @@ class ReplayPublisher:
             current[agent] = (clean.frame, xy[i])
         self._previous = current
         f4 = np.float32
-        return self.scene.obs(loop, index, xy.astype(f4), velocity.astype(f4), yaw.astype(f4))
+        return self.scene.obs(
+            loop, index, xy.astype(f4), velocity.astype(f4), yaw.astype(f4), self.epoch
+        )
 
     def _serve_queries(self) -> None:
         """Answer the map queries waiting in the queryable's channel."""
@@ -233,9 +240,9 @@ class ReplayPublisher:
                     if stop.is_set():
                         break
                     obs = self._noisy_obs(loop, index)
-                    truth = (
-                        encode_truth(scene.truth(loop, index)) if truth_pub is not None else None
-                    )
+                    truth = None
+                    if truth_pub is not None:
+                        truth = encode_truth(scene.truth(loop, index, self.epoch))
                     due = t0 + (obs.frame - scene.first_frame) * period
                     if period:
                         if self._wait_until(due, stop):

@@ -139,9 +139,11 @@ class ReplayScene:
         xy_m: Float32Array | None = None,
         velocity_mps: Float32Array | None = None,
         yaw_rad: Float32Array | None = None,
+        epoch: int = 0,
     ) -> ObsFrame:
-        """Frame `index` of pass `loop`, as recorded unless positions, velocities or
-        yaws are given (the noisy ones); t_send_ns is 0 until encoded."""
+        """Frame `index` of pass `loop` of stream `epoch`, as recorded unless
+        positions, velocities or yaws are given (the noisy ones); t_send_ns is 0
+        until encoded."""
         rows = self._rows[index]
         owner = self._owner[rows]
         offset = loop * self.span + self.offsets[index]
@@ -160,9 +162,10 @@ class ReplayScene:
             length_m=self._length[owner].astype(np.float32),
             width_m=self._width[owner].astype(np.float32),
             routes=tuple(self.routes[i] for i in owner),
+            epoch=epoch,
         )
 
-    def truth(self, loop: int, index: int) -> TruthFrame:
+    def truth(self, loop: int, index: int, epoch: int = 0) -> TruthFrame:
         """The next FUTURE_FRAMES recorded positions of each agent of a frame."""
         rows = self._rows[index]
         owner = self._owner[rows]
@@ -178,10 +181,11 @@ class ReplayScene:
             ids=tuple((self.ids[owner] + loop * self.id_stride).tolist()),
             future_xy_m=future,
             future_valid=valid,
+            epoch=epoch,
         )
 
-    def map_frame(self) -> MapFrame:
-        return MapFrame(self.name, self.first_frame, self.road_map)
+    def map_frame(self, epoch: int = 0) -> MapFrame:
+        return MapFrame(self.name, self.first_frame, self.road_map, epoch)
 
 
 # ------------------------------------------------------------------------ scenes

@@ -15,12 +15,16 @@ A scene name (and an instance name) is one key-expression chunk of
 [A-Za-z0-9_.-]+, at most 128 characters; "status" is not a scene name.
 
 Messages are msgpack maps. Every one has "v" (WIRE_VERSION), "kind", "scene"
-(str) and "frame" (int >= 0, the frame id). Per-agent data lies under "agents":
-"id" is a list of unique ints (0 <= id < 2**63) and every other entry has one
-element per id. An array is a map {"dtype": "f4" | "u1", "shape": [..],
-"data": bin} holding the raw little-endian bytes in C order; its shape must be
-the one below with N = len(id). Floats must be finite, except where NaN is
-given a meaning below (never infinite).
+(str), "frame" (int >= 0, the frame id) and "epoch" (int >= 0: the stream a
+frame belongs to; a publisher draws a fresh random epoch each run, so a
+receiver tells a restarted stream from an old one whatever its frame ids;
+frame ids rise within an epoch; a prediction carries its observation's).
+Per-agent data lies under "agents": "id" is a list of unique ints (0 <= id <
+2**63) and every other entry has one element per id. An array is a map
+{"dtype": "f4" | "u1", "shape": [..], "data": bin} holding the raw little-
+endian bytes in C order; its shape must be the one below with N = len(id).
+Floats must be finite, except where NaN is given a meaning below (never
+infinite).
 
     obs    t_data_ms int >= 0   the data's timestamp
            t_send_ns int >= 0   publisher's time.time_ns() when sent
@@ -42,8 +46,9 @@ given a meaning below (never infinite).
     map    map: RoadMap.to_json() (replay.maps), read back by RoadMap.from_json;
            frame: the first frame the map applies to
 
-Versions: 2 (this one) gives "no score" and "size unknown" as NaN; version 1
-sent 0 for both, which hid the detector's zero and negative scores.
+Versions: 2 (this one) adds "epoch" and gives "no score" and "size unknown"
+as NaN; version 1 had no stream epoch and sent 0 for both, which hid the
+detector's zero and negative scores.
 
 Unknown fields are rejected (a new field is a new version). In Python, arrays
 decode to read-only float32 (bool for future_valid): the wire's precision,
@@ -309,11 +314,13 @@ class ObsFrame:
     length_m: Float32Array
     width_m: Float32Array
     routes: tuple[str | None, ...]
+    epoch: int = 0
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
         set_(self, "scene", check_name(self.scene))
         set_(self, "frame", _int(self.frame, "frame"))
+        set_(self, "epoch", _int(self.epoch, "epoch"))
         set_(self, "t_data_ms", _time(self.t_data_ms, "t_data_ms"))
         set_(self, "t_send_ns", _time(self.t_send_ns, "t_send_ns"))
         ids = _ids(self.ids)
@@ -356,11 +363,13 @@ class TruthFrame:
     ids: tuple[int, ...]
     future_xy_m: Float32Array
     future_valid: BoolArray
+    epoch: int = 0
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
         set_(self, "scene", check_name(self.scene))
         set_(self, "frame", _int(self.frame, "frame"))
+        set_(self, "epoch", _int(self.epoch, "epoch"))
         ids = _ids(self.ids)
         n = len(ids)
         _check_agents(n)
@@ -402,12 +411,14 @@ class PredFrame:
     switched: tuple[bool, ...]
     since_frame: tuple[int, ...]
     stages_ms: Mapping[str, float] = field(default_factory=dict)
+    epoch: int = 0
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
         set_(self, "scene", check_name(self.scene))
         frame = _int(self.frame, "frame")
         set_(self, "frame", frame)
+        set_(self, "epoch", _int(self.epoch, "epoch"))
         for name in ("t_send_ns", "t_recv_ns", "t_pub_ns"):
             set_(self, name, _time(getattr(self, name), name))
         ids = _ids(self.ids)
@@ -460,10 +471,12 @@ class MapFrame:
     scene: str
     frame: int
     road_map: RoadMap
+    epoch: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "scene", check_name(self.scene))
         object.__setattr__(self, "frame", _int(self.frame, "frame"))
+        object.__setattr__(self, "epoch", _int(self.epoch, "epoch"))
         if not isinstance(self.road_map, RoadMap):
             raise WireError("schema", "map: not a RoadMap")
 
@@ -487,14 +500,14 @@ def _pack(doc: dict[str, Any], limit: int) -> bytes:
     return out
 
 
-def _head(kind: str, scene: str, frame: int) -> dict[str, Any]:
-    return {"v": WIRE_VERSION, "kind": kind, "scene": scene, "frame": frame}
+def _head(kind: str, scene: str, frame: int, epoch: int) -> dict[str, Any]:
+    return {"v": WIRE_VERSION, "kind": kind, "scene": scene, "frame": frame, "epoch": epoch}
 
 
 def encode_obs(obs: ObsFrame, t_send_ns: int | None = None) -> bytes:
     """The obs message; `t_send_ns` (if given) replaces the frame's send time, so
     that the stamp can be taken just before sending."""
-    doc = _head("obs", obs.scene, obs.frame)
+    doc = _head("obs", obs.scene, obs.frame, obs.epoch)
     doc["t_data_ms"] = obs.t_data_ms
     doc["t_send_ns"] = obs.t_send_ns if t_send_ns is None else _time(t_send_ns, "t_send_ns")
     doc["agents"] = {
@@ -511,7 +524,7 @@ def encode_obs(obs: ObsFrame, t_send_ns: int | None = None) -> bytes:
 
 
 def encode_truth(truth: TruthFrame) -> bytes:
-    doc = _head("truth", truth.scene, truth.frame)
+    doc = _head("truth", truth.scene, truth.frame, truth.epoch)
     doc["agents"] = {
         "id": list(truth.ids),
         "future_xy": encode_array(truth.future_xy_m, "f4"),
@@ -522,7 +535,7 @@ def encode_truth(truth: TruthFrame) -> bytes:
 
 def encode_pred(pred: PredFrame, t_pub_ns: int | None = None) -> bytes:
     """The pred message; `t_pub_ns` (if given) replaces the frame's publish time."""
-    doc = _head("pred", pred.scene, pred.frame)
+    doc = _head("pred", pred.scene, pred.frame, pred.epoch)
     doc["t_send_ns"] = pred.t_send_ns
     doc["t_recv_ns"] = pred.t_recv_ns
     doc["t_pub_ns"] = pred.t_pub_ns if t_pub_ns is None else _time(t_pub_ns, "t_pub_ns")
@@ -541,7 +554,7 @@ def encode_pred(pred: PredFrame, t_pub_ns: int | None = None) -> bytes:
 
 
 def encode_map(map_frame: MapFrame) -> bytes:
-    doc = _head("map", map_frame.scene, map_frame.frame)
+    doc = _head("map", map_frame.scene, map_frame.frame, map_frame.epoch)
     doc["map"] = map_frame.road_map.to_json()
     return _pack(doc, MAX_MAP_BYTES)
 
@@ -600,7 +613,7 @@ def _fields(
             raise WireError("schema", f"{where}{key}: missing field")
 
 
-_HEAD: Final = frozenset({"v", "kind", "scene", "frame"})
+_HEAD: Final = frozenset({"v", "kind", "scene", "frame", "epoch"})
 
 
 def _message(
@@ -690,6 +703,7 @@ def decode_obs(payload: bytes | bytearray | memoryview) -> ObsFrame:
         length_m=_wire_array(agents, "length", "f4", (n,)),
         width_m=_wire_array(agents, "width", "f4", (n,)),
         routes=_seq(agents["route"], "agents.route", n),  # type: ignore[arg-type]
+        epoch=doc["epoch"],
     )
 
 
@@ -707,6 +721,7 @@ def decode_truth(payload: bytes | bytearray | memoryview) -> TruthFrame:
         ids=_ids(agents["id"]),
         future_xy_m=_wire_array(agents, "future_xy", "f4", (n, FUTURE_FRAMES, 2)),
         future_valid=valid.astype(bool),
+        epoch=doc["epoch"],
     )
 
 
@@ -740,6 +755,7 @@ def decode_pred(payload: bytes | bytearray | memoryview) -> PredFrame:
         switched=_seq(agents["switched"], "agents.switched", n),  # type: ignore[arg-type]
         since_frame=_seq(agents["since_frame"], "agents.since_frame", n),  # type: ignore[arg-type]
         stages_ms=stages,
+        epoch=doc["epoch"],
     )
 
 
@@ -757,4 +773,4 @@ def decode_map(payload: bytes | bytearray | memoryview) -> MapFrame:
         raise WireError(
             "schema", f"map: not a map document ({type(exc).__name__}: {exc})"
         ) from None
-    return MapFrame(scene, doc["frame"], road_map)
+    return MapFrame(scene, doc["frame"], road_map, doc["epoch"])

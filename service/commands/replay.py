@@ -97,7 +97,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="SECONDS",
         help="wait up to this long for a subscriber (of obs or truth) before the first frame",
     )
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, "connect")
     parser.set_defaults(run=run)
 
 

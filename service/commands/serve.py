@@ -24,7 +24,9 @@ decision log. Status every second on PREFIX/status/INSTANCE (msgpack: frames
 in / predicted / skipped, rejections by reason, agents per source, switches,
 latency percentiles per stage), with a liveliness token on the same key while
 alive. SIGINT/SIGTERM: finish the frame in hand, flush the recording and the
-decision log, exit 0.
+decision log, exit 0; exit 3 when a sink failed (a full or read-only disk: the
+predictions went on, the incomplete file is left as NAME.part), exit 2 for a
+bad argument.
 
 Models: --models DIR (default runs/service-models). When DIR does not exist the
 default models are trained on generated data first (two to three minutes on
@@ -46,6 +48,8 @@ examples:
   hybrid-predict serve --config serve.json --zenoh-config zenoh.json5 \\
       --rerun-connect rerun+http://127.0.0.1:9876/proxy
 """
+
+SINK_FAILED_EXIT = 3  # every frame was served, but a recording or log is incomplete
 
 SETTINGS = ("prefix", "instance", "scenes", "detector", "policy", "switch_back_frames")
 
@@ -72,7 +76,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--policy", choices=[p.value for p in Policy], default=None, help="switching")
     p.add_argument("--switch-back-frames", type=int, default=None, help="frames to regain e2e")
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, "listen")
     p.set_defaults(run=run)
 
 
@@ -117,14 +121,24 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(str(exc)) from None
     session = open_session(args)
     try:
-        service = Service(session, models, config, rerun, args.decision_log).start()
-        status = service.run_until_signal()
+        try:
+            service = Service(session, models, config, rerun, args.decision_log)
+        except OSError as exc:
+            if rerun is not None:
+                rerun.close()
+            raise UserError(f"--decision-log {args.decision_log}: cannot write it: {exc}") from None
+        status = service.start().run_until_signal()
     finally:
         session.close()
     print(
         f"serve: {status['frames_in']} frames in, {status['frames_predicted']} predicted, "
-        f"{status['frames_skipped']} skipped, rejected {status['rejected'] or 'none'}, "
+        f"{status['frames_skipped']} skipped, {status['frames_missing']} missing, "
+        f"rejected {status['rejected'] or 'none'}, "
         f"{status['switches']} switches to the planner",
         file=sys.stderr,
     )
+    if status["sink_errors"]:
+        failed = ", ".join(f"{sink} ({n} errors)" for sink, n in status["sink_errors"].items())
+        print(f"serve: output incomplete: {failed}", file=sys.stderr)
+        return SINK_FAILED_EXIT
     return 0
