@@ -17,9 +17,10 @@ A scene's stream is (epoch, last frame). An observation
   scene out, and a real jump costs one frame. Frames skipped by a step forward
   are counted as missing (`frames_missing`, a router outage shows there).
 
-A map is taken only for an open stream and only with that stream's epoch
-(`map_epoch`): a map for a scene nobody streams is not kept (counted as
-`maps_unsolicited`), and a different map for the same epoch is refused
+A map is taken only for an open stream and only with that stream's epoch: a
+map for a scene or an epoch nobody streams is not kept (counted as
+`maps_unsolicited`: a replay publishes its map before its first frame, and is
+asked for it again then), and a different map for the same epoch is refused
 (`map_replaced`); a replacement needs a new stream epoch. The same map again
 is no news (`maps_repeated`).
 """
@@ -135,9 +136,10 @@ class StreamBook:
         stream = self.scenes.get(scene)
         if stream is None:
             raise Refused("maps_unsolicited", f"{scene}: no stream of this scene is open")
-        if epoch != stream.epoch:
+        if epoch != stream.epoch:  # perhaps the next stream's, published before its frames
             raise Refused(
-                "map_epoch", f"{scene}: map of epoch {epoch}, the stream's is {stream.epoch}"
+                "maps_unsolicited",
+                f"{scene}: map of epoch {epoch}, the open stream's is {stream.epoch}",
             )
         if stream.map_epoch == epoch:
             if stream.road_map is not None and stream.road_map.to_json() == road_map.to_json():

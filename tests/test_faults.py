@@ -1,0 +1,246 @@
+"""The fault suite: the real service on real Zenoh sessions on loopback, with
+one fault injected per test. One message must never stop the service, a
+restarted publisher is served again, and maps are taken only from the stream
+they belong to."""
+
+from __future__ import annotations
+
+import dataclasses
+import queue
+import socket
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from replay.maps import Boundary, RoadMap
+from replay.stream.publisher import ReplayPublisher
+from replay.stream.scene import ReplayScene, synthetic_scene
+from replay.stream.wire import MapFrame, decode_pred, encode_map, encode_obs, keys
+from service.daemon import ServeConfig, Service
+from service.models import load_models
+from service.rerun_log import RerunLog
+from service.zenoh_session import free_port, loopback_config
+
+TIMEOUT_S = 20.0
+BLOCK = zenoh.CongestionControl.BLOCK
+
+
+@pytest.fixture(scope="module")
+def scene() -> ReplayScene:
+    return synthetic_scene("merge", 0.3, seed=5, warmup_s=40.0)
+
+
+@pytest.fixture()
+def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+    port = free_port()
+    server = zenoh.open(loopback_config(port, listen=True))
+    client = zenoh.open(loopback_config(port, listen=False))
+    yield server, client
+    client.close()
+    server.close()
+
+
+def _service(session: zenoh.Session, models_dir: Path, **settings: object) -> Service:
+    config = ServeConfig(instance="faults", status_period_s=0.2, **settings)  # type: ignore[arg-type]
+    return Service(session, load_models(models_dir), config, log=None).start()
+
+
+class Feed:
+    """A hand-driven publisher of one scene: its map queryable and obs."""
+
+    def __init__(self, session: zenoh.Session, scene: ReplayScene, epoch: int = 1) -> None:
+        self.scene, self.epoch = scene, epoch
+        k = keys("hp", scene.name)
+        self.map_payload = encode_map(scene.map_frame(epoch))
+        self.queryable = session.declare_queryable(
+            k.map, lambda q: q.reply(k.map, self.map_payload), complete=True
+        )
+        self.obs_pub = session.declare_publisher(k.obs, congestion_control=BLOCK)
+        self.map_pub = session.declare_publisher(k.map, congestion_control=BLOCK)
+        self.preds: queue.Queue = queue.Queue()
+        self.sub = session.declare_subscriber(
+            k.pred, lambda s: self.preds.put(decode_pred(s.payload.to_bytes()))
+        )
+        deadline = time.monotonic() + TIMEOUT_S
+        while not self.obs_pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.02)
+
+    def send(self, index: int, **changes: object) -> None:
+        obs = self.scene.obs(0, index, epoch=self.epoch)
+        self.obs_pub.put(encode_obs(dataclasses.replace(obs, **changes) if changes else obs))
+
+    def predicted_frames(self, want: int) -> list[int]:
+        """Frames of the predictions received, waiting until `want` arrived."""
+        got: list[int] = []
+        deadline = time.monotonic() + TIMEOUT_S
+        while len(got) < want and time.monotonic() < deadline:
+            try:
+                got.append(self.preds.get(timeout=0.2).frame)
+            except queue.Empty:
+                pass
+        return got
+
+    def close(self) -> None:
+        for entity in (self.sub, self.queryable, self.obs_pub, self.map_pub):
+            entity.undeclare()
+
+
+def _wait(service: Service, key: str, at_least: int) -> dict:
+    deadline = time.monotonic() + TIMEOUT_S
+    while time.monotonic() < deadline:
+        status = service.status()
+        if status[key] >= at_least:
+            return status
+        time.sleep(0.05)
+    return service.status()
+
+
+def test_a_frame_id_far_ahead_neither_hangs_nor_locks_the_scene_out(
+    sessions: tuple[zenoh.Session, zenoh.Session], scene: ReplayScene, service_models_dir: Path
+) -> None:
+    server, client = sessions
+    service = _service(server, service_models_dir)
+    feed = Feed(client, scene)
+    for i in range(5):
+        feed.send(i)
+    feed.send(5, frame=2**62)  # a real frame's copy, frame id far ahead
+    for i in range(5, 40):
+        feed.send(i)
+    frames = feed.predicted_frames(35)
+    status = service.stop()
+    feed.close()
+    assert status["rejected"] == {"frame_jump": 1}
+    assert scene.frame_id(0, 39) in frames  # the scene goes on after it
+    assert status["frames_predicted"] + status["frames_skipped"] == 40
+
+
+def test_a_map_peer_that_never_answers_holds_up_no_other_scene(
+    sessions: tuple[zenoh.Session, zenoh.Session], scene: ReplayScene, service_models_dir: Path
+) -> None:
+    server, client = sessions
+    service = _service(server, service_models_dir, map_query_timeout_s=2.0)
+    silent: list[zenoh.Query] = []  # kept, never answered: the querier waits out its timeout
+    ghost_maps = client.declare_queryable("hp/ghost-$*/map", silent.append, complete=True)
+    ghosts = {}
+    for g in range(20):
+        name = f"ghost-{g}"
+        ghosts[name] = client.declare_publisher(keys("hp", name).obs, congestion_control=BLOCK)
+    feed = Feed(client, scene)
+    for i in range(30):  # 10 Hz, with a new silent scene every 100 ms beside it
+        name = f"ghost-{i % 20}"
+        ghosts[name].put(encode_obs(dataclasses.replace(scene.obs(0, i, epoch=9), scene=name)))
+        feed.send(i)
+        time.sleep(0.1)
+    frames = feed.predicted_frames(25)
+    status = service.stop()
+    feed.close()
+    ghost_maps.undeclare()
+    for pub in ghosts.values():
+        pub.undeclare()
+    assert len(frames) >= 25  # the real scene was served all along
+    assert status["rejected"].get("frame_jump", 0) == 0
+    assert silent  # the ghosts' map queries were made, and waited out
+
+
+def test_a_restarted_publisher_is_served_again_at_once(
+    sessions: tuple[zenoh.Session, zenoh.Session], scene: ReplayScene, service_models_dir: Path
+) -> None:
+    server, client = sessions
+    service = _service(server, service_models_dir)
+    # the same recording replayed twice, by two publishers (two epochs)
+    first = ReplayPublisher(client, scene, speed=8.0)
+    first.run(wait_for_subscriber_s=5.0)
+    before = _wait(service, "frames_in", first.stats.frames_sent)
+    received: queue.Queue = queue.Queue()
+    sub = client.declare_subscriber(
+        keys("hp", scene.name).pred,
+        lambda s: received.put((time.monotonic(), decode_pred(s.payload.to_bytes()))),
+    )
+    started = time.monotonic()
+    second = ReplayPublisher(client, scene, speed=8.0)
+    second.run(wait_for_subscriber_s=5.0)
+    status = _wait(service, "frames_in", first.stats.frames_sent + second.stats.frames_sent)
+    service.stop()
+    sub.undeclare()
+    again = []
+    while not received.empty():
+        at, pred = received.get_nowait()
+        if pred.epoch == second.epoch:
+            again.append(at)
+    assert second.epoch != first.epoch and before["frames_predicted"] > 0
+    assert status["counters"]["streams_restarted"] == 1
+    assert status["rejected"] == {}
+    assert len(again) > second.stats.frames_sent // 2
+    assert again[0] - started < 2.0  # its first frames are predicted, not refused
+
+
+def test_forged_maps_are_not_kept_and_cannot_replace_the_stream_s_map(
+    sessions: tuple[zenoh.Session, zenoh.Session], scene: ReplayScene, service_models_dir: Path
+) -> None:
+    server, client = sessions
+    service = _service(server, service_models_dir)
+    feed = Feed(client, scene, epoch=3)
+    feed.send(0)
+    feed.predicted_frames(1)
+    def forge(key: str, frame: MapFrame) -> None:
+        client.put(key, encode_map(frame), congestion_control=BLOCK)
+
+    moved = RoadMap(
+        scene.road_map.name,
+        tuple(Boundary(b.boundary_id, b.kind, b.xy_m + 1000.0) for b in scene.road_map.boundaries),
+        {
+            k: dataclasses.replace(r, xy_m=r.xy_m + 1000.0)
+            for k, r in scene.road_map.routes.items()
+        },
+    )
+    for n in range(300):
+        name = f"made-up-{n}"
+        forge(keys("hp", name).map, MapFrame(name, 0, scene.road_map, 3))
+    k = keys("hp", scene.name)
+    forge(k.map, MapFrame(scene.name, 0, moved, 3))  # the stream's epoch: a replacement
+    forge(k.map, MapFrame(scene.name, 0, moved, 4))  # another epoch
+    time.sleep(1.0)
+    for i in range(1, 6):
+        feed.send(i)
+    frames = feed.predicted_frames(1)
+    _wait(service, "frames_in", 6)
+    status = service.stop()
+    feed.close()
+    assert status["scenes_open"] == 1 and status["scenes"] == [scene.name]
+    assert status["counters"]["maps_unsolicited"] == 300 + 1  # made-up scenes, other epoch
+    assert status["rejected"] == {"map_replaced": 1}
+    assert frames and status["frames_predicted"] + status["frames_skipped"] == 6
+    kept = service.pipeline.scenes[scene.name].road_map
+    assert kept is not None and kept.to_json() == scene.road_map.to_json()
+
+
+def test_missing_frames_are_counted(
+    sessions: tuple[zenoh.Session, zenoh.Session], scene: ReplayScene, service_models_dir: Path
+) -> None:
+    server, client = sessions
+    service = _service(server, service_models_dir)
+    feed = Feed(client, scene)
+    sent = [0, 1, 2, 5, 6, 10]
+    for i in sent:
+        feed.send(i)
+    feed.predicted_frames(1)
+    _wait(service, "frames_in", len(sent))
+    status = service.stop()
+    feed.close()
+    assert status["frames_missing"] == 2 + 3
+
+
+def test_an_unreachable_viewer_is_reported_at_once_and_costs_no_shutdown(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    with socket.socket() as probe:  # a port nobody listens on
+        probe.bind(("127.0.0.1", 0))
+        url = f"rerun+http://127.0.0.1:{probe.getsockname()[1]}/proxy"
+    log = RerunLog(save_path=tmp_path / "a.rrd", connect_url=url)
+    assert log.viewer_unreachable
+    assert any("no viewer answers" in r.getMessage() for r in caplog.records)
+    log.close()
+    assert log.failure is None and (tmp_path / "a.rrd").is_file()
