@@ -85,6 +85,7 @@ class DecisionLog:
         self._flush_every_s = flush_every_s
         self._last_flush = time.monotonic()
         self._write({"kind": "header", "v": LOG_VERSION, **header})
+        self._file.flush()  # a crash at any time leaves a readable log
 
     def _write(self, record: dict[str, Any]) -> None:
         if self._file is None:

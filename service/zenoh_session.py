@@ -125,8 +125,8 @@ def zenoh_config(args: argparse.Namespace) -> zenoh.Config:
         _insert(config, "listen/endpoints", list(listen), "--listen")
     elif path is None:
         _insert(config, "listen/endpoints", [], "--listen")  # Zenoh's peer would listen on all
-    if not getattr(args, "discovery", False):
-        _insert(config, "scouting/multicast/enabled", False, "--discovery")
+    discovery = bool(getattr(args, "discovery", False))
+    _insert(config, "scouting/multicast/enabled", discovery, "--discovery")
     return config
 
 

@@ -1,0 +1,185 @@
+"""Operating the service as a process: SIGKILL and restart, a full disk, a
+read-only folder, closed-by-default sessions. `serve` runs as its console
+command does (python -m service.cli) in a subprocess; frames come from a real
+replay over loopback Zenoh."""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from replay.stream.publisher import ReplayPublisher
+from replay.stream.scene import ReplayScene, synthetic_scene
+from service.decision_log import read_decision_log
+from service.zenoh_session import (
+    DEFAULT_ENDPOINT,
+    add_zenoh_arguments,
+    free_port,
+    loopback_config,
+    zenoh_config,
+)
+
+WAIT_S = 60.0
+
+
+@pytest.fixture(scope="module")
+def scene() -> ReplayScene:
+    return synthetic_scene("merge", 0.3, seed=11, warmup_s=40.0)
+
+
+def _serve(models: Path, port: int, *extra: str, limit_file_bytes: int | None = None):
+    def limit() -> None:  # in the child: writes past the limit fail with EFBIG, like a full disk
+        if limit_file_bytes is not None:
+            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+            resource.setrlimit(resource.RLIMIT_FSIZE, (limit_file_bytes, limit_file_bytes))
+
+    command = [sys.executable, "-m", "service.cli", "serve", "--models", str(models)]
+    command += ["--listen", f"tcp/127.0.0.1:{port}", *extra]
+    return subprocess.Popen(command, stderr=subprocess.PIPE, text=True, preexec_fn=limit)
+
+
+@contextmanager
+def _replaying(
+    port: int, scene: ReplayScene, speed: float = 4.0, whole: bool = False
+) -> Iterator[threading.Event]:
+    """A replay of the scene into the service on `port` (stopped when the block
+    ends, or played to its end with `whole`); the event is set at the first
+    prediction received."""
+    client = zenoh.open(loopback_config(port, listen=False))
+    predicted = threading.Event()
+    sub = client.declare_subscriber("hp/*/pred", lambda s: predicted.set())
+    stop = threading.Event()
+    publisher = ReplayPublisher(client, scene, speed=speed)
+    thread = threading.Thread(target=publisher.run, args=(stop, 30.0))
+    thread.start()
+    try:
+        yield predicted
+        if whole:
+            thread.join()
+    finally:
+        stop.set()
+        thread.join()
+        sub.undeclare()
+        client.close()
+
+
+def _stop(serve: subprocess.Popen) -> str:
+    serve.send_signal(signal.SIGTERM)
+    _, err = serve.communicate(timeout=WAIT_S)
+    return err
+
+
+def test_a_sigkilled_service_restarts_and_keeps_the_crashed_log(
+    scene: ReplayScene, service_models_dir: Path, tmp_path: Path
+) -> None:
+    port, log_path = free_port(), tmp_path / "decisions.msgpack"
+    serve = _serve(service_models_dir, port, "--decision-log", str(log_path))
+    try:
+        with _replaying(port, scene) as predicted:
+            assert predicted.wait(WAIT_S), "no prediction before the kill"
+            time.sleep(1.5)  # past a flush of the decision log (every second)
+            serve.send_signal(signal.SIGKILL)
+            serve.wait(WAIT_S)
+        serve = _serve(service_models_dir, port, "--decision-log", str(log_path))
+        with _replaying(port, scene) as predicted:
+            assert predicted.wait(WAIT_S), "no prediction after the restart"
+        err = _stop(serve)
+    finally:
+        if serve.poll() is None:
+            serve.kill()
+    assert serve.returncode == 0, err
+    (crashed,) = tmp_path.glob("decisions.msgpack.crashed-*.part")
+    assert "kept the decision log of a run that did not close" in err
+    frames = [r for r in read_decision_log(crashed) if r["kind"] == "frame"]
+    assert frames, "the crashed run's records were lost"
+    records = list(read_decision_log(log_path))
+    assert records[-1]["kind"] == "end" and records[-1]["frames"] >= 1
+
+
+def test_a_full_disk_loses_no_prediction_and_renames_nothing_incomplete(
+    scene: ReplayScene, service_models_dir: Path, tmp_path: Path
+) -> None:
+    port = free_port()
+    rrd, log_path = tmp_path / "serve.rrd", tmp_path / "decisions.msgpack"
+    serve = _serve(
+        service_models_dir,
+        port,
+        "--rerun-save",
+        str(rrd),
+        "--decision-log",
+        str(log_path),
+        limit_file_bytes=150_000,
+    )
+    try:
+        with _replaying(port, scene, speed=6.0, whole=True) as predicted:
+            assert predicted.wait(WAIT_S), "no prediction"
+        err = _stop(serve)
+    finally:
+        if serve.poll() is None:
+            serve.kill()
+    assert serve.returncode == 3, err
+    assert "Traceback" not in err and "output incomplete" in err
+    assert "decision log: cannot write" in err
+    assert not rrd.exists() and not log_path.exists()  # nothing incomplete under a final name
+    assert (tmp_path / "decisions.msgpack.part").exists()
+    summary = next(line for line in err.splitlines() if "frames in" in line)
+    frames_in = int(summary.split("serve: ")[1].split(" frames in")[0])
+    predicted_frames = int(summary.split(", ")[1].split(" predicted")[0])
+    skipped = int(summary.split(", ")[2].split(" skipped")[0])
+    assert frames_in == predicted_frames + skipped > 0  # every frame was served
+
+
+def test_a_read_only_decision_log_folder_is_one_clear_error(service_models_dir: Path) -> None:
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "serve",
+            "--models",
+            str(service_models_dir),
+            "--decision-log",
+            "/sys/hybrid-predict-decisions.msgpack",  # /sys is read-only, even for root
+            "--listen",
+            f"tcp/127.0.0.1:{free_port()}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=WAIT_S,
+    )
+    assert done.returncode == 2
+    assert "Traceback" not in done.stderr
+    assert "--decision-log /sys/hybrid-predict-decisions.msgpack: cannot write" in done.stderr
+
+
+def _config(role: str, *argv: str) -> zenoh.Config:
+    parser = argparse.ArgumentParser()
+    add_zenoh_arguments(parser, role)  # type: ignore[arg-type]
+    return zenoh_config(parser.parse_args(list(argv)))
+
+
+@pytest.mark.parametrize("role", ["listen", "connect"])
+def test_sessions_are_closed_by_default(role: str) -> None:
+    config = _config(role)
+    assert config.get_json("scouting/multicast/enabled") == "false"
+    other = "connect" if role == "listen" else "listen"
+    assert config.get_json(f"{role}/endpoints") == f'["{DEFAULT_ENDPOINT}"]'
+    assert config.get_json(f"{other}/endpoints") == "[]"
+
+
+def test_discovery_and_endpoints_open_them_on_request() -> None:
+    config = _config("listen", "--discovery", "--connect", "tcp/127.0.0.1:7000")
+    assert config.get_json("scouting/multicast/enabled") == "true"
+    assert config.get_json("connect/endpoints") == '["tcp/127.0.0.1:7000"]'
+    assert config.get_json("listen/endpoints") == "[]"
