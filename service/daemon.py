@@ -430,8 +430,9 @@ class Service:
                     if self.decisions is not None:
                         self._sink("decision_log", self.decisions.flush_if_due)
                 if self._stop.is_set():
-                    self.counters["unprocessed_at_exit"] += len(self._pending)
-                    self._pending = []
+                    held = sum(len(frames) for frames in self._held.values())
+                    self.counters["unprocessed_at_exit"] += len(self._pending) + held
+                    self._pending, self._held = [], {}
                     return
                 batch, self._pending = self._pending, []
             self._guarded(self._poll_map_queries)

@@ -226,8 +226,9 @@ def test_bad_input_is_rejected_by_reason_and_the_service_goes_on(
     assert status["rejected"].get("too_large", 0) == 1
     assert status["rejected"].get("duplicate_frame", 0) == 2
     assert status["rejected"].get("out_of_order", 0) == 1
-    # "nowhere" has no map: its frame waits on a query nobody answers
-    assert status["rejected"].get("map_pending", 0) + status["rejected"].get("unknown_scene", 0) == 1
+    # "nowhere" has no map: its frame is held while its map is asked for, then refused
+    nowhere = status["rejected"].get("unknown_scene", 0)
+    assert nowhere + status["counters"].get("unprocessed_at_exit", 0) == 1
     assert status["frames_predicted"] >= 3  # frames 0, 1 and 3 of the scene
 
 
