@@ -217,7 +217,8 @@ def test_bad_input_is_rejected_by_reason_and_the_service_goes_on(
     obs_pub.put(encode_obs(good[0]))  # out of order now
     obs_pub.put(encode_obs(good[3]))  # valid again
     probe.pred()
-    while service.status()["frames_predicted"] < 3 and time.monotonic() < deadline:
+    served = ("frames_predicted", "frames_skipped")
+    while sum(service.status()[k] for k in served) < 3 and time.monotonic() < deadline:
         time.sleep(0.05)
     status = service.stop()
     map_pub.undeclare()
@@ -229,7 +230,8 @@ def test_bad_input_is_rejected_by_reason_and_the_service_goes_on(
     # "nowhere" has no map: its frame is held while its map is asked for, then refused
     nowhere = status["rejected"].get("unknown_scene", 0)
     assert nowhere + status["counters"].get("unprocessed_at_exit", 0) == 1
-    assert status["frames_predicted"] >= 3  # frames 0, 1 and 3 of the scene
+    # frames 0, 1 and 3 of the scene (0 and 1 held for the map, then served together)
+    assert status["frames_predicted"] + status["frames_skipped"] == 3
 
 
 def _map_payload(scene: ReplayScene) -> bytes:
