@@ -183,3 +183,75 @@ def test_discovery_and_endpoints_open_them_on_request() -> None:
     assert config.get_json("scouting/multicast/enabled") == "true"
     assert config.get_json("connect/endpoints") == '["tcp/127.0.0.1:7000"]'
     assert config.get_json("listen/endpoints") == "[]"
+
+
+ROUTER = """
+import json, sys, time, zenoh
+config = zenoh.Config()
+config.insert_json5("mode", '"router"')
+config.insert_json5("scouting/multicast/enabled", "false")
+config.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
+session = zenoh.open(config)
+print("up", flush=True)
+time.sleep(600)
+"""
+
+
+def _router(endpoint: str) -> subprocess.Popen:
+    router = subprocess.Popen(
+        [sys.executable, "-c", ROUTER, endpoint], stdout=subprocess.PIPE, text=True
+    )
+    assert router.stdout is not None and router.stdout.readline().strip() == "up"
+    return router
+
+
+def _client(endpoint: str) -> zenoh.Session:
+    config = zenoh.Config()
+    config.insert_json5("mode", '"client"')
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("connect/endpoints", f'["{endpoint}"]')
+    return zenoh.open(config)
+
+
+def test_a_router_restart_is_survived_and_its_lost_frames_are_counted(
+    scene: ReplayScene, service_models_dir: Path
+) -> None:
+    from service.daemon import ServeConfig, Service
+    from service.models import load_models
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = _router(endpoint)
+    served, fed = _client(endpoint), _client(endpoint)
+    service = Service(
+        served, load_models(service_models_dir), ServeConfig(instance="routed"), log=None
+    ).start()
+    received: list[float] = []
+    sub = fed.declare_subscriber("hp/*/pred", lambda s: received.append(time.monotonic()))
+    stop = threading.Event()
+    publisher = ReplayPublisher(fed, scene, speed=1.0)
+    thread = threading.Thread(target=publisher.run, args=(stop, 30.0))
+    thread.start()
+    try:
+        deadline = time.monotonic() + WAIT_S
+        while len(received) < 10 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        router.kill()
+        router.wait()
+        time.sleep(2.0)  # the outage
+        router = _router(endpoint)
+        back_at = time.monotonic()
+        while not [t for t in received if t > back_at] and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.0)
+    finally:
+        stop.set()
+        thread.join()
+        status = service.stop()
+        sub.undeclare()
+        served.close()
+        fed.close()
+        router.kill()
+    after = [t for t in received if t > back_at]
+    assert after, "no prediction after the router came back"
+    assert status["frames_missing"] > 0  # the outage's frames, counted
+    assert status["counters"].get("internal_errors", 0) == 0
