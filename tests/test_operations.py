@@ -16,6 +16,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import msgpack
 import pytest
 import zenoh
 
@@ -255,3 +256,137 @@ def test_a_router_restart_is_survived_and_its_lost_frames_are_counted(
     assert after, "no prediction after the router came back"
     assert status["frames_missing"] > 0  # the outage's frames, counted
     assert status["counters"].get("internal_errors", 0) == 0
+
+
+def _certificates(folder: Path, names: tuple[str, ...]) -> None:
+    """A test CA, and a key and certificate signed by it per name (its common
+    name; the router's also valid for localhost and 127.0.0.1)."""
+
+    def openssl(*args: str) -> None:
+        subprocess.run(["openssl", *args], check=True, capture_output=True, cwd=folder)
+
+    openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key",
+            "-out", "ca.pem", "-days", "2", "-subj", "/CN=hybrid-predict test CA")  # fmt: skip
+    (folder / "san.ext").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    for name in names:
+        openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key",
+                "-out", f"{name}.csr", "-subj", f"/CN={name}")  # fmt: skip
+        openssl("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
+                "-CAcreateserial", "-out", f"{name}.pem", "-days", "2",
+                "-extfile", "san.ext")  # fmt: skip
+
+
+def _client_config(folder: Path, name: str, endpoint: str) -> str:
+    """The README's client recipe: TLS to the router, with this name's certificate."""
+    return f"""{{
+  mode: "client",
+  connect: {{ endpoints: ["{endpoint}"] }},
+  scouting: {{ multicast: {{ enabled: false }} }},
+  transport: {{ link: {{ tls: {{
+    root_ca_certificate: "{folder}/ca.pem",
+    enable_mtls: true,
+    connect_private_key: "{folder}/{name}.key",
+    connect_certificate: "{folder}/{name}.pem",
+  }} }} }},
+}}"""
+
+
+def _router_config(folder: Path, endpoint: str, allowed: list[str]) -> str:
+    """The README's router recipe: TLS with client certificates (mTLS), and an
+    ACL that denies by default and lets the listed certificates' common names
+    publish, subscribe, query and answer under hp/**."""
+    names = ", ".join(f'"{n}"' for n in allowed)
+    return f"""{{
+  mode: "router",
+  listen: {{ endpoints: ["{endpoint}"] }},
+  scouting: {{ multicast: {{ enabled: false }} }},
+  transport: {{ link: {{ tls: {{
+    root_ca_certificate: "{folder}/ca.pem",
+    enable_mtls: true,
+    listen_private_key: "{folder}/router.key",
+    listen_certificate: "{folder}/router.pem",
+  }} }} }},
+  access_control: {{
+    enabled: true,
+    default_permission: "deny",
+    rules: [{{
+      id: "hp",
+      permission: "allow",
+      flows: ["ingress", "egress"],
+      messages: ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
+                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
+      key_exprs: ["hp/**"],
+    }}],
+    subjects: [{{ id: "hybrid-predict", cert_common_names: [{names}] }}],
+    policies: [{{ rules: ["hp"], subjects: ["hybrid-predict"] }}],
+  }},
+}}"""
+
+
+ROUTER_FROM_FILE = """
+import sys, time, zenoh
+session = zenoh.open(zenoh.Config.from_file(sys.argv[1]))
+print("up", flush=True)
+time.sleep(600)
+"""
+
+
+def test_tls_and_an_acl_let_only_listed_certificates_through(
+    scene: ReplayScene, service_models_dir: Path, tmp_path: Path
+) -> None:
+    _certificates(tmp_path, ("router", "serve", "replay", "intruder"))
+    endpoint = f"tls/localhost:{free_port()}"
+    router_file = tmp_path / "router.json5"
+    router_file.write_text(_router_config(tmp_path, endpoint, ["serve", "replay"]))
+    for name in ("serve", "replay", "intruder"):
+        (tmp_path / f"{name}.json5").write_text(_client_config(tmp_path, name, endpoint))
+    router = subprocess.Popen(
+        [sys.executable, "-c", ROUTER_FROM_FILE, str(router_file)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    serve = None
+    try:
+        assert router.stdout is not None and router.stdout.readline().strip() == "up"
+        serve = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "serve", "--models", str(service_models_dir),
+             "--zenoh-config", str(tmp_path / "serve.json5")],  # fmt: skip
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        fed = zenoh.open(zenoh.Config.from_file(str(tmp_path / "replay.json5")))
+        intruder = zenoh.open(zenoh.Config.from_file(str(tmp_path / "intruder.json5")))
+        seen_by_intruder = threading.Event()
+        spy = intruder.declare_subscriber("hp/*/pred", lambda s: seen_by_intruder.set())
+        predicted = threading.Event()
+        sub = fed.declare_subscriber("hp/*/pred", lambda s: predicted.set())
+        frames_in = [0]
+        status_sub = fed.declare_subscriber(
+            "hp/status/*",
+            lambda s: frames_in.__setitem__(0, msgpack.unpackb(s.payload.to_bytes())["frames_in"]),
+        )
+        publisher = ReplayPublisher(fed, scene, speed=4.0)
+        thread = threading.Thread(target=publisher.run, args=(threading.Event(), 60.0))
+        thread.start()
+        assert predicted.wait(WAIT_S), "the listed certificates got no prediction through"
+        for k in range(50):  # garbage into the served scene from an unlisted certificate
+            intruder.put(f"hp/{scene.name}/obs", b"\xc1 forged %d" % k)
+        thread.join()
+        deadline = time.monotonic() + WAIT_S
+        while frames_in[0] < publisher.stats.frames_sent and time.monotonic() < deadline:
+            time.sleep(0.1)  # the last frames reach the service
+        err = _stop(serve)
+        for entity in (sub, spy, status_sub):
+            entity.undeclare()
+        fed.close()
+        intruder.close()
+    finally:
+        for process in (serve, router):
+            if process is not None and process.poll() is None:
+                process.kill()
+    assert serve.returncode == 0, err
+    summary = next(line for line in err.splitlines() if "frames in" in line)
+    assert f"serve: {publisher.stats.frames_sent} frames in" in summary
+    assert "rejected none" in summary  # none of the intruder's 50 messages arrived
+    assert not seen_by_intruder.is_set()
