@@ -25,6 +25,7 @@ COMMAND_MODULES = (
     "service.commands.replay",
     "service.commands.latency",
     "service.commands.evaluate",
+    "service.commands.router",
 )
 
 

@@ -323,14 +323,6 @@ def _router_config(folder: Path, endpoint: str, allowed: list[str]) -> str:
 }}"""
 
 
-ROUTER_FROM_FILE = """
-import sys, time, zenoh
-session = zenoh.open(zenoh.Config.from_file(sys.argv[1]))
-print("up", flush=True)
-time.sleep(600)
-"""
-
-
 def test_tls_and_an_acl_let_only_listed_certificates_through(
     scene: ReplayScene, service_models_dir: Path, tmp_path: Path
 ) -> None:
@@ -340,15 +332,14 @@ def test_tls_and_an_acl_let_only_listed_certificates_through(
     router_file.write_text(_router_config(tmp_path, endpoint, ["serve", "replay"]))
     for name in ("serve", "replay", "intruder"):
         (tmp_path / f"{name}.json5").write_text(_client_config(tmp_path, name, endpoint))
-    router = subprocess.Popen(
-        [sys.executable, "-c", ROUTER_FROM_FILE, str(router_file)],
-        stdout=subprocess.PIPE,
+    router = subprocess.Popen(  # the router command, with the recipe's file
+        [sys.executable, "-m", "service.cli", "router", "--zenoh-config", str(router_file)],
         stderr=subprocess.PIPE,
         text=True,
     )
     serve = None
     try:
-        assert router.stdout is not None and router.stdout.readline().strip() == "up"
+        assert router.stderr is not None and router.stderr.readline().startswith("router: up")
         serve = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "serve", "--models", str(service_models_dir),
              "--zenoh-config", str(tmp_path / "serve.json5")],  # fmt: skip
