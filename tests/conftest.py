@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import zenoh
 
 from replay.synth import dataset
 from replay.synth.scenario import ScenarioConfig
+from service.zenoh_session import free_port, loopback_config
 
 TINY_RUNS = tuple(ScenarioConfig(m, 1.0, seed) for m in ("roundabout", "merge") for seed in (0, 1))
 
@@ -27,3 +30,15 @@ def service_models_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
         recipe = replace(QUICK, max_train_samples=1500, irl_samples=300).with_max_epochs(4)
         train_models(root / "models", root / "work", recipe, log=None)
     return root / "models"
+
+
+@pytest.fixture()
+def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+    """A (server, client) pair of Zenoh sessions on a free loopback port,
+    multicast scouting off."""
+    port = free_port()
+    server = zenoh.open(loopback_config(port, listen=True))
+    client = zenoh.open(loopback_config(port, listen=False))
+    yield server, client
+    client.close()
+    server.close()

@@ -9,7 +9,6 @@ import dataclasses
 import queue
 import socket
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -22,7 +21,6 @@ from replay.stream.wire import MapFrame, decode_pred, encode_map, encode_obs, ke
 from service.daemon import ServeConfig, Service
 from service.models import load_models
 from service.rerun_log import RerunLog
-from service.zenoh_session import free_port, loopback_config
 
 TIMEOUT_S = 20.0
 BLOCK = zenoh.CongestionControl.BLOCK
@@ -31,16 +29,6 @@ BLOCK = zenoh.CongestionControl.BLOCK
 @pytest.fixture(scope="module")
 def scene() -> ReplayScene:
     return synthetic_scene("merge", 0.3, seed=5, warmup_s=40.0)
-
-
-@pytest.fixture()
-def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
-    port = free_port()
-    server = zenoh.open(loopback_config(port, listen=True))
-    client = zenoh.open(loopback_config(port, listen=False))
-    yield server, client
-    client.close()
-    server.close()
 
 
 def _service(session: zenoh.Session, models_dir: Path, **settings: object) -> Service:

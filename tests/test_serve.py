@@ -11,7 +11,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import msgpack
@@ -33,16 +32,6 @@ TIMEOUT_S = 20.0
 @pytest.fixture(scope="module")
 def scene() -> ReplayScene:
     return synthetic_scene("merge", 0.4, seed=3, warmup_s=40.0)
-
-
-@pytest.fixture()
-def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
-    port = free_port()
-    server = zenoh.open(loopback_config(port, listen=True))
-    client = zenoh.open(loopback_config(port, listen=False))
-    yield server, client
-    client.close()
-    server.close()
 
 
 class Probe:

@@ -291,6 +291,19 @@ def _time(value: object, where: str) -> int:
     return _int(value, where)
 
 
+def _check_head_and_ids(frame: Any) -> int:
+    """Validate (and normalise in place) a frame's scene, frame id, epoch and
+    agent ids; the number of agents."""
+    set_ = object.__setattr__
+    set_(frame, "scene", check_name(frame.scene))
+    set_(frame, "frame", _int(frame.frame, "frame"))
+    set_(frame, "epoch", _int(frame.epoch, "epoch"))
+    ids = _ids(frame.ids)
+    _check_agents(len(ids))
+    set_(frame, "ids", ids)
+    return len(ids)
+
+
 # ---------------------------------------------------------------------------- frames
 
 
@@ -318,15 +331,9 @@ class ObsFrame:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        set_(self, "scene", check_name(self.scene))
-        set_(self, "frame", _int(self.frame, "frame"))
-        set_(self, "epoch", _int(self.epoch, "epoch"))
+        n = _check_head_and_ids(self)
         set_(self, "t_data_ms", _time(self.t_data_ms, "t_data_ms"))
         set_(self, "t_send_ns", _time(self.t_send_ns, "t_send_ns"))
-        ids = _ids(self.ids)
-        n = len(ids)
-        _check_agents(n)
-        set_(self, "ids", ids)
         types = []
         for i, t in enumerate(_seq(self.agent_types, "agents.type", n)):
             value = t.value if isinstance(t, AgentType) else _str(t, f"agents.type[{i}]")
@@ -367,13 +374,7 @@ class TruthFrame:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        set_(self, "scene", check_name(self.scene))
-        set_(self, "frame", _int(self.frame, "frame"))
-        set_(self, "epoch", _int(self.epoch, "epoch"))
-        ids = _ids(self.ids)
-        n = len(ids)
-        _check_agents(n)
-        set_(self, "ids", ids)
+        n = _check_head_and_ids(self)
         xy = _float_array(self.future_xy_m, "agents.future_xy", (n, FUTURE_FRAMES, 2))
         set_(self, "future_xy_m", xy)
         valid = np.asarray(self.future_valid)
@@ -415,16 +416,10 @@ class PredFrame:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        set_(self, "scene", check_name(self.scene))
-        frame = _int(self.frame, "frame")
-        set_(self, "frame", frame)
-        set_(self, "epoch", _int(self.epoch, "epoch"))
+        n = _check_head_and_ids(self)
+        frame = self.frame
         for name in ("t_send_ns", "t_recv_ns", "t_pub_ns"):
             set_(self, name, _time(getattr(self, name), name))
-        ids = _ids(self.ids)
-        n = len(ids)
-        _check_agents(n)
-        set_(self, "ids", ids)
         sources = []
         for i, s in enumerate(_seq(self.sources, "agents.source", n)):
             value = s.value if isinstance(s, Source) else _str(s, f"agents.source[{i}]")
