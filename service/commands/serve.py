@@ -33,8 +33,9 @@ default models are trained on generated data first (two to three minutes on
 two cores, once); later starts load them in seconds.
 
 --config FILE is a JSON object of settings (keys: prefix, instance, scenes,
-detector, policy, switch_back_frames, status_period_s, map_query_timeout_s,
-log_every_s); command-line options override it. --scenes is a key expression
+detector, policy, switch_back_frames, plan_agents, torch_threads,
+block_when_congested, status_period_s, map_query_timeout_s, log_every_s,
+max_scenes, scene_idle_s, max_frame_jump); command-line options override it. --scenes is a key expression
 for the scene name, e.g. 'junction-$*' ($* matches part of a name): instances
 with disjoint --scenes split the scenes between them through Zenoh's routing
 (e.g. all joined to a router).
