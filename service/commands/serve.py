@@ -35,8 +35,9 @@ two cores, once); later starts load them in seconds.
 --config FILE is a JSON object of settings (keys: prefix, instance, scenes,
 detector, policy, switch_back_frames, plan_agents, torch_threads,
 block_when_congested, status_period_s, map_query_timeout_s, log_every_s,
-max_scenes, scene_idle_s, max_frame_jump); command-line options override it. --scenes is a key expression
-for the scene name, e.g. 'junction-$*' ($* matches part of a name): instances
+max_scenes, scene_idle_s, max_frame_jump); command-line options override it.
+--scenes is a key expression for the scene name, e.g. 'junction-$*' ($*
+matches part of a name): instances
 with disjoint --scenes split the scenes between them through Zenoh's routing
 (e.g. all joined to a router).
 --policy e2e (never switch) and plan (always the planner) give the baselines
