@@ -19,6 +19,7 @@ import bisect
 import json
 from collections import Counter
 from dataclasses import asdict, dataclass
+from enum import Enum
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
@@ -161,7 +162,7 @@ def analyse(
     return {
         "version": 1,
         "kind": "latency",
-        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
+        "config": {k: _plain(v) for k, v in asdict(config).items()},
         "scene": {
             "agents_per_frame": {"min": int(min(per_frame)), "max": int(max(per_frame))},
             "pieces": len(scene.tracks),
@@ -296,6 +297,13 @@ def _ratio_text(value: float | None) -> str:
 
 def _count(value: float | int | None) -> str:
     return "-" if value is None else f"{value:g}"
+
+
+def _plain(value: Any) -> Any:
+    """A config value as JSON shows it: paths as strings, enums by value."""
+    if isinstance(value, Path):
+        return str(value)
+    return value.value if isinstance(value, Enum) else value
 
 
 def json_default(value: Any) -> Any:
