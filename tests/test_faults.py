@@ -144,10 +144,8 @@ def test_a_restarted_publisher_is_served_again_at_once(
     before = _wait(service, "frames_in", first.stats.frames_sent)
     received: queue.Queue = queue.Queue()
     sub = client.declare_subscriber(
-        keys("hp", scene.name).pred,
-        lambda s: received.put((time.monotonic(), decode_pred(s.payload.to_bytes()))),
+        keys("hp", scene.name).pred, lambda s: received.put(decode_pred(s.payload.to_bytes()))
     )
-    started = time.monotonic()
     second = ReplayPublisher(client, scene, speed=8.0)
     second.run(wait_for_subscriber_s=5.0)
     status = _wait(service, "frames_in", first.stats.frames_sent + second.stats.frames_sent)
@@ -155,14 +153,15 @@ def test_a_restarted_publisher_is_served_again_at_once(
     sub.undeclare()
     again = []
     while not received.empty():
-        at, pred = received.get_nowait()
+        pred = received.get_nowait()
         if pred.epoch == second.epoch:
-            again.append(at)
+            again.append(pred.frame)
     assert second.epoch != first.epoch and before["frames_predicted"] > 0
     assert status["counters"]["streams_restarted"] == 1
-    assert status["rejected"] == {}
+    assert status["rejected"] == {}  # none of its frames is refused as old
     assert len(again) > second.stats.frames_sent // 2
-    assert again[0] - started < 2.0  # its first frames are predicted, not refused
+    # served from its first frames on (latest wins may skip one or two under load)
+    assert again[0] <= scene.frame_id(0, 2)
 
 
 def test_forged_maps_are_not_kept_and_cannot_replace_the_stream_s_map(
