@@ -79,6 +79,7 @@ from service.streams import (
 SERVICE_PLANNER: Final = PlannerConfig(
     slots=8, stack_min_agents=2, eps=1e-4, max_iter=2000, time_limit_s=0.02
 )
+MAX_MAPS_WAITING: Final = 16  # map publications not yet taken by the worker; more are dropped
 HELD_FRAMES: Final = 20  # per scene waiting for its map (2 s at 10 Hz); older ones are dropped
 PUBLISH_GRACE_S: Final = 0.002  # between a publication and the planner (_let_the_prediction_leave)
 
@@ -333,6 +334,9 @@ class Service:
 
     def _on_map(self, sample: zenoh.Sample) -> None:
         with self._cond:
+            if len(self._maps_in) >= MAX_MAPS_WAITING:  # a flood: bounded memory
+                self.counters["maps_dropped"] += 1
+                return
             self._maps_in.append(sample.payload.to_bytes())
             self._cond.notify()
 

@@ -197,7 +197,9 @@ def test_forged_maps_are_not_kept_and_cannot_replace_the_stream_s_map(
     status = service.stop()
     feed.close()
     assert status["scenes_open"] == 1 and status["scenes"] == [scene.name]
-    assert status["counters"]["maps_unsolicited"] == 300 + 1  # made-up scenes, other epoch
+    counters = status["counters"]
+    # made-up scenes and the other epoch: not kept (a flood beyond the worker's pace is dropped)
+    assert counters.get("maps_unsolicited", 0) + counters.get("maps_dropped", 0) == 300 + 1
     assert status["rejected"] == {"map_replaced": 1}
     assert frames and status["frames_predicted"] + status["frames_skipped"] == 6
     kept = service.pipeline.scenes[scene.name].road_map
