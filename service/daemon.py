@@ -79,6 +79,7 @@ from service.streams import (
 SERVICE_PLANNER: Final = PlannerConfig(
     slots=8, stack_min_agents=2, eps=1e-4, max_iter=2000, time_limit_s=0.02
 )
+MAX_OBS_WAITING: Final = 4096  # observations not yet taken by the worker; more are dropped
 MAX_MAPS_WAITING: Final = 16  # map publications not yet taken by the worker; more are dropped
 HELD_FRAMES: Final = 20  # per scene waiting for its map (2 s at 10 Hz); older ones are dropped
 PUBLISH_GRACE_S: Final = 0.002  # between a publication and the planner (_let_the_prediction_leave)
@@ -318,6 +319,9 @@ class Service:
         t_recv = time.time_ns()
         item = (str(sample.key_expr), sample.payload.to_bytes(), t_recv)
         with self._cond:
+            if len(self._pending) >= MAX_OBS_WAITING:  # a flood faster than the worker
+                self.counters["frames_dropped_overload"] += 1
+                return
             self._pending.append(item)
             self._cond.notify()
 
