@@ -131,7 +131,6 @@ class SceneState:
     plans: dict[int, Plan] = field(default_factory=dict)
     path_s_m: dict[int, tuple[str, float]] = field(default_factory=dict)  # id -> (route, s)
     pending: PendingPlans | None = None
-    last_frame: int = -1
 
 
 @dataclass(frozen=True, eq=False)
@@ -291,7 +290,6 @@ class Pipeline:
         present = row_of >= 0
         observed = xy[np.maximum(row_of, 0)] if len(det) else np.zeros((0, 2))
         scene.detector = self.detector.update(det, observed, obs.frame, present)
-        scene.last_frame = obs.frame
         clock.lap("detector")
         return Observation(update.slots, clock, counters)
 

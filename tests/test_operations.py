@@ -186,23 +186,14 @@ def test_discovery_and_endpoints_open_them_on_request() -> None:
     assert config.get_json("listen/endpoints") == "[]"
 
 
-ROUTER = """
-import json, sys, time, zenoh
-config = zenoh.Config()
-config.insert_json5("mode", '"router"')
-config.insert_json5("scouting/multicast/enabled", "false")
-config.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
-session = zenoh.open(config)
-print("up", flush=True)
-time.sleep(600)
-"""
-
-
 def _router(endpoint: str) -> subprocess.Popen:
+    """`hybrid-predict router` listening on `endpoint`, once it is up."""
     router = subprocess.Popen(
-        [sys.executable, "-c", ROUTER, endpoint], stdout=subprocess.PIPE, text=True
+        [sys.executable, "-m", "service.cli", "router", "--listen", endpoint],
+        stderr=subprocess.PIPE,
+        text=True,
     )
-    assert router.stdout is not None and router.stdout.readline().strip() == "up"
+    assert router.stderr is not None and router.stderr.readline().startswith("router: up")
     return router
 
 
