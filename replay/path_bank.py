@@ -17,8 +17,14 @@ per-path methods' (the same formulas, element by element; tests compare them):
 - `point_and_heading`: world position (on the centre line, or at a lateral
   offset) and direction at arc lengths, end segments extrapolated.
 
-The segment lookups (np.searchsorted) run once per distinct path in a call;
-everything else is one array operation over all points.
+The segment lookups are one np.searchsorted over every path's vertices at
+once: path p's arc lengths shifted by p times a power of two longer than any
+of the bank's paths, each query clipped to just outside its path's range and
+shifted the same way. The shift rounds arc lengths to the float64 resolution
+of the shifted range (1.5e-11 m for 64 paths under 1 km), so a query that
+close to a vertex (but not on it) may fall on the vertex's other side, where
+both segments give the same point; everything else is one array operation
+over all points.
 """
 
 from __future__ import annotations
@@ -54,6 +60,13 @@ class PathBank:
         self._hi = length
         self._lo[self.segment_offset] = -np.inf  # the end segments are rays
         self._hi[self.segment_offset + count - 1] = np.inf
+        # every path's vertices in one sorted array (module docstring)
+        self._vertex_offset = self.segment_offset + np.arange(len(self.paths))
+        self._s_first = np.array([p.s_m[0] for p in self.paths])
+        self._s_last = np.array([p.s_m[-1] for p in self.paths])
+        spacing_m = 2.0 ** np.ceil(np.log2(np.max(self._s_last - self._s_first) + 4.0))
+        self._shift = np.arange(len(self.paths)) * spacing_m - self._s_first + 2.0
+        self._shifted_s = np.concatenate([p.s_m + c for p, c in zip(self.paths, self._shift)])
 
     @classmethod
     def of(cls, paths: Sequence[ReferencePath]) -> tuple[PathBank, IntArray]:
@@ -82,16 +95,16 @@ class PathBank:
         self, which: IntArray, queries: Sequence[tuple[FloatArray, str]]
     ) -> list[IntArray]:
         """np.searchsorted(path.s_m, s, side) of each row's path, for each (s (N,
-        ...), side) of `queries`, in one pass over the distinct paths."""
-        out = [np.empty(s.shape, dtype=np.int64) for s, _ in queries]
-        order = np.argsort(which, kind="stable")
-        rows = which[order]
-        cuts = np.flatnonzero(np.diff(rows)) + 1
-        for start, stop in zip(np.r_[0, cuts].tolist(), np.r_[cuts, len(rows)].tolist()):
-            members = order[start:stop]
-            s_m = self.paths[int(rows[start])].s_m
-            for (s, side), result in zip(queries, out):
-                result[members] = np.searchsorted(s_m, s[members], side=side)  # type: ignore[call-overload]
+        ...), side) of `queries`: one search of the shifted vertices (module
+        docstring)."""
+        out = []
+        for s, side in queries:
+            shape = (len(which),) + (1,) * (s.ndim - 1)
+            first = self._s_first[which].reshape(shape)
+            last = self._s_last[which].reshape(shape)
+            shifted = self._shift[which].reshape(shape) + np.clip(s, first - 1.0, last + 1.0)
+            found = np.searchsorted(self._shifted_s, shifted, side=side)  # type: ignore[call-overload]
+            out.append(found - self._vertex_offset[which].reshape(shape))
         return out
 
     def _segment(self, which: IntArray, s_m: FloatArray) -> IntArray:

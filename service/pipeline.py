@@ -163,14 +163,16 @@ class SceneState:
 @dataclass(frozen=True, eq=False)
 class Observation:
     """A frame observed: slots (N,) of its agents in the scene's tracks, the
-    route each follows (None: none) with its probability (N,), the stage
-    clock and the counters so far."""
+    route each follows (None: none) with its probability (N,) and the agent's
+    arc length on it where the route belief projected it (N,) (NaN: not), the
+    stage clock and the counters so far."""
 
     slots: IntArray
     clock: _Stages
     counters: Counter[str]
     routes: tuple[str | None, ...]
     route_p: FloatArray
+    route_s_m: FloatArray
 
 
 @dataclass(frozen=True, eq=False)
@@ -313,7 +315,7 @@ class Pipeline:
         scene = self.scenes.setdefault(obs.scene, SceneState(obs.scene))
         ids = np.asarray(obs.ids, dtype=np.int64)
         xy = obs.xy_m.astype(np.float64)
-        routes, route_p = self._routes(scene, obs, ids, xy, counters)
+        routes, route_p, route_s_m = self._routes(scene, obs, ids, xy, counters)
         clock.lap("routes")
         scene.tracks, update = self.track_store.update(
             scene.tracks,
@@ -345,7 +347,7 @@ class Pipeline:
         observed = xy[np.maximum(row_of, 0)] if len(det) else np.zeros((0, 2))
         scene.detector = self.detector.update(det, observed, obs.frame, present)
         clock.lap("detector")
-        return Observation(update.slots, clock, counters, routes, route_p)
+        return Observation(update.slots, clock, counters, routes, route_p, route_s_m)
 
     def _routes(
         self,
@@ -354,20 +356,22 @@ class Pipeline:
         ids: IntArray,
         xy_m: FloatArray,
         counters: Counter[str],
-    ) -> tuple[tuple[str | None, ...], FloatArray]:
-        """The route of each agent of the frame and its probability (module
-        docstring); the belief sees every vehicle with no route given."""
+    ) -> tuple[tuple[str | None, ...], FloatArray, FloatArray]:
+        """The route of each agent of the frame, its probability and the
+        belief's arc length on it (module docstring, Observation); the belief
+        sees every vehicle with no route given."""
         n = len(obs.ids)
         given = [r if r is not None and r in scene.paths else None for r in obs.routes]
         p = np.where([r is not None for r in given], 1.0, np.nan) if n else np.zeros(0)
+        s_m = np.full(n, np.nan)
         vehicle = np.array([t.is_vehicle for t in obs.agent_types], dtype=bool)
         ask = np.flatnonzero(vehicle & np.array([r is None for r in given], dtype=bool))
         counters["no_route_not_a_vehicle"] += int((~vehicle).sum())
         if not len(ask):
-            return tuple(given), p
+            return tuple(given), p, s_m
         if scene.belief is None:
             counters["no_route_no_map"] += len(ask)
-            return tuple(given), p
+            return tuple(given), p, s_m
         speed = np.hypot(*obs.velocity_mps[ask].astype(np.float64).T)
         frame = scene.belief.update(
             ids[ask].tolist(),
@@ -380,8 +384,9 @@ class Pipeline:
         for row, i in enumerate(ask.tolist()):
             given[i] = best[row]
         p[ask] = frame.best_probability
+        s_m[ask] = frame.best_s_m
         counters["no_route_off_map"] += int((frame.candidates == 0).sum())
-        return tuple(given), p
+        return tuple(given), p, s_m
 
     def predict(self, obs: ObsFrame, observation: Observation) -> FrameResult:
         """Predict every agent of the frame just observed (module docstring)."""
@@ -389,7 +394,7 @@ class Pipeline:
         clock = observation.clock
         ids = np.asarray(obs.ids, dtype=np.int64)
         slots = observation.slots
-        e2e, full = self._lstm(scene, obs, ids, slots)
+        e2e, full = self._lstm(scene, obs, ids, slots, observation.route_s_m)
         clock.lap("lstm")
         cv = self.track_store.kalman.predict(scene.tracks.kalman.select(slots))
         score, switches = self.policy.update(scene.switching, ids, full, obs.frame, scene.detector)
@@ -437,10 +442,17 @@ class Pipeline:
         )
 
     def _lstm(
-        self, scene: SceneState, obs: ObsFrame, ids: IntArray, slots: IntArray
+        self,
+        scene: SceneState,
+        obs: ObsFrame,
+        ids: IntArray,
+        slots: IntArray,
+        route_s_m: FloatArray,
     ) -> tuple[_Rows, BoolArray]:
         """One batched LSTM pass over every agent with a full history and a path
-        (full (N,)); its predictions join the detector's outstanding ones."""
+        (full (N,)); its predictions join the detector's outstanding ones. An
+        agent's arc length on its path is the route belief's (route_s_m (N,))
+        where it has one, else its projection near last frame's."""
         tracks = scene.tracks
         paths = [scene.paths.get(r) if r is not None else None for r in tracks.routes]
         e2e = _Rows.empty(len(ids))
@@ -453,7 +465,10 @@ class Pipeline:
         # Last frame's arc length on the same route as a hint: the projection
         # then searches a window around it, not the whole path.
         hints = np.full(len(tracks), np.nan)
-        for k, agent in zip(slots.tolist(), ids.tolist()):
+        s_now = np.full(len(tracks), np.nan)
+        s_now[slots] = route_s_m
+        unknown = np.isnan(route_s_m)
+        for k, agent in zip(slots[unknown].tolist(), ids[unknown].tolist()):
             route = tracks.routes[k]
             known = scene.path_s_m.get(agent)
             if known is not None and known[0] == route:
@@ -466,6 +481,7 @@ class Pipeline:
             targets,
             hints,
             scene.bank,
+            s_now,
         )
         for agent, k, s_m in zip(ids[full].tolist(), targets.tolist(), batch.path_s_m):
             scene.path_s_m[agent] = (str(tracks.routes[k]), float(s_m))

@@ -173,6 +173,19 @@ def test_scene_hints_reproduce_the_projected_arc_length() -> None:
     np.testing.assert_allclose(full.path_s_m, [12.0, 49.0], atol=1e-9)
 
 
+
+def test_known_arc_lengths_are_taken_as_given_and_the_rest_projected() -> None:
+    path = straight_path()
+    history = np.stack([path.point(s0 + np.arange(HISTORY_FRAMES)) for s0 in (3.0, 40.0)])
+    valid = np.ones((2, HISTORY_FRAMES), dtype=bool)
+    full, _ = batch_from_scene(history, valid, [path, path])
+    known, _ = batch_from_scene(history, valid, [path, path], path_s_m=np.array([20.0, np.nan]))
+    np.testing.assert_allclose(known.path_s_m, [20.0, full.path_s_m[1]], atol=1e-9)
+    # the path ahead starts at the given arc length: 8 m further along the x axis
+    shift = known.path_ahead_m[0, 0] - full.path_ahead_m[0, 0]
+    np.testing.assert_allclose(shift.numpy(), [8.0, 0.0], atol=1e-5)
+    np.testing.assert_array_equal(known.path_ahead_m[1].numpy(), full.path_ahead_m[1].numpy())
+
 def test_path_s_now_is_the_trajectory_projection_vectorised(monkeypatch) -> None:
     samples = make_samples(30, seed=7)  # a few targets per path object
     # A hairpin whose legs lie 4 m apart; a target on the way back drifting 2.4 m

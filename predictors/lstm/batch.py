@@ -233,19 +233,22 @@ def _s_now_m(
     which: IntArray,
     xy: FloatArray,
     s_hint_m: Sequence[float | None] | FloatArray | None,
+    s_known_m: FloatArray | None = None,
 ) -> FloatArray:
+    """path_s_now_m's projection, except for the rows whose s_known_m (B,) is
+    finite: those are taken as they are."""
     b = len(which)
+    out = np.full(b, np.nan) if s_known_m is None else np.array(s_known_m, dtype=np.float64)
     hints = np.full(b, np.nan) if s_hint_m is None else _float_hints(s_hint_m)
-    out = np.empty(b)
-    for start in range(0, b, PROJECTION_CHUNK):
-        rows = slice(start, start + PROJECTION_CHUNK)
+    todo = np.flatnonzero(~np.isfinite(out))
+    for start in range(0, len(todo), PROJECTION_CHUNK):
+        rows = todo[start : start + PROJECTION_CHUNK]
         w, h, last = which[rows], hints[rows], xy[rows, -1]
         free = np.isnan(h)
         window = np.full(len(w), HINT_WINDOW_M)
         if free.any():
             heading, travelled = _trajectory_start(xy[rows][free])
             s0, _ = bank.project(w[free], xy[rows][free, 0], heading_hint_rad=heading)
-            h = h.copy()
             h[free] = s0 + travelled
             window[free] += 0.5 * travelled
         out[rows], _ = bank.project(w, last, h, window)
@@ -279,6 +282,7 @@ def build_batch(
     future_xy_m: FloatArray | None = None,
     path_s_hint_m: Sequence[float | None] | FloatArray | None = None,
     bank: PathBank | None = None,
+    path_s_m: FloatArray | None = None,
 ) -> AgentBatch:
     """The one constructor of model inputs, from world-frame arrays.
 
@@ -290,7 +294,9 @@ def build_batch(
     the targets' reference paths; future_xy_m (B, F, 2) optional labels;
     path_s_hint_m (B,) optional arc-length hints (None or NaN entries project
     the whole history); bank: a PathBank holding the paths (the service keeps
-    one per map), else one is made of them.
+    one per map), else one is made of them; path_s_m (B,) optional: the
+    targets' current arc lengths where already known (the service's route
+    belief projects them), NaN where they are to be projected.
     """
     xy = np.asarray(agent_history_xy_m, dtype=np.float64)
     valid = np.asarray(agent_valid, dtype=bool)
@@ -317,11 +323,20 @@ def build_batch(
 
     origin = xy[tgt, -1].copy()
     bank, which = PathBank.of(paths) if bank is None else (bank, bank.rows(paths))
-    s_now = _s_now_m(bank, which, xy[tgt], path_s_hint_m)
+    s_now = _s_now_m(bank, which, xy[tgt], path_s_hint_m, path_s_m)
     path_world, path_heading = _path_ahead(bank, which, s_now, config)
-    theta = path_heading if config.frame is Frame.PATH_ALIGNED else np.zeros(b)
+    aligned = config.frame is Frame.PATH_ALIGNED
+    theta = path_heading if aligned else np.zeros(b)
     c, s = np.cos(theta), np.sin(theta)
     rotation = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (B, 2, 2)
+
+    def local_axes(world: FloatArray) -> FloatArray:
+        """(B, T, 2) world-axis vectors in each target's local axes (the
+        centred frame's are the world's)."""
+        return np.einsum("bti,bij->btj", world, rotation) if aligned else world
+
+    def local(world: FloatArray) -> FloatArray:
+        return local_axes(world - origin[:, None, :])
 
     # Neighbours: within the radius at their last valid step, nearest first.
     last = _last_valid(xy, valid)
@@ -339,9 +354,7 @@ def build_batch(
         order = np.zeros((b, k), dtype=np.int64)
         kept = np.zeros((b, k), dtype=bool)
     nb_agent = np.where(kept, np.take_along_axis(safe, order, axis=1), 0)
-    offset = np.einsum(
-        "bki,bij->bkj", np.take_along_axis(offset_world, order[..., None], axis=1), rotation
-    )
+    offset = local_axes(np.take_along_axis(offset_world, order[..., None], axis=1))
     offset = np.where(kept[..., None], offset, 0.0)
 
     # Motion rows: each agent's history relative to its own last valid position.
@@ -365,9 +378,6 @@ def build_batch(
         target_row = np.arange(b)
         neighbour_row = np.zeros((b, k), dtype=np.int64)
         neighbour_row[pair_b, pair_k] = b + np.arange(len(pair_b))
-
-    def local(world: FloatArray) -> FloatArray:
-        return np.einsum("bti,bij->btj", world - origin[:, None, :], rotation)
 
     future = None
     if future_xy_m is not None:
@@ -430,6 +440,7 @@ def batch_from_scene(
     targets: Sequence[int] | IntArray | None = None,
     path_s_hint_m: FloatArray | None = None,
     bank: PathBank | None = None,
+    path_s_m: FloatArray | None = None,
 ) -> tuple[AgentBatch, IntArray]:
     """The batch of every predictable agent of one frame (the service's form).
 
@@ -439,7 +450,8 @@ def batch_from_scene(
     `targets` if given, else every agent with a full history and a path; each
     target's neighbour candidates are all other agents present at the current
     (last) frame. path_s_hint_m (N,) optional arc-length hints, NaN for none;
-    bank: a PathBank holding the paths (build_batch).
+    bank: a PathBank holding the paths; path_s_m (N,) optional known arc
+    lengths, NaN for none (build_batch).
     Returns the batch and the (B,) agent index of each row.
     """
     xy = np.asarray(history_xy_m, dtype=np.float64)
@@ -464,6 +476,7 @@ def batch_from_scene(
     present = np.flatnonzero(valid[:, -1])
     candidates = np.broadcast_to(present, (len(idx), len(present)))
     hints = None if path_s_hint_m is None else np.asarray(path_s_hint_m, dtype=np.float64)[idx]
+    known = None if path_s_m is None else np.asarray(path_s_m, dtype=np.float64)[idx]
     batch = build_batch(
         np.where(valid[..., None], xy, 0.0),
         valid,
@@ -473,5 +486,6 @@ def batch_from_scene(
         config,
         path_s_hint_m=hints,
         bank=bank,
+        path_s_m=known,
     )
     return batch, idx

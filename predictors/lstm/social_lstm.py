@@ -294,10 +294,11 @@ class SocialLstm(nn.Module, Predictor):
         std_local = out.std_m.double().numpy()
         rho_local = None if out.rho is None else out.rho.double().numpy()
         rot = batch.rotation  # (B, 2, 2)
-        mean = np.einsum("mbtj,bij->mbti", mean_local, rot) + batch.origin_xy_m[None, :, None]
+        origin = batch.origin_xy_m[None, :, None]
         if self.config.inputs.frame is Frame.CENTRED:  # identity rotation
-            std, rho = std_local, rho_local
+            mean, std, rho = mean_local + origin, std_local, rho_local
         else:
+            mean = np.einsum("mbtj,bij->mbti", mean_local, rot) + origin
             cov = _covariance(std_local, rho_local)
             cov = np.einsum("bij,mbtjk,blk->mbtil", rot, cov, rot)
             std, rho = _std_rho(cov)
