@@ -45,6 +45,7 @@ import msgpack
 import numpy as np
 import zenoh
 
+from detectors.calibration import OnlineCalibrator
 from detectors.online import Statistic
 from predictors.planning.config import PlannerConfig
 from predictors.planning.planner import PlanningPredictor
@@ -106,6 +107,10 @@ class ServeConfig:
     switch_back_frames: int = 10
     plan_agents: int = 0  # hold this many agents on the planner (latency experiments)
     torch_threads: int = 1  # the model's tensors are small; more threads contend with Zenoh's
+    # the published stds rescaled online per source and horizon step (adaptive
+    # conformal, detectors.calibration) from the models' calibration.json on;
+    # False: the raw stds
+    calibrate: bool = True
     # the planner in a process of its own (False: solved on the worker thread
     # after each publication, holding the frames that arrive meanwhile)
     planner_process: bool = True
@@ -183,6 +188,7 @@ class Service:
             PipelineConfig(
                 SwitchingConfig(config.policy, config.switch_back_frames, config.plan_agents)
             ),
+            OnlineCalibrator(models.calibration) if config.calibrate else None,
         )
         self.decisions = (
             None
@@ -194,6 +200,7 @@ class Service:
                     "policy": config.policy.value,
                     "detector": config.detector.value,
                     "threshold": detector.threshold,
+                    "calibrated": config.calibrate,
                     "models": models.manifest,
                 },
             )

@@ -7,6 +7,8 @@ A file of concatenated msgpack maps (read them with `read_decision_log`):
     {"kind": "frame", "scene", "frame", "t_data_ms", "t_send_ns", "t_recv_ns",
      "t_pub_ns", "ids": [int], "source": [str], "score": f4 (N,) (NaN: none),
      "since_frame": [int], "mean": f4 (N, 30, 2) the published means,
+     "std": f4 (N, 30, 2) their stds as published (calibrated unless the
+     header's "calibrated" is false; absent in logs written before it),
      "e2e_ids": [int], "e2e_mean": f4 (M, 30, 2) the e2e means of agents that
      were published from another source (so e2e-only numbers can be computed),
      "switches": [[agent, to_source, score, detector_steps]], "stages_ms": {..}}
@@ -63,6 +65,7 @@ def frame_record(
         "score": encode_array(pred.score),
         "since_frame": list(pred.since_frame),
         "mean": encode_array(pred.mean_xy_m),
+        "std": encode_array(pred.std_xy_m),
         "e2e_ids": [obs.ids[i] for i in np.flatnonzero(other)],
         "e2e_mean": encode_array(result.e2e_mean_xy_m[other]),
         "switches": [

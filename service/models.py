@@ -4,6 +4,9 @@ online detector, in one folder:
     DIR/lstm.pt              predictors.lstm.model_io (weights only + metadata)
     DIR/planner_weights.json predictors.planning.irl
     DIR/detector.json        detectors.online.OnlineDetector.to_json, one per statistic
+    DIR/calibration.json     optional: detectors.calibration.OfflineCalibration, the
+                             per-(source, step) std scales fitted on validation data
+                             (absent: none, the online calibration starts from 1)
     DIR/manifest.json        what they were trained on, written last
 
 This module only loads them (the daemon imports it). Training them, on first
@@ -26,11 +29,13 @@ from enum import Enum
 from pathlib import Path
 from typing import Any, Final
 
+from detectors.calibration import OfflineCalibration
 from detectors.online import OnlineDetector
 from predictors.lstm.social_lstm import SocialLstm
 from predictors.planning.planner import PlanningPredictor
 
 DEFAULT_MODELS_DIR: Final = Path("runs/service-models")
+CALIBRATION_FILE: Final = "calibration.json"
 MANIFEST_VERSION: Final = 1
 
 
@@ -66,6 +71,7 @@ class ServiceModels:
     planner: PlanningPredictor
     detectors: dict[str, OnlineDetector]  # by statistic
     manifest: dict[str, Any]
+    calibration: OfflineCalibration | None = None  # DIR/calibration.json, if any
 
     def with_lstm_engine(self, engine: LstmEngine | str = DEFAULT_LSTM_ENGINE) -> ServiceModels:
         """The same models with the LSTM behind `engine` (lstm_engine)."""
@@ -100,6 +106,14 @@ def load_models(models_dir: Path, lstm: LstmEngine | str = DEFAULT_LSTM_ENGINE) 
         name: OnlineDetector.from_json(doc, f"{detector_path}[{name}]")
         for name, doc in docs.items()
     }
+    calibration_path = models_dir / CALIBRATION_FILE
+    calibration = (
+        OfflineCalibration.load(calibration_path) if calibration_path.is_file() else None
+    )
     return ServiceModels(
-        lstm_engine(model, engine), PlanningPredictor(None, weights), detectors, manifest
+        lstm_engine(model, engine),
+        PlanningPredictor(None, weights),
+        detectors,
+        manifest,
+        calibration,
     )

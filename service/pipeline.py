@@ -25,6 +25,13 @@ one of the map's). An agent with no route gets the Kalman prediction and a
 reason counted per frame: no_route_not_a_vehicle (pedestrians, bicycles),
 no_route_off_map (no candidate: off the lanes, a parking lot), no_route_no_map.
 
+Calibration. With an online calibrator (detectors.calibration) every std
+the frame publishes (and the e2e and plan stds the Rerun recording draws) is
+the raw one times the calibrator's scale for its source and horizon step; the
+calibrator watches the raw published predictions and resolves them with each
+new observation (adaptive conformal), so the scales follow a shift as it
+happens. The detector and the policy see the raw predictions.
+
 The planner's neighbours are the other agents' e2e predictions of this very
 frame (the paper predicts them iteratively with simpler models offline; the
 service has better ones at hand for free), projected into each planned
@@ -41,6 +48,7 @@ from typing import Final
 
 import numpy as np
 
+from detectors.calibration import CalibrationState, OnlineCalibrator
 from detectors.online import OnlineDetector, OnlineState
 from predictors.lstm.batch import batch_from_scene
 from predictors.lstm.social_lstm import SocialLstm
@@ -71,8 +79,9 @@ class _Stages:
         self._last = time.perf_counter()
 
     def lap(self, name: str) -> None:
+        """The time since the last lap, added to stage `name`."""
         now = time.perf_counter()
-        self.stages_ms[name] = (now - self._last) * 1e3
+        self.stages_ms[name] = self.stages_ms.get(name, 0.0) + (now - self._last) * 1e3
         self._last = now
 
 
@@ -158,6 +167,7 @@ class SceneState:
     pending: PendingPlans | None = None
     planning: int | None = None
     awaiting: dict[int, int] = field(default_factory=dict)
+    calibration: CalibrationState | None = None  # with a calibrator: its state
 
 
 @dataclass(frozen=True, eq=False)
@@ -240,10 +250,12 @@ class Pipeline:
         planner: PlanningPredictor,
         detector: OnlineDetector,
         config: PipelineConfig = PipelineConfig(),
+        calibrator: OnlineCalibrator | None = None,
     ) -> None:
         self.lstm = lstm
         self.planner = planner
         self.detector = detector
+        self.calibrator = calibrator  # None: the raw stds are published
         self.policy = SwitchingPolicy(detector, config.switching)
         self.config = config
         self.track_store = TrackStore(config.track)
@@ -338,6 +350,12 @@ class Pipeline:
             scene.belief.forget(update.dropped)
         if gone:
             scene.detector = self.detector.forget(scene.detector, list(gone))
+        calibrator = self.calibrator
+        if calibrator is not None:
+            if scene.calibration is None:
+                scene.calibration = calibrator.init()
+            if gone:
+                scene.calibration = calibrator.forget(scene.calibration, list(gone))
         clock.lap("tracks")
 
         # Detector: the new observation of every agent, to its outstanding predictions.
@@ -347,6 +365,9 @@ class Pipeline:
         observed = xy[np.maximum(row_of, 0)] if len(det) else np.zeros((0, 2))
         scene.detector = self.detector.update(det, observed, obs.frame, present)
         clock.lap("detector")
+        if calibrator is not None and scene.calibration is not None:
+            scene.calibration = calibrator.update(scene.calibration, obs.frame, ids, xy)
+            clock.lap("calibration")
         return Observation(update.slots, clock, counters, routes, route_p, route_s_m)
 
     def _routes(
@@ -414,7 +435,21 @@ class Pipeline:
         use_plan = on_plan[:, None, None]
         mean = np.where(use_cv, cv.mean_xy_m, np.where(use_plan, plan_mean, e2e.mean_xy_m))
         std = np.where(use_cv, cv.std_xy_m, np.where(use_plan, plan_std, e2e.std_xy_m))
+        e2e_std = e2e.std_xy_m
         clock.lap("plans")
+        if self.calibrator is not None and scene.calibration is not None and len(ids):
+            std, e2e_std, plan_std = self._calibrated(
+                self.calibrator,
+                scene.calibration,
+                obs.frame,
+                ids,
+                published,
+                mean,
+                std,
+                e2e_std,
+                plan_std,
+            )
+            clock.lap("calibration")
         return FrameResult(
             scene=obs.scene,
             frame=obs.frame,
@@ -428,7 +463,7 @@ class Pipeline:
             on_plan=on_plan,
             since_frame=scene.switching.since_frames(ids),
             e2e_mean_xy_m=e2e.mean_xy_m,
-            e2e_std_xy_m=e2e.std_xy_m,
+            e2e_std_xy_m=e2e_std,
             plan_mean_xy_m=plan_mean,
             plan_std_xy_m=plan_std,
             tracks=scene.tracks,
@@ -439,6 +474,29 @@ class Pipeline:
             plan_waits_frames=tuple(waits),
             routes=observation.routes,
             route_p=observation.route_p,
+        )
+
+    @staticmethod
+    def _calibrated(
+        calibrator: OnlineCalibrator,
+        state: CalibrationState,
+        frame: int,
+        ids: IntArray,
+        published: tuple[Source, ...],
+        mean: FloatArray,
+        std: FloatArray,
+        e2e_std: FloatArray,
+        plan_std: FloatArray,
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The frame's published predictions (raw) watched by the calibrator,
+        and the published, e2e and plan stds (N, F, 2) scaled for publication."""
+        ok = np.isfinite(mean).all(axis=(1, 2)) & (std > 0).all(axis=(1, 2))
+        sources = [published[i] for i in np.flatnonzero(ok).tolist()]
+        calibrator.add(state, sources, Prediction(mean[ok], std[ok]), frame, ids[ok])
+        return (
+            std * calibrator.scales_for(state, published)[:, :, None],
+            e2e_std * calibrator.scale(state, Source.E2E)[None, :, None],
+            plan_std * calibrator.scale(state, Source.PLAN)[None, :, None],
         )
 
     def _lstm(

@@ -40,6 +40,7 @@ from service.offline.evaluate import (
     bootstrap_means,
     evaluate,
     evaluate_log,
+    format_table,
     load_track_scene,
     percentile_interval,
 )
@@ -713,3 +714,64 @@ def test_the_agent_bootstrap_covers_and_narrows_with_more_agents() -> None:
     both = bootstrap_means(label, np.vstack([value, np.zeros_like(value)]), 50, seed=2)
     assert np.allclose(both[:, 0], bootstrap_means(label, value, 50, seed=2)[:, 0], rtol=1e-12)
     assert not both[:, 1].any()
+
+
+def test_coverage_of_the_published_regions_per_source_and_bucket(
+    world: World, tmp_path: Path
+) -> None:
+    """A log whose e2e predictions miss by exactly 1 std (even agents, inside
+    the 1-sigma region of radius 1.52) or 2 std (odd ones: outside it, inside
+    the 2-sigma one of radius 2.49) along x, and whose cv predictions miss by 3."""
+    log = tmp_path / "covered.log"
+    decisions = DecisionLog(log, {"policy": "e2e", "models": {"switch_threshold_m": 50.0}})
+    steps = {"even": 0, "odd": 0}
+    std_m = 0.5
+    for index in range(len(world.scene)):
+        obs = world.scene.obs(0, index)
+        ids, sources, means = [], [], []
+        for agent in obs.ids:
+            future = _future(world.tracks[agent], obs.frame)
+            if future is None:
+                continue
+            cv = agent % 5 == 0
+            miss = 3.0 if cv else (1.0 if agent % 2 == 0 else 2.0)
+            ids.append(agent)
+            sources.append("cv" if cv else "e2e")
+            means.append(future + np.array([miss * std_m, 0.0]))
+            if not cv:
+                steps["even" if agent % 2 == 0 else "odd"] += FUTURE_FRAMES
+        if ids:
+            mean = np.stack(means).astype(np.float32)
+            decisions.frame(
+                {
+                    "scene": world.scene.name,
+                    "frame": obs.frame,
+                    "ids": ids,
+                    "source": sources,
+                    "mean": encode_array(mean),
+                    "std": encode_array(np.full_like(mean, std_m)),
+                    "e2e_ids": [],
+                    "e2e_mean": encode_array(np.zeros((0, FUTURE_FRAMES, 2), np.float32)),
+                    "switches": [],
+                }
+            )
+    decisions.close()
+    assert steps["even"] and steps["odd"]
+    (log_report,) = evaluate([log], _tracks(world))["logs"]
+    coverage = log_report["coverage"]
+    assert coverage["buckets"] == ["1-10", "11-20", "21-30"]
+    e2e, cv = coverage["sources"]["e2e"], coverage["sources"]["cv"]
+    assert e2e["resolved_steps"] == steps["even"] + steps["odd"]
+    inside_one = steps["even"] / (steps["even"] + steps["odd"])
+    np.testing.assert_allclose(e2e["coverage"][0], [inside_one] * 3)
+    np.testing.assert_allclose(e2e["coverage"][1], [1.0] * 3)
+    np.testing.assert_allclose(cv["coverage"], [[0.0] * 3, [0.0] * 3])
+    assert "plan" not in coverage["sources"]
+    # the pipeline's logs carry their stds; a log without (an older service) has
+    # no coverage, and the table says so
+    (served,) = evaluate([world.runs["e2e"].log], _tracks(world))["logs"]
+    assert served["coverage"]["sources"]["e2e"]["resolved_steps"] > 0
+    _offset_log(world, tmp_path / "plain.log", lambda a: 0.5, lambda i: False)
+    report = evaluate([tmp_path / "plain.log"], _tracks(world))
+    assert report["logs"][0]["coverage"] is None
+    assert "the log has no published stds" in format_table(report)

@@ -34,7 +34,7 @@ two cores, once); later starts load them in seconds. The LSTM runs on ONNX
 Runtime, exported from its weights at start (--lstm-engine torch: on torch).
 
 --config FILE is a JSON object of settings (keys: prefix, instance, scenes,
-detector, policy, switch_back_frames, plan_agents, torch_threads,
+detector, policy, switch_back_frames, plan_agents, torch_threads, calibrate,
 block_when_congested, status_period_s, map_query_timeout_s, log_every_s,
 max_scenes, scene_idle_s, max_frame_jump); command-line options override it.
 --scenes is a key expression for the scene name, e.g. 'junction-$*' ($*
@@ -43,6 +43,10 @@ with disjoint --scenes split the scenes between them through Zenoh's routing
 (e.g. all joined to a router).
 --policy e2e (never switch) and plan (always the planner) give the baselines
 that `hybrid-predict evaluate` compares with.
+The published stds are calibrated online (adaptive conformal per source and
+horizon step, from the models' calibration.json where there is one) so that
+their 1- and 2-sigma regions cover what is observed at their nominal rates,
+under shift too; --raw-std publishes the predictors' own.
 
 examples:
   hybrid-predict serve --rerun-save demo.rrd --decision-log decisions.msgpack
@@ -56,7 +60,15 @@ LSTM_ENGINES = ("onnx", "torch")  # service.models.LstmEngine, named here to imp
 
 SINK_FAILED_EXIT = 3  # every frame was served, but a recording or log is incomplete
 
-SETTINGS = ("prefix", "instance", "scenes", "detector", "policy", "switch_back_frames")
+SETTINGS = (
+    "prefix",
+    "instance",
+    "scenes",
+    "detector",
+    "policy",
+    "switch_back_frames",
+    "calibrate",
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -87,6 +99,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--policy", choices=[p.value for p in Policy], default=None, help="switching")
     p.add_argument("--switch-back-frames", type=int, default=None, help="frames to regain e2e")
+    p.add_argument(
+        "--raw-std",
+        dest="calibrate",
+        action="store_const",
+        const=False,
+        default=None,
+        help="publish the predictors' own stds, not the online-calibrated ones",
+    )
     add_zenoh_arguments(p, "listen")
     p.set_defaults(run=run)
 

@@ -22,6 +22,9 @@ colliding ids and frames).
 Per log:
 - ADE / FDE of what was published, overall and by source (e2e, plan, cv), over
   the evaluated agent-frames; the share of each source among the joined ones.
+- The coverage of the published 1- and 2-sigma regions per source and horizon
+  bucket, over every recorded step of the joined agent-frames
+  (service.offline.live_coverage; logs with the published stds).
 - The e2e prediction of an agent-frame: the published mean where the source is
   e2e, else the log's e2e_mean row (absent for cv agents). It is *bad* when its
   ADE exceeds the threshold: the models' switch_threshold_m in the log header
@@ -93,6 +96,7 @@ from replay.stream.scene import ReplayScene, scene_from_source
 from replay.stream.wire import decode_array
 from replay.types import FRAME_PERIOD_MS, FUTURE_FRAMES, Source
 from service.decision_log import read_decision_log
+from service.offline.live_coverage import coverage_by_source, format_coverage, published_radius
 
 REPORT_VERSION: Final = 2  # 2: rows over the common agent-frames, ADE differences
 HORIZON: Final = FUTURE_FRAMES
@@ -160,6 +164,7 @@ class _Joined:
     e2e_ade: list[np.ndarray] = field(default_factory=list)  # NaN: no e2e or not evaluated
     e2e_fde: list[np.ndarray] = field(default_factory=list)
     step1_m: list[np.ndarray] = field(default_factory=list)  # NaN where unknown
+    radius: list[np.ndarray] = field(default_factory=list)  # (n, F) live_coverage, NaN: none
 
     def arrays(self) -> dict[str, np.ndarray]:
         sizes = [len(a) for a in self.agent]
@@ -172,6 +177,9 @@ class _Joined:
             out[name] = np.concatenate(parts) if parts else np.zeros(0)
         for name in ("agent", "recorded", "frame", "source"):
             out[name] = out[name].astype(np.int64)
+        out["radius"] = (
+            np.concatenate(self.radius) if self.radius else np.zeros((0, FUTURE_FRAMES))
+        )
         return out
 
 
@@ -231,6 +239,15 @@ def _join_record(
             e2e_ade[judged] = ade_m(e2e[judged], future[judged])
             e2e_fde[judged] = fde_m(e2e[judged], future[judged])
     step1 = np.where(valid[:, 0], np.hypot(*(mean[:, 0] - future[:, 0]).T), np.nan)
+    radius = np.full((len(ids), FUTURE_FRAMES), np.nan)
+    if "std" in rec:
+        try:
+            std = decode_array(rec["std"], "std").astype(np.float64)[keep]
+        except (TypeError, ValueError) as exc:
+            raise EvaluationError(f"{where}: malformed std ({exc!r})") from None
+        if std.shape != mean.shape:
+            raise EvaluationError(f"{where}: frame {frame}: std disagrees with the ids")
+        radius = np.where(valid, published_radius(mean, std, future), np.nan)
     out.scene.append(scene_index)
     out.agent.append(ids)
     out.recorded.append(ids - loop * track.scene.id_stride)
@@ -241,6 +258,7 @@ def _join_record(
     out.e2e_ade.append(e2e_ade)
     out.e2e_fde.append(e2e_fde)
     out.step1_m.append(step1)
+    out.radius.append(radius)
     return n, int(keep.sum())
 
 
@@ -632,6 +650,7 @@ def _evaluate_log(
         "delay_frames": delay_frames,
         "delay_ms": delay_ms,
         "detector_steps": distribution(detector_steps),
+        "coverage": coverage_by_source(a["radius"], a["source"], SOURCES),
         "step1_error_m_median": step1_median,
         "episode_list": episode_list,
         "switch_list": switch_list,
@@ -976,4 +995,5 @@ def format_table(report: dict[str, Any]) -> str:
             f"unjudged {log['switches']['unjudged']}"
             + ("" if log["complete"] else " [incomplete log]")
         )
+        lines += [f"  {line}" for line in format_coverage(log["coverage"])]
     return "\n".join(lines)

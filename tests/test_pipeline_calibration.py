@@ -1,0 +1,108 @@
+"""The service's online calibration (detectors.calibration through
+service.pipeline): under a shift the published regions cover what is observed
+at their nominal rates where the raw ones do not, and the calibration changes
+only the published stds, never what the detector and the policy decide. The
+policy is e2e-only so that every agent is published from the LSTM; the
+detector still runs (its scores are compared)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from detectors.calibration import LEVELS, OnlineCalibrator, region_radius
+from replay.stream.scene import ReplayScene, synthetic_scene
+from replay.types import FUTURE_FRAMES, Source
+from service.models import load_models
+from service.pipeline import FrameResult, Pipeline, PipelineConfig
+from service.policy import Policy, SwitchingConfig
+
+NOISE_STD_M = 0.8  # sensor noise the models never saw: a shift
+FRAMES = 160
+
+
+@pytest.fixture(scope="module")
+def scene() -> ReplayScene:
+    return synthetic_scene("roundabout", 0.5, seed=11, warmup_s=40.0)
+
+
+@pytest.fixture(scope="module")
+def runs(service_models_dir: Path, scene: ReplayScene) -> dict[str, list]:
+    """The same noisy stream through a pipeline with and one without the calibrator."""
+    models = load_models(service_models_dir)
+    rng = np.random.default_rng(0)
+    observed = []
+    for index in range(FRAMES):
+        obs = scene.obs(0, index)
+        noise = rng.normal(0.0, NOISE_STD_M, obs.xy_m.shape).astype(np.float32)
+        observed.append(dataclasses.replace(obs, xy_m=obs.xy_m + noise))
+    out: dict[str, list] = {}
+    for name, calibrator in (("calibrated", OnlineCalibrator()), ("raw", None)):
+        pipeline = Pipeline(
+            models.lstm,
+            models.planner,
+            models.detectors["cusum"],
+            PipelineConfig(SwitchingConfig(Policy.E2E)),
+            calibrator,
+        )
+        pipeline.set_map(scene.name, scene.road_map)
+        out[name] = [(obs, pipeline.process(obs)) for obs in observed]
+    return out
+
+
+def _coverage(run: list, source: Source, first_frame: int) -> tuple[float, float, int]:
+    """The share of later observations inside the published 1- and 2-sigma
+    regions of `source`'s predictions made from `first_frame` on."""
+    position = {
+        (obs.frame, agent): obs.xy_m[i].astype(np.float64)
+        for obs, _ in run
+        for i, agent in enumerate(obs.ids)
+    }
+    radii = []
+    for obs, result in run[first_frame:]:
+        for i, agent in enumerate(result.ids):
+            if result.sources[i] is not source:
+                continue
+            for j in range(FUTURE_FRAMES):
+                seen = position.get((obs.frame + j + 1, agent))
+                if seen is not None:
+                    z = (seen - result.mean_xy_m[i, j]) / result.std_xy_m[i, j]
+                    radii.append(float(np.hypot(*z)))
+    d = np.array(radii)
+    return (
+        float(np.mean(d <= region_radius(LEVELS[0]))),
+        float(np.mean(d <= region_radius(LEVELS[1]))),
+        len(d),
+    )
+
+
+def test_under_noise_the_calibrated_regions_cover_at_their_nominal_rates(runs) -> None:
+    one, two, n = _coverage(runs["calibrated"], Source.E2E, 60)
+    raw_one, raw_two, _ = _coverage(runs["raw"], Source.E2E, 60)
+    assert n > 5_000, n
+    # the raw stds were learned on clean tracks: far too narrow for the noise
+    assert raw_one < LEVELS[0] - 0.2
+    # 100 frames after a cold start (gamma 0.05 per frame: a 20-frame time constant)
+    assert abs(one - LEVELS[0]) < 0.08 and abs(two - LEVELS[1]) < 0.08
+    assert abs(one - LEVELS[0]) < 0.5 * abs(raw_one - LEVELS[0])
+    assert abs(two - LEVELS[1]) < 0.5 * abs(raw_two - LEVELS[1])
+
+
+def test_calibration_changes_the_published_stds_only(runs) -> None:
+    for (_, cal), (_, raw) in zip(runs["calibrated"], runs["raw"]):
+        cal: FrameResult
+        assert cal.sources == raw.sources and cal.switches == raw.switches
+        np.testing.assert_array_equal(cal.score, raw.score)
+        np.testing.assert_array_equal(cal.mean_xy_m, raw.mean_xy_m)
+        assert "calibration" in cal.stages_ms and "calibration" not in raw.stages_ms
+    # late in the run the noise has widened every source's published std
+    _, cal = runs["calibrated"][-1]
+    _, raw = runs["raw"][-1]
+    e2e = np.array([s is Source.E2E for s in cal.sources])
+    assert e2e.any()
+    assert np.all(cal.std_xy_m[e2e, 0] > raw.std_xy_m[e2e, 0])
+    # what Rerun draws for e2e is the calibrated std too
+    np.testing.assert_allclose(cal.e2e_std_xy_m[e2e], cal.std_xy_m[e2e])
