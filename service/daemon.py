@@ -466,9 +466,10 @@ class Service:
                     self._pending, self._held = [], {}
                     return
                 batch, self._pending = self._pending, []
+            t_taken = time.time_ns()
             self._guarded(self._poll_map_queries)
             self._guarded(self._close_idle)
-            self._guarded(self._handle, batch)
+            self._guarded(self._handle, batch, t_taken)
 
     def _guarded(self, step: Any, *args: Any) -> None:
         """Run one step of the worker; a bug must not kill the daemon: count, say, go on."""
@@ -478,7 +479,10 @@ class Service:
             self.counters["internal_errors"] += 1
             self._say_rate_limited("internal_errors", f"internal error: {exc!r}")
 
-    def _handle(self, batch: list[tuple[str, bytes, int]]) -> None:
+    def _handle(self, batch: list[tuple[str, bytes, int]], t_taken: int) -> None:
+        """The frames received (key, payload, receive time) and taken by the
+        worker at `t_taken`: plans in, frames decoded and checked, the newest of
+        each scene predicted and published."""
         self._take_plans()
         by_scene: dict[str, list[tuple[ObsFrame, int]]] = {}
         released, self._released = self._released, []
@@ -496,7 +500,7 @@ class Service:
             obs, t_recv = frames[-1]
             t_start = time.time_ns()
             result = self.pipeline.predict(obs, self.pipeline.observe(obs))
-            self._publish(obs, result, t_recv, t_start)
+            self._publish(obs, result, t_recv, t_taken, t_start)
             self._plan(obs.scene)
             self._record(obs, result, self._last_pred, self._last_pub_ns)
 
@@ -572,7 +576,12 @@ class Service:
             return None
         return obs
 
-    def _publish(self, obs: ObsFrame, result: FrameResult, t_recv: int, t_start: int) -> None:
+    def _publish(
+        self, obs: ObsFrame, result: FrameResult, t_recv: int, t_taken: int, t_start: int
+    ) -> None:
+        """Stages: queue (receipt to the worker taking the frame), intake (plans
+        installed, map queries, decoding and checks), the pipeline's, service
+        (receipt to publication)."""
         pub = self._publishers.get(obs.scene)
         if pub is None:
             pub = self.session.declare_publisher(
@@ -585,7 +594,11 @@ class Service:
                 reliability=zenoh.Reliability.RELIABLE,
             )
             self._publishers[obs.scene] = pub
-        stages = {"queue": (t_start - t_recv) / 1e6, **result.stages_ms}
+        stages = {
+            "queue": max(t_taken - t_recv, 0) / 1e6,
+            "intake": max(t_start - t_taken, 0) / 1e6,
+            **result.stages_ms,
+        }
         t_pub = time.time_ns()
         stages["service"] = (t_pub - t_recv) / 1e6
         pred = result.pred_frame(t_recv, t_pub, stages)

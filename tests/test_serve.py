@@ -106,7 +106,9 @@ def test_a_replay_is_predicted_end_to_end(
         assert pred.t_send_ns <= pred.t_recv_ns <= pred.t_pub_ns
         assert set(pred.sources) <= {"e2e", "plan", "cv"}
         assert np.all(np.isfinite(pred.mean_xy_m)) and np.all(pred.std_xy_m > 0)
-        assert {"tracks", "detector", "lstm", "policy", "plans", "queue"} <= set(pred.stages_ms)
+        assert {"tracks", "detector", "lstm", "policy", "plans", "queue", "intake"} <= set(
+            pred.stages_ms
+        )
     sources = [s for p in preds for s in p.sources]
     assert sources.count("e2e") > sources.count("cv") > 0  # new agents start on cv
     # Every agent's published mean starts where it is now: within a few metres.

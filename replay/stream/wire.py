@@ -235,7 +235,11 @@ def _seq(value: object, where: str, n: int | None) -> Sequence[Any]:
 
 def _ids(value: object) -> tuple[int, ...]:
     items = _seq(value, "agents.id", None)
-    out = tuple(_int(v, f"agents.id[{i}]") for i, v in enumerate(items))
+    plain = all(type(v) is int for v in items)  # the usual message: checked at once
+    if plain and (not items or 0 <= min(items) <= max(items) <= MAX_ID):
+        out = tuple(items)
+    else:
+        out = tuple(_int(v, f"agents.id[{i}]") for i, v in enumerate(items))
     if len(set(out)) != len(out):
         seen: set[int] = set()
         for i, v in enumerate(out):
@@ -342,12 +346,14 @@ class ObsFrame:
         n = _check_head_and_ids(self)
         set_(self, "t_data_ms", _time(self.t_data_ms, "t_data_ms"))
         set_(self, "t_send_ns", _time(self.t_send_ns, "t_send_ns"))
-        types = []
-        for i, t in enumerate(_seq(self.agent_types, "agents.type", n)):
-            value = t.value if isinstance(t, AgentType) else _str(t, f"agents.type[{i}]")
-            if value not in _AGENT_TYPES:
-                raise WireError("range", f"agents.type[{i}]: unknown agent type {value!r}")
-            types.append(_AGENT_TYPES[value])
+        given = _seq(self.agent_types, "agents.type", n)
+        types = [_AGENT_TYPES.get(t) if type(t) is str else None for t in given]
+        for i, (t, known) in enumerate(zip(given, types)):  # AgentType members, or bad
+            if known is None:
+                value = t.value if isinstance(t, AgentType) else _str(t, f"agents.type[{i}]")
+                if value not in _AGENT_TYPES:
+                    raise WireError("range", f"agents.type[{i}]: unknown agent type {value!r}")
+                types[i] = _AGENT_TYPES[value]
         set_(self, "agent_types", tuple(types))
         set_(self, "xy_m", _float_array(self.xy_m, "agents.xy", (n, 2)))
         set_(self, "velocity_mps", _float_array(self.velocity_mps, "agents.vxy", (n, 2)))

@@ -4,7 +4,8 @@ targets, the printed table, JSON and PNG.
 Measured per prediction received: end to end = receipt - obs t_send_ns
 (encoding, transport, queue, pipeline, publication, transport back); obs
 transit = t_recv_ns - t_send_ns (encoding and transport); the service's stages
-(stages_ms: queue, tracks, detector, lstm, policy, planner, service = receive
+(stages_ms: queue = receipt -> the worker takes it, intake = plans installed,
+decoding and checks, tracks, detector, lstm, policy, planner, service = receive
 -> publish); pred transit = receipt - t_pub_ns (encoding the prediction and
 transport); the age of the newest prediction: the newest frame sent by then
 minus the predicted frame, in frames and in send time. Counters come from the
@@ -31,7 +32,7 @@ if TYPE_CHECKING:
     from replay.stream.scene import ReplayScene
     from service.bench.latency_config import LatencyConfig
 
-STAGES: Final = ("queue", "tracks", "detector", "lstm", "policy", "plans", "service")
+STAGES: Final = ("queue", "intake", "tracks", "detector", "lstm", "policy", "plans", "service")
 # Benchmark targets: ratios to the echo, absolute p99, freshness.
 TARGET_P50_RATIO: Final = 4.0
 TARGET_P99_RATIO: Final = 5.0
@@ -260,7 +261,8 @@ def format_table(result: dict[str, Any]) -> str:
         "obs_transit": "obs send -> receive",
         "service": "service recv -> pub",
         "pred_transit": "pred encode + transit",
-        "queue": "queue (recv -> start)",
+        "queue": "queue (recv -> worker)",
+        "intake": "intake (plans in, decode)",
     }
     for name, stats in result["stages_ms"].items():
         lines.append(
