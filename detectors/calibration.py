@@ -80,10 +80,10 @@ from typing import Any, Final
 
 import numpy as np
 
-from predictors.prediction import Prediction
+from predictors.prediction import Prediction, Predictor
 from replay.arrays import BoolArray, FloatArray, IntArray
 from replay.files import atomic_write_text
-from replay.types import FUTURE_FRAMES, Source
+from replay.types import FUTURE_FRAMES, Sample, Source
 
 # the 1-D Gaussian's +-1 std and +-2 std shares, erf(k / sqrt 2)
 LEVELS: Final = (math.erf(1 / math.sqrt(2)), math.erf(2 / math.sqrt(2)))
@@ -241,6 +241,25 @@ class OfflineCalibration:
             level_scales[Source(source)] = np.array([own for _, own in fitted]).T
             samples[Source(source)] = int(d.shape[0])
         return cls(scales, tuple(levels), f, level_scales, samples, dict(meta or {}))
+
+    @classmethod
+    def fit_samples(
+        cls,
+        predictors: Mapping[Source, Predictor],
+        samples: Sequence[Sample],
+        levels: Sequence[float] = LEVELS,
+        meta: Mapping[str, Any] | None = None,
+    ) -> OfflineCalibration:
+        """`fit` on each source's predictions of validation samples against
+        their recorded futures."""
+        if not samples:
+            raise ValueError("OfflineCalibration.fit_samples needs at least one sample")
+        truth = np.stack([s.future_xy_m for s in samples])
+        radii = {
+            source: normalised_radius(predictor.predict_samples(samples), truth)
+            for source, predictor in predictors.items()
+        }
+        return cls.fit(radii, levels, meta)
 
     def scale(self, source: Source) -> FloatArray:
         """(F,) the multipliers of `source`'s std (ones where not fitted)."""

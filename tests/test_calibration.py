@@ -355,3 +355,30 @@ def test_the_coverage_table_rows_and_the_stream_clock() -> None:
     frames = stream_frames(samples)  # type: ignore[arg-type]
     assert frames[2] - frames[0] == -10  # one run keeps its own frame differences
     assert frames[1] > frames[0] + F  # the next run starts after the first one's horizon
+
+
+def test_fit_samples_fits_each_sources_predictions_against_the_recorded_future() -> None:
+    from motion_samples import make_samples
+
+    from predictors.kalman import CvPredictor
+
+    samples = make_samples(120, seed=3)
+    cv = CvPredictor()
+    fitted = OfflineCalibration.fit_samples({Source.CV: cv}, samples, meta={"data": "test"})
+    truth = np.stack([s.future_xy_m for s in samples])
+    radius = normalised_radius(cv.predict_samples(samples), truth)
+    np.testing.assert_array_equal(
+        fitted.scale(Source.CV), OfflineCalibration.fit({Source.CV: radius}).scale(Source.CV)
+    )
+    assert fitted.samples[Source.CV] == len(samples) and fitted.meta == {"data": "test"}
+
+    # on what it was fitted on, the worse level is nearer its nominal rate than raw
+    def worst(scale: np.ndarray | float) -> float:
+        return max(
+            float(np.nanmax(np.abs(coverage_by_bucket(radius, scale, level, 1) - level)))
+            for level in LEVELS
+        )
+
+    assert worst(fitted.scale(Source.CV)) < worst(1.0)
+    with pytest.raises(ValueError, match="at least one sample"):
+        OfflineCalibration.fit_samples({Source.CV: cv}, [])
