@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "service.commands.experiment",
     "service.commands.serve",
     "service.commands.demo",
+    "service.commands.shift",
     "service.commands.replay",
     "service.commands.latency",
     "service.commands.evaluate",

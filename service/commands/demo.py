@@ -7,23 +7,27 @@ from pathlib import Path
 
 from service.cli import HelpFormatter
 from service.errors import UserError
-from service.policy import Policy
 
 DESCRIPTION = """\
 Run the whole system once on generated data, on this machine: make sure the
 service's models exist (trained on generated scenarios on first use, two to
-three minutes), generate a roundabout scenario, start `hybrid-predict serve` in
-its own process on a loopback Zenoh endpoint, replay the scenario into it with
-ground truth, stop it with SIGTERM, and evaluate its decision log against the
-scenario. Prints the end-to-end latency (obs sent -> prediction received), the
-switches to the planner, the switch delay and the ADE by source; writes
-OUT/demo.rrd (open it with `rerun OUT/demo.rrd`), OUT/decisions.msgpack,
-OUT/demo.json and the scenario under OUT/scene/.
+five minutes), generate a roundabout scenario, and three times -- with the
+hybrid policy, e2e only and plan only -- start `hybrid-predict serve` in its own
+process on a loopback Zenoh endpoint, replay two streams of the scenario into it
+side by side with ground truth (as recorded, and with N(0.5 m, 0.1 m) noise on
+every published position: the training distribution beside a shifted stream),
+and stop it with SIGTERM. Prints, per stream, hybrid, e2e-only and plan-only
+ADE over the same agent-frames against the targets of `hybrid-predict shift`,
+the switch delay and false switches, and the hybrid run's end-to-end latency
+(obs sent -> prediction received). This is `hybrid-predict shift --streams
+in_distribution noise` with the two streams in one serve run per policy; it
+writes what shift writes: OUT/shift.json, OUT/in_distribution+noise/POLICY/
+decisions.msgpack, the hybrid run's Rerun recording
+OUT/in_distribution+noise/hybrid/serve.rrd, and the scenario under OUT/scenes/.
 
 examples:
   hybrid-predict demo
-  hybrid-predict demo --out runs/demo --minutes 3 --speed 1
-  hybrid-predict demo --policy e2e --out runs/demo-e2e
+  hybrid-predict demo --out runs/demo --minutes 2 --speed 1
 """
 
 
@@ -37,10 +41,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder")
     p.add_argument("--models", type=Path, default=Path("runs/service-models"), help="models")
     p.add_argument("--work", type=Path, default=Path("runs"), help="generated training data")
-    p.add_argument("--minutes", type=float, default=1.5, help="minutes of generated traffic")
-    p.add_argument("--seed", type=int, default=7, help="scenario seed")
+    p.add_argument("--minutes", type=float, default=1.0, help="minutes of generated arrivals")
+    p.add_argument("--seed", type=int, default=7, help="scenario seed (not a training run's)")
     p.add_argument("--speed", type=float, default=2.0, help="replay speed (x 10 Hz), > 0")
-    p.add_argument("--policy", choices=[p.value for p in Policy], default="hybrid")
     p.set_defaults(run=run)
 
 
@@ -56,11 +59,10 @@ def run(args: argparse.Namespace) -> int:
         minutes=args.minutes,
         seed=args.seed,
         speed=args.speed,
-        policy=args.policy,
     )
     try:
         result = run_demo(config)
-    except (RuntimeError, ValueError) as exc:
+    except (RuntimeError, ValueError, OSError) as exc:
         raise UserError(str(exc)) from None
     print(format_demo(result))
     return 0

@@ -12,8 +12,9 @@ members and the seed. Two presets:
 used by
 - `hybrid-predict experiment` (service.offline.experiment): QUICK with --quick,
   else FULL;
-- the service's models, trained on first use by `serve`, `demo` and `bench`
-  (`ensure_models`, `train_models`: all maps of the data, no test split): QUICK;
+- the service's models, trained on first use by `serve`, `demo`, `shift` and
+  `bench` (`ensure_models`, `train_models`: all maps of the data unless a
+  `TrainingData` names some, no test split): QUICK;
 - `hybrid-predict train` (service.commands.train): the data and the LSTM
   schedule of QUICK with --quick, else FULL's; it trains on every sample (no
   caps) and `train irl` fits on at most FULL's 5000 demonstrations either way.
@@ -29,7 +30,12 @@ otherwise builds the model, saves it there and says why it did not reuse it.
 The experiments' social LSTM, planner cost, ensemble, GAN and classifier all
 go through it.
 
-Service models. The folder service.models loads (DIR/lstm.pt,
+Service models. `TrainingData` picks which of the dataset's runs they learn
+from: some maps only (`hybrid-predict shift`'s new-map streams need models that
+never saw the merge or the intersection), and on one map the targets leaving by
+one exit (experiment I's protocol, replay.splits.one_exit_filter); the manifest
+records it as `training_data`, and `ensure_models` refuses a folder made from
+other data than the one asked for. The folder service.models loads (DIR/lstm.pt,
 DIR/planner_weights.json, DIR/detector.json, DIR/manifest.json) is written by
 `train_models` with replay.files.atomic_folder: under a temporary name,
 renamed when complete, so a folder that exists holds a whole, consistent set.
@@ -47,7 +53,7 @@ from typing import TYPE_CHECKING, Final, TextIO, TypeVar
 import numpy as np
 
 from predictors.lstm.training import DEFAULT_TRAIN, QUICK_TRAIN, TrainConfig
-from replay.splits import subsample
+from replay.splits import one_exit_filter, subsample
 from replay.types import Sample
 from service.console import Console
 from service.models import MANIFEST_VERSION, LstmEngine, ServiceModels, load_models
@@ -218,14 +224,65 @@ def cached_model(
 # ---- the service's models -------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class TrainingData:
+    """Which runs of the recipe's dataset the service's models learn from
+    (module docstring): `maps` (None: every map) and, with one map, `exit`: only
+    the targets whose route leaves by it (None: every target)."""
+
+    maps: tuple[str, ...] | None = None
+    exit: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.maps is not None and not self.maps:
+            raise ValueError("training data: name at least one map (or none for every map)")
+        if self.maps is not None:
+            object.__setattr__(self, "maps", tuple(sorted(set(self.maps))))
+        if self.exit is not None and (self.maps is None or len(self.maps) != 1):
+            raise ValueError(f"training data: exit {self.exit!r} needs exactly one map")
+
+    def __str__(self) -> str:
+        maps = "every map" if self.maps is None else ", ".join(self.maps)
+        return maps if self.exit is None else f"{maps}, targets leaving by exit {self.exit}"
+
+    def to_json(self) -> dict[str, object]:
+        return {"maps": None if self.maps is None else sorted(self.maps), "exit": self.exit}
+
+    def select(
+        self, runs: Mapping[str, list[TrackSource]]
+    ) -> tuple[list[TrackSource], Callable[[Sample], bool]]:
+        """The training sources among `runs` (map -> runs) and which of their
+        samples to keep; ValueError naming a map or exit the data lacks."""
+        missing = sorted(set(self.maps or ()) - set(runs))
+        if missing:
+            raise ValueError(f"training data: no map {missing} in the dataset ({sorted(runs)})")
+        sources = [s for name, ss in runs.items() if name in (self.maps or runs) for s in ss]
+        if self.exit is None:
+            return sources, lambda sample: True
+        keep, _ = one_exit_filter(sources, self.exit, f"the {', '.join(self.maps or ())}'s")
+        return sources, keep
+
+
+def made_from(manifest: Mapping[str, object]) -> TrainingData:
+    """The TrainingData a models folder's manifest records (before the record:
+    every map)."""
+    doc = manifest.get("training_data")
+    if not isinstance(doc, dict):
+        return TrainingData()
+    maps = doc.get("maps")
+    return TrainingData(None if maps is None else tuple(maps), doc.get("exit"))
+
+
 def train_models(
     models_dir: Path,
     work_dir: Path,
     recipe: TrainingRecipe = QUICK,
     log: Console | TextIO | None = sys.stderr,
+    data: TrainingData = TrainingData(),
 ) -> ServiceModels:
     """Train the LSTM, fit the planner's cost and the online detectors on the
-    recipe's generated data (all maps), and write `models_dir` atomically."""
+    recipe's generated data (the maps and exit of `data`), and write
+    `models_dir` atomically."""
     from detectors.base import DetectorInputs, switch_labels, switch_threshold_m
     from detectors.online import OnlineConfig, OnlineDetector, Statistic
     from predictors.lstm.model_io import save_trained
@@ -236,8 +293,8 @@ def train_models(
     from replay.splits import split_train_val
 
     console = Console.of(log, "models")
-    sources = [s for runs in generated(work_dir, recipe.preset, console).values() for s in runs]
-    train, val, _ = recipe.capped(*split_train_val(sources, SampleConfig()))
+    sources, keep = data.select(generated(work_dir, recipe.preset, console))
+    train, val, _ = recipe.capped(*split_train_val(sources, SampleConfig(), keep))
     lstm, metrics = train_social_lstm(train, val, recipe, console)
     irl = fit_planner_cost(recipe.irl_demonstrations(train), console)
     console.say("fitting the online detectors")
@@ -256,6 +313,7 @@ def train_models(
     manifest = {
         "version": MANIFEST_VERSION,
         "recipe": asdict(recipe),
+        "training_data": data.to_json(),
         "false_alarm_target": SERVICE_FALSE_ALARM_TARGET,
         "train_samples": len(train),
         "val_samples": len(val),
@@ -280,12 +338,21 @@ def ensure_models(
     recipe: TrainingRecipe = QUICK,
     log: Console | TextIO | None = sys.stderr,
     lstm: LstmEngine | str = LstmEngine.TORCH,
+    data: TrainingData | None = None,
 ) -> ServiceModels:
-    """Load the folder's models, training them first when the folder is absent,
-    the LSTM behind the `lstm` engine (serve asks for its --lstm-engine).
-    A folder that exists but is broken is an error, never silently replaced."""
+    """Load the folder's models, training them first when the folder is absent
+    (on `data`, by default every map), the LSTM behind the `lstm` engine (serve
+    asks for its --lstm-engine). A folder that exists but is broken is an error,
+    never silently replaced; so is one made from other data than a `data` given."""
     if not models_dir.exists():
         console = Console.of(log, "models")
-        console.say(f"{models_dir} does not exist; training the default models")
-        return train_models(models_dir, work_dir, recipe, console).with_lstm_engine(lstm)
-    return load_models(models_dir, lstm)
+        console.say(f"{models_dir} does not exist; training the models on {data or TrainingData()}")
+        models = train_models(models_dir, work_dir, recipe, console, data or TrainingData())
+        return models.with_lstm_engine(lstm)
+    models = load_models(models_dir, lstm)
+    if data is not None and made_from(models.manifest) != data:
+        raise ValueError(
+            f"{models_dir} holds models trained on {made_from(models.manifest)}, "
+            f"not on {data}; give another folder or remove it"
+        )
+    return models

@@ -1,0 +1,174 @@
+"""`hybrid-predict shift` and the demo: real serve processes on loopback, a tiny
+generated roundabout and the tiny session models. One live run of the demo
+(the in-distribution and the noise stream side by side, three policies) feeds
+the live tests; the option checks start no service."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from service.cli import main
+from service.offline.demo import DemoConfig, format_demo, run_demo
+from service.offline.live import LiveRun, LiveStream, run_live
+from service.offline.shift import ShiftConfig, format_table, groups, plan_streams, scenes_dir
+from service.offline.training import TrainingData, ensure_models, made_from
+from service.policy import Policy
+
+FRAMES = 160  # the scenario cut to its first 16 s: short replays, a light load
+
+
+def short_scenario(config: ShiftConfig) -> None:
+    """The demo's roundabout scenario where the demo looks for it, cut to FRAMES."""
+    from dataclasses import replace
+
+    from replay.interaction import read_recording, write_recording
+    from replay.synth.dataset import RunFiles, generate
+    from replay.synth.scenario import ScenarioConfig
+
+    files = generate(ScenarioConfig("roundabout", config.minutes, config.seed), scenes_dir(config))
+    recording = read_recording(files.files.tracks)
+    end = min(int(t.frame_ids[0]) for t in recording.tracks) + FRAMES
+    tracks = []
+    for track in recording.tracks:
+        keep = track.frame_ids < end
+        if keep.any():
+            heading = None if track.heading_rad is None else track.heading_rad[keep]
+            tracks.append(
+                replace(
+                    track,
+                    frame_ids=track.frame_ids[keep],
+                    timestamp_ms=track.timestamp_ms[keep],
+                    xy_m=track.xy_m[keep],
+                    velocity_mps=track.velocity_mps[keep],
+                    heading_rad=heading,
+                )
+            )
+    write_recording(replace(recording, tracks=tuple(tracks)), files.files.tracks)
+    assert RunFiles.of(scenes_dir(config), "roundabout", config.seed).complete()
+
+
+@pytest.fixture(scope="module")
+def demo(service_models_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    out = tmp_path_factory.mktemp("demo")
+    config = DemoConfig(
+        out_dir=out, models_dir=service_models_dir, work_dir=out / "work", minutes=0.05
+    )
+    short_scenario(ShiftConfig(out_dir=out, minutes=config.minutes, seed=config.seed))
+    return run_demo(config, log=None) | {"out": out}
+
+
+def test_each_stream_is_scored_over_the_same_agent_frames_of_three_logs(
+    demo: dict[str, Any],
+) -> None:
+    assert [row["stream"] for row in demo["rows"]] == ["in_distribution", "noise"]
+    for row in demo["rows"]:
+        report = row["report"]
+        assert [r["policy"] for r in report["rows"]] == ["hybrid", "e2e", "plan"]
+        assert len({r["log"] for r in report["rows"]}) == 3
+        assert report["common"]["logs"] == 3
+        assert row["agent_frames"] == report["common"]["agent_frames"] > 0
+        assert all(r["agent_frames"] == row["agent_frames"] for r in report["rows"])
+        assert all(r["own_agent_frames"] >= row["agent_frames"] for r in report["rows"])
+        assert {k for k, v in row["ade_m"].items() if v is not None} == {"hybrid", "e2e", "plan"}
+        for target in row["targets"].values():
+            assert target["met"] in (True, False, None)
+    shift = json.loads((demo["out"] / "shift.json").read_text())
+    assert [row["stream"] for row in shift["rows"]] == ["in_distribution", "noise"]
+
+
+def test_noise_changes_what_the_service_observed(demo: dict[str, Any]) -> None:
+    (runs,) = demo["runs"].values()
+    for policy in ("hybrid", "e2e", "plan"):
+        clean, noisy = (s["observed"] for s in runs[policy]["streams"])
+        assert clean["frames"] == noisy["frames"] > 0
+        assert clean["position_m"]["max"] < 1e-3  # float32 rounding at most
+        # N(0.5, 0.1) m per coordinate: about 0.5 * sqrt(2) m off the recording
+        assert 0.6 < noisy["position_m"]["mean"] < 0.8
+        assert noisy["velocity_mps"]["p50"] > 0.5
+    step1 = [row["report"]["logs"][0]["step1_error_m_median"] for row in demo["rows"]]
+    assert step1[1] > step1[0]  # the noisy stream's predictions start off the recording
+
+
+def test_table_and_demo_name_each_stream(demo: dict[str, Any]) -> None:
+    table = format_table(demo)
+    assert "| in_distribution |" in table and "| noise |" in table
+    assert "hybrid / e2e <= 1.03" in table and "hybrid / min(e2e, plan) <= 0.9" in table
+    text = format_demo(demo)
+    assert "end-to-end latency" in text and "noise 0.5,0.1 m" in text
+    recording = Path(demo["runs"]["in_distribution+noise"]["hybrid"]["recording"])
+    rerun = Path(sys.executable).with_name("rerun")
+    verify = subprocess.run([str(rerun), "rrd", "verify", str(recording)], capture_output=True)
+    assert verify.returncode == 0, verify.stderr
+
+
+def test_streams_share_a_serve_run_only_side_by_side(tmp_path: Path) -> None:
+    config = ShiftConfig(out_dir=tmp_path, work_dir=tmp_path)
+    streams = plan_streams(config)
+    assert [s.name for s in streams] == list(config.streams)
+    assert [len(g) for g in groups(streams, side_by_side=False)] == [1] * len(streams)
+    together = groups(streams, side_by_side=True)
+    assert [[s.name for s in g] for g in together] == [
+        ["in_distribution", "noise"],
+        ["new_map_merge", "new_map_intersection"],
+        ["held_out_exits"],
+    ]
+    assert {s.data for s in together[1]} == {TrainingData(("roundabout",))}
+    assert together[2][0].data == TrainingData(("roundabout",), "east")
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--noise", "0.5"], "--noise '0.5': want MEAN,STD"),
+        (["--speed", "0"], "--speed must be > 0"),
+        (["--minutes", "-1"], "minutes must be > 0"),
+        (["--streams", "recording"], "the 'recording' stream and a recording file go together"),
+        (["--recording", "missing.csv"], "missing.csv: no such file"),
+    ],
+)
+def test_bad_options_are_refused_by_name(
+    argv: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["shift", "--out", str(tmp_path / "out"), *argv]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out" / "shift.json").exists()
+
+
+def test_a_training_seed_is_refused(
+    service_models_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["shift", "--models", str(service_models_dir), "--out", str(tmp_path)]
+    assert main([*argv, "--seed", "1", "--streams", "in_distribution"]) == 2
+    assert "seed 1: the roundabout run of that seed is in the training data" in (
+        capsys.readouterr().err
+    )
+
+
+def test_models_of_other_training_data_are_refused(
+    service_models_dir: Path, tmp_path: Path
+) -> None:
+    from service.models import load_models
+
+    assert made_from(load_models(service_models_dir).manifest) == TrainingData()
+    with pytest.raises(ValueError, match="trained on every map, not on roundabout"):
+        ensure_models(service_models_dir, tmp_path, data=TrainingData(("roundabout",)))
+    with pytest.raises(ValueError, match="needs exactly one map"):
+        TrainingData(("merge", "roundabout"), "east")
+
+
+def test_live_run_refuses_bad_runs_before_starting_serve(tmp_path: Path) -> None:
+    stream = LiveStream(tmp_path / "tracks.csv", "a")
+    with pytest.raises(ValueError, match="speed must be > 0"):
+        LiveRun(tmp_path, (stream,), tmp_path, Policy.HYBRID, speed=0.0)
+    with pytest.raises(ValueError, match="distinct scene names"):
+        LiveRun(tmp_path, (stream, stream), tmp_path)
+    with pytest.raises(ValueError, match="STD >= 0"):
+        LiveStream(tmp_path / "tracks.csv", "a", noise=(0.5, -1.0))
+    with pytest.raises(ValueError, match="not a models folder"):
+        run_live(LiveRun(tmp_path, (stream,), tmp_path / "out"), log=None)
