@@ -21,6 +21,7 @@ Offline runs, benchmarks and tests of the pipeline solve the same jobs inline
 
 from __future__ import annotations
 
+import gc
 import multiprocessing
 import os
 import time
@@ -83,6 +84,8 @@ def _child(conn: Connection, config: PlannerConfig, weights: Any) -> None:
     os.nice(PLANNER_NICENESS)
     planner = PlanningPredictor(config, weights)
     warm_up_planner(planner)
+    gc.collect()
+    gc.freeze()  # as the service's worker does (service.daemon.freeze_startup_objects)
     conn.send("ready")
     while True:
         try:

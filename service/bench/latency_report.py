@@ -261,8 +261,8 @@ def format_table(result: dict[str, Any]) -> str:
         "obs_transit": "obs send -> receive",
         "service": "service recv -> pub",
         "pred_transit": "pred encode + transit",
-        "queue": "queue (recv -> worker)",
-        "intake": "intake (plans in, decode)",
+        "queue": "queue (recv->worker)",
+        "intake": "intake plans+decode",
     }
     for name, stats in result["stages_ms"].items():
         lines.append(
