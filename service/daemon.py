@@ -514,6 +514,7 @@ class Service:
             result = self.pipeline.predict(obs, self.pipeline.observe(obs))
             self._publish(obs, result, t_recv, t_taken, t_start)
             self._plan(obs.scene)
+            self.pipeline.calibrate(obs.scene)
             self._record(obs, result, self._last_pred, self._last_pub_ns)
 
     def _plan(self, scene: str) -> None:

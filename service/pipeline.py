@@ -30,7 +30,10 @@ the frame publishes (and the e2e and plan stds the Rerun recording draws) is
 the raw one times the calibrator's scale for its source and horizon step; the
 calibrator watches the raw published predictions and resolves them with each
 new observation (adaptive conformal), so the scales follow a shift as it
-happens. The detector and the policy see the raw predictions.
+happens. The detector and the policy see the raw predictions. Only the scaling
+is on the frame path: the frame's observations and predictions reach the
+calibrator after publication (`calibrate`, as plan jobs are made), so a
+frame's scales are those of the observations up to the frame before.
 
 The planner's neighbours are the other agents' e2e predictions of this very
 frame (the paper predicts them iteratively with simpler models offline; the
@@ -145,6 +148,20 @@ class PendingPlans:
     predicted_xy_m: FloatArray  # (N, F, 2): e2e where there is one, else cv
 
 
+@dataclass(frozen=True, eq=False)
+class _ToCalibrate:
+    """A predicted frame for the calibrator: its frame, agents (N,) and their
+    observed positions (N, 2); the raw published predictions with a finite
+    Gaussian, their sources and agents."""
+
+    frame: int
+    ids: IntArray
+    xy_m: FloatArray
+    sources: tuple[Source, ...]
+    raw: Prediction
+    owners: IntArray
+
+
 @dataclass(eq=False)
 class SceneState:
     """A scene's state; `generation` is new for every restart (a plan job made
@@ -168,6 +185,8 @@ class SceneState:
     planning: int | None = None
     awaiting: dict[int, int] = field(default_factory=dict)
     calibration: CalibrationState | None = None  # with a calibrator: its state
+    # the last predicted frame's observations and raw published predictions, for `calibrate`
+    to_calibrate: _ToCalibrate | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -307,8 +326,22 @@ class Pipeline:
         known). The daemon runs the steps itself: it publishes between predict
         and the plan job, and solves the job in its planner process."""
         result = self.predict(obs, self.observe(obs))
+        self.calibrate(obs.scene)
         result.counters.update(self.plan_now(obs.scene))
         return result
+
+    def calibrate(self, scene_name: str) -> None:
+        """The scene's last predicted frame to the online calibrator (module
+        docstring): its observations resolve the outstanding predictions, its
+        raw published predictions join them. Call it after publication."""
+        scene = self.scenes.get(scene_name)
+        if self.calibrator is None or scene is None or scene.to_calibrate is None:
+            return
+        todo, scene.to_calibrate = scene.to_calibrate, None
+        if scene.calibration is not None:
+            cal = self.calibrator
+            state = cal.update(scene.calibration, todo.frame, todo.ids, todo.xy_m)
+            scene.calibration = cal.add(state, todo.sources, todo.raw, todo.frame, todo.owners)
 
     def plan_now(self, scene_name: str) -> Counter[str]:
         """The scene's plan job, if any, solved here and installed."""
@@ -365,9 +398,6 @@ class Pipeline:
         observed = xy[np.maximum(row_of, 0)] if len(det) else np.zeros((0, 2))
         scene.detector = self.detector.update(det, observed, obs.frame, present)
         clock.lap("detector")
-        if calibrator is not None and scene.calibration is not None:
-            scene.calibration = calibrator.update(scene.calibration, obs.frame, ids, xy)
-            clock.lap("calibration")
         return Observation(update.slots, clock, counters, routes, route_p, route_s_m)
 
     def _routes(
@@ -438,17 +468,16 @@ class Pipeline:
         e2e_std = e2e.std_xy_m
         clock.lap("plans")
         if self.calibrator is not None and scene.calibration is not None and len(ids):
-            std, e2e_std, plan_std = self._calibrated(
-                self.calibrator,
-                scene.calibration,
-                obs.frame,
-                ids,
-                published,
-                mean,
-                std,
-                e2e_std,
-                plan_std,
+            ok = np.isfinite(mean).all(axis=(1, 2)) & (std > 0).all(axis=(1, 2))
+            sources = tuple(published[i] for i in np.flatnonzero(ok).tolist())
+            raw = Prediction(mean[ok], std[ok])
+            scene.to_calibrate = _ToCalibrate(
+                obs.frame, ids, obs.xy_m.astype(np.float64), sources, raw, ids[ok]
             )
+            cal, state = self.calibrator, scene.calibration
+            std = std * cal.scales_for(state, published)[:, :, None]
+            e2e_std = e2e_std * cal.scale(state, Source.E2E)[None, :, None]
+            plan_std = plan_std * cal.scale(state, Source.PLAN)[None, :, None]
             clock.lap("calibration")
         return FrameResult(
             scene=obs.scene,
@@ -474,29 +503,6 @@ class Pipeline:
             plan_waits_frames=tuple(waits),
             routes=observation.routes,
             route_p=observation.route_p,
-        )
-
-    @staticmethod
-    def _calibrated(
-        calibrator: OnlineCalibrator,
-        state: CalibrationState,
-        frame: int,
-        ids: IntArray,
-        published: tuple[Source, ...],
-        mean: FloatArray,
-        std: FloatArray,
-        e2e_std: FloatArray,
-        plan_std: FloatArray,
-    ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """The frame's published predictions (raw) watched by the calibrator,
-        and the published, e2e and plan stds (N, F, 2) scaled for publication."""
-        ok = np.isfinite(mean).all(axis=(1, 2)) & (std > 0).all(axis=(1, 2))
-        sources = [published[i] for i in np.flatnonzero(ok).tolist()]
-        calibrator.add(state, sources, Prediction(mean[ok], std[ok]), frame, ids[ok])
-        return (
-            std * calibrator.scales_for(state, published)[:, :, None],
-            e2e_std * calibrator.scale(state, Source.E2E)[None, :, None],
-            plan_std * calibrator.scale(state, Source.PLAN)[None, :, None],
         )
 
     def _lstm(
