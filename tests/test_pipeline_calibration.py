@@ -106,3 +106,28 @@ def test_calibration_changes_the_published_stds_only(runs) -> None:
     assert np.all(cal.std_xy_m[e2e, 0] > raw.std_xy_m[e2e, 0])
     # what Rerun draws for e2e is the calibrated std too
     np.testing.assert_allclose(cal.e2e_std_xy_m[e2e], cal.std_xy_m[e2e])
+
+
+def test_the_trained_models_carry_the_calibration_the_service_starts_from(
+    service_models_dir: Path, tmp_path: Path
+) -> None:
+    import shutil
+
+    models = load_models(service_models_dir)
+    calibration = models.calibration
+    assert calibration is not None
+    for source in (Source.E2E, Source.PLAN, Source.CV):
+        scale = calibration.scale(source)
+        assert scale.shape == (FUTURE_FRAMES,) and np.all(np.isfinite(scale) & (scale > 0))
+        assert calibration.samples[source] > 0
+    # the online calibrator starts from it: before any observation its scales are the fit's
+    calibrator = OnlineCalibrator(calibration)
+    state = calibrator.init()
+    np.testing.assert_array_equal(
+        calibrator.scale(state, Source.PLAN), calibration.scale(Source.PLAN)
+    )
+    broken = tmp_path / "models"
+    shutil.copytree(service_models_dir, broken)
+    (broken / "calibration.json").write_text("{not json")
+    with pytest.raises(ValueError, match="calibration.json"):
+        load_models(broken)

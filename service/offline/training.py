@@ -54,9 +54,15 @@ import numpy as np
 
 from predictors.lstm.training import DEFAULT_TRAIN, QUICK_TRAIN, TrainConfig
 from replay.splits import one_exit_filter, subsample
-from replay.types import Sample
+from replay.types import Sample, Source
 from service.console import Console
-from service.models import MANIFEST_VERSION, LstmEngine, ServiceModels, load_models
+from service.models import (
+    CALIBRATION_FILE,
+    MANIFEST_VERSION,
+    LstmEngine,
+    ServiceModels,
+    load_models,
+)
 
 if TYPE_CHECKING:
     from predictors.lstm.social_lstm import SocialLstm
@@ -71,6 +77,9 @@ T = TypeVar("T")
 # largest statistic over its ~30 outstanding predictions, which raises more
 # false alarms per agent than the per-sample rate the experiment tables use (5 %).
 SERVICE_FALSE_ALARM_TARGET: Final = 0.01
+# validation samples the calibration of the published stds is fitted on (every
+# source predicts them; the planner's solves bound how many)
+CALIBRATION_SAMPLES: Final = 400
 
 
 @dataclass(frozen=True)
@@ -284,7 +293,9 @@ def train_models(
     recipe's generated data (the maps and exit of `data`), and write
     `models_dir` atomically."""
     from detectors.base import DetectorInputs, switch_labels, switch_threshold_m
+    from detectors.calibration import OfflineCalibration
     from detectors.online import OnlineConfig, OnlineDetector, Statistic
+    from predictors.kalman import CvPredictor
     from predictors.lstm.model_io import save_trained
     from predictors.planning.planner import PlanningPredictor
     from predictors.prediction import ade_m
@@ -310,6 +321,19 @@ def train_models(
         )
         detector.fit(inputs, switch)
         detectors[statistic.value] = detector
+    held_out = val[:: max(len(val) // CALIBRATION_SAMPLES, 1)][:CALIBRATION_SAMPLES]
+    console.say(f"fitting the calibration of the published stds on {len(held_out)} samples")
+    from service.daemon import SERVICE_PLANNER  # the planner the service runs
+
+    calibration = OfflineCalibration.fit_samples(
+        {
+            Source.E2E: lstm,
+            Source.PLAN: PlanningPredictor(SERVICE_PLANNER, irl.weights),
+            Source.CV: CvPredictor(),
+        },
+        held_out,
+        meta={"validation_samples": len(held_out)},
+    )
     manifest = {
         "version": MANIFEST_VERSION,
         "recipe": asdict(recipe),
@@ -327,9 +351,12 @@ def train_models(
         (tmp / "detector.json").write_text(
             json.dumps({k: d.to_json() for k, d in detectors.items()}, indent=1)
         )
+        calibration.save(tmp / CALIBRATION_FILE)
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
     console.say(f"wrote {models_dir}")
-    return ServiceModels(lstm, PlanningPredictor(None, irl.weights), detectors, manifest)
+    return ServiceModels(
+        lstm, PlanningPredictor(None, irl.weights), detectors, manifest, calibration
+    )
 
 
 def ensure_models(
