@@ -14,9 +14,17 @@ from typing import Any
 import pytest
 
 from service.cli import main
+from service.offline.demo import STREAMS as DEMO_STREAMS
 from service.offline.demo import DemoConfig, format_demo, run_demo
 from service.offline.live import LiveRun, LiveStream, run_live
-from service.offline.shift import ShiftConfig, format_table, groups, plan_streams, scenes_dir
+from service.offline.shift import (
+    ShiftConfig,
+    format_table,
+    groups,
+    plan_streams,
+    run_shift,
+    scenes_dir,
+)
 from service.offline.training import TrainingData, ensure_models, made_from
 from service.policy import Policy
 
@@ -55,12 +63,32 @@ def short_scenario(config: ShiftConfig) -> None:
 
 @pytest.fixture(scope="module")
 def demo(service_models_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The demo's two streams, side by side (three serve runs, not six)."""
     out = tmp_path_factory.mktemp("demo")
-    config = DemoConfig(
-        out_dir=out, models_dir=service_models_dir, work_dir=out / "work", minutes=0.05
+    config = ShiftConfig(
+        out_dir=out,
+        models_dir=service_models_dir,
+        work_dir=out / "work",
+        streams=DEMO_STREAMS,
+        minutes=0.05,
+        side_by_side=True,
+        rerun=True,
     )
-    short_scenario(ShiftConfig(out_dir=out, minutes=config.minutes, seed=config.seed))
-    return run_demo(config, log=None) | {"out": out}
+    short_scenario(config)
+    return run_shift(config, log=None) | {"out": out}
+
+
+def test_the_demo_is_shift_on_its_two_streams(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import service.offline.demo as demo_module
+
+    seen: list[ShiftConfig] = []
+    monkeypatch.setattr(demo_module, "run_shift", lambda config, log: seen.append(config) or {})
+    run_demo(DemoConfig(out_dir=tmp_path, minutes=0.5, speed=3.0), log=None)
+    (config,) = seen
+    assert config.streams == ("in_distribution", "noise") and not config.side_by_side
+    assert (config.out_dir, config.minutes, config.speed) == (tmp_path, 0.5, 3.0)
 
 
 def test_each_stream_is_scored_over_the_same_agent_frames_of_three_logs(
@@ -101,10 +129,11 @@ def test_table_and_demo_name_each_stream(demo: dict[str, Any]) -> None:
     assert "hybrid / e2e <= 1.03" in table and "hybrid / min(e2e, plan) <= 0.9" in table
     text = format_demo(demo)
     assert "end-to-end latency" in text and "noise 0.5,0.1 m" in text
-    recording = Path(demo["runs"]["in_distribution+noise"]["hybrid"]["recording"])
     rerun = Path(sys.executable).with_name("rerun")
-    verify = subprocess.run([str(rerun), "rrd", "verify", str(recording)], capture_output=True)
-    assert verify.returncode == 0, verify.stderr
+    for run in demo["runs"]["in_distribution+noise"].values():  # one recording per policy
+        command = [str(rerun), "rrd", "verify", run["recording"]]
+        verify = subprocess.run(command, capture_output=True)
+        assert verify.returncode == 0, verify.stderr
 
 
 def test_streams_share_a_serve_run_only_side_by_side(tmp_path: Path) -> None:

@@ -25,7 +25,8 @@ evaluated, and print one table against the targets: on a shifted stream hybrid
 ADE <= 0.9 x min(e2e, plan), in distribution <= 1.03 x e2e, switch delay p50
 <= 0.5 s at <= 10 % false switches. Writes OUT/shift.json (every row, run and
 report) and OUT/STREAM/POLICY/decisions.msgpack (--side-by-side: the streams of
-the same models replayed together, as scenes of one serve run per policy).
+the same models replayed together, as scenes of one serve run per policy;
+quicker, but a plan-only service with two scenes falls behind with its plans).
 
 Streams (each generated scenario: SEED, MINUTES of arrivals):
   in_distribution       the roundabout, served by --models
@@ -80,8 +81,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--side-by-side",
         action="store_true",
-        help="replay the streams of the same models in one serve run per policy (faster, "
-        "more load per frame)",
+        help="replay the streams of the same models in one serve run per policy: faster, "
+        "but the plan-only service falls behind with two scenes (a quick look, biased "
+        "for the hybrid)",
     )
     p.set_defaults(run=run)
 

@@ -36,7 +36,10 @@ Runs. By default each stream has serve runs of its own (OUT/STREAM/POLICY/):
 nothing else loads the service while it is measured. `side_by_side` replays
 the streams served by the same models together, as scenes of one serve run
 (OUT/STREAM+STREAM/POLICY/; each stream is still scored on its own scene):
-fewer service starts, more load per frame (the demo does this).
+fewer service starts, but more load per frame, and a plan-only service then
+plans every agent of both scenes and falls behind (on two cores its ADE rose
+from 0.99 to 2.89 m in distribution, from 2.38 to 4.85 m under noise), which
+flatters the hybrid: a quick look, not a measurement.
 """
 
 from __future__ import annotations
@@ -91,7 +94,7 @@ class ShiftConfig:
     recording_map: Path | None = None
     bootstrap: int = 1000
     side_by_side: bool = False  # streams of the same models in one serve run (`groups`)
-    rerun: bool = False  # the hybrid runs write a Rerun recording
+    rerun: bool = False  # every run writes a Rerun recording (the same load on each policy)
 
     def __post_init__(self) -> None:
         known = (*STREAMS, RECORDING)
@@ -335,7 +338,7 @@ def run_shift(config: ShiftConfig, log: TextIO | Console | None = sys.stderr) ->
                     config.out_dir / name / policy.value,
                     policy,
                     config.speed,
-                    rerun=config.rerun and policy is Policy.HYBRID,
+                    rerun=config.rerun,
                 )
                 for policy in POLICIES
             ],
