@@ -38,7 +38,7 @@ the streams served by the same models together, as scenes of one serve run
 (OUT/STREAM+STREAM/POLICY/; each stream is still scored on its own scene):
 fewer service starts, but more load per frame, and a plan-only service then
 plans every agent of both scenes and falls behind (on two cores its ADE rose
-from 0.99 to 2.89 m in distribution, from 2.38 to 4.85 m under noise), which
+from about 1.0 to 2.9 m in distribution, 2.3 to 4.8 m under noise), which
 flatters the hybrid: a quick look, not a measurement.
 """
 
