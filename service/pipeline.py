@@ -71,6 +71,7 @@ from service.tracks import SceneTracks, TrackConfig, TrackStore
 
 REPLAN_EVERY_FRAMES: Final = 5
 MAX_REPLANS_PER_FRAME: Final = 2
+MAX_PLAN_AGE_FRAMES: Final = 15
 _GENERATIONS = itertools.count()
 
 
@@ -97,16 +98,26 @@ class PipelineConfig:
     share of a frame (planners re-plan at a few hertz for the same reason). An
     agent that has just switched is always planned; refreshes of older plans are
     limited to max_replans_per_frame per frame, the stalest first, so that a
-    backlog (frames skipped under load) cannot make every frame re-plan everyone."""
+    backlog (frames skipped under load) cannot make every frame re-plan everyone.
+    A plan older than max_plan_age_frames (a planner that cannot keep up: many
+    agents on it, a fast replay) is not published: its agent is published from
+    its e2e prediction, as one awaiting its first plan, until a newer plan is
+    in (counted per frame as plans_too_old); its re-plan stays due."""
 
     switching: SwitchingConfig = field(default_factory=SwitchingConfig)
     replan_every_frames: int = REPLAN_EVERY_FRAMES
     max_replans_per_frame: int = MAX_REPLANS_PER_FRAME
+    max_plan_age_frames: int = MAX_PLAN_AGE_FRAMES
     track: TrackConfig = field(default_factory=TrackConfig)
 
     def __post_init__(self) -> None:
         if self.replan_every_frames < 1:
             raise ValueError(f"replan_every_frames must be >= 1, got {self.replan_every_frames}")
+        if self.max_plan_age_frames < self.replan_every_frames:
+            raise ValueError(
+                f"max_plan_age_frames ({self.max_plan_age_frames}) must be >= "
+                f"replan_every_frames ({self.replan_every_frames})"
+            )
         if self.max_replans_per_frame < 0:
             raise ValueError(
                 f"max_replans_per_frame must be >= 0, got {self.max_replans_per_frame}"
@@ -451,7 +462,9 @@ class Pipeline:
         score, switches = self.policy.update(scene.switching, ids, full, obs.frame, scene.detector)
         clock.lap("policy")
         sources = scene.switching.sources(ids)
-        plan_mean, plan_std, on_plan = self._latest_plans(scene, obs, ids, slots, sources, e2e, cv)
+        plan_mean, plan_std, on_plan = self._latest_plans(
+            scene, obs, ids, slots, sources, e2e, cv, observation.counters
+        )
         waits = []
         for agent in ids[on_plan].tolist():
             since = scene.awaiting.pop(agent, None)
@@ -563,9 +576,11 @@ class Pipeline:
         sources: tuple[Source, ...],
         e2e: _Rows,
         cv: Prediction,
+        counters: Counter[str],
     ) -> tuple[FloatArray, FloatArray, BoolArray]:
         """The latest plans of the agents on the planner, advanced to now (NaN
-        rows where none), and which agents have one (N,). New and stale plans
+        rows where none or too old: PipelineConfig), and which agents have one
+        (N,). New and stale plans
         are left pending for a plan job (plan_job), made after this frame is
         published: no solve ever delays a frame, and an agent that has just
         switched is published from its e2e prediction until its plan is in."""
@@ -585,6 +600,9 @@ class Pipeline:
             age = obs.frame - plan.made_frame
             if age >= self.config.replan_every_frames:
                 refresh.append((age, i))
+            if age > self.config.max_plan_age_frames:
+                counters["plans_too_old"] += 1
+                continue
             latest.mean_xy_m[i], latest.std_xy_m[i] = plan.as_of(obs.frame)
             on_plan[i] = True
         refresh.sort(reverse=True)

@@ -1,0 +1,83 @@
+"""Plans in the pipeline when the planner falls behind: a plan older than
+max_plan_age_frames is not published (its agent goes out from its e2e
+prediction, counted as plans_too_old) until a newer plan is in."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from replay.stream.scene import synthetic_scene
+from replay.types import Source
+from service.models import load_models
+from service.pipeline import Pipeline, PipelineConfig
+from service.planner_worker import PlanResult
+from service.policy import Policy, SwitchingConfig
+
+MAX_AGE = 6
+
+
+def test_a_plan_too_old_gives_way_to_the_e2e_prediction_until_a_new_one(
+    service_models_dir: Path,
+) -> None:
+    models = load_models(service_models_dir)
+    config = PipelineConfig(
+        SwitchingConfig(Policy.PLAN), replan_every_frames=2, max_plan_age_frames=MAX_AGE
+    )
+    pipeline = Pipeline(models.lstm, models.planner, models.detectors["cusum"], config)
+    scene = synthetic_scene("merge", 0.5, seed=3, warmup_s=30.0)
+    pipeline.set_map(scene.name, scene.road_map)
+
+    def frame(index: int):  # noqa: ANN202
+        obs = scene.obs(0, index)
+        return obs, pipeline.predict(obs, pipeline.observe(obs))
+
+    def solve(job):  # noqa: ANN001, ANN202
+        plans = pipeline.planner.plan(list(job.requests))
+        return pipeline.install_plans(PlanResult(job, plans, 0.0))
+
+    # a planner that keeps up: every job solved before the next frame
+    for index in range(15):
+        obs, result = frame(index)
+        job = pipeline.plan_job(obs.scene)
+        if job is not None:
+            solve(job)
+    on_plan = [a for a, s in zip(result.ids, result.sources) if s is Source.PLAN]
+    assert on_plan and "plans_too_old" not in result.counters
+    # then one that takes its next job and does not come back for a while
+    index, stuck = 15, None
+    while stuck is None:
+        obs, result = frame(index)
+        stuck, index = pipeline.plan_job(obs.scene), index + 1
+    assert pipeline.plan_job(obs.scene) is None  # one job in flight at most
+    plans = pipeline.scenes[obs.scene].plans
+    on_plan = [a for a in on_plan if a in plans]
+    made = {a: plans[a].made_frame for a in on_plan}
+    start = index
+    for index in range(start, start + MAX_AGE + 4):
+        obs, result = frame(index)
+        assert pipeline.plan_job(obs.scene) is None
+        source = dict(zip(result.ids, result.sources))
+        for agent in on_plan:
+            if agent not in source:
+                continue
+            age = obs.frame - made[agent]
+            if age > MAX_AGE:
+                assert source[agent] is Source.E2E, (agent, age)
+            else:
+                assert source[agent] is Source.PLAN, (agent, age)
+    old = [a for a in on_plan if a in source and obs.frame - made[a] > MAX_AGE]
+    assert old and result.counters["plans_too_old"] == len(
+        [a for a in old if dict(zip(result.ids, result.sources))[a] is Source.E2E]
+    )
+    row = [result.ids.index(a) for a in old]
+    np.testing.assert_array_equal(result.mean_xy_m[row], result.e2e_mean_xy_m[row])
+    # the stuck job comes back (its plans are old by now too); the next ones are fresh
+    solve(stuck)
+    for index in range(start + MAX_AGE + 4, start + MAX_AGE + 12):
+        obs, result = frame(index)
+        job = pipeline.plan_job(obs.scene)
+        if job is not None:
+            solve(job)
+    assert sum(s is Source.PLAN for s in result.sources) >= len(on_plan) // 2
