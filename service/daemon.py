@@ -513,9 +513,12 @@ class Service:
             t_start = time.time_ns()
             result = self.pipeline.predict(obs, self.pipeline.observe(obs))
             self._publish(obs, result, t_recv, t_taken, t_start)
+            published = time.perf_counter()
             self._plan(obs.scene)
             self.pipeline.calibrate(obs.scene)
             self._record(obs, result, self._last_pred, self._last_pub_ns)
+            # the worker's time after the publication: a frame arriving meanwhile queues
+            self.latency.add({"after_publish": (time.perf_counter() - published) * 1e3})
 
     def _plan(self, scene: str) -> None:
         """The plans the frame just published left due: to the planner process,

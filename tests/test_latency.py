@@ -55,8 +55,10 @@ def test_a_short_run_accounts_for_every_frame_and_writes_its_files(
         result["e2e_ms"]["p50"] / result["echo_ms"]["p50"]
     )
     stages = result["stages_ms"]
-    for name in ("obs_transit", "queue", "routes", "tracks", "detector", "lstm", "plans"):
+    for name in ("obs_transit", "queue", "intake", "routes", "tracks", "detector", "lstm", "plans"):
         assert stages[name]["n"] > 0 and stages[name]["p50"] >= 0
+    # the worker's time after each publication, from the service's status
+    assert result["after_publish_ms"]["n"] >= result["counts"]["frames_predicted"] > 0
     assert stages["service"]["p50"] <= result["e2e_ms"]["max"]
     assert result["agents_by_source"]["plan"]["p50"] >= config.planner_agents
     assert result["age_of_newest_prediction"]["frames"]["n"] == result["e2e_ms"]["n"]

@@ -178,6 +178,7 @@ def analyse(
         "restarts": None if status is None else status["counters"].get("planner_restarts", 0),
         "plans_solved": None if status is None else status["counters"].get("plans_solved", 0),
     }
+    after_publish = service_window.get("after_publish")
     per_frame = [len(scene.obs(0, i)) for i in range(len(scene))]
     payload_bytes = [s.nbytes for s in measured_sent] or [s.nbytes for s in sent]
     return {
@@ -195,6 +196,7 @@ def analyse(
         "e2e_ms": e2e_stats,
         "echo_ms": echo_stats,
         "ratio": {"p50": ratio_p50, "p99": ratio_p99},
+        "after_publish_ms": after_publish,
         "stages_ms": {
             "obs_transit": percentiles(transit_in),
             **stage_stats,
@@ -282,6 +284,13 @@ def format_table(result: dict[str, Any]) -> str:
                 else ""
             )
             + f"restarts {_count(planner['restarts'])}"
+        )
+    after = result.get("after_publish_ms")
+    if after:
+        lines.append(
+            "  worker busy after each publication (plan job out, calibration, logs): "
+            f"p50 {_ms(after['p50'], 0)} / p99 {_ms(after['p99'], 0)} / "
+            f"max {_ms(after['max'], 0)} ms (a frame arriving meanwhile queues)"
         )
     by_source = result["agents_by_source"]
     lines.append(
