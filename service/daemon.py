@@ -513,12 +513,22 @@ class Service:
             t_start = time.time_ns()
             result = self.pipeline.predict(obs, self.pipeline.observe(obs))
             self._publish(obs, result, t_recv, t_taken, t_start)
-            published = time.perf_counter()
-            self._plan(obs.scene)
-            self.pipeline.calibrate(obs.scene)
+            # the worker's time after the publication, by step: a frame arriving meanwhile queues
+            clock = [time.perf_counter()]
+            for step in (self._plan, self.pipeline.calibrate):
+                step(obs.scene)
+                clock.append(time.perf_counter())
             self._record(obs, result, self._last_pred, self._last_pub_ns)
-            # the worker's time after the publication: a frame arriving meanwhile queues
-            self.latency.add({"after_publish": (time.perf_counter() - published) * 1e3})
+            clock.append(time.perf_counter())
+            ms = np.diff(clock) * 1e3
+            self.latency.add(
+                {
+                    "after_publish": float(ms.sum()),
+                    "after_publish_plan_job": float(ms[0]),
+                    "after_publish_calibrate": float(ms[1]),
+                    "after_publish_record": float(ms[2]),
+                }
+            )
 
     def _plan(self, scene: str) -> None:
         """The plans the frame just published left due: to the planner process,

@@ -9,8 +9,12 @@ next frame handled after they are ready, so a solve never holds a frame.
 `ProcessPlanner` (`submit`, `take`, `close`) runs one child process
 (multiprocessing, spawn: a fork would copy Zenoh's and torch's threads in an
 unknown state) with its own PlanningPredictor built from the config and
-weights; jobs and results travel over a pipe, pickled. The child compiles its
-QPs before it reports ready, so the first switch does not wait for cvxpy. A
+weights; jobs and results travel over two one-way pipes, pickled. A job is
+handed to a sender thread and written by it: a job larger than the pipe's
+buffer (100 agents: over 100 kB) blocks the writer until the child, at a
+lower priority, reads it, and that wait must not be the worker's. The child
+compiles its QPs before it reports ready, so the first switch does not wait
+for cvxpy. A
 child that dies (killed, out of memory) is started again on the next `take`;
 the jobs it held are returned as lost, and the service plans those agents
 again (counted planner_restarts, plan_jobs_lost).
@@ -24,6 +28,8 @@ from __future__ import annotations
 import gc
 import multiprocessing
 import os
+import queue
+import threading
 import time
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
@@ -77,7 +83,7 @@ def warm_up_planner(planner: PlanningPredictor) -> None:
     planner.plan([request] * max(planner.config.slots, 2))
 
 
-def _child(conn: Connection, config: PlannerConfig, weights: Any) -> None:
+def _child(jobs: Connection, results: Connection, config: PlannerConfig, weights: Any) -> None:
     """The planner process: warm up, say ready, then solve jobs until None or EOF.
     It runs at a lower priority (nice +PLANNER_NICENESS): on a machine with few
     cores a solve must give way to the frame path, never hold it."""
@@ -86,17 +92,17 @@ def _child(conn: Connection, config: PlannerConfig, weights: Any) -> None:
     warm_up_planner(planner)
     gc.collect()
     gc.freeze()  # as the service's worker does (service.daemon.freeze_startup_objects)
-    conn.send("ready")
+    results.send("ready")
     while True:
         try:
-            job = conn.recv()
+            job = jobs.recv()
         except (EOFError, OSError):
             return
         if job is None:
             return
         started = time.perf_counter()
         prediction = planner.plan(list(job.requests))
-        conn.send((job.job_id, prediction, (time.perf_counter() - started) * 1e3))
+        results.send((job.job_id, prediction, (time.perf_counter() - started) * 1e3))
 
 
 class ProcessPlanner:
@@ -107,17 +113,38 @@ class ProcessPlanner:
         self._context = multiprocessing.get_context("spawn")
         self._jobs: dict[int, PlanJob] = {}  # submitted, not yet answered
         self.restarts = 0
+        # (the job pipe's writer, a job or None for the child to stop); None ends the thread
+        self._outbox: queue.SimpleQueue[tuple[Connection, PlanJob | None] | None]
+        self._outbox = queue.SimpleQueue()
+        self._sender = threading.Thread(target=self._send_jobs, name="hp-plan-jobs", daemon=True)
+        self._sender.start()
         self._start()
 
     def _start(self) -> None:
-        ours, theirs = self._context.Pipe()
-        self._conn = ours
+        jobs_in, jobs_out = self._context.Pipe(duplex=False)
+        results_in, results_out = self._context.Pipe(duplex=False)
+        self._jobs_out, self._conn = jobs_out, results_in
         self._process = self._context.Process(
-            target=_child, args=(theirs, self.config, self.weights), name="hp-planner", daemon=True
+            target=_child,
+            args=(jobs_in, results_out, self.config, self.weights),
+            name="hp-planner",
+            daemon=True,
         )
         self._process.start()
-        theirs.close()
+        jobs_in.close()
+        results_out.close()
         self._ready = False
+
+    def _send_jobs(self) -> None:
+        """The sender thread: writes the queued jobs to their pipe; a pipe closed
+        meanwhile (the child died and was replaced) drops its jobs, which `take`
+        has already returned as lost."""
+        while (item := self._outbox.get()) is not None:
+            writer, job = item
+            try:
+                writer.send(job)
+            except (OSError, ValueError):
+                pass
 
     def warm_up(self) -> None:
         """Wait until the child has compiled its QPs (it warms up on its own)."""
@@ -125,11 +152,9 @@ class ProcessPlanner:
             self._ready = self._conn.recv() == "ready"
 
     def submit(self, job: PlanJob) -> None:
+        """Queue a job for the child; never blocks (module docstring)."""
         self._jobs[job.job_id] = job
-        try:
-            self._conn.send(job)
-        except (OSError, ValueError):  # the child is gone: take() restarts it
-            pass
+        self._outbox.put((self._jobs_out, job))
 
     def take(self) -> tuple[list[PlanResult], list[PlanJob]]:
         """(results ready now, jobs lost with a child that died); never blocks."""
@@ -150,6 +175,7 @@ class ProcessPlanner:
             return done, []
         lost, self._jobs = list(self._jobs.values()), {}
         self._conn.close()
+        self._jobs_out.close()
         self.restarts += 1
         self._start()
         return done, lost
@@ -158,12 +184,12 @@ class ProcessPlanner:
         return len(self._jobs)
 
     def close(self) -> None:
-        try:
-            self._conn.send(None)
-        except (OSError, ValueError):
-            pass
+        self._outbox.put((self._jobs_out, None))  # after the jobs queued before it
+        self._outbox.put(None)
+        self._sender.join(CLOSE_TIMEOUT_S)
         self._process.join(CLOSE_TIMEOUT_S)
         if self._process.is_alive():
             self._process.kill()
             self._process.join(CLOSE_TIMEOUT_S)
         self._conn.close()
+        self._jobs_out.close()

@@ -58,7 +58,11 @@ def test_a_short_run_accounts_for_every_frame_and_writes_its_files(
     for name in ("obs_transit", "queue", "intake", "routes", "tracks", "detector", "lstm", "plans"):
         assert stages[name]["n"] > 0 and stages[name]["p50"] >= 0
     # the worker's time after each publication, from the service's status
-    assert result["after_publish_ms"]["n"] >= result["counts"]["frames_predicted"] > 0
+    after = result["after_publish_ms"]
+    assert after["total"]["n"] >= result["counts"]["frames_predicted"] > 0
+    for step in ("plan_job", "calibrate", "record"):
+        assert after[step]["n"] == after["total"]["n"]
+        assert after[step]["p50"] <= after["total"]["max"]
     assert stages["service"]["p50"] <= result["e2e_ms"]["max"]
     assert result["agents_by_source"]["plan"]["p50"] >= config.planner_agents
     assert result["age_of_newest_prediction"]["frames"]["n"] == result["e2e_ms"]["n"]

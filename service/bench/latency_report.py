@@ -178,7 +178,15 @@ def analyse(
         "restarts": None if status is None else status["counters"].get("planner_restarts", 0),
         "plans_solved": None if status is None else status["counters"].get("plans_solved", 0),
     }
-    after_publish = service_window.get("after_publish")
+    after_publish = {
+        name: service_window.get(key)
+        for name, key in (
+            ("total", "after_publish"),
+            ("plan_job", "after_publish_plan_job"),
+            ("calibrate", "after_publish_calibrate"),
+            ("record", "after_publish_record"),
+        )
+    }
     per_frame = [len(scene.obs(0, i)) for i in range(len(scene))]
     payload_bytes = [s.nbytes for s in measured_sent] or [s.nbytes for s in sent]
     return {
@@ -285,12 +293,16 @@ def format_table(result: dict[str, Any]) -> str:
             )
             + f"restarts {_count(planner['restarts'])}"
         )
-    after = result.get("after_publish_ms")
-    if after:
+    after = result.get("after_publish_ms") or {}
+    if after.get("total"):
         lines.append(
-            "  worker busy after each publication (plan job out, calibration, logs): "
-            f"p50 {_ms(after['p50'], 0)} / p99 {_ms(after['p99'], 0)} / "
-            f"max {_ms(after['max'], 0)} ms (a frame arriving meanwhile queues)"
+            "  worker busy after each publication (a frame arriving meanwhile queues), "
+            "p50 / p99 / max ms: "
+            + "; ".join(
+                f"{name} {_ms(s['p50'], 0)} / {_ms(s['p99'], 0)} / {_ms(s['max'], 0)}"
+                for name, s in after.items()
+                if s
+            )
         )
     by_source = result["agents_by_source"]
     lines.append(
