@@ -482,10 +482,10 @@ class Pipeline:
         clock.lap("plans")
         if self.calibrator is not None and scene.calibration is not None and len(ids):
             ok = np.isfinite(mean).all(axis=(1, 2)) & (std > 0).all(axis=(1, 2))
-            sources = tuple(published[i] for i in np.flatnonzero(ok).tolist())
+            watched = tuple(published[i] for i in np.flatnonzero(ok).tolist())
             raw = Prediction(mean[ok], std[ok])
             scene.to_calibrate = _ToCalibrate(
-                obs.frame, ids, obs.xy_m.astype(np.float64), sources, raw, ids[ok]
+                obs.frame, ids, obs.xy_m.astype(np.float64), watched, raw, ids[ok]
             )
             cal, state = self.calibrator, scene.calibration
             std = std * cal.scales_for(state, published)[:, :, None]

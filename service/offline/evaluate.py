@@ -90,13 +90,14 @@ from typing import Any, Final
 
 import numpy as np
 
-from predictors.prediction import ade_m, fde_m
+from detectors.calibration import normalised_radius
+from predictors.prediction import Prediction, ade_m, fde_m
 from replay.sources import load_source
 from replay.stream.scene import ReplayScene, scene_from_source
 from replay.stream.wire import decode_array
 from replay.types import FRAME_PERIOD_MS, FUTURE_FRAMES, Source
 from service.decision_log import read_decision_log
-from service.offline.live_coverage import coverage_by_source, format_coverage, published_radius
+from service.offline.live_coverage import coverage_by_source, format_coverage
 
 REPORT_VERSION: Final = 2  # 2: rows over the common agent-frames, ADE differences
 HORIZON: Final = FUTURE_FRAMES
@@ -247,7 +248,11 @@ def _join_record(
             raise EvaluationError(f"{where}: malformed std ({exc!r})") from None
         if std.shape != mean.shape:
             raise EvaluationError(f"{where}: frame {frame}: std disagrees with the ids")
-        radius = np.where(valid, published_radius(mean, std, future), np.nan)
+        try:
+            published = Prediction(mean, std)
+        except ValueError as exc:  # a std not > 0
+            raise EvaluationError(f"{where}: frame {frame}: {exc}") from None
+        radius = np.where(valid, normalised_radius(published, future), np.nan)
     out.scene.append(scene_index)
     out.agent.append(ids)
     out.recorded.append(ids - loop * track.scene.id_stride)

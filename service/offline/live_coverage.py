@@ -6,8 +6,9 @@ evaluate`, the report's "coverage").
 
 An agent-frame's step counts where the recording has the agent's position at
 that step (not only where its whole future is recorded: the coverage of the
-early steps would otherwise leave out every agent about to leave). The axes
-are independent (the service's models publish no correlation).
+early steps would otherwise leave out every agent about to leave). The radii
+are detectors.calibration.normalised_radius of the published Gaussians, with
+independent axes (the service publishes no correlation).
 """
 
 from __future__ import annotations
@@ -18,16 +19,6 @@ import numpy as np
 
 from detectors.calibration import BUCKET_STEPS, LEVELS, bucket_names, coverage_by_bucket
 from replay.arrays import FloatArray, IntArray
-
-
-def published_radius(
-    mean_xy_m: FloatArray, std_xy_m: FloatArray, future_xy_m: FloatArray
-) -> FloatArray:
-    """(N, F) Mahalanobis distance of each recorded step from the published
-    Gaussian (NaN where the recording has no position or the std is not > 0)."""
-    with np.errstate(invalid="ignore", divide="ignore"):
-        z = (future_xy_m - mean_xy_m) / np.where(std_xy_m > 0, std_xy_m, np.nan)
-    return np.asarray(np.hypot(z[..., 0], z[..., 1]))
 
 
 def coverage_by_source(
