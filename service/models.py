@@ -107,9 +107,7 @@ def load_models(models_dir: Path, lstm: LstmEngine | str = DEFAULT_LSTM_ENGINE) 
         for name, doc in docs.items()
     }
     calibration_path = models_dir / CALIBRATION_FILE
-    calibration = (
-        OfflineCalibration.load(calibration_path) if calibration_path.is_file() else None
-    )
+    calibration = OfflineCalibration.load(calibration_path) if calibration_path.is_file() else None
     return ServiceModels(
         lstm_engine(model, engine),
         PlanningPredictor(None, weights),

@@ -56,7 +56,6 @@ from detectors.online import OnlineDetector, OnlineState
 from predictors.lstm.batch import batch_from_scene
 from predictors.lstm.social_lstm import SocialLstm
 from predictors.planning.planner import MIN_STD_M, PlanningPredictor
-from predictors.planning.scene import track_requests
 from predictors.prediction import Prediction
 from replay.arrays import BoolArray, FloatArray, IntArray
 from replay.geometry import ReferencePath
@@ -65,7 +64,13 @@ from replay.path_bank import PathBank
 from replay.routes import RouteBelief, RouteIndex
 from replay.stream.wire import ObsFrame, PredFrame
 from replay.types import FUTURE_FRAMES, Source, boxes_or_default_m
-from service.planner_worker import PlanJob, PlanResult, warm_up_planner, warm_up_road
+from service.planner_worker import (
+    PlanJob,
+    PlanResult,
+    solve_job,
+    warm_up_planner,
+    warm_up_road,
+)
 from service.policy import Switch, SwitchingConfig, SwitchingPolicy, SwitchingState, rows_of
 from service.tracks import SceneTracks, TrackConfig, TrackStore
 
@@ -359,9 +364,7 @@ class Pipeline:
         job = self.plan_job(scene_name)
         if job is None:
             return Counter()
-        started = time.perf_counter()
-        plans = self.planner.plan(list(job.requests))
-        return self.install_plans(PlanResult(job, plans, (time.perf_counter() - started) * 1e3))
+        return self.install_plans(PlanResult(job, *solve_job(self.planner, job)))
 
     def observe(self, obs: ObsFrame) -> Observation:
         """Tracks and detector updated with the frame's observations (every frame,
@@ -631,19 +634,8 @@ class Pipeline:
         tracks = scene.tracks
         slots = pending.slots
         planned = slots[pending.due]
-        paths = [scene.paths[str(tracks.routes[k])] for k in planned]  # on the planner: a path
         lengths, _ = boxes_or_default_m(
             [tracks.agent_types[k] for k in slots], tracks.length_m[slots], tracks.width_m[slots]
-        )
-        requests = track_requests(
-            paths,
-            tracks.history_xy_m[planned],
-            tracks.history_valid[planned],
-            lengths[pending.due],
-            np.concatenate([pending.xy_m[:, None], pending.predicted_xy_m], axis=1),
-            lengths,
-            pending.due.tolist(),
-            self.planner.config,
         )
         job = PlanJob(
             job_id=next(self._job_ids),
@@ -651,7 +643,14 @@ class Pipeline:
             scene_generation=scene.generation,
             frame=pending.frame,
             agent_ids=tuple(int(pending.ids[i]) for i in pending.due),
-            requests=tuple(requests),
+            # on the planner: a path
+            paths=tuple(scene.paths[str(tracks.routes[k])] for k in planned),
+            history_xy_m=tracks.history_xy_m[planned],
+            history_valid=tracks.history_valid[planned],
+            length_m=lengths[pending.due],
+            scene_xy_m=np.concatenate([pending.xy_m[:, None], pending.predicted_xy_m], axis=1),
+            scene_length_m=lengths,
+            scene_rows=tuple(pending.due.tolist()),
         )
         scene.planning = job.job_id
         return job

@@ -1,8 +1,10 @@
 """The planner off the frame path: its solves run in a process of their own.
 
 The worker thread of the service predicts and publishes a frame, then hands
-the plans that frame left due (PlanJob, made by Pipeline.plan_job) to the
-planner process and goes on with the next frame; plans come back
+the plans that frame left due (PlanJob, made by Pipeline.plan_job: the
+frame's arrays, no requests; building those, the planned agents' corridors
+and neighbours, took 12 ms at p50 and 96 ms at p99 for 50 agents on the
+worker) to the planner process and goes on with the next frame; plans come back
 asynchronously and are installed (Pipeline.install_plans) at the start of the
 next frame handled after they are ready, so a solve never holds a frame.
 
@@ -40,6 +42,8 @@ import numpy as np
 from predictors.planning.config import PlannerConfig
 from predictors.planning.features import PlanRequest
 from predictors.planning.planner import PlanningPredictor, PlanPrediction
+from predictors.planning.scene import track_requests
+from replay.arrays import BoolArray, FloatArray
 from replay.geometry import ReferencePath
 
 READY_TIMEOUT_S: Final = 30.0
@@ -49,21 +53,53 @@ PLANNER_NICENESS: Final = 10
 
 @dataclass(frozen=True, eq=False)
 class PlanJob:
-    """The plans one frame of one scene left due: `agent_ids` (B,) and their
-    requests, built from the scene's tracks as of `frame`. `scene_generation`
-    tells a result for a scene restarted since (a new stream) from a current one."""
+    """The plans one frame of one scene left due: `agent_ids` (P,) with their
+    paths, histories (P, H, 2) with validity (P, H) and lengths (P,); and the
+    frame's N agents now and as predicted (N, T + 1, 2) with lengths (N,),
+    planned agent p being row scene_rows[p]. Only arrays: the requests are
+    built where the job is solved (`solve_job`: the planner process), not on
+    the frame path. `scene_generation` tells a result for a scene restarted
+    since (a new stream) from a current one."""
 
     job_id: int
     scene: str
     scene_generation: int
     frame: int
     agent_ids: tuple[int, ...]
-    requests: tuple[PlanRequest, ...]
+    paths: tuple[ReferencePath, ...]
+    history_xy_m: FloatArray
+    history_valid: BoolArray
+    length_m: FloatArray
+    scene_xy_m: FloatArray
+    scene_length_m: FloatArray
+    scene_rows: tuple[int, ...]
+
+    def requests(self, config: PlannerConfig) -> list[PlanRequest]:
+        """The job's PlanRequests (predictors.planning.scene.track_requests)."""
+        return track_requests(
+            self.paths,
+            self.history_xy_m,
+            self.history_valid,
+            self.length_m,
+            self.scene_xy_m,
+            self.scene_length_m,
+            self.scene_rows,
+            config,
+        )
+
+
+def solve_job(planner: PlanningPredictor, job: PlanJob) -> tuple[PlanPrediction, float]:
+    """The job's plans (its agents' order) and the wall time of building its
+    requests and solving them, in ms."""
+    started = time.perf_counter()
+    prediction = planner.plan(job.requests(planner.config))
+    return prediction, (time.perf_counter() - started) * 1e3
 
 
 @dataclass(frozen=True, eq=False)
 class PlanResult:
-    """A job's plans (B rows, in the job's agent order) and the solve's wall time."""
+    """A job's plans (P rows, in the job's agent order) and the wall time of
+    building its requests and solving them."""
 
     job: PlanJob
     prediction: PlanPrediction
@@ -100,9 +136,8 @@ def _child(jobs: Connection, results: Connection, config: PlannerConfig, weights
             return
         if job is None:
             return
-        started = time.perf_counter()
-        prediction = planner.plan(list(job.requests))
-        results.send((job.job_id, prediction, (time.perf_counter() - started) * 1e3))
+        prediction, solve_ms = solve_job(planner, job)
+        results.send((job.job_id, prediction, solve_ms))
 
 
 class ProcessPlanner:

@@ -173,6 +173,7 @@ def test_forged_maps_are_not_kept_and_cannot_replace_the_stream_s_map(
     feed = Feed(client, scene, epoch=3)
     feed.send(0)
     feed.predicted_frames(1)
+
     def forge(key: str, frame: MapFrame) -> None:
         client.put(key, encode_map(frame), congestion_control=BLOCK)
 

@@ -12,7 +12,7 @@ from replay.stream.scene import synthetic_scene
 from replay.types import Source
 from service.models import load_models
 from service.pipeline import Pipeline, PipelineConfig
-from service.planner_worker import PlanResult
+from service.planner_worker import PlanResult, solve_job
 from service.policy import Policy, SwitchingConfig
 
 MAX_AGE = 6
@@ -34,8 +34,7 @@ def test_a_plan_too_old_gives_way_to_the_e2e_prediction_until_a_new_one(
         return obs, pipeline.predict(obs, pipeline.observe(obs))
 
     def solve(job):  # noqa: ANN001, ANN202
-        plans = pipeline.planner.plan(list(job.requests))
-        return pipeline.install_plans(PlanResult(job, plans, 0.0))
+        return pipeline.install_plans(PlanResult(job, *solve_job(pipeline.planner, job)))
 
     # a planner that keeps up: every job solved before the next frame
     for index in range(15):

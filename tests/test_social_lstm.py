@@ -173,7 +173,6 @@ def test_scene_hints_reproduce_the_projected_arc_length() -> None:
     np.testing.assert_allclose(full.path_s_m, [12.0, 49.0], atol=1e-9)
 
 
-
 def test_known_arc_lengths_are_taken_as_given_and_the_rest_projected() -> None:
     path = straight_path()
     history = np.stack([path.point(s0 + np.arange(HISTORY_FRAMES)) for s0 in (3.0, 40.0)])
@@ -185,6 +184,7 @@ def test_known_arc_lengths_are_taken_as_given_and_the_rest_projected() -> None:
     shift = known.path_ahead_m[0, 0] - full.path_ahead_m[0, 0]
     np.testing.assert_allclose(shift.numpy(), [8.0, 0.0], atol=1e-5)
     np.testing.assert_array_equal(known.path_ahead_m[1].numpy(), full.path_ahead_m[1].numpy())
+
 
 def test_path_s_now_is_the_trajectory_projection_vectorised(monkeypatch) -> None:
     samples = make_samples(30, seed=7)  # a few targets per path object

@@ -195,10 +195,7 @@ class PlanningPredictor(Predictor):
         solve_time = 0.0
         for lo in range(0, b, self.config.slots):
             pending = np.arange(lo, min(lo + self.config.slots, b))
-            if (
-                len(pending) >= self.config.stack_min_agents
-                and self.config.slots > 1
-            ):
+            if len(pending) >= self.config.stack_min_agents and self.config.slots > 1:
                 res = self._solve_rows(self.stacked_qp, pending, terms)
                 solve_time += res.solve_time_s
                 for i, row in zip(pending, res.x_m):

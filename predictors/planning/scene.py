@@ -42,7 +42,8 @@ from predictors.planning.features import (
     stop_to_respect,
 )
 from replay.arrays import BoolArray, FloatArray
-from replay.geometry import HINT_WINDOW_M, ReferencePath, arc_length_m
+from replay.geometry import HINT_WINDOW_M, ReferencePath
+from replay.path_bank import PathBank
 from replay.types import AgentKey, Sample
 
 # lead-lag is checked now and at these steps of the constant-speed futures
@@ -73,9 +74,19 @@ def project_tracks(path: ReferencePath, xy_m: FloatArray) -> tuple[FloatArray, F
     if m == 0:
         return np.zeros((0, n)), np.zeros((0, n))
     s_first, _ = path.project(xy_m[:, 0])
-    travelled = np.stack([arc_length_m(track) for track in xy_m])
+    step_m = np.hypot(*np.diff(xy_m, axis=1).transpose(2, 0, 1))
+    travelled = np.concatenate([np.zeros((m, 1)), np.cumsum(step_m, axis=1)], axis=1)
     hint = s_first[:, None] + travelled
-    return path.project(xy_m, hint, HINT_WINDOW_M + 0.5 * travelled)
+    # a bank searches each point's own window, not the span of all the hints
+    # (which for tracks spread along the path is the whole path)
+    bank = PathBank([path])
+    s, d = bank.project(
+        np.zeros(m * n, dtype=np.int64),
+        xy_m.reshape(-1, 2),
+        hint.ravel(),
+        (HINT_WINDOW_M + 0.5 * travelled).ravel(),
+    )
+    return s.reshape(m, n), d.reshape(m, n)
 
 
 def corridor_ahead(

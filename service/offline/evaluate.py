@@ -178,9 +178,7 @@ class _Joined:
             out[name] = np.concatenate(parts) if parts else np.zeros(0)
         for name in ("agent", "recorded", "frame", "source"):
             out[name] = out[name].astype(np.int64)
-        out["radius"] = (
-            np.concatenate(self.radius) if self.radius else np.zeros((0, FUTURE_FRAMES))
-        )
+        out["radius"] = np.concatenate(self.radius) if self.radius else np.zeros((0, FUTURE_FRAMES))
         return out
 
 
