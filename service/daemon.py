@@ -701,10 +701,14 @@ class Service:
     # ---- status and logging ---------------------------------------------------
 
     def status(self) -> dict[str, Any]:
+        """The service's status. The status thread builds it while the worker
+        changes what it reads: every container is copied in one C-level call
+        (list(), dict()) before it is iterated."""
         by_source: Counter[str] = Counter()
-        for counts in self.sources_now.values():
+        for counts in list(self.sources_now.values()):
             by_source.update(counts)
-        steps = np.fromiter(self.detector_steps, float)
+        steps = np.array(list(self.detector_steps), dtype=float)
+        scenes = list(self.pipeline.scenes.values())
         return {
             "v": 1,
             "kind": "status",
@@ -716,8 +720,8 @@ class Service:
             "frames_skipped": self.counters["frames_skipped"],
             "rejected": dict(self.rejected),
             "counters": dict(self.counters),
-            "scenes": sorted(self.pipeline.scenes),
-            "agents_tracked": sum(len(s.tracks) for s in self.pipeline.scenes.values()),
+            "scenes": sorted(s.scene for s in scenes),
+            "agents_tracked": sum(len(s.tracks) for s in scenes),
             "agents_by_source": dict(by_source),
             "switches": self.counters["switches_to_plan"],
             "switches_back": self.counters["switches_to_e2e"],
@@ -738,6 +742,8 @@ class Service:
                 self._status_pub.put(msgpack.packb(self.status()))
             except zenoh.ZError as exc:
                 self._say_rate_limited("status", f"status not published: {exc}")
+            except Exception as exc:  # a bug here must not end the status for good
+                self._say_rate_limited("status", f"status not built: {exc!r}")
 
     def _reject(self, reason: str, detail: str) -> None:
         self.rejected[reason] += 1

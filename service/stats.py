@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from collections import deque
 from typing import Any, Final
 
@@ -27,14 +28,21 @@ def percentiles(values: Any) -> dict[str, float | int | None]:
 
 
 class LatencyWindow:
-    """The last LATENCY_WINDOW values of each stage, in ms, and their percentiles."""
+    """The last LATENCY_WINDOW values of each stage, in ms, and their percentiles.
+    The worker adds while the status thread summarises: both hold a lock (a
+    summary that iterated the stages while a new one was added raised, and took
+    the status thread down with it)."""
 
     def __init__(self) -> None:
         self._values: dict[str, deque[float]] = {}
+        self._lock = threading.Lock()
 
     def add(self, stages_ms: dict[str, float]) -> None:
-        for name, value in stages_ms.items():
-            self._values.setdefault(name, deque(maxlen=LATENCY_WINDOW)).append(value)
+        with self._lock:
+            for name, value in stages_ms.items():
+                self._values.setdefault(name, deque(maxlen=LATENCY_WINDOW)).append(value)
 
     def summary(self) -> dict[str, dict[str, float | int | None]]:
-        return {name: percentiles(list(values)) for name, values in self._values.items()}
+        with self._lock:
+            values = {name: list(window) for name, window in self._values.items()}
+        return {name: percentiles(window) for name, window in values.items()}
