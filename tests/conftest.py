@@ -19,7 +19,8 @@ TINY_RUNS = tuple(ScenarioConfig(m, 1.0, seed) for m in ("roundabout", "merge") 
 def service_models_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A models folder (service.models) trained on two minutes of generated
     roundabout and merge traffic: a real LSTM (a few epochs), a real IRL fit and
-    fitted online detectors, in about 20 s."""
+    fitted online detectors and the calibration of its stds, in about 50 s
+    on two 2.0 GHz Xeon cores."""
     from dataclasses import replace
 
     from service.offline.training import QUICK, train_models
@@ -27,7 +28,9 @@ def service_models_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("service-models")
     with pytest.MonkeyPatch.context() as patch:
         patch.setitem(dataset.PRESETS, "quick", TINY_RUNS)
-        recipe = replace(QUICK, max_train_samples=1500, irl_samples=300).with_max_epochs(4)
+        recipe = replace(
+            QUICK, max_train_samples=1500, irl_samples=300, calibration_samples=120
+        ).with_max_epochs(4)
         train_models(root / "models", root / "work", recipe, log=None)
     return root / "models"
 

@@ -115,7 +115,9 @@ DETECTOR_ROWS = [
 
 
 def test_run_writes_every_row_and_figure_and_reuses_models(work_dir: Path) -> None:
-    config = _config(work_dir, 1)
+    # few val and test samples: the run is made twice, and the planner's solves
+    # on them are most of its time
+    config = replace(_config(work_dir, 1), max_samples={"train": 400, "val": 40, "test": 60})
     results = run_experiment(config, log=None)
     on_disk = json.loads((config.out_dir / "results.json").read_text())
     assert on_disk == results

@@ -41,7 +41,9 @@ class PlannerConfig:
     stacked QP; chunks with fewer than stack_min_agents agents are solved one at a
     time with the one-agent problem (a stacked solve costs about five single ones,
     padded slots included, in plan_bench). Solver limits: max_iter,
-    time_limit_s (per solve, 0 = none), eps (OSQP absolute and relative tolerance).
+    time_limit_s (per solve, 0 = none: offline results must not depend on how
+    loaded the machine is; the service sets one), eps (OSQP absolute and
+    relative tolerance).
     Scene: corridor_half_width_m (|d| on a path below which another agent counts as
     in that path's lane), lead_lag_gap_m (a neighbour with an agent directly ahead
     or behind within this gap is rolled out by IDM), idm_active_gap_ratio (the
@@ -60,7 +62,7 @@ class PlannerConfig:
     stack_min_agents: int = 5
     solver: QpSolver = QpSolver.OSQP
     max_iter: int = 4000
-    time_limit_s: float = 0.5
+    time_limit_s: float = 0.0
     eps: float = 1e-6
     corridor_half_width_m: float = 2.0
     lead_lag_gap_m: float = 30.0

@@ -77,8 +77,6 @@ T = TypeVar("T")
 # largest statistic over its ~30 outstanding predictions, which raises more
 # false alarms per agent than the per-sample rate the experiment tables use (5 %).
 SERVICE_FALSE_ALARM_TARGET: Final = 0.01
-# validation samples the calibration of the published stds is fitted on (every
-# source predicts them; the planner's solves bound how many)
 CALIBRATION_SAMPLES: Final = 400
 
 
@@ -95,6 +93,9 @@ class TrainingRecipe:
     irl_samples: int  # demonstrations (training samples) for the planner's IRL fit
     ensemble_schedule: TrainConfig  # the ensemble detector's extra members (experiments)
     seed: int = 0
+    # validation samples the calibration of the published stds is fitted on
+    # (every source predicts them; the planner's solves bound how many)
+    calibration_samples: int = CALIBRATION_SAMPLES
 
     def with_max_epochs(self, max_epochs: int | None) -> TrainingRecipe:
         """The recipe with the LSTM schedule cut to `max_epochs` (None: as it is)."""
@@ -321,7 +322,8 @@ def train_models(
         )
         detector.fit(inputs, switch)
         detectors[statistic.value] = detector
-    held_out = val[:: max(len(val) // CALIBRATION_SAMPLES, 1)][:CALIBRATION_SAMPLES]
+    wanted = recipe.calibration_samples
+    held_out = val[:: max(len(val) // wanted, 1)][:wanted]
     console.say(f"fitting the calibration of the published stds on {len(held_out)} samples")
     from service.daemon import SERVICE_PLANNER  # the planner the service runs
 
