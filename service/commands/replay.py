@@ -122,7 +122,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(run=run)
 
 
-def _noise(text: str | None) -> tuple[float, float] | None:
+def parse_noise(text: str | None) -> tuple[float, float] | None:
+    """--noise MEAN,STD (metres) as (mean, std); None when not given; UserError naming it."""
     if text is None:
         return None
     try:
@@ -217,7 +218,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--speed must be >= 0, got {args.speed:g}")
     if not args.wait_subscriber >= 0:
         raise UserError(f"--wait-subscriber must be >= 0, got {args.wait_subscriber:g}")
-    noise = _noise(args.noise)
+    noise = parse_noise(args.noise)
 
     from replay.stream.publisher import ReplayPublisher, ReplayStats
     from replay.stream.wire import WireError, check_prefix

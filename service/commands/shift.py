@@ -89,10 +89,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.commands.replay import _noise
+    from service.commands.replay import parse_noise
     from service.offline.shift import ShiftConfig, format_table, run_shift
 
-    noise = _noise(args.noise)
+    noise = parse_noise(args.noise)
     assert noise is not None
     if not args.speed > 0:
         raise UserError(f"--speed must be > 0, got {args.speed:g}")
