@@ -35,15 +35,8 @@ from replay.types import FUTURE_FRAMES, Recording, Track
 from service.cli import main
 from service.decision_log import DecisionLog, frame_record, read_decision_log
 from service.models import ServiceModels, load_models
-from service.offline.evaluate import (
-    EvaluationError,
-    bootstrap_means,
-    evaluate,
-    evaluate_log,
-    format_table,
-    load_track_scene,
-    percentile_interval,
-)
+from service.offline.comparison import bootstrap_means, evaluate, format_table, percentile_interval
+from service.offline.evaluate import EvaluationError, evaluate_log, load_track_scene
 from service.pipeline import FrameResult, Pipeline, PipelineConfig
 from service.policy import Policy, SwitchingConfig
 

@@ -12,7 +12,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize("module", ["replay.stream.scene", "service.offline.evaluate"])
+@pytest.mark.parametrize(
+    "module", ["replay.stream.scene", "service.offline.evaluate", "service.offline.comparison"]
+)
 def test_module_does_not_import_zenoh(module: str) -> None:
     code = (
         "import importlib, sys\n"

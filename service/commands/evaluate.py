@@ -35,7 +35,7 @@ whatever the names; --loop passes map back to the recording). Only
 agent-frames whose 30 future positions are all recorded are scored; the others
 are counted as excluded.
 
-Definitions (service/offline/evaluate.py):
+Definitions (service/offline/evaluate.py, one log; service/offline/comparison.py, the rows):
   bad           e2e ADE > --bad-ade-m, by default the models' switch threshold
                 in the log header (training mean + 2 std)
   episode       opens at an agent's first bad e2e prediction while it is
@@ -129,13 +129,8 @@ def run(args: argparse.Namespace) -> int:
 
     from replay.files import atomic_write_text
     from service.commands.replay import file_scene_names
-    from service.offline.evaluate import (
-        DEFAULT_BOOTSTRAP,
-        EvaluationError,
-        evaluate,
-        format_table,
-        load_track_scene,
-    )
+    from service.offline.comparison import evaluate, format_table
+    from service.offline.evaluate import DEFAULT_BOOTSTRAP, EvaluationError, load_track_scene
 
     names = file_scene_names(list(args.tracks))
     try:

@@ -4,7 +4,7 @@ Each stream is replayed three times through `serve` (service.offline.live: its
 own process, loopback Zenoh, ground truth), once per policy -- hybrid, e2e
 only, plan only; the three services start together and are replayed one after
 another -- and the three decision logs are scored together by
-service.offline.evaluate.evaluate over the agent-frames all three evaluated
+service.offline.comparison.evaluate over the agent-frames all three evaluated
 (the same track file, wire frame and agent, with a whole recorded future).
 
 Streams (`STREAMS`; every generated one is the scenario of `seed`, `minutes`
@@ -211,7 +211,8 @@ def ensure_scenario(
 def score(stream: Stream, logs: dict[Policy, Path], bootstrap: int, seed: int) -> dict[str, Any]:
     """The stream's row: the three logs over their common agent-frames, and the
     targets (module docstring)."""
-    from service.offline.evaluate import evaluate, load_track_scene
+    from service.offline.comparison import evaluate
+    from service.offline.evaluate import load_track_scene
 
     track = load_track_scene(stream.live.tracks, stream.live.scene)
     ordered = [logs[p] for p in POLICIES]
