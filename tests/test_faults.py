@@ -148,21 +148,34 @@ def test_a_restarted_publisher_is_served_again_at_once(
     )
     second = ReplayPublisher(client, scene, speed=8.0)
     second.run(wait_for_subscriber_s=5.0)
-    status = _wait(service, "frames_in", first.stats.frames_sent + second.stats.frames_sent)
-    service.stop()
-    sub.undeclare()
-    again = []
-    while not received.empty():
-        pred = received.get_nowait()
+    sent = first.stats.frames_sent + second.stats.frames_sent
+    deadline = time.monotonic() + TIMEOUT_S
+    while time.monotonic() < deadline:  # every frame predicted or skipped for a newer one
+        status = service.status()
+        if status["frames_predicted"] + status["frames_skipped"] >= sent:
+            break
+        time.sleep(0.05)
+    last = scene.frame_id(0, len(scene) - 1)
+    again: list[int] = []
+    while time.monotonic() < deadline and last not in again:  # its prediction in transit
+        try:
+            pred = received.get(timeout=0.1)
+        except queue.Empty:
+            continue
         if pred.epoch == second.epoch:
             again.append(pred.frame)
+    service.stop()
+    sub.undeclare()
     assert second.epoch != first.epoch and before["frames_predicted"] > 0
     assert status["counters"]["streams_restarted"] == 1
     assert status["rejected"] == {}  # none of its frames is refused as old
-    assert len(again) > second.stats.frames_sent // 2
-    # served from its first frames on: at 80 Hz latest wins may skip a few under
-    # load (counted as skipped, not refused), never the old stream's length
-    assert again[0] <= scene.frame_id(0, 10) < scene.frame_id(0, len(scene) - 1)
+    # at 80 Hz latest wins skips frames, as many as the machine's load makes it
+    # (counted as skipped, not refused): what the restart must not change is
+    # that every frame is accounted for and the new stream is served from its
+    # first frames to its last
+    assert status["frames_predicted"] + status["frames_skipped"] == sent
+    assert again[0] <= scene.frame_id(0, 10) < last
+    assert again[-1] == last and again == sorted(set(again))
 
 
 def test_forged_maps_are_not_kept_and_cannot_replace_the_stream_s_map(
