@@ -154,7 +154,9 @@ def test_a_failing_prediction_switches_that_agent_to_the_planner(
     veer_frame = int(scene.tracks[longest].frame_ids[veer_row])
     service = _service(server, service_models_dir).start()
     probe = Probe(client, "test-1")
-    ReplayPublisher(client, veering, speed=3.0).run(wait_for_subscriber_s=5.0)
+    # 15 Hz: a plan older than 15 frames is not published, and on a machine whose
+    # cores are all busy the niced planner process can take most of a second
+    ReplayPublisher(client, veering, speed=1.5).run(wait_for_subscriber_s=5.0)
     probe.pred()
     time.sleep(0.5)
     status = service.stop()
