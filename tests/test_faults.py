@@ -9,6 +9,7 @@ import dataclasses
 import queue
 import socket
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -76,14 +77,19 @@ class Feed:
             entity.undeclare()
 
 
-def _wait(service: Service, key: str, at_least: int) -> dict:
+def _wait_until(service: Service, done: Callable[[dict], bool]) -> dict:
+    """The service's status once `done(status)`, or at the timeout."""
     deadline = time.monotonic() + TIMEOUT_S
     while time.monotonic() < deadline:
         status = service.status()
-        if status[key] >= at_least:
+        if done(status):
             return status
         time.sleep(0.05)
     return service.status()
+
+
+def _wait(service: Service, key: str, at_least: int) -> dict:
+    return _wait_until(service, lambda status: status[key] >= at_least)
 
 
 def test_a_frame_id_far_ahead_neither_hangs_nor_locks_the_scene_out(
@@ -149,13 +155,11 @@ def test_a_restarted_publisher_is_served_again_at_once(
     second = ReplayPublisher(client, scene, speed=8.0)
     second.run(wait_for_subscriber_s=5.0)
     sent = first.stats.frames_sent + second.stats.frames_sent
-    deadline = time.monotonic() + TIMEOUT_S
-    while time.monotonic() < deadline:  # every frame predicted or skipped for a newer one
-        status = service.status()
-        if status["frames_predicted"] + status["frames_skipped"] >= sent:
-            break
-        time.sleep(0.05)
+    status = _wait_until(  # every frame predicted or skipped for a newer one
+        service, lambda s: s["frames_predicted"] + s["frames_skipped"] >= sent
+    )
     last = scene.frame_id(0, len(scene) - 1)
+    deadline = time.monotonic() + TIMEOUT_S
     again: list[int] = []
     while time.monotonic() < deadline and last not in again:  # its prediction in transit
         try:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 
 import numpy as np
+import pytest
 
 from service.stats import LATENCY_WINDOW, LatencyWindow, percentiles
 
@@ -12,8 +13,9 @@ from service.stats import LATENCY_WINDOW, LatencyWindow, percentiles
 def test_percentiles_of_a_sample_and_of_none() -> None:
     values = np.arange(1.0, 101.0)
     summary = percentiles(values)
-    assert summary["p50"] == np.percentile(values, 50) and summary["max"] == 100.0
-    assert summary["n"] == 100 and summary["mean"] == values.mean()
+    assert summary["p50"] == 50.5 and summary["p99"] == pytest.approx(99.01)
+    assert summary["max"] == 100.0
+    assert summary["n"] == 100 and summary["mean"] == 50.5
     assert percentiles([]) == {
         "p50": None, "p90": None, "p99": None, "max": None, "mean": None, "n": 0
     }  # fmt: skip

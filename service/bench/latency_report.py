@@ -284,7 +284,7 @@ def format_table(result: dict[str, Any]) -> str:
     if solve:
         lines.append(
             f"  planner (own process, off the frame path): {_count(planner['plans_solved'])} "
-            f"plans, solve p50 {_ms(solve['p50'], 0)} / p90 {_ms(solve['p90'], 0)} ms; "
+            f"plans, requests + solve p50 {_ms(solve['p50'], 0)} / p90 {_ms(solve['p90'], 0)} ms; "
             + (
                 f"a switch published from the planner after p50 {_count(wait['p50'])} "
                 f"(max {_count(wait['max'])}) frames; "
