@@ -40,7 +40,7 @@ class AgentType(str, Enum):
 
     @property
     def is_vehicle(self) -> bool:
-        return self in (AgentType.CAR, AgentType.TRUCK)
+        return self is AgentType.CAR or self is AgentType.TRUCK
 
 
 # The box of an agent whose size is unknown (length, width), metres: what Rerun

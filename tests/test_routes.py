@@ -109,6 +109,48 @@ def test_shared_stretches_project_as_the_routes_themselves(indexes: dict[str, Ro
     assert index.shared_share > 0.5  # the circle and the entry arms are shared
 
 
+@pytest.mark.parametrize("name", MAP_NAMES)
+def test_the_raster_finds_every_route_near_a_point_as_projection_does(
+    name: str, indexes: dict[str, RouteIndex]
+) -> None:
+    """The belief's table lookup (raster.py) against the exact projection: every
+    gated candidate found, the same (s, d) to centimetres, routes sharing a
+    stretch tied exactly, nothing off the map or at NaN."""
+    index = indexes[name]
+    rng = np.random.default_rng(1)
+    n = 600
+    route = rng.integers(0, len(index), n)
+    s = rng.uniform(0.0, 1.0, n) * index.length_m[route]
+    xy, heading = index.bank.point_and_heading(route, s, rng.uniform(-2.4, 2.4, n))
+    heading = heading + rng.normal(0.0, 0.1, n)
+    speed = np.full(n, 8.0)
+    found = index.raster.lookup(xy, heading)
+    found = found.take(index.gate(found, speed))
+    exact = index.candidates(xy, heading, speed)
+    pairs_found = set(zip(found.agent.tolist(), found.route.tolist()))
+    pairs_exact = set(zip(exact.agent.tolist(), exact.route.tolist()))
+    # the gates' edges (|d| at 2.5 m, s at the end margin) may differ by the approximation
+    assert len(pairs_exact - pairs_found) <= 0.01 * len(pairs_exact)
+    assert len(pairs_found - pairs_exact) <= 0.01 * len(pairs_exact)
+    own = found.route == route[found.agent]
+    s_own, d_own = index.bank.project(found.route[own], xy[found.agent[own]], found.s_m[own], 2.0)
+    assert np.abs(found.s_m[own] - s_own).max() < 0.15
+    assert np.abs(found.d_m[own] - d_own).max() < 0.05
+    # on an entry arm (before any fork) its routes share the way: the very same d
+    # and heading error for each
+    rows = np.arange(len(index))
+    arm_xy, arm_heading = _drive(index, rows, 10.0, 0.0, 1, d_m=0.3)
+    arm = index.raster.lookup(arm_xy[0], arm_heading[0] + 0.05)
+    arm = arm.take(index.gate(arm, np.full(len(rows), 8.0)))
+    for a in rows.tolist():
+        mine = arm.agent == a
+        assert {index.entry[r] for r in arm.route[mine].tolist()} == {index.entry[a]}
+        assert len(set(arm.d_m[mine].tolist())) == 1
+        assert len(set(arm.heading_error_rad[mine].tolist())) == 1
+    off = np.array([[np.nan, np.nan], xy[0] + [5000.0, 0.0], xy[0] - [0.0, 5000.0]])
+    assert len(index.raster.lookup(off, np.zeros(3))) == 0
+
+
 # ---- the belief -----------------------------------------------------------------------
 
 

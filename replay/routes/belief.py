@@ -34,17 +34,19 @@ on a roundabout's circle); at 1e-4 the mean probability of the top route past
 the fork is 0.975 on the roundabout (0.935 at 1e-3), and a lane change is
 still followed once the car is 0.7 m past the lane line (0.5 m at 1e-3).
 
-Routes that share their way so far get the same likelihood (they are
-projected once, candidates.py), so they keep their prior share until the
+Routes that share their way so far get the same likelihood (the table holds
+the same projection for each, raster.py), so they keep their prior share until the
 geometry tells them apart: uniform by default, or `route_prior` (route id ->
 weight, e.g. exit frequencies counted on other recordings: `fit_route_prior`).
 An agent with no candidate gets no belief (`BeliefFrame.candidates` 0): the
 caller falls back (Kalman) and counts why.
 
-Cost: the pairs already tracked (projected near their last arc length plus the
-distance driven) and those the cell table finds new are projected in one
-`PathBank.project` call; everything else is flat array arithmetic over the
-(agent, route) pairs (bincount per agent). `bench.bench_belief` measures it.
+Cost: every agent's candidates are looked up in the map's Frenet table
+(raster.py: one gather, no search, nothing carried from frame to frame);
+the state is the (agent, route) pairs sorted by key, so last frame's
+probabilities are found with one searchsorted; everything else is flat array
+arithmetic over the pairs (bincount per agent). `bench.bench_belief` measures
+it.
 """
 
 from __future__ import annotations
@@ -64,10 +66,7 @@ from replay.types import FRAME_PERIOD_S
 class BeliefConfig:
     """The HMM's parameters (module docstring). lateral_sigma_m: sigma_d;
     heading_sigma_rad: sigma_e at or above heading_full_speed_mps;
-    switch_per_m, switch_min: eps; top_k: routes reported per agent; hint_window_m:
-    how far from its predicted arc length a tracked pair is searched;
-    stale_frames: after how many frames unseen an agent's routes are looked up
-    afresh (their probabilities kept)."""
+    switch_per_m, switch_min: eps; top_k: routes reported per agent."""
 
     lateral_sigma_m: float = 0.7
     heading_sigma_rad: float = 0.25
@@ -75,13 +74,11 @@ class BeliefConfig:
     switch_per_m: float = 1e-4
     switch_min: float = 1e-5
     top_k: int = 3
-    hint_window_m: float = 1.0
-    stale_frames: int = 5
     frame_period_s: float = FRAME_PERIOD_S
     candidates: CandidateConfig = field(default_factory=CandidateConfig)
 
     def __post_init__(self) -> None:
-        for name in ("lateral_sigma_m", "heading_sigma_rad", "hint_window_m", "frame_period_s"):
+        for name in ("lateral_sigma_m", "heading_sigma_rad", "frame_period_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"BeliefConfig.{name} must be > 0, got {getattr(self, name)}")
         if not (self.switch_per_m >= 0 and 0 < self.switch_min < 1):
@@ -148,6 +145,7 @@ class RouteBelief:
             self.index = road_map
         else:
             self.index = RouteIndex(road_map, config.candidates)
+        _ = self.index.raster  # built now (once per index), not in the first frame
         self._prior = np.ones(len(self.index))
         if route_prior is not None:
             unknown = sorted(set(route_prior) - set(self.index.row_of))
@@ -161,12 +159,11 @@ class RouteBelief:
         self._next_slot = 0
         self._free_slots: list[int] = []  # of forgotten agents, reused
         self._tick = 0
-        # the (agent slot, route) pairs with a belief: flat arrays
-        self._slot = np.empty(0, dtype=np.int64)
-        self._route = np.empty(0, dtype=np.int64)
-        self._s = np.empty(0)
+        # the (agent slot, route) pairs with a belief, sorted by key = slot x routes
+        # + route row; per slot, the tick of its last update
+        self._key = np.empty(0, dtype=np.int64)
         self._b = np.empty(0)
-        self._seen = np.empty(0, dtype=np.int64)  # the tick of the pair's last update
+        self._seen = np.zeros(16, dtype=np.int64)
 
     @property
     def route_ids(self) -> tuple[str, ...]:
@@ -174,7 +171,7 @@ class RouteBelief:
 
     def __len__(self) -> int:
         """Agents with a belief."""
-        return len(np.unique(self._slot))
+        return len(np.unique(self._key // len(self.index)))
 
     def update(
         self,
@@ -186,11 +183,12 @@ class RouteBelief:
     ) -> BeliefFrame:
         """One frame of N agents: ids (N,) distinct, xy_m (N, 2), heading_rad (N,)
         (NaN: unknown), speed_mps (N,). frame_id: the frame's number (10 Hz
-        frames, rising), so that an agent unseen for a while is searched as far
-        ahead as it can have driven; None: the frame after the last update.
+        frames, rising), so that the switching probability of an agent unseen
+        for a while counts the distance it can have driven; None: the frame
+        after the last update.
         Agents not named keep their belief for later frames (forget them when
         they leave)."""
-        cfg, index = self.config, self.index
+        index = self.index
         n = len(ids)
         if len(set(ids)) != n:
             raise ValueError("RouteBelief.update: ids must be distinct")
@@ -199,66 +197,56 @@ class RouteBelief:
         speed = np.asarray(speed_mps, dtype=np.float64).reshape(n)
         speed = np.where(speed > 0, speed, 0.0)  # NaN: standing
         tick = self._tick + 1 if frame_id is None else int(frame_id)
-        if tick <= self._tick and len(self._slot):
+        if tick <= self._tick and len(self._key):
             raise ValueError(f"RouteBelief.update: frame {tick} is not after {self._tick}")
         self._tick = tick
-        slots = np.empty(n, dtype=np.int64)
-        for k, agent_id in enumerate(ids):
-            slot = self._slot_of.get(agent_id)
-            if slot is None:
-                if self._free_slots:
-                    slot = self._free_slots.pop()
-                else:
-                    slot = self._next_slot
-                    self._next_slot += 1
-                self._slot_of[agent_id] = slot
-            slots[k] = slot
-        local = np.full(self._next_slot, -1, dtype=np.int64)
-        local[slots] = np.arange(n)
+        slots = self._slots(ids, tick)
+        gap = tick - self._seen[slots]  # frames since each agent's last update
+        self._seen[slots] = tick
 
-        r_count = len(index)
-        owner = local[self._slot]
-        mine = owner >= 0
-        gap = np.ones(n)  # frames since each agent's last update
-        gap[owner[mine]] = self._tick - self._seen[mine]
-        # tracked pairs, searched near their last arc length plus the distance
-        # driven; after a long gap (stale) they are looked up afresh in the cell
-        # table, keeping their probability
-        recent = mine.copy()
-        recent[mine] = gap[owner[mine]] <= cfg.stale_frames
-        t_agent, t_route = owner[recent], self._route[recent]
-        travel = speed[t_agent] * cfg.frame_period_s * gap[t_agent]
-        known = np.zeros(n * r_count)  # the last probability of each (agent, route)
-        known[owner[mine] * r_count + self._route[mine]] = self._b[mine]
-        tracked = np.zeros(n * r_count, dtype=bool)
-        tracked[t_agent * r_count + t_route] = True
-        n_agent, n_route, n_hint, n_window = index.nearby(xy)
-        n_key = n_agent * r_count + n_route
-        fresh = ~tracked[n_key]
-        agent = np.concatenate([t_agent, n_agent[fresh]])
-        route = np.concatenate([t_route, n_route[fresh]])
-        prev = np.concatenate([self._b[recent], known[n_key[fresh]]])
-        hint = np.concatenate([self._s[recent] + travel, n_hint[fresh]])
-        window = np.concatenate([cfg.hint_window_m + 0.5 * travel, n_window[fresh]])
-        pairs = index.project(agent, route, xy, heading, hint, window)
-        ok = index.gate(pairs, speed)
-        pairs, prev = pairs.take(ok), prev[ok]
-        key = pairs.agent * r_count + pairs.route
-        if len(key) and np.bincount(key, minlength=n * r_count).max() > 1:
-            keep = first_per_key(key, np.abs(pairs.d_m))  # a route passing twice: the nearer
-            pairs, prev = pairs.take(keep), prev[keep]
+        r_count = len(self.index)
+        pairs = index.raster.lookup(xy, heading)
+        pairs = pairs.take(index.gate(pairs, speed))
+        key = slots[pairs.agent] * r_count + pairs.route
+        # by agent, then route row (the raster's order): a route passing twice
+        # gives adjacent pairs of one key; the nearer pass counts
+        if len(key) > 1 and (key[1:] == key[:-1]).any():
+            pairs = pairs.take(np.sort(first_per_key(key, np.abs(pairs.d_m))))
+            key = slots[pairs.agent] * r_count + pairs.route
+        prev = np.zeros(len(key))
+        if len(self._key):
+            at = np.minimum(np.searchsorted(self._key, key), len(self._key) - 1)
+            prev = np.where(self._key[at] == key, self._b[at], 0.0)
         post = self._forward(pairs, prev, speed, speed * gap, n)
 
         # the state: the absent agents' pairs as they were, this frame's anew
-        away = ~mine
-        self._slot = np.concatenate([self._slot[away], slots[pairs.agent]])
-        self._route = np.concatenate([self._route[away], pairs.route])
-        self._s = np.concatenate([self._s[away], pairs.s_m])
-        self._b = np.concatenate([self._b[away], post])
-        self._seen = np.concatenate(
-            [self._seen[away], np.full(len(pairs), self._tick, dtype=np.int64)]
-        )
+        updated = np.zeros(len(self._seen), dtype=bool)
+        updated[slots] = True
+        away = ~updated[self._key // r_count]
+        merged = np.concatenate([self._key[away], key])
+        order = np.argsort(merged, kind="stable")
+        self._key = merged[order]
+        self._b = np.concatenate([self._b[away], post])[order]
         return self._frame(pairs, post, n)
+
+    def _slots(self, ids: Sequence[Hashable], tick: int) -> IntArray:
+        """(N,) each agent's state slot, new agents given one (a forgotten
+        agent's, else the next), as if last updated the frame before."""
+        slot_of = self._slot_of
+        found = [slot_of.get(agent_id) for agent_id in ids]
+        if None in found:
+            for k, agent_id in enumerate(ids):
+                if found[k] is None:
+                    if self._free_slots:
+                        slot = self._free_slots.pop()
+                    else:
+                        slot = self._next_slot
+                        self._next_slot += 1
+                        if slot >= len(self._seen):
+                            self._seen = np.r_[self._seen, np.zeros_like(self._seen)]
+                    slot_of[agent_id] = found[k] = slot
+                    self._seen[slot] = tick - 1
+        return np.array(found, dtype=np.int64)
 
     def _forward(
         self, pairs: Pairs, prev: FloatArray, speed: FloatArray, gap_speed: FloatArray, n: int
@@ -318,9 +306,10 @@ class RouteBelief:
         slot = self._slot_of.get(agent_id)
         if slot is None:
             return {}
-        mine = np.flatnonzero(self._slot == slot)
+        r_count = len(self.index)
+        mine = np.flatnonzero(self._key // r_count == slot)
         order = mine[np.argsort(-self._b[mine], kind="stable")]
-        return {self.index.route_ids[int(self._route[i])]: float(self._b[i]) for i in order}
+        return {self.index.route_ids[int(self._key[i] % r_count)]: float(self._b[i]) for i in order}
 
     def forget(self, ids: Iterable[Hashable]) -> None:
         """Drop agents (they left the scene); unknown ids are ignored."""
@@ -328,9 +317,8 @@ class RouteBelief:
         if not gone:
             return
         self._free_slots.extend(gone)
-        keep = ~np.isin(self._slot, np.array(gone, dtype=np.int64))
-        self._slot, self._route = self._slot[keep], self._route[keep]
-        self._s, self._b, self._seen = self._s[keep], self._b[keep], self._seen[keep]
+        keep = ~np.isin(self._key // len(self.index), np.array(gone, dtype=np.int64))
+        self._key, self._b = self._key[keep], self._b[keep]
 
     def agents(self) -> list[Hashable]:
         """The ids with a belief state."""

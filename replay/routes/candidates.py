@@ -19,15 +19,17 @@ range per pass: a route that comes back, a U-turn's other leg, gets a second).
 A frame's agents look up their cells (one gather over a CSR table), every
 (agent, route, range) found is projected in one `PathBank.project` call, the
 arc-length hint being the agent's place along the chord of the range (a 1 m
-window around it), and the gates keep the candidates. `RouteBelief` (belief.py) adds the pairs it
-already tracks, with their own hints, to the same call.
+window around it), and the gates keep the candidates. The per-frame route
+belief looks its candidates up in a finer table of precomputed projections
+instead (`RouteIndex.raster`, raster.py) and applies the same gates.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Final
+from functools import cached_property
+from typing import TYPE_CHECKING, Final
 
 import numpy as np
 
@@ -35,6 +37,9 @@ from replay.arrays import BoolArray, FloatArray, IntArray
 from replay.geometry import wrap_angle_rad
 from replay.maps import RoadMap
 from replay.path_bank import PathBank
+
+if TYPE_CHECKING:
+    from replay.routes.raster import FrenetRaster
 
 CELL_M: Final = 2.0
 _FOOT_SLACK_M: Final = 0.5  # a foot point lies within half a vertex spacing of a vertex
@@ -126,6 +131,14 @@ class RouteIndex:
 
     def __len__(self) -> int:
         return len(self.route_ids)
+
+    @cached_property
+    def raster(self) -> FrenetRaster:
+        """The routes' Frenet table (raster.py), built on first use: what the
+        per-frame route belief looks its candidates up in."""
+        from replay.routes.raster import FrenetRaster
+
+        return FrenetRaster(self)
 
     # ---- tangent heading at (route, s), all routes in one searchsorted ----------
 
@@ -280,6 +293,15 @@ class RouteIndex:
         s = np.clip(s_m, self._s_first[route], self._s_last[route])
         j = np.searchsorted(self._piece_key, route * self._key_offset + s, side="right") - 1
         return self._piece_target[j], self._piece_offset[j]
+
+    def shared_tangent_heading_rad(
+        self, route: IntArray, s_m: FloatArray, ahead_m: float = 0.0
+    ) -> FloatArray:
+        """(E,) the centreline's direction ahead_m past (route, s) on the stretch's
+        lowest route (`_build_pieces`): what `project` measures heading errors
+        against, so routes sharing the stretch get the same value."""
+        target, offset = self._piece(route, s_m)
+        return self.tangent_heading_rad(target, s_m + offset + ahead_m)
 
     # ---- projection and gates -------------------------------------------------------
 

@@ -1,0 +1,171 @@
+"""Frenet coordinates by table lookup: a map's routes rasterised once, for the
+per-frame route belief.
+
+`RouteIndex.project` finds each (agent, route) foot point by searching the
+route's segments; for a frame of 50 agents with ~6 candidates each that is a
+few hundred small searches, most of a millisecond in numpy calls alone. The
+belief needs every candidate of every agent every frame, so it looks them up
+in a table instead:
+
+- the map is cut into square cells of `cell_m` (1 m); for every cell and
+  every pass of a route within reach of the candidate gates (|d| up to the
+  lateral gate plus half the cell's diagonal, s up to the end margin plus the
+  diagonal), the cell centre c is projected exactly once, at build time
+  (`RouteIndex.project`, so routes sharing a stretch hold the same bits and
+  tie exactly), giving s_c, d_c, the tangent direction h_c and the curvature
+  kappa_c there;
+- a point p in the cell is then, to second order in |p - c| <= 0.71 m,
+      ds = (p - c) . t_c,   dd = (p - c) . n_c   (t_c, n_c: tangent, left normal)
+      s = s_c + ds / (1 - kappa_c d_c),   d = d_c + dd,
+      tangent heading = h_c + kappa_c (s - s_c),
+  off the exact projection by millimetres in s and d on the built-in maps'
+  curves (tests compare them), where the belief's lateral sigma is 0.7 m.
+
+A frame is then one gather over the table (cells sorted, found with one
+searchsorted) and flat arithmetic over the pairs found: no per-route search,
+no arc-length hints to carry from frame to frame. The gates (`RouteIndex.gate`)
+are applied by the caller. Memory: one entry per (cell, route, pass), about
+6 routes per cell on a roundabout's shared circle (tens of thousands of
+entries for the built-in maps, 48 bytes each).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Final
+
+import numpy as np
+
+from replay.arrays import FloatArray, IntArray
+from replay.geometry import PATH_SPACING_M, wrap_angle_rad
+
+if TYPE_CHECKING:
+    from replay.routes.candidates import Pairs, RouteIndex
+
+RASTER_CELL_M: Final = 1.0
+_CURVATURE_STEP_M: Final = 0.5  # kappa from the tangent's turn over +-this
+_BUILD_CHUNK: Final = 40_000
+
+
+class FrenetRaster:
+    """The table of the module docstring, for one RouteIndex."""
+
+    def __init__(self, index: RouteIndex, cell_m: float = RASTER_CELL_M) -> None:
+        if not cell_m > 0:
+            raise ValueError(f"FrenetRaster: cell_m must be > 0, got {cell_m}")
+        self.cell_m = float(cell_m)
+        cfg = index.config
+        half_diagonal = self.cell_m * math.sqrt(0.5)
+        lateral_reach = cfg.lateral_gate_m + half_diagonal
+        # a cell centre within lateral_reach of a centreline is within this of a vertex
+        radius = lateral_reach + 0.5 * PATH_SPACING_M + 1e-6
+        reach = int(math.ceil(radius / self.cell_m))
+        xy, s, route = [], [], []
+        for row, p in enumerate(index.paths):
+            margin = cfg.end_margin_m + radius
+            inside = (p.s_m >= -margin) & (p.s_m <= index.length_m[row] + margin)
+            xy.append(p.xy_m[inside])
+            s.append(p.s_m[inside])
+            route.append(np.full(int(inside.sum()), row, dtype=np.int64))
+        v_xy, v_s, v_route = np.concatenate(xy), np.concatenate(s), np.concatenate(route)
+        self._origin = v_xy.min(axis=0) - (reach + 1) * self.cell_m
+        top = v_xy.max(axis=0) + (reach + 1) * self.cell_m
+        self._nx = int(np.ceil((top[0] - self._origin[0]) / self.cell_m))
+        # (cell, route, pass) near each vertex: the cell centres within radius of it
+        k = np.arange(-reach, reach + 1)
+        dx, dy = (a.ravel() for a in np.meshgrid(k, k))
+        home = np.floor((v_xy - self._origin) / self.cell_m).astype(np.int64)
+        ix, iy = home[:, :1] + dx[None, :], home[:, 1:] + dy[None, :]
+        cx = self._origin[0] + (ix + 0.5) * self.cell_m
+        cy = self._origin[1] + (iy + 0.5) * self.cell_m
+        near = np.hypot(cx - v_xy[:, :1], cy - v_xy[:, 1:]) <= radius
+        cell = (iy * self._nx + ix)[near]
+        r_v = np.broadcast_to(v_route[:, None], near.shape)[near]
+        s_v = np.broadcast_to(v_s[:, None], near.shape)[near]
+        key = cell * len(index) + r_v
+        order = np.lexsort((s_v, key))
+        key, s_v = key[order], s_v[order]
+        # a route's arc lengths jumping within one cell: a second pass (a loop)
+        new = np.r_[True, (key[1:] != key[:-1]) | (np.diff(s_v) > 2 * radius + 1.0)]
+        start = np.flatnonzero(new)
+        s_lo, s_hi = s_v[start], np.maximum.reduceat(s_v, start)
+        e_cell, e_route = key[start] // len(index), key[start] % len(index)
+        centre = np.stack(
+            [
+                self._origin[0] + (e_cell % self._nx + 0.5) * self.cell_m,
+                self._origin[1] + (e_cell // self._nx + 0.5) * self.cell_m,
+            ],
+            axis=1,
+        )
+        e_s, e_d, e_h = np.empty(len(start)), np.empty(len(start)), np.empty(len(start))
+        unknown = np.full(len(start), np.nan)
+        for lo in range(0, len(start), _BUILD_CHUNK):
+            part = slice(lo, lo + _BUILD_CHUNK)
+            rows = np.arange(len(e_cell[part]))
+            pairs = index.project(
+                rows,
+                e_route[part],
+                centre[part],
+                unknown[part],
+                0.5 * (s_lo[part] + s_hi[part]),
+                0.5 * (s_hi[part] - s_lo[part]) + radius,
+            )
+            e_s[part], e_d[part] = pairs.s_m, pairs.d_m
+            e_h[part] = index.shared_tangent_heading_rad(e_route[part], pairs.s_m)
+        keep = (np.abs(e_d) <= lateral_reach) & (
+            (e_s >= -cfg.end_margin_m - 2 * half_diagonal)
+            & (e_s <= index.length_m[e_route] + cfg.end_margin_m + 2 * half_diagonal)
+        )
+        e_cell, e_route, e_s, e_d, e_h = (a[keep] for a in (e_cell, e_route, e_s, e_d, e_h))
+        ahead = index.shared_tangent_heading_rad(e_route, e_s, _CURVATURE_STEP_M)
+        behind = index.shared_tangent_heading_rad(e_route, e_s, -_CURVATURE_STEP_M)
+        kappa = wrap_angle_rad(ahead - behind) / (2 * _CURVATURE_STEP_M)
+        # 1 / (1 - kappa d): bounded where a centre lies near the centre of curvature
+        stretch = 1.0 / np.maximum(1.0 - kappa * e_d, 0.2)
+        order = np.argsort(e_cell, kind="stable")  # by cell, then route row
+        e_cell, e_route, e_s, e_d, e_h, kappa, stretch = (
+            v[order] for v in (e_cell, e_route, e_s, e_d, e_h, kappa, stretch)
+        )
+        ny = int(e_cell.max()) // self._nx + 2  # the top row of cells stays empty
+        counts = np.bincount(e_cell, minlength=self._nx * ny)
+        self._last_cell = np.array([self._nx - 1, ny - 1], dtype=np.float64)
+        self._cell_stride = np.array([1, self._nx], dtype=np.int64)
+        self._cell_start = np.r_[0, np.cumsum(counts)].astype(np.int64)
+        self._route: IntArray = np.asarray(e_route, dtype=np.int64)
+        # the linear model per entry in coordinates relative to the origin:
+        # (s, d, tangent heading) = C @ (1, x, y) (module docstring, expanded)
+        cx = (e_cell % self._nx + 0.5) * self.cell_m
+        cy = (e_cell // self._nx + 0.5) * self.cell_m
+        tx, ty = np.cos(e_h), np.sin(e_h)
+        centre_along = (cx * tx + cy * ty) * stretch
+        coefficients = np.empty((len(e_cell), 3, 3))
+        coefficients[:, 0] = np.stack([e_s - centre_along, tx * stretch, ty * stretch], axis=1)
+        coefficients[:, 1] = np.stack([e_d - (cy * tx - cx * ty), -ty, tx], axis=1)
+        coefficients[:, 2] = np.stack(
+            [e_h - kappa * centre_along, kappa * tx * stretch, kappa * ty * stretch], axis=1
+        )
+        self._coefficients = coefficients
+
+    def __len__(self) -> int:
+        """Entries: (cell, route, pass)."""
+        return len(self._route)
+
+    def lookup(self, xy_m: FloatArray, heading_rad: FloatArray) -> Pairs:
+        """Every (agent, route, pass) of the agents' cells with its Frenet
+        coordinates and heading error (NaN where the heading is): ungated."""
+        from replay.routes.candidates import Pairs
+
+        xy = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2) - self._origin
+        # off the grid falls on its empty border, NaN (fmax ignores it) on cell 0
+        grid = np.fmin(np.fmax(np.floor(xy / self.cell_m), 0.0), self._last_cell)
+        cell = grid.astype(np.int64) @ self._cell_stride
+        first = self._cell_start[cell]
+        counts = self._cell_start[cell + 1] - first
+        agent = np.repeat(np.arange(len(xy)), counts)
+        entry = np.repeat(first - np.cumsum(counts) + counts, counts) + np.arange(len(agent))
+        point = np.ones((len(agent), 3))
+        point[:, 1:] = xy.take(agent, axis=0)
+        s, d, tangent = np.einsum("pij,pj->ip", self._coefficients.take(entry, axis=0), point)
+        heading = np.asarray(heading_rad, dtype=np.float64).reshape(len(xy)).take(agent)
+        error = (heading - tangent + np.pi) % (2.0 * np.pi) - np.pi  # wrap_angle_rad
+        return Pairs(agent, self._route[entry], s, d, np.asarray(error, dtype=np.float64))
