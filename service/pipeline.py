@@ -426,28 +426,30 @@ class Pipeline:
         belief's arc length on it (module docstring, Observation); the belief
         sees every vehicle with no route given."""
         n = len(obs.ids)
-        given = [r if r is not None and r in scene.paths else None for r in obs.routes]
-        p = np.where([r is not None for r in given], 1.0, np.nan) if n else np.zeros(0)
+        paths = scene.paths
+        given = [r if r is not None and r in paths else None for r in obs.routes]
+        p = np.array([np.nan if r is None else 1.0 for r in given], dtype=np.float64)
         s_m = np.full(n, np.nan)
-        vehicle = np.array([t.is_vehicle for t in obs.agent_types], dtype=bool)
-        ask = np.flatnonzero(vehicle & np.array([r is None for r in given], dtype=bool))
-        counters["no_route_not_a_vehicle"] += int((~vehicle).sum())
-        if not len(ask):
+        vehicle = [t.is_vehicle for t in obs.agent_types]
+        ask_rows = [i for i in range(n) if vehicle[i] and given[i] is None]
+        counters["no_route_not_a_vehicle"] += n - sum(vehicle)
+        if not ask_rows:
             return tuple(given), p, s_m
         if scene.belief is None:
-            counters["no_route_no_map"] += len(ask)
+            counters["no_route_no_map"] += len(ask_rows)
             return tuple(given), p, s_m
-        speed = np.hypot(*obs.velocity_mps[ask].astype(np.float64).T)
+        # every agent asks, as on a stream with no route hints: no gathers
+        ask = slice(None) if len(ask_rows) == n else np.array(ask_rows, dtype=np.int64)
+        velocity = obs.velocity_mps[ask]
         frame = scene.belief.update(
-            ids[ask].tolist(),
+            obs.ids if len(ask_rows) == n else ids[ask].tolist(),
             xy_m[ask],
             obs.yaw_rad[ask].astype(np.float64),
-            speed,
+            np.hypot(velocity[:, 0], velocity[:, 1]).astype(np.float64),
             obs.frame,
         )
-        best = frame.best_route_ids()
-        for row, i in enumerate(ask.tolist()):
-            given[i] = best[row]
+        for i, route in zip(ask_rows, frame.best_route_ids()):
+            given[i] = route
         p[ask] = frame.best_probability
         s_m[ask] = frame.best_s_m
         counters["no_route_off_map"] += int((frame.candidates == 0).sum())
