@@ -43,6 +43,10 @@ def test_a_short_run_accounts_for_every_frame_and_writes_its_files(
     )
     assert accounted == counts["frames_in"]
     assert counts["preds_received"] == counts["frames_predicted"]
+    # the skip target counts the measured window's frames with no prediction
+    assert counts["measured_frames_not_predicted"] == (
+        counts["frames_sent_measured"] - counts["preds_received_measured"]
+    )
     assert counts["echo_sent"] == config.measured_frames
     assert counts["echo_received"] == counts["echo_sent"]
 
@@ -122,6 +126,9 @@ def test_as_fast_as_possible_loses_no_observation(service_models_dir: Path) -> N
     assert counts["sent_frames_not_predicted"] == counts["frames_skipped"] + counts[
         "internal_errors"
     ] + sum(counts["rejected"].values())
+    assert counts["measured_frames_not_predicted"] <= counts["sent_frames_not_predicted"]
+    skipped_target = result["targets"]["no_frame_skipped"]
+    assert skipped_target["value"] == counts["measured_frames_not_predicted"]
     age = result["age_of_newest_prediction"]["frames"]
     assert age["n"] > 0 and 0 <= age["p50"] <= age["max"] < counts["frames_sent"]
     assert counts["echo_received"] == counts["echo_sent"] > 0

@@ -57,13 +57,18 @@ class FrenetRaster:
         cfg = index.config
         half_diagonal = self.cell_m * math.sqrt(0.5)
         lateral_reach = cfg.lateral_gate_m + half_diagonal
-        # a cell centre within lateral_reach of a centreline is within this of a vertex
-        radius = lateral_reach + 0.5 * PATH_SPACING_M + 1e-6
+        # every `stride`-th vertex (about a cell apart): a cell centre within
+        # lateral_reach of a centreline is within `radius` of one of them
+        stride = max(1, int(self.cell_m / PATH_SPACING_M))
+        radius = lateral_reach + 0.5 * stride * PATH_SPACING_M + 1e-6
         reach = int(math.ceil(radius / self.cell_m))
         xy, s, route = [], [], []
         for row, p in enumerate(index.paths):
             margin = cfg.end_margin_m + radius
-            inside = (p.s_m >= -margin) & (p.s_m <= index.length_m[row] + margin)
+            kept = np.flatnonzero((p.s_m >= -margin) & (p.s_m <= index.length_m[row] + margin))
+            inside = np.zeros(len(p.s_m), dtype=bool)
+            inside[kept[::stride]] = True
+            inside[kept[-1:]] = True  # the last one too
             xy.append(p.xy_m[inside])
             s.append(p.s_m[inside])
             route.append(np.full(int(inside.sum()), row, dtype=np.int64))
@@ -83,7 +88,8 @@ class FrenetRaster:
         r_v = np.broadcast_to(v_route[:, None], near.shape)[near]
         s_v = np.broadcast_to(v_s[:, None], near.shape)[near]
         key = cell * len(index) + r_v
-        order = np.lexsort((s_v, key))
+        # vertices come by route, then s: a stable sort by key keeps s rising
+        order = np.argsort(key, kind="stable")
         key, s_v = key[order], s_v[order]
         # a route's arc lengths jumping within one cell: a second pass (a loop)
         new = np.r_[True, (key[1:] != key[:-1]) | (np.diff(s_v) > 2 * radius + 1.0)]
@@ -97,16 +103,19 @@ class FrenetRaster:
             ],
             axis=1,
         )
+        # projected per cell: the entries of one cell on routes sharing a stretch
+        # are one projection (RouteIndex.project groups them)
+        cells, cell_of = np.unique(e_cell, return_inverse=True)
+        cell_xy = centre[np.searchsorted(e_cell, cells)]
+        unknown = np.full(len(cells), np.nan)
         e_s, e_d, e_h = np.empty(len(start)), np.empty(len(start)), np.empty(len(start))
-        unknown = np.full(len(start), np.nan)
         for lo in range(0, len(start), _BUILD_CHUNK):
             part = slice(lo, lo + _BUILD_CHUNK)
-            rows = np.arange(len(e_cell[part]))
             pairs = index.project(
-                rows,
+                cell_of[part],
                 e_route[part],
-                centre[part],
-                unknown[part],
+                cell_xy,
+                unknown,
                 0.5 * (s_lo[part] + s_hi[part]),
                 0.5 * (s_hi[part] - s_lo[part]) + radius,
             )

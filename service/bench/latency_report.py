@@ -130,6 +130,8 @@ def analyse(
         "preds_received": len(preds),
         "preds_received_measured": len(e2e),
         "sent_frames_not_predicted": len(set(frame_ids) - predicted),
+        # of them in the measured window (the rest fell in the lead-in: start-up)
+        "measured_frames_not_predicted": len({s.frame for s in measured_sent} - predicted),
         "echo_sent": len(measured_echo),
         "echo_received": len(echo_ms),
         "echoed_by_child": None if echo_status is None else echo_status.get("echoed"),
@@ -161,10 +163,10 @@ def analyse(
         },
         "no_observation_lost": {"target": True, "value": no_loss, "met": no_loss},
         "queue_p99_ms": _at_most(stage_stats.get("queue", {}).get("p99"), TARGET_QUEUE_P99_MS),
-        "no_frame_skipped": {
+        "no_frame_skipped": {  # in the measured window; the lead-in's are reported
             "target": 0,
-            "value": counts["frames_skipped"],
-            "met": counts["frames_skipped"] == 0,
+            "value": counts["measured_frames_not_predicted"],
+            "met": counts["measured_frames_not_predicted"] == 0,
         },
         **{
             f"{name}_p50_ms": _at_most(stage_stats.get(name, {}).get("p50"), TARGET_STAGE_P50_MS)
@@ -315,7 +317,9 @@ def format_table(result: dict[str, Any]) -> str:
     lines.append(
         f"  frames: sent {counts['frames_sent']}, received by the service "
         f"{_count(counts['frames_in'])}, predicted {_count(counts['frames_predicted'])}, "
-        f"skipped {_count(counts['frames_skipped'])}, rejected "
+        f"skipped {_count(counts['frames_skipped'])} "
+        f"({counts['measured_frames_not_predicted']} of the {counts['frames_sent_measured']} "
+        "measured not predicted), rejected "
         f"{counts['rejected'] or 'none'}, internal errors {_count(counts['internal_errors'])}; "
         f"predictions received {counts['preds_received']}; "
         f"echoes {counts['echo_received']}/{counts['echo_sent']}"
