@@ -61,11 +61,14 @@ class Feed:
         obs = self.scene.obs(0, index, epoch=self.epoch)
         self.obs_pub.put(encode_obs(dataclasses.replace(obs, **changes) if changes else obs))
 
-    def predicted_frames(self, want: int) -> list[int]:
-        """Frames of the predictions received, waiting until `want` arrived."""
+    def predicted_frames(self, want: int, last: int | None = None) -> list[int]:
+        """Frames of the predictions received, waiting until `want` arrived
+        and, given `last`, that frame's."""
         got: list[int] = []
         deadline = time.monotonic() + TIMEOUT_S
-        while len(got) < want and time.monotonic() < deadline:
+        while (len(got) < want or (last is not None and last not in got)) and (
+            time.monotonic() < deadline
+        ):
             try:
                 got.append(self.preds.get(timeout=0.2).frame)
             except queue.Empty:
@@ -103,7 +106,7 @@ def test_a_frame_id_far_ahead_neither_hangs_nor_locks_the_scene_out(
     feed.send(5, frame=2**62)  # a real frame's copy, frame id far ahead
     for i in range(5, 40):
         feed.send(i)
-    frames = feed.predicted_frames(35)
+    frames = feed.predicted_frames(35, last=scene.frame_id(0, 39))
     status = service.stop()
     feed.close()
     assert status["rejected"] == {"frame_jump": 1}
@@ -292,8 +295,14 @@ def test_a_killed_planner_process_is_started_again_and_no_frame_is_lost(
     after = run(range(40, 100))
     status = service.stop()
     feed.close()
-    # every frame was predicted, through the kill
-    assert [p.frame for p in before + after] == [scene.frame_id(0, i) for i in range(100)]
+    # no frame lost: each predicted (in order) or counted as skipped (latest wins:
+    # one that waited behind a slower one, as at the start while the map's
+    # tables are built); from the kill on, every one predicted
+    predicted = [p.frame for p in before + after]
+    assert predicted == sorted(set(predicted))
+    assert status["frames_in"] == status["frames_predicted"] + status["frames_skipped"] == 100
+    assert status["frames_predicted"] == len(predicted)
+    assert [p.frame for p in after] == [scene.frame_id(0, i) for i in range(40, 100)]
     assert any("plan" in p.sources for p in before)
     assert status["counters"]["planner_restarts"] == 1
     assert service.planner._process.pid != first_child

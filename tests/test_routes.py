@@ -14,7 +14,9 @@ from replay.maps import RoadMap, Route
 from replay.routes import BeliefConfig, RouteBelief, RouteIndex, match_track, match_track_detail
 from replay.routes.belief import fit_route_prior
 from replay.routes.bench import bench_belief
+from replay.routes.candidates import Pairs
 from replay.routes.evaluate import branch_points, ranked_credit
+from replay.routes.raster import frenet_table
 from replay.sources import companion_files, load_source
 from replay.synth.dataset import generate
 from replay.synth.maps_builtin import MAP_NAMES, build_map
@@ -124,7 +126,7 @@ def test_the_raster_finds_every_route_near_a_point_as_projection_does(
     xy, heading = index.bank.point_and_heading(route, s, rng.uniform(-2.4, 2.4, n))
     heading = heading + rng.normal(0.0, 0.1, n)
     speed = np.full(n, 8.0)
-    found = index.raster.lookup(xy, heading)
+    found = Pairs(*frenet_table(index).lookup(xy, heading))
     found = found.take(index.gate(found, speed))
     exact = index.candidates(xy, heading, speed)
     pairs_found = set(zip(found.agent.tolist(), found.route.tolist()))
@@ -140,7 +142,7 @@ def test_the_raster_finds_every_route_near_a_point_as_projection_does(
     # and heading error for each
     rows = np.arange(len(index))
     arm_xy, arm_heading = _drive(index, rows, 10.0, 0.0, 1, d_m=0.3)
-    arm = index.raster.lookup(arm_xy[0], arm_heading[0] + 0.05)
+    arm = Pairs(*frenet_table(index).lookup(arm_xy[0], arm_heading[0] + 0.05))
     arm = arm.take(index.gate(arm, np.full(len(rows), 8.0)))
     for a in rows.tolist():
         mine = arm.agent == a
@@ -148,7 +150,7 @@ def test_the_raster_finds_every_route_near_a_point_as_projection_does(
         assert len(set(arm.d_m[mine].tolist())) == 1
         assert len(set(arm.heading_error_rad[mine].tolist())) == 1
     off = np.array([[np.nan, np.nan], xy[0] + [5000.0, 0.0], xy[0] - [0.0, 5000.0]])
-    assert len(index.raster.lookup(off, np.zeros(3))) == 0
+    assert len(frenet_table(index).lookup(off, np.zeros(3))[0]) == 0
 
 
 # ---- the belief -----------------------------------------------------------------------

@@ -59,6 +59,7 @@ import numpy as np
 from replay.arrays import FloatArray, IntArray
 from replay.maps import RoadMap
 from replay.routes.candidates import CandidateConfig, Pairs, RouteIndex, first_per_key
+from replay.routes.raster import frenet_table
 from replay.types import FRAME_PERIOD_S
 
 
@@ -145,7 +146,7 @@ class RouteBelief:
             self.index = road_map
         else:
             self.index = RouteIndex(road_map, config.candidates)
-        _ = self.index.raster  # built now (once per index), not in the first frame
+        self._table = frenet_table(self.index)  # built now (once per index), not in a frame
         self._prior = np.ones(len(self.index))
         if route_prior is not None:
             unknown = sorted(set(route_prior) - set(self.index.row_of))
@@ -205,7 +206,7 @@ class RouteBelief:
         self._seen[slots] = tick
 
         r_count = len(self.index)
-        pairs = index.raster.lookup(xy, heading)
+        pairs = Pairs(*self._table.lookup(xy, heading))
         pairs = pairs.take(index.gate(pairs, speed))
         key = slots[pairs.agent] * r_count + pairs.route
         # by agent, then route row (the raster's order): a route passing twice

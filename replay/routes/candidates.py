@@ -21,15 +21,14 @@ A frame's agents look up their cells (one gather over a CSR table), every
 arc-length hint being the agent's place along the chord of the range (a 1 m
 window around it), and the gates keep the candidates. The per-frame route
 belief looks its candidates up in a finer table of precomputed projections
-instead (`RouteIndex.raster`, raster.py) and applies the same gates.
+instead (raster.py, `frenet_table`) and applies the same gates.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cached_property
-from typing import TYPE_CHECKING, Final
+from typing import Final
 
 import numpy as np
 
@@ -37,9 +36,6 @@ from replay.arrays import BoolArray, FloatArray, IntArray
 from replay.geometry import wrap_angle_rad
 from replay.maps import RoadMap
 from replay.path_bank import PathBank
-
-if TYPE_CHECKING:
-    from replay.routes.raster import FrenetRaster
 
 CELL_M: Final = 2.0
 _FOOT_SLACK_M: Final = 0.5  # a foot point lies within half a vertex spacing of a vertex
@@ -131,14 +127,6 @@ class RouteIndex:
 
     def __len__(self) -> int:
         return len(self.route_ids)
-
-    @cached_property
-    def raster(self) -> FrenetRaster:
-        """The routes' Frenet table (raster.py), built on first use: what the
-        per-frame route belief looks its candidates up in."""
-        from replay.routes.raster import FrenetRaster
-
-        return FrenetRaster(self)
 
     # ---- tangent heading at (route, s), all routes in one searchsorted ----------
 

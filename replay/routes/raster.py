@@ -32,6 +32,8 @@ entries for the built-in maps, 48 bytes each).
 from __future__ import annotations
 
 import math
+import threading
+import weakref
 from typing import TYPE_CHECKING, Final
 
 import numpy as np
@@ -40,7 +42,7 @@ from replay.arrays import FloatArray, IntArray
 from replay.geometry import PATH_SPACING_M, wrap_angle_rad
 
 if TYPE_CHECKING:
-    from replay.routes.candidates import Pairs, RouteIndex
+    from replay.routes.candidates import RouteIndex
 
 RASTER_CELL_M: Final = 1.0
 _CURVATURE_STEP_M: Final = 0.5  # kappa from the tangent's turn over +-this
@@ -159,11 +161,12 @@ class FrenetRaster:
         """Entries: (cell, route, pass)."""
         return len(self._route)
 
-    def lookup(self, xy_m: FloatArray, heading_rad: FloatArray) -> Pairs:
-        """Every (agent, route, pass) of the agents' cells with its Frenet
-        coordinates and heading error (NaN where the heading is): ungated."""
-        from replay.routes.candidates import Pairs
-
+    def lookup(
+        self, xy_m: FloatArray, heading_rad: FloatArray
+    ) -> tuple[IntArray, IntArray, FloatArray, FloatArray, FloatArray]:
+        """Every (agent, route, pass) of the agents' cells, by agent, then route
+        row: agent, route (E,), and s_m, d_m, heading error (NaN where the
+        heading is) (E,), ungated: the fields of a candidates.Pairs."""
         xy = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2) - self._origin
         # off the grid falls on its empty border, NaN (fmax ignores it) on cell 0
         grid = np.fmin(np.fmax(np.floor(xy / self.cell_m), 0.0), self._last_cell)
@@ -177,4 +180,18 @@ class FrenetRaster:
         s, d, tangent = np.einsum("pij,pj->ip", self._coefficients.take(entry, axis=0), point)
         heading = np.asarray(heading_rad, dtype=np.float64).reshape(len(xy)).take(agent)
         error = (heading - tangent + np.pi) % (2.0 * np.pi) - np.pi  # wrap_angle_rad
-        return Pairs(agent, self._route[entry], s, d, np.asarray(error, dtype=np.float64))
+        return agent, self._route[entry], s, d, np.asarray(error, dtype=np.float64)
+
+
+_TABLES: weakref.WeakKeyDictionary[RouteIndex, FrenetRaster] = weakref.WeakKeyDictionary()
+_TABLES_LOCK = threading.Lock()
+
+
+def frenet_table(index: RouteIndex) -> FrenetRaster:
+    """The index's table, built on the first call and kept while the index
+    lives (one per map, whatever number of beliefs use it)."""
+    with _TABLES_LOCK:
+        table = _TABLES.get(index)
+        if table is None:
+            table = _TABLES[index] = FrenetRaster(index)
+        return table
