@@ -205,7 +205,7 @@ class RouteBelief:
         gap = tick - self._seen[slots]  # frames since each agent's last update
         self._seen[slots] = tick
 
-        r_count = len(self.index)
+        r_count = len(index)
         pairs = Pairs(*self._table.lookup(xy, heading))
         pairs = pairs.take(index.gate(pairs, speed))
         key = slots[pairs.agent] * r_count + pairs.route

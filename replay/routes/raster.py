@@ -14,19 +14,22 @@ in a table instead:
   (`RouteIndex.project`, so routes sharing a stretch hold the same bits and
   tie exactly), giving s_c, d_c, the tangent direction h_c and the curvature
   kappa_c there;
-- a point p in the cell is then, to second order in |p - c| <= 0.71 m,
+- a point p in the cell (|p - c| <= 0.71 m) is then, linear in p - c with
+  the curvature's first-order terms,
       ds = (p - c) . t_c,   dd = (p - c) . n_c   (t_c, n_c: tangent, left normal)
       s = s_c + ds / (1 - kappa_c d_c),   d = d_c + dd,
       tangent heading = h_c + kappa_c (s - s_c),
-  off the exact projection by millimetres in s and d on the built-in maps'
-  curves (tests compare them), where the belief's lateral sigma is 0.7 m.
+  off the exact projection by at most about 0.13 m in s and 0.03 m in d on
+  the built-in maps (p99 4 cm and 1 cm; a test compares them), where the
+  belief's lateral sigma is 0.7 m.
 
-A frame is then one gather over the table (cells sorted, found with one
-searchsorted) and flat arithmetic over the pairs found: no per-route search,
-no arc-length hints to carry from frame to frame. The gates (`RouteIndex.gate`)
-are applied by the caller. Memory: one entry per (cell, route, pass), about
-6 routes per cell on a roundabout's shared circle (tens of thousands of
-entries for the built-in maps, 48 bytes each).
+A frame is then one gather over the table (a dense grid of cells, each
+holding its entries' range) and one einsum over the pairs found: no
+per-route search, no arc-length hints to carry from frame to frame. The gates
+(`RouteIndex.gate`) are applied by the caller. Memory: one entry per (cell,
+route, pass), about 6 routes per cell on a roundabout's shared circle (5 000
+to 40 000 entries for the built-in and latency maps, 80 bytes each), and 8
+bytes per cell of the map's bounding box.
 """
 
 from __future__ import annotations
@@ -98,17 +101,10 @@ class FrenetRaster:
         start = np.flatnonzero(new)
         s_lo, s_hi = s_v[start], np.maximum.reduceat(s_v, start)
         e_cell, e_route = key[start] // len(index), key[start] % len(index)
-        centre = np.stack(
-            [
-                self._origin[0] + (e_cell % self._nx + 0.5) * self.cell_m,
-                self._origin[1] + (e_cell // self._nx + 0.5) * self.cell_m,
-            ],
-            axis=1,
-        )
         # projected per cell: the entries of one cell on routes sharing a stretch
         # are one projection (RouteIndex.project groups them)
         cells, cell_of = np.unique(e_cell, return_inverse=True)
-        cell_xy = centre[np.searchsorted(e_cell, cells)]
+        cell_xy = self._origin + self._centre(cells)
         unknown = np.full(len(cells), np.nan)
         e_s, e_d, e_h = np.empty(len(start)), np.empty(len(start)), np.empty(len(start))
         for lo in range(0, len(start), _BUILD_CHUNK):
@@ -145,8 +141,7 @@ class FrenetRaster:
         self._route: IntArray = np.asarray(e_route, dtype=np.int64)
         # the linear model per entry in coordinates relative to the origin:
         # (s, d, tangent heading) = C @ (1, x, y) (module docstring, expanded)
-        cx = (e_cell % self._nx + 0.5) * self.cell_m
-        cy = (e_cell // self._nx + 0.5) * self.cell_m
+        cx, cy = self._centre(np.asarray(e_cell, dtype=np.int64)).T
         tx, ty = np.cos(e_h), np.sin(e_h)
         centre_along = (cx * tx + cy * ty) * stretch
         coefficients = np.empty((len(e_cell), 3, 3))
@@ -156,6 +151,10 @@ class FrenetRaster:
             [e_h - kappa * centre_along, kappa * tx * stretch, kappa * ty * stretch], axis=1
         )
         self._coefficients = coefficients
+
+    def _centre(self, cell: IntArray) -> FloatArray:
+        """(C, 2) the cells' centres relative to the grid's origin."""
+        return np.stack([cell % self._nx + 0.5, cell // self._nx + 0.5], axis=1) * self.cell_m
 
     def __len__(self) -> int:
         """Entries: (cell, route, pass)."""
@@ -179,7 +178,7 @@ class FrenetRaster:
         point[:, 1:] = xy.take(agent, axis=0)
         s, d, tangent = np.einsum("pij,pj->ip", self._coefficients.take(entry, axis=0), point)
         heading = np.asarray(heading_rad, dtype=np.float64).reshape(len(xy)).take(agent)
-        error = (heading - tangent + np.pi) % (2.0 * np.pi) - np.pi  # wrap_angle_rad
+        error = wrap_angle_rad(heading - tangent)
         return agent, self._route[entry], s, d, np.asarray(error, dtype=np.float64)
 
 
