@@ -128,9 +128,10 @@ class PathBank:
         d = np.asarray(d_m, dtype=np.float64)
         j = self._segment(np.asarray(which), s)
         t = self._tangent[j]
-        foot = self._start[j] + (s - self._s_start[j])[..., None] * t
-        normal = np.stack([-t[..., 1], t[..., 0]], axis=-1)
-        return foot + d[..., None] * normal, np.arctan2(t[..., 1], t[..., 0])
+        point = self._start[j] + (s - self._s_start[j])[..., None] * t
+        if d.ndim or d != 0.0:  # off the path: along the left normal
+            point = point + d[..., None] * np.stack([-t[..., 1], t[..., 0]], axis=-1)
+        return point, np.arctan2(t[..., 1], t[..., 0])
 
     # ---- projection ---------------------------------------------------------------
 

@@ -463,7 +463,12 @@ class Pipeline:
         slots = observation.slots
         e2e, full = self._lstm(scene, obs, ids, slots, observation.route_s_m)
         clock.lap("lstm")
-        cv = self.track_store.kalman.predict(scene.tracks.kalman.select(slots))
+        # the Kalman prediction where there is no e2e one: the only rows it is used for
+        cv = _Rows.empty(len(ids))
+        if not full.all():
+            lone = ~full
+            kalman = self.track_store.kalman.predict(scene.tracks.kalman.select(slots[lone]))
+            cv.mean_xy_m[lone], cv.std_xy_m[lone] = kalman.mean_xy_m, kalman.std_xy_m
         score, switches = self.policy.update(scene.switching, ids, full, obs.frame, scene.detector)
         clock.lap("policy")
         sources = scene.switching.sources(ids)
@@ -580,7 +585,7 @@ class Pipeline:
         slots: IntArray,
         sources: tuple[Source, ...],
         e2e: _Rows,
-        cv: Prediction,
+        cv: _Rows,
         counters: Counter[str],
     ) -> tuple[FloatArray, FloatArray, BoolArray]:
         """The latest plans of the agents on the planner, advanced to now (NaN
@@ -592,12 +597,13 @@ class Pipeline:
         latest = _Rows.empty(len(ids))
         on_plan = np.zeros(len(ids), dtype=bool)
         fresh, refresh = [], []
+        since_frames = scene.switching.since_frames(ids)
         for i, source in enumerate(sources):
             if source is not Source.PLAN:
                 continue
             agent = int(ids[i])
             plan = scene.plans.get(agent)
-            since = scene.switching.agents[agent].since_frame
+            since = since_frames[i]
             if plan is None or plan.made_frame < since:
                 scene.awaiting[agent] = since
                 fresh.append(i)
@@ -617,9 +623,9 @@ class Pipeline:
             xy_m = obs.xy_m.astype(np.float64)
             predicted = np.where(np.isnan(e2e.mean_xy_m), cv.mean_xy_m, e2e.mean_xy_m)
             scene.pending = PendingPlans(obs.frame, np.array(due), slots, ids, xy_m, predicted)
-        agents = scene.switching.agents
+        on_plan_ids = scene.switching.on(Source.PLAN)
         for held in (scene.plans, scene.awaiting):
-            for agent in [a for a in held if a not in agents or agents[a].source != Source.PLAN]:
+            for agent in [a for a in held if a not in on_plan_ids]:
                 del held[agent]
         return latest.mean_xy_m, latest.std_xy_m, on_plan
 

@@ -119,10 +119,6 @@ class SwitchingState:
 
     def rows(self, ids: IntArray) -> IntArray:
         """(N,) the row of each of these agents; KeyError for an unknown one."""
-        if self._frame is not None:
-            last, rows = self._frame
-            if last.shape == np.shape(ids) and bool((last == ids).all()):
-                return rows
         rows, known = self.find(np.asarray(ids, dtype=np.int64))
         if not known.all():
             raise KeyError(int(np.asarray(ids)[~known][0]))
@@ -134,9 +130,17 @@ class SwitchingState:
     def since_frames(self, ids: IntArray) -> tuple[int, ...]:
         return tuple(self.since_frame[self.rows(ids)].tolist())
 
+    def on(self, source: Source) -> set[int]:
+        """The ids of every agent whose source is `source` (in the frame or not)."""
+        return set(self.ids[self.source == _SOURCES.index(source)].tolist())
+
     def find(self, ids: IntArray) -> tuple[IntArray, BoolArray]:
         """(N,) the row of each of these agents (clipped where absent) and
-        whether it is there (N,)."""
+        whether it is there (N,). The last update's agents again: its rows."""
+        if self._frame is not None:
+            last, rows = self._frame
+            if last.shape == np.shape(ids) and bool((last == ids).all()):
+                return rows, np.ones(len(rows), dtype=bool)
         if len(self.ids) == 0:
             return np.zeros(len(ids), np.int64), np.zeros(len(ids), bool)
         rows = self.ids.searchsorted(ids)

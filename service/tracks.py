@@ -151,16 +151,22 @@ class TrackStore:
         # that: the work is bounded whatever the frame ids say), the seen ones
         # are corrected, the new ones start.
         steps = min(gap, cfg.drop_after_frames + 1)
-        fresh = self.kalman.init(xy[new_rows])
         if n_keep:
             old = tracks.kalman
+            everyone = n_keep == n_old  # no track dropped: no selection
             mean, cov = self.kalman.advance_and_correct(
-                old.mean[keep_idx], old.cov[keep_idx], steps, seen_slots, xy[seen]
+                old.mean if everyone else old.mean[keep_idx],
+                old.cov if everyone else old.cov[keep_idx],
+                steps,
+                seen_slots,
+                xy[seen],
             )
-            if n_new:
-                mean, cov = np.concatenate([mean, fresh.mean]), np.concatenate([cov, fresh.cov])
-        else:
-            mean, cov = fresh.mean, fresh.cov
+        if n_new:
+            fresh = self.kalman.init(xy[new_rows])
+            mean = np.concatenate([mean, fresh.mean]) if n_keep else fresh.mean
+            cov = np.concatenate([cov, fresh.cov]) if n_keep else fresh.cov
+        elif not n_keep:
+            mean, cov = np.zeros((0, 4)), np.zeros((0, 4, 4))
         out = SceneTracks(
             config=cfg,
             ids=np.concatenate([tracks.ids[keep_idx], ids[new_rows]]),

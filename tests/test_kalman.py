@@ -182,5 +182,12 @@ def test_predict_and_the_track_stores_step_agree_with_the_plain_formulas() -> No
     others = [1, 2, 5]
     np.testing.assert_allclose(got_mean[others], prior.mean[others], atol=1e-12)
     np.testing.assert_array_equal(state.mean, mean)  # the inputs are left as they were
+    # every row observed, in another order than the rows': each its own observation
+    every = np.array([4, 1, 5, 0, 3, 2])
+    z_every = rng.normal(size=(6, 2))
+    all_mean, all_cov = kalman.advance_and_correct(mean, cov, 1, every, z_every)
+    post = kalman.correct(kalman.advance(state).select(every), z_every)
+    np.testing.assert_allclose(all_mean[every], post.mean, atol=1e-12)
+    np.testing.assert_allclose(all_cov[every], post.cov, atol=1e-12)
     with pytest.raises(ValueError, match="steps"):
         kalman.advance_and_correct(mean, cov, 0, rows, z)

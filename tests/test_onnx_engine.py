@@ -5,7 +5,9 @@ the service's model loading and the command line."""
 from __future__ import annotations
 
 import copy
+import io
 import pickle
+import warnings
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
@@ -24,8 +26,10 @@ from predictors.lstm.onnx_engine import (
     TensorForward,
     batch_tensors,
     export_onnx,
+    session,
 )
 from predictors.lstm.social_lstm import LstmConfig, Normalisation, SocialLstm
+from predictors.lstm.stacked import StackedLstm
 from predictors.prediction import EnsemblePrediction, Prediction
 from service.bench.lstm import ENGINES, SceneFrame, scene_frames
 from service.models import LstmEngine, ServiceModels, lstm_engine
@@ -159,6 +163,54 @@ def test_static_forward_is_torch_forward_bit_for_bit(frames: list[SceneFrame]) -
             want = model(batch)
             mean, std = forward(*batch_tensors(batch))
         assert torch.equal(mean, want.mean_m) and torch.equal(std, want.std_m)
+
+
+class _Encoder(torch.nn.Module):
+    def __init__(self, lstm: StackedLstm) -> None:
+        super().__init__()
+        self.lstm = lstm
+
+    def forward(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        return self.lstm(x, valid, static=True)
+
+
+def test_encoder_exports_as_one_onnx_lstm_per_member_with_its_masking() -> None:
+    """The static encoder is one ONNX LSTM operator per member, and it keeps the
+    eager encoder's masking: steps missing at the start, holes in the middle,
+    rows with no valid step (zeros), a row with every step."""
+    torch.manual_seed(1)
+    encoder = _Encoder(StackedLstm(3, 6, 8)).eval()
+    x = torch.randn(3, 5, 9, 6)
+    buffer = io.BytesIO()
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter's
+        torch.onnx.export(
+            encoder,
+            (x, torch.rand(5, 9) > 0.5),
+            buffer,
+            dynamo=False,
+            input_names=["x", "valid"],
+            output_names=["h"],
+            dynamic_axes={"x": {1: "rows"}, "valid": {0: "rows"}, "h": {1: "rows"}},
+            opset_version=18,
+        )
+    graph = onnx.load_from_string(buffer.getvalue()).graph
+    ops = [node.op_type for node in graph.node]
+    assert ops.count("LSTM") == 3 and "Sigmoid" not in ops and "Tanh" not in ops
+    runtime = session(buffer.getvalue())
+    rng = np.random.default_rng(2)
+    for rows in (1, 4, 17):
+        valid = rng.random((rows, 9)) < rng.uniform(0.1, 0.9)
+        valid[0] = True
+        if rows > 1:
+            valid[1] = False
+        xs = torch.randn(3, rows, 9, 6)
+        with torch.no_grad():  # eager, masked step by step
+            want = encoder.lstm(xs, torch.from_numpy(valid))
+        (got,) = runtime.run(None, {"x": xs.numpy(), "valid": valid})
+        assert np.abs(got - want.numpy()).max() < 1e-6
+        if rows > 1:
+            assert not want[:, 1].any() and not got[:, 1].any()
 
 
 def test_engine_is_a_frozen_inference_copy(frames: list[SceneFrame]) -> None:

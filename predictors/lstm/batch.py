@@ -187,13 +187,14 @@ class AgentBatch:
         )
 
 
-def _last_valid(xy_m: FloatArray, valid: BoolArray) -> FloatArray:
-    """(A, 2) position at the last valid step of (A, H, 2) (zeros where none is)."""
+def _last_valid(xy_m: FloatArray, valid: BoolArray) -> tuple[FloatArray, BoolArray]:
+    """(A, 2) position at the last valid step of (A, H, 2) (zeros where none
+    is) and (A,) whether there is one."""
     h = valid.shape[-1]
     last = h - 1 - np.argmax(valid[:, ::-1], axis=-1)
     out = xy_m[np.arange(len(xy_m)), last]
     has_valid = np.asarray(valid.any(axis=1))
-    return np.where(has_valid[:, None], out, 0.0)
+    return np.where(has_valid[:, None], out, 0.0), has_valid
 
 
 def _trajectory_start(history_xy_m: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -326,9 +327,11 @@ def build_batch(
     s_now = _s_now_m(bank, which, xy[tgt], path_s_hint_m, path_s_m)
     path_world, path_heading = _path_ahead(bank, which, s_now, config)
     aligned = config.frame is Frame.PATH_ALIGNED
-    theta = path_heading if aligned else np.zeros(b)
-    c, s = np.cos(theta), np.sin(theta)
-    rotation = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (B, 2, 2)
+    if aligned:
+        c, s = np.cos(path_heading), np.sin(path_heading)
+        rotation = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (B, 2, 2)
+    else:  # the world's axes
+        rotation = np.tile(np.eye(2), (b, 1, 1))
 
     def local_axes(world: FloatArray) -> FloatArray:
         """(B, T, 2) world-axis vectors in each target's local axes (the
@@ -339,28 +342,34 @@ def build_batch(
         return local_axes(world - origin[:, None, :])
 
     # Neighbours: within the radius at their last valid step, nearest first.
-    last = _last_valid(xy, valid)
+    # (per-agent facts gathered once per (target, candidate) pair; the sorted
+    # order applied by direct indexing)
+    last, has_valid = _last_valid(xy, valid)
     safe = np.where(cand >= 0, cand, 0)
-    ok = (cand >= 0) & valid[safe].any(axis=2) & (cand != tgt[:, None])
+    ok = (cand >= 0) & has_valid[safe] & (cand != tgt[:, None])
     offset_world = last[safe] - origin[:, None, :]  # (B, N, 2)
-    dist = np.where(ok, np.hypot(offset_world[..., 0], offset_world[..., 1]), np.inf)
+    dist = np.hypot(offset_world[..., 0], offset_world[..., 1])
     ok &= dist <= config.neighbour_radius_m
-    dist = np.where(ok, dist, np.inf)
+    dist[~ok] = np.inf
     order = np.argsort(dist, axis=1, kind="stable")[:, : config.max_neighbours]
-    kept = np.take_along_axis(ok, order, axis=1)
+    pair = np.arange(b)[:, None]
+    kept = ok[pair, order]
     k = max(int(kept.sum(axis=1).max()) if kept.size else 0, 1)
     order, kept = order[:, :k], kept[:, :k]
     if order.shape[1] < k:  # max_neighbours = 0: one empty slot
         order = np.zeros((b, k), dtype=np.int64)
         kept = np.zeros((b, k), dtype=bool)
-    nb_agent = np.where(kept, np.take_along_axis(safe, order, axis=1), 0)
-    offset = local_axes(np.take_along_axis(offset_world, order[..., None], axis=1))
-    offset = np.where(kept[..., None], offset, 0.0)
+    nb_agent = np.where(kept, safe[pair, order], 0)
+    offset = local_axes(offset_world[pair, order])
+    offset[~kept] = 0.0
 
     # Motion rows: each agent's history relative to its own last valid position.
     rel = np.where(valid[..., None], xy - last[:, None, :], 0.0)  # (A, H, 2), world axes
     if config.frame is Frame.CENTRED:  # one row per agent used, shared by all targets
-        used = np.unique(np.concatenate([tgt, nb_agent[kept]]))
+        is_used = np.zeros(a, dtype=bool)
+        is_used[tgt] = True
+        is_used[nb_agent[kept]] = True
+        used = is_used.nonzero()[0]
         remap = np.zeros(a, dtype=np.int64)
         remap[used] = np.arange(len(used))
         motion, motion_valid = rel[used], valid[used]

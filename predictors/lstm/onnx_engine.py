@@ -2,8 +2,9 @@
 
 `export_onnx(model)` turns a SocialLstm (any member count) into an ONNX model,
 in memory: `TensorForward` is the model's `forward_tensors` over the plain
-tensors of an AgentBatch, in its static form (every LSTM step masked by
-step_valid arithmetically, no branch on the data), traced by torch's
+tensors of an AgentBatch, in its static form (no branch on the data; the
+encoder's recurrence is one ONNX `LSTM` operator per member over the rows'
+valid steps, predictors.lstm.stacked, not ten unrolled steps), traced by torch's
 TorchScript-based exporter (torch.onnx.export(dynamo=False); the dynamo
 exporter needs onnxscript) with dynamic motion rows, targets and neighbour
 slots. The members, history frames and path points are fixed by the model.
@@ -25,6 +26,11 @@ Speed (`hybrid-predict bench lstm`, AMD EPYC, 2 cores, the service's batches of
 thread (the session's run alone about 0.57 of torch's forward); TorchScript
 0.82-0.86, torch.compile 0.76-0.79 (after a compile of 5-55 s). Two intra-op
 threads are no faster than one (0.78-0.85 without spinning, about equal with it).
+The fused LSTM operator (722 graph nodes -> 351) made the session's run 0.81-0.88
+of the unrolled export's on the 50- and 100-agent batches (Intel Xeon 2.0 GHz,
+alternating in one process), `predict` 0.65-0.73 of eager torch's against
+0.69-0.80 before: the recurrence's 25 M multiply-adds at 100 agents, not the
+operators' overhead, are most of what is left.
 """
 
 from __future__ import annotations
