@@ -24,16 +24,32 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Final, NamedTuple
+from typing import Final, NamedTuple, Protocol
 
 import numpy as np
 
-from detectors.online import OnlineDetector, OnlineState
+from detectors.online import OnlineDetector
 from replay.arrays import BoolArray, FloatArray, IntArray
 from replay.types import Source
 from service.tracks import rows_of as rows_of  # re-exported: the pipeline's lookups
 
 SWITCH_BACK_FRAMES: Final = 10
+
+
+class Outstanding(Protocol):
+    """What the policy reads of the detector's outstanding predictions (P,)
+    (detectors.online.OnlineState): the agent each belongs to, its statistic
+    (NaN before its first observation), the frame it was made and the
+    observations it has read."""
+
+    @property
+    def owner(self) -> IntArray: ...
+    @property
+    def statistic(self) -> FloatArray: ...
+    @property
+    def made_frame(self) -> IntArray: ...
+    @property
+    def seen(self) -> IntArray: ...
 
 
 class Policy(str, Enum):
@@ -213,7 +229,7 @@ class SwitchingPolicy:
         ids: IntArray,
         full: BoolArray,
         frame: int,
-        detector: OnlineState,
+        detector: Outstanding,
     ) -> tuple[FloatArray, list[Switch]]:
         """Decide the frame for its N agents (ids (N,), full (N,): a full history
         and a route, so an e2e prediction) given the detector's state after the

@@ -18,8 +18,9 @@ TINY_RUNS = tuple(ScenarioConfig(m, 1.0, seed) for m in ("roundabout", "merge") 
 @pytest.fixture(scope="session")
 def service_models_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A models folder (service.models) trained on two minutes of generated
-    roundabout and merge traffic: a real LSTM (a few epochs), a real IRL fit and
-    fitted online detectors and the calibration of its stds, in about 50 s
+    roundabout and merge traffic: a real LSTM (a few epochs), a real IRL fit,
+    online detectors with thresholds fitted on 0.3-minute validation streams
+    and the calibration of its stds, in about 50 s
     on two 2.0 GHz Xeon cores."""
     from dataclasses import replace
 
@@ -29,7 +30,11 @@ def service_models_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     with pytest.MonkeyPatch.context() as patch:
         patch.setitem(dataset.PRESETS, "quick", TINY_RUNS)
         recipe = replace(
-            QUICK, max_train_samples=1500, irl_samples=300, calibration_samples=120
+            QUICK,
+            max_train_samples=1500,
+            irl_samples=300,
+            calibration_samples=120,
+            stream_fit_minutes=0.3,
         ).with_max_epochs(4)
         train_models(root / "models", root / "work", recipe, log=None)
     return root / "models"

@@ -275,8 +275,9 @@ def distribution(values: Sequence[float] | np.ndarray) -> dict[str, float | int 
 
 
 @dataclass
-class _Agent:
-    """One agent's rows in frame order."""
+class AgentRows:
+    """One agent's rows in frame order: frames, source codes (index into
+    SOURCES) and its e2e verdicts."""
 
     frames: np.ndarray
     source: np.ndarray
@@ -299,7 +300,7 @@ class Episode:
 
 
 def episodes_and_switches(
-    agent: _Agent, switch_frames: set[int], horizon: int = HORIZON
+    agent: AgentRows, switch_frames: set[int], horizon: int = HORIZON
 ) -> tuple[list[Episode], list[tuple[int, str]]]:
     """One agent's episodes and its switches to the planner with their verdicts
     ("true", "false", "unjudged"), in frame order (module docstring)."""
@@ -543,7 +544,7 @@ def score_log(
     for start, stop in zip(starts, ends):
         rows = order[start:stop]
         scene_i, agent_id = int(key[start, 0]), int(key[start, 1])
-        agent = _Agent(a["frame"][rows], a["source"][rows], bad_code[rows])
+        agent = AgentRows(a["frame"][rows], a["source"][rows], bad_code[rows])
         episodes, verdicts = episodes_and_switches(
             agent, switch_sets.get((scene_i, agent_id), set())
         )

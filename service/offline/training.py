@@ -69,14 +69,19 @@ if TYPE_CHECKING:
     from predictors.lstm.training import TrainingMetrics
     from predictors.planning.irl import IrlResult
     from replay.sources import TrackSource
+    from replay.stream.scene import ReplayScene
     from replay.synth.scenario import ScenarioConfig
 
 T = TypeVar("T")
 
-# The service's online detectors, per prediction: an agent's alarm is the
-# largest statistic over its ~30 outstanding predictions, which raises more
-# false alarms per agent than the per-sample rate the experiment tables use (5 %).
+# The service's online detectors are first fitted per prediction (their
+# standardisation, and a threshold at this false-alarm rate per good sample);
+# the threshold the service runs is then fitted on validation streams
+# (service.offline.stream_fit: false switches per agent-second), since an
+# agent's alarm is the largest statistic over its ~30 outstanding predictions.
 SERVICE_FALSE_ALARM_TARGET: Final = 0.01
+# The validation streams' seed: a run of each training map that no preset trains on.
+STREAM_FIT_SEED: Final = 50
 CALIBRATION_SAMPLES: Final = 400
 
 
@@ -96,6 +101,9 @@ class TrainingRecipe:
     # validation samples the calibration of the published stds is fitted on
     # (every source predicts them; the planner's solves bound how many)
     calibration_samples: int = CALIBRATION_SAMPLES
+    # minutes of arrivals of each training map's validation stream, on which
+    # the service's detector thresholds are fitted
+    stream_fit_minutes: float = 2.0
 
     def with_max_epochs(self, max_epochs: int | None) -> TrainingRecipe:
         """The recipe with the LSTM schedule cut to `max_epochs` (None: as it is)."""
@@ -303,9 +311,11 @@ def train_models(
     from replay.files import atomic_folder
     from replay.samples import SampleConfig
     from replay.splits import split_train_val
+    from service.offline.stream_fit import FALSE_ALARMS_PER_AGENT_S, fit_stream_thresholds
 
     console = Console.of(log, "models")
-    sources, keep = data.select(generated(work_dir, recipe.preset, console))
+    runs = generated(work_dir, recipe.preset, console)
+    sources, keep = data.select(runs)
     train, val, _ = recipe.capped(*split_train_val(sources, SampleConfig(), keep))
     lstm, metrics = train_social_lstm(train, val, recipe, console)
     irl = fit_planner_cost(recipe.irl_demonstrations(train), console)
@@ -322,6 +332,18 @@ def train_models(
         )
         detector.fit(inputs, switch)
         detectors[statistic.value] = detector
+    per_sample = {name: d.threshold for name, d in detectors.items()}
+    scenes = validation_streams(work_dir, data.maps or tuple(sorted(runs)), recipe, console)
+    console.say(
+        f"fitting the detectors' thresholds on {len(scenes)} validation streams "
+        f"({', '.join(s.name for s in scenes)})"
+    )
+    fitted = fit_stream_thresholds(
+        lstm, PlanningPredictor(None, irl.weights), detectors, scenes, threshold_m
+    )
+    for name, outcome in fitted.items():
+        detectors[name].threshold = outcome.threshold
+        console.say(f"{name}: {outcome.summary()}")
     wanted = recipe.calibration_samples
     held_out = val[:: max(len(val) // wanted, 1)][:wanted]
     console.say(f"fitting the calibration of the published stds on {len(held_out)} samples")
@@ -345,6 +367,12 @@ def train_models(
         "val_samples": len(val),
         "val_ade_m": metrics.best.val_ade_m,
         "switch_threshold_m": threshold_m,
+        "detector_thresholds": {
+            "fitted_on": [s.name for s in scenes],
+            "false_alarms_per_agent_s": FALSE_ALARMS_PER_AGENT_S,
+            "per_sample": per_sample,
+            "streams": {name: o.to_json() for name, o in fitted.items()},
+        },
         "seconds": round(console.elapsed_s(), 1),
     }
     with atomic_folder(models_dir) as tmp:
@@ -359,6 +387,34 @@ def train_models(
     return ServiceModels(
         lstm, PlanningPredictor(None, irl.weights), detectors, manifest, calibration
     )
+
+
+def validation_streams(
+    work_dir: Path, maps: Sequence[str], recipe: TrainingRecipe, console: Console
+) -> list[ReplayScene]:
+    """One generated run of each map (STREAM_FIT_SEED, the recipe's
+    stream_fit_minutes; made on first use beside the preset's runs, so that a
+    change of the generator makes them anew), as `replay` publishes it."""
+    from replay.sources import load_source
+    from replay.stream.scene import scene_from_source
+    from replay.synth.dataset import PRESETS, RunFiles, generate, preset_dir
+    from replay.synth.scenario import ScenarioConfig
+
+    trained = {(c.map_name, c.seed) for c in PRESETS[recipe.preset]}
+    out_dir = preset_dir(work_dir, recipe.preset) / f"stream-fit-{recipe.stream_fit_minutes:g}min"
+    scenes = []
+    for map_name in maps:
+        if (map_name, STREAM_FIT_SEED) in trained:
+            raise ValueError(
+                f"the {recipe.preset} preset trains on {map_name} seed {STREAM_FIT_SEED}"
+            )
+        config = ScenarioConfig(map_name, recipe.stream_fit_minutes, STREAM_FIT_SEED)
+        files = RunFiles.of(out_dir, map_name, STREAM_FIT_SEED)
+        if not files.complete():
+            console.say(f"generating the {map_name} validation stream ({config.minutes:g} min)")
+            generate(config, out_dir)
+        scenes.append(scene_from_source(load_source(files.tracks), f"{map_name}-{STREAM_FIT_SEED}"))
+    return scenes
 
 
 def ensure_models(
