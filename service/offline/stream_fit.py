@@ -108,8 +108,8 @@ class StreamOutcome:
             f"threshold {self.threshold:.4g}: {self.false_alarms_per_agent_s:.2g} false "
             f"switches per agent-s on e2e ({self.false_switches} of {self.switches}"
             + ("" if share is None else f", {share:.0%} of those judged")
-            + f"), {self.switched_episodes} of {self.episodes} bad episodes switched, "
-            f"delay p50 {self.delay_p50_s} s"
+            + f"), {self.switched_episodes} of {self.episodes} bad episodes switched"
+            + ("" if self.delay_p50_s is None else f", delay p50 {self.delay_p50_s:.1f} s")
         )
 
     def to_json(self) -> dict[str, Any]:
@@ -211,7 +211,7 @@ def simulate(
             done = [e.delay_frames for e in eps if e.outcome == "switched"]
             switched_episodes += len(done)
             delays += [d for d in done if d is not None]
-    delay_s = float(np.median(delays)) * FRAME_PERIOD_S if delays else None
+    delay_s = round(float(np.median(delays)) * FRAME_PERIOD_S, 3) if delays else None
     return StreamOutcome(
         threshold,
         on_e2e * FRAME_PERIOD_S,

@@ -335,7 +335,7 @@ def train_models(
     per_sample = {name: d.threshold for name, d in detectors.items()}
     scenes = validation_streams(work_dir, data.maps or tuple(sorted(runs)), recipe, console)
     console.say(
-        f"fitting the detectors' thresholds on {len(scenes)} validation streams "
+        f"fitting the detectors' thresholds on validation streams "
         f"({', '.join(s.name for s in scenes)})"
     )
     fitted = fit_stream_thresholds(
