@@ -104,6 +104,8 @@ def test_the_fit_meets_its_rate_and_a_looser_rate_lowers_the_threshold(
     # what the fit reports is what a simulation at its threshold gives
     again = simulate([frames], detector, loose.threshold)
     assert again.to_json() == loose.to_json()
+    # a rate no stream reaches: the detector's own threshold, not a lower one
+    assert fit_threshold([frames], detector, rate_per_agent_s=1e9).threshold == detector.threshold
     with pytest.raises(ValueError, match="rate must be > 0"):
         fit_threshold([frames], detector, rate_per_agent_s=0.0)
 

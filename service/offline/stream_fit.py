@@ -22,10 +22,10 @@ threshold is chosen on whole validation streams, through the service's code:
    false when the agent's judged e2e predictions of the horizon before it are
    all good.
 3. Fit. The threshold is the lowest at which the false switches per
-   agent-second on e2e are at most the target rate. False switches fall as the
-   threshold rises (up to which predictions happen to be outstanding), so a
-   bisection over candidates (upper quantiles of the recorded statistics)
-   finds it.
+   agent-second on e2e are at most the target rate, and not below the
+   detector's per-sample one. False switches fall as the threshold rises (up
+   to which predictions happen to be outstanding), so a bisection over
+   candidates (upper quantiles of the recorded statistics) finds it.
 
 `fit_stream_thresholds` returns each detector's threshold with what the
 simulation measured there (switches, false share, delay p50), written to the
@@ -257,7 +257,9 @@ def fit_threshold(
     threshold whose false switches per agent-second on e2e are at most the
     rate. The candidates are upper quantiles of every recorded statistic, four
     per halving of the share above them (scale-free: the statistics differ in
-    scale), up to the largest (nothing fires above it)."""
+    scale), up to the largest (nothing fires above it), and none below the
+    detector's own (per-sample) threshold: a stream with too few false alarms
+    to count never pulls the threshold down to where half the alarms fire."""
     if not rate_per_agent_s > 0:
         raise ValueError(f"fit_threshold: the rate must be > 0, got {rate_per_agent_s}")
     values = np.concatenate([rec.outstanding.statistic for s in streams for rec in s])
@@ -266,6 +268,10 @@ def fit_threshold(
         raise ValueError("fit_threshold: the streams hold no outstanding prediction")
     above = 0.5 ** (np.arange(1, 4 * np.log2(values.size) + 1) / 4)
     candidates = np.unique(np.r_[np.quantile(values, 1.0 - above), values.max()])
+    if np.isfinite(detector.threshold):
+        candidates = np.unique(
+            np.r_[detector.threshold, candidates[candidates > detector.threshold]]
+        )
     lo, hi = -1, len(candidates) - 1  # the rate is met at hi (assumed: nothing fires)
     best = simulate(streams, detector, float(candidates[hi]), switch_back_frames)
     while hi - lo > 1:
