@@ -45,7 +45,7 @@ from predictors.prediction import ade_m
 from replay.arrays import BoolArray, FloatArray, IntArray
 from replay.stream.scene import ReplayScene
 from replay.types import FRAME_PERIOD_S, Source
-from service.offline.evaluate import AgentRows, episodes_and_switches
+from service.offline.evaluate import SOURCES, AgentRows, episodes_and_switches
 from service.pipeline import Pipeline, PipelineConfig
 from service.policy import SWITCH_BACK_FRAMES, Policy, SwitchingConfig, SwitchingPolicy
 
@@ -55,12 +55,13 @@ if TYPE_CHECKING:
 
 # One false switch per agent every 5 minutes on e2e (module docstring, step 3).
 FALSE_ALARMS_PER_AGENT_S: Final = 1.0 / 300.0
-_E2E_CODE, _PLAN_CODE = 0, 1  # evaluate's SOURCES order: e2e, plan, cv
+_SOURCE_CODE: Final = {s: SOURCES.index(s.value) for s in Source}  # evaluate's codes
 
 
 @dataclass(frozen=True, eq=False)
-class Outstanding:
-    """One frame's outstanding predictions, as SwitchingPolicy.update reads them."""
+class RecordedOutstanding:
+    """One frame's outstanding predictions, copied: what SwitchingPolicy.update
+    reads of the detector's state (service.policy.Outstanding)."""
 
     owner: IntArray
     statistic: FloatArray
@@ -77,7 +78,7 @@ class RecordedFrame:
     frame: int
     ids: IntArray
     full: BoolArray
-    outstanding: Outstanding
+    outstanding: RecordedOutstanding
     bad: IntArray
     gone: tuple[int, ...]
 
@@ -146,7 +147,7 @@ def record_stream(pipeline: Pipeline, scene: ReplayScene, bad_ade_m: float) -> l
                 result.frame,
                 ids,
                 np.array([s is Source.E2E for s in result.sources], dtype=bool),
-                Outstanding(
+                RecordedOutstanding(
                     det.owner.copy(), det.statistic.copy(), det.made_frame.copy(), det.seen.copy()
                 ),
                 _verdicts(scene, index, ids, result.e2e_mean_xy_m, bad_ade_m),
@@ -191,11 +192,10 @@ def simulate(
         rows: dict[int, _Rows] = {}
         for rec in frames:
             _, made = policy.update(state, rec.ids, rec.full, rec.frame, rec.outstanding)
-            at = state.rows(rec.ids)
-            codes = np.where(state.source[at] == 2, _PLAN_CODE, np.where(rec.full, _E2E_CODE, 2))
-            on_e2e += int((codes == _E2E_CODE).sum())
-            for i, agent in enumerate(rec.ids.tolist()):
-                rows.setdefault(agent, _Rows()).add(rec.frame, int(codes[i]), int(rec.bad[i]))
+            codes = [_SOURCE_CODE[s] for s in state.sources(rec.ids)]
+            on_e2e += codes.count(_SOURCE_CODE[Source.E2E])
+            for agent, code, bad in zip(rec.ids.tolist(), codes, rec.bad.tolist()):
+                rows.setdefault(agent, _Rows()).add(rec.frame, code, bad)
             for sw in made:
                 if sw.to_source is Source.PLAN:
                     rows[sw.agent_id].switch_frames.add(sw.frame)
