@@ -210,7 +210,8 @@ class Observation:
     """A frame observed: slots (N,) of its agents in the scene's tracks, the
     route each follows (None: none) with its probability (N,) and the agent's
     arc length on it where the route belief projected it (N,) (NaN: not), the
-    stage clock and the counters so far."""
+    stage clock, the counters so far and the agents forgotten as it was
+    observed (dropped, or an id reused: sorted)."""
 
     slots: IntArray
     clock: _Stages
@@ -218,6 +219,7 @@ class Observation:
     routes: tuple[str | None, ...]
     route_p: FloatArray
     route_s_m: FloatArray
+    forgotten: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -251,6 +253,7 @@ class FrameResult:
     plan_waits_frames: tuple[int, ...] = ()  # per agent whose first plan is published now
     routes: tuple[str | None, ...] = ()  # the route each agent's predictions follow
     route_p: FloatArray = field(default_factory=lambda: np.zeros(0))  # its probability (N,)
+    forgotten: tuple[int, ...] = ()  # agents forgotten before this frame's decisions
 
     def pred_frame(
         self, t_recv_ns: int = 0, t_pub_ns: int = 0, stages_ms: dict[str, float] | None = None
@@ -412,7 +415,8 @@ class Pipeline:
         observed = xy[np.maximum(row_of, 0)] if len(det) else np.zeros((0, 2))
         scene.detector = self.detector.update(det, observed, obs.frame, present)
         clock.lap("detector")
-        return Observation(update.slots, clock, counters, routes, route_p, route_s_m)
+        forgotten = tuple(sorted(gone))
+        return Observation(update.slots, clock, counters, routes, route_p, route_s_m, forgotten)
 
     def _routes(
         self,
@@ -526,6 +530,7 @@ class Pipeline:
             plan_waits_frames=tuple(waits),
             routes=observation.routes,
             route_p=observation.route_p,
+            forgotten=observation.forgotten,
         )
 
     def _lstm(

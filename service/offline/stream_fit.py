@@ -34,6 +34,7 @@ models' manifest.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Final
@@ -71,16 +72,17 @@ class RecordedOutstanding:
 
 @dataclass(frozen=True, eq=False)
 class RecordedFrame:
-    """One frame of a stream: its agents (N,), which have an e2e prediction
-    (N,), the detector's outstanding predictions, each agent's e2e verdict (N,)
-    (1 bad, 0 good, -1 not judged) and the agents forgotten after it."""
+    """One frame of a stream: the agents the pipeline forgot as it observed the
+    frame (dropped, or an id reused), its agents (N,), which have an e2e
+    prediction (N,), the detector's outstanding predictions and each agent's
+    e2e verdict (N,) (1 bad, 0 good, -1 not judged)."""
 
     frame: int
+    forgotten: tuple[int, ...]
     ids: IntArray
     full: BoolArray
     outstanding: RecordedOutstanding
     bad: IntArray
-    gone: tuple[int, ...]
 
 
 @dataclass(frozen=True)
@@ -135,26 +137,22 @@ def record_stream(pipeline: Pipeline, scene: ReplayScene, bad_ade_m: float) -> l
     pipeline.restart(scene.name)
     pipeline.set_map(scene.name, scene.road_map)
     frames: list[RecordedFrame] = []
-    known: set[int] = set()
     for index in range(len(scene)):
         result = pipeline.process(scene.obs(0, index))
-        state = pipeline.scenes[scene.name]
-        det = state.detector
+        det = pipeline.scenes[scene.name].detector
         ids = np.asarray(result.ids, dtype=np.int64)
-        now = set(state.switching.ids.tolist())
         frames.append(
             RecordedFrame(
                 result.frame,
+                result.forgotten,
                 ids,
                 np.array([s is Source.E2E for s in result.sources], dtype=bool),
                 RecordedOutstanding(
                     det.owner.copy(), det.statistic.copy(), det.made_frame.copy(), det.seen.copy()
                 ),
                 _verdicts(scene, index, ids, result.e2e_mean_xy_m, bad_ade_m),
-                tuple(sorted(known - now)),
             )
         )
-        known = now
     pipeline.drop(scene.name)
     return frames
 
@@ -191,6 +189,8 @@ def simulate(
         state = policy.init()
         rows: dict[int, _Rows] = {}
         for rec in frames:
+            if rec.forgotten:  # as the pipeline does, before the frame's decisions
+                policy.forget(state, set(rec.forgotten))
             _, made = policy.update(state, rec.ids, rec.full, rec.frame, rec.outstanding)
             codes = [_SOURCE_CODE[s] for s in state.sources(rec.ids)]
             on_e2e += codes.count(_SOURCE_CODE[Source.E2E])
@@ -200,8 +200,6 @@ def simulate(
                 if sw.to_source is Source.PLAN:
                     rows[sw.agent_id].switch_frames.add(sw.frame)
                     switched.append((k, sw.agent_id, sw.frame))
-            if rec.gone:
-                policy.forget(state, set(rec.gone))
         for agent_rows in rows.values():
             eps, verdicts = episodes_and_switches(agent_rows.arrays(), agent_rows.switch_frames)
             switches += len(verdicts)
@@ -242,8 +240,8 @@ class _Rows:
 
 
 def _with_threshold(detector: OnlineDetector, threshold: float) -> OnlineDetector:
-    trial = OnlineDetector(detector.config)
-    trial.sum_mean, trial.sum_std, trial.threshold = detector.sum_mean, detector.sum_std, threshold
+    trial = copy.copy(detector)
+    trial.threshold = threshold
     return trial
 
 
