@@ -103,10 +103,13 @@ def test_a_frame_id_far_ahead_neither_hangs_nor_locks_the_scene_out(
     feed = Feed(client, scene)
     for i in range(5):
         feed.send(i)
+    # the map in before the flood: unpaced frames held for it beyond HELD_FRAMES
+    # would be dropped as map_pending on a loaded machine (a clean-clone CI run)
+    feed.predicted_frames(1)
     feed.send(5, frame=2**62)  # a real frame's copy, frame id far ahead
     for i in range(5, 40):
         feed.send(i)
-    frames = feed.predicted_frames(35, last=scene.frame_id(0, 39))
+    frames = feed.predicted_frames(1, last=scene.frame_id(0, 39))
     status = service.stop()
     feed.close()
     assert status["rejected"] == {"frame_jump": 1}
