@@ -327,12 +327,19 @@ class Pipeline:
             if old.route_index is not None:
                 state.belief = RouteBelief(old.route_index)
 
+    def _scene(self, name: str) -> SceneState:
+        """The scene's state, a new one for a scene not seen yet."""
+        scene = self.scenes.get(name)
+        if scene is None:
+            scene = self.scenes[name] = SceneState(name)
+        return scene
+
     def drop(self, scene: str) -> None:
         """Forget a scene (its stream has closed)."""
         self.scenes.pop(scene, None)
 
     def set_map(self, scene: str, road_map: RoadMap) -> None:
-        state = self.scenes.setdefault(scene, SceneState(scene))
+        state = self._scene(scene)
         state.road_map = road_map
         state.paths = road_map.reference_paths()
         state.bank = PathBank(list(state.paths.values())) if state.paths else None
@@ -374,7 +381,7 @@ class Pipeline:
         also those that are skipped under overload)."""
         clock = _Stages()
         counters: Counter[str] = Counter()
-        scene = self.scenes.setdefault(obs.scene, SceneState(obs.scene))
+        scene = self._scene(obs.scene)
         ids = np.asarray(obs.ids, dtype=np.int64)
         xy = obs.xy_m.astype(np.float64)
         routes, route_p, route_s_m = self._routes(scene, obs, ids, xy, counters)

@@ -96,18 +96,26 @@ def test_a_frame_far_ahead_costs_a_bounded_update() -> None:
 
 
 def test_each_track_is_the_filter_of_its_own_observations() -> None:
-    """Agents coming, missing frames, leaving and frame gaps, in shuffled order:
-    every agent's history and Kalman state are those of its own observations
-    alone (one CvKalman per agent), and the slots are the kept tracks in their
-    order, then the new ones in the frame's order."""
+    """Agents coming, missing frames, leaving and frame gaps, in shuffled order,
+    and runs of the usual frame (the next one, the store's agents in its
+    order): every agent's history and Kalman state are those of its own
+    observations alone (one CvKalman per agent), and the slots are the kept
+    tracks in their order, then the new ones in the frame's order."""
     rng = np.random.default_rng(3)
     store, tracks = TrackStore(TrackConfig(drop_after_frames=4)), SceneTracks()
     kalman = store.kalman
     own: dict[int, tuple] = {}  # id -> (state, last frame)
+    observed: dict[int, dict[int, float]] = {}  # id -> frame -> x, since its track began
     frame = 0
-    for _ in range(60):
-        frame += int(rng.choice([1, 1, 1, 2, 3]))
-        ids = [int(a) for a in rng.permutation(12)[: rng.integers(4, 10)]]
+    usual = 0
+    for _ in range(120):
+        if len(tracks) and rng.random() < 0.5:
+            frame += 1
+            ids = tracks.ids.tolist()
+            usual += 1
+        else:
+            frame += int(rng.choice([1, 1, 1, 2, 3]))
+            ids = [int(a) for a in rng.permutation(12)[: rng.integers(4, 10)]]
         agents = {a: (a * 10.0 + 0.3 * frame, float(a), CAR, f"r{a}") for a in ids}
         before = tracks.ids.tolist()
         tracks, update = _update(store, tracks, frame, agents)
@@ -120,11 +128,20 @@ def test_each_track_is_the_filter_of_its_own_observations() -> None:
             z = np.array([[x, y]])
             if a not in own or update.new[ids.index(a)]:
                 state = kalman.init(z)
+                observed[a] = {}
             else:
                 state, last = own[a]
                 state = kalman.correct(kalman.advance(state, frame - last), z)
             own[a] = (state, frame)
+            observed[a][frame] = x
             k = _row(tracks, a)
             np.testing.assert_allclose(tracks.kalman.mean[k], state.mean[0], atol=1e-9)
             np.testing.assert_allclose(tracks.kalman.cov[k], state.cov[0], atol=1e-9)
-            assert tracks.routes[k] == f"r{a}" and tracks.history_xy_m[k, -1, 0] == x
+            assert tracks.routes[k] == f"r{a}" and tracks.last_seen[k] == frame
+            at = frame - HISTORY_FRAMES + 1 + np.arange(HISTORY_FRAMES)
+            valid = [int(f) in observed[a] for f in at]
+            assert tracks.history_valid[k].tolist() == valid
+            np.testing.assert_array_equal(
+                tracks.history_xy_m[k, valid, 0], [observed[a][int(f)] for f in at[valid]]
+            )
+    assert usual > 40  # the usual frames were among them
