@@ -68,7 +68,7 @@ from service.decision_log import DecisionLog, frame_record
 from service.models import ServiceModels
 from service.pipeline import FrameResult, Pipeline, PipelineConfig
 from service.planner_worker import ProcessPlanner
-from service.policy import Policy, SwitchingConfig
+from service.policy import SWITCH_BACK_FRAMES, Policy, SwitchingConfig
 from service.stats import LATENCY_WINDOW, LatencyWindow
 from service.streams import (
     MAX_FRAME_JUMP,
@@ -105,7 +105,7 @@ class ServeConfig:
     scenes: str = "*"
     detector: Statistic = Statistic.CUSUM
     policy: Policy = Policy.HYBRID
-    switch_back_frames: int = 10
+    switch_back_frames: int = SWITCH_BACK_FRAMES
     plan_agents: int = 0  # hold this many agents on the planner (latency experiments)
     torch_threads: int = 1  # the model's tensors are small; more threads contend with Zenoh's
     # the published stds rescaled online per source and horizon step (adaptive

@@ -6,6 +6,14 @@ to the planner (`Source.PLAN`) when the online detector's alarm over its
 outstanding e2e predictions crosses the threshold. It switches back once the
 e2e predictions made *after* the switch have stayed under the threshold for
 `switch_back_frames` consecutive frames (the LSTM has regained likelihood).
+By default that is the horizon, 30 frames: the first prediction made after
+the switch has been observed to its last step without an alarm. A shorter
+wait returns agents before the detector could have fired on the new
+predictions (it fires a median 2 s after a failing prediction is made), so a
+failing LSTM keeps taking the agent back: on a new map (models trained on
+the roundabout, replaying the merge) 10 frames made 93 switches and a hybrid
+ADE of 0.702 m, 30 frames 45 switches and 0.653 m (README, Live hybrid under
+shift).
 Predictions made before the switch keep failing until they leave the horizon,
 so they cannot hold an agent on the planner; likewise, back on e2e, only the
 predictions made since the switch back can send it to the planner again.
@@ -30,10 +38,10 @@ import numpy as np
 
 from detectors.online import OnlineDetector
 from replay.arrays import BoolArray, FloatArray, IntArray
-from replay.types import Source
+from replay.types import FUTURE_FRAMES, Source
 from service.tracks import rows_of as rows_of  # re-exported: the pipeline's lookups
 
-SWITCH_BACK_FRAMES: Final = 10
+SWITCH_BACK_FRAMES: Final = FUTURE_FRAMES  # module docstring
 
 
 class Outstanding(Protocol):
