@@ -14,6 +14,7 @@ against sets and means computed here.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import shutil
@@ -36,7 +37,7 @@ from service.cli import main
 from service.decision_log import DecisionLog, frame_record, read_decision_log
 from service.models import ServiceModels, load_models
 from service.offline.comparison import bootstrap_means, evaluate, format_table, percentile_interval
-from service.offline.evaluate import EvaluationError, evaluate_log, load_track_scene
+from service.offline.evaluate import EvaluationError, evaluate_log, load_track_scene, score_log
 from service.pipeline import FrameResult, Pipeline, PipelineConfig
 from service.policy import Policy, SwitchingConfig
 
@@ -582,10 +583,18 @@ def test_json_schema_baseline_and_a_reproducible_bootstrap(
         low, high = diff["ci95_m"]
         assert low < high
     (ratio,) = comparison["ade_ratio"]
-    assert set(ratio) == {"log", "against", "lowest", "ratio", "ci95"}
+    assert set(ratio) == {"log", "against", "lowest", "ratio", "ci95", "oracle_ratio"}
     assert ratio["log"] == logs[0] and ratio["against"] == [logs[1], logs[2]]
     assert ratio["ratio"] == pytest.approx(ade["hybrid"] / min(ade["e2e"], ade["plan"]))
     assert ratio["ci95"][0] < ratio["ci95"][1]
+    # The oracle: the better of e2e and plan only at each common agent-frame.
+    scored = [score_log(Path(log), _tracks(world))[1] for log in logs]
+    common = functools.reduce(np.intersect1d, [s.key for s in scored])
+    assert len(common) == n
+    e2e_ade, plan_ade = (s.ade[np.searchsorted(s.key, common)] for s in scored[1:])
+    oracle = np.minimum(e2e_ade, plan_ade).mean() / min(e2e_ade.mean(), plan_ade.mean())
+    assert ratio["oracle_ratio"] == pytest.approx(oracle)
+    assert ratio["oracle_ratio"] < 1.0  # neither policy is better at every agent-frame
 
     # Seeded: the same seed gives the same intervals, another seed others.
     assert report("--baseline", logs[1], "--bootstrap", "300", "--seed", "3") == first

@@ -16,6 +16,7 @@ import pytest
 from service.cli import main
 from service.offline.demo import STREAMS as DEMO_STREAMS
 from service.offline.demo import DemoConfig, format_demo, run_demo
+from service.offline.first_use import ensure_models
 from service.offline.live import LiveRun, LiveStream, run_live
 from service.offline.shift import (
     ShiftConfig,
@@ -25,7 +26,7 @@ from service.offline.shift import (
     run_shift,
     scenes_dir,
 )
-from service.offline.training import TrainingData, ensure_models, made_from
+from service.offline.training import TrainingData, made_from
 from service.policy import Policy
 
 FRAMES = 160  # the scenario cut to its first 16 s: short replays, a light load

@@ -285,7 +285,7 @@ def run_latency(config: LatencyConfig, log: TextIO | None = sys.stderr) -> dict[
     say = console.say
 
     if not config.models_dir.exists():
-        from service.offline.training import ensure_models
+        from service.offline.first_use import ensure_models
 
         ensure_models(config.models_dir, config.work_dir, log=log)
     lead, measured = config.lead_in_frames, config.measured_frames

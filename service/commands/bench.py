@@ -294,7 +294,7 @@ def run_pipeline(args: argparse.Namespace) -> int:
 
     from service.bench.pipeline import bench_pipeline
     from service.models import DEFAULT_MODELS_DIR
-    from service.offline.training import ensure_models
+    from service.offline.first_use import ensure_models
 
     if args.agents < 1 or args.frames < 1 or not args.pause_ms >= 0:
         raise UserError("--agents and --frames must be >= 1, --pause-ms >= 0")

@@ -132,7 +132,7 @@ def serve_config(args: argparse.Namespace):  # noqa: ANN201 (ServeConfig, import
 
 def run(args: argparse.Namespace) -> int:
     from service.daemon import Service
-    from service.offline.training import ensure_models
+    from service.offline.first_use import ensure_models
 
     config = serve_config(args)
     for path in (args.rerun_save, args.decision_log):

@@ -29,7 +29,10 @@ agents treats the agents as the independent units. Every row and difference is
 computed on the same resamples, from `seed`, so a report is reproducible. Also
 the ratio of a hybrid row's ADE to the lower of the e2e and plan rows' ADE
 (those present; the policy is the log header's), with its interval from the
-same resamples. Fewer than 2 agents: no interval.
+same resamples, and beside it `oracle_ratio`: the mean over the agent-frames of
+the lower of the e2e and plan rows' ADE, over the same minimum (both rows
+present; None otherwise). A hybrid that publishes, per agent-frame, one of the
+two predictions cannot go below it. Fewer than 2 agents: no interval.
 """
 
 from __future__ import annotations
@@ -265,6 +268,9 @@ def _comparison(
             continue
         best = min(singles, key=lambda i: float(ade[i].mean()))
         lowest = float(ade[best].mean())
+        # the better of the single policies at every agent-frame: a bound on any
+        # hybrid that publishes one of the two predictions (needs both rows)
+        oracle = float(ade[singles].min(axis=0).mean()) if len(singles) == 2 else None
         interval = None
         if replicates is not None:
             ratio = replicates[:, h] / replicates[:, singles].min(axis=1)
@@ -276,6 +282,7 @@ def _comparison(
                 "lowest": rows[best]["log"],
                 "ratio": float(ade[h].mean()) / lowest if lowest > 0 else None,
                 "ci95": interval,
+                "oracle_ratio": oracle / lowest if oracle is not None and lowest > 0 else None,
             }
         )
     return {
@@ -371,6 +378,11 @@ def format_table(report: dict[str, Any]) -> str:
             f"ADE {Path(ratio['log']).name} / min({against}) = "
             f"{_f(ratio['ratio'], 3)}{interval} (lowest: {Path(ratio['lowest']).name})"
         )
+        if ratio["oracle_ratio"] is not None:
+            lines.append(
+                f"  the better of {against} at every agent-frame / min({against}) = "
+                f"{_f(ratio['oracle_ratio'], 3)}: the least a hybrid publishing one of them reaches"
+            )
     lines.append("")
     for name, log in zip(names, report["logs"]):
         af = log["agent_frames"]

@@ -178,7 +178,8 @@ def training_runs(stream: Stream, config: ShiftConfig, console: Console) -> set[
     """Make the stream's models exist (trained on first use); the (map, seed)
     runs of the generated data they were trained on."""
     from replay.synth.dataset import PRESETS
-    from service.offline.training import ensure_models, made_from
+    from service.offline.first_use import ensure_models
+    from service.offline.training import made_from
 
     models = ensure_models(stream.models_dir, config.work_dir, log=console, data=stream.data)
     preset = str(models.manifest.get("recipe", {}).get("preset", "quick"))
@@ -245,6 +246,7 @@ def score(stream: Stream, logs: dict[Policy, Path], bootstrap: int, seed: int) -
         "agents": report["common"]["agents"],
         "hybrid_over_min": over_min,
         "hybrid_over_min_ci95": ratio.get("ci95"),
+        "oracle_over_min": ratio.get("oracle_ratio"),
         "hybrid_over_e2e": over_e2e,
         "switch_delay_p50_s": delay_s,
         "switches": hybrid["switches"],
@@ -396,9 +398,9 @@ def format_table(result: dict[str, Any]) -> str:
     """One line per stream, each against the issue's targets, then the pooled switches."""
     head = (
         "| stream | hybrid ADE m | e2e ADE m | plan ADE m | agent-frames | hybrid / min(e2e, plan) "
-        "| hybrid / e2e | ADE target | switch delay p50 s | false switches |"
+        "| oracle / min | hybrid / e2e | ADE target | switch delay p50 s | false switches |"
     )
-    lines = [head, "| " + " | ".join(["---"] * 10) + " |"]
+    lines = [head, "| " + " | ".join(["---"] * 11) + " |"]
     for row in result["rows"]:
         ade, targets = row["ade_m"], row["targets"]
         ci = row["hybrid_over_min_ci95"]
@@ -408,7 +410,7 @@ def format_table(result: dict[str, Any]) -> str:
         share = row["false_switch_share"]
         lines.append(
             f"| {row['stream']} | {_f(ade['hybrid'])} | {_f(ade['e2e'])} | {_f(ade['plan'])} "
-            f"| {row['agent_frames']} | {over_min} | {over_e2e} "
+            f"| {row['agent_frames']} | {over_min} | {_f(row['oracle_over_min'])} | {over_e2e} "
             f"| {targets['ade']['what']}: {_verdict(targets['ade'])} "
             f"| {_f(row['switch_delay_p50_s'], 1)} ({_verdict(targets['switch_delay_p50'])}) "
             f"| {_share(share)} of {row['switches']['true'] + row['switches']['false']} "
@@ -417,7 +419,7 @@ def format_table(result: dict[str, Any]) -> str:
     pool = result["all"]
     sw = pool["switches"]
     lines.append(
-        f"| all (pooled hybrid logs) | | | | | | | "
+        f"| all (pooled hybrid logs) | | | | | | | | "
         f"| {_f(pool['switch_delay_p50_s'], 1)} ({_verdict(pool['targets']['switch_delay_p50'])}) "
         f"| {_share(pool['false_switch_share'])} of {sw['true'] + sw['false']} "
         f"({_verdict(pool['targets']['false_switch_share'])}) |"
@@ -428,7 +430,9 @@ def format_table(result: dict[str, Any]) -> str:
         f"distribution hybrid <= {IN_DISTRIBUTION_RATIO_TARGET:g} x e2e; switch delay p50 <= "
         f"{DELAY_P50_TARGET_S:g} s at <= {100 * FALSE_SHARE_TARGET:.0f} % false switches (of the "
         "judged ones). ADE over the agent-frames all three runs of a stream evaluated; "
-        "[95 % bootstrap interval over agents]; switches over the hybrid run's own frames."
+        "[95 % bootstrap interval over agents]; oracle: the better of e2e and plan only at "
+        "every agent-frame (no hybrid that publishes one of them goes below it); switches "
+        "over the hybrid run's own frames."
     )
     return "\n".join(lines)
 

@@ -59,9 +59,7 @@ from service.console import Console
 from service.models import (
     CALIBRATION_FILE,
     MANIFEST_VERSION,
-    LstmEngine,
     ServiceModels,
-    load_models,
 )
 
 if TYPE_CHECKING:
@@ -415,29 +413,3 @@ def validation_streams(
             generate(config, out_dir)
         scenes.append(scene_from_source(load_source(files.tracks), f"{map_name}-{STREAM_FIT_SEED}"))
     return scenes
-
-
-def ensure_models(
-    models_dir: Path,
-    work_dir: Path,
-    recipe: TrainingRecipe = QUICK,
-    log: Console | TextIO | None = sys.stderr,
-    lstm: LstmEngine | str = LstmEngine.TORCH,
-    data: TrainingData | None = None,
-) -> ServiceModels:
-    """Load the folder's models, training them first when the folder is absent
-    (on `data`, by default every map), the LSTM behind the `lstm` engine (serve
-    asks for its --lstm-engine). A folder that exists but is broken is an error,
-    never silently replaced; so is one made from other data than a `data` given."""
-    if not models_dir.exists():
-        console = Console.of(log, "models")
-        console.say(f"{models_dir} does not exist; training the models on {data or TrainingData()}")
-        models = train_models(models_dir, work_dir, recipe, console, data or TrainingData())
-        return models.with_lstm_engine(lstm)
-    models = load_models(models_dir, lstm)
-    if data is not None and made_from(models.manifest) != data:
-        raise ValueError(
-            f"{models_dir} holds models trained on {made_from(models.manifest)}, "
-            f"not on {data}; give another folder or remove it"
-        )
-    return models
