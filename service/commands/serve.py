@@ -28,9 +28,11 @@ decision log, exit 0; exit 3 when a sink failed (a full or read-only disk: the
 predictions went on, the incomplete file is left as NAME.part), exit 2 for a
 bad argument.
 
-Models: --models DIR (default runs/service-models). When DIR does not exist the
-default models are trained on generated data first (two to three minutes on
-two cores, once); later starts load them in seconds. The LSTM runs on ONNX
+Models: --models DIR (default runs/service-models). When DIR does not exist it
+gets a copy of the default models shipped with the package (trained on the
+generated data by the default recipe), or where other models are asked for
+they are trained first (four to six minutes on two cores, once); later starts
+load them in seconds. The LSTM runs on ONNX
 Runtime, exported from its weights at start (--lstm-engine torch: on torch).
 
 --config FILE is a JSON object of settings (keys: prefix, instance, scenes,
