@@ -23,6 +23,8 @@ from service.offline.training import QUICK, TrainingData
 def test_the_shipped_models_are_what_the_default_training_makes() -> None:
     why = mismatch(SHIPPED_MODELS_DIR)
     assert why is None, f"{why}: refresh them with `{REFRESH_COMMAND}`"
+    shipped = json.loads((SHIPPED_MODELS_DIR / SHIPPED_FILE).read_text())
+    assert shipped["command"] == REFRESH_COMMAND
     models = load_models(SHIPPED_MODELS_DIR)
     assert set(models.detectors) == {"bayes_inc", "cusum"}
     fitted = models.manifest["detector_thresholds"]["streams"]
