@@ -11,7 +11,11 @@ dt = FRAME_PERIOD_S):
     z_k = H x_k + v,      H = [I, 0], v ~ N(0, position_std^2 I).
 
 Initialisation at the first observation z_0: x = [z_0, 0, 0], P = diag(
-position_std^2, position_std^2, initial_speed_std^2, initial_speed_std^2).
+position_std^2, position_std^2, initial_speed_std^2, initial_speed_std^2);
+where the observation also carries a velocity v_0 (the service's obs messages
+do: INTERACTION's vx, vy), x = [z_0, v_0] with observed_speed_std^2 for the
+velocity in P, so that an agent's first prediction is not one of standing
+still.
 The update is the standard form P' = (I - K H) P with the optimal gain K, the
 same covariance as filterpy's Joseph form to rounding (the tests compare them),
 in a third of the products.
@@ -54,16 +58,19 @@ class KalmanConfig:
 
     position_std_m: measurement noise (the 0.1 m jitter of experiment III);
     accel_std_mps2: process noise, the std of the unmodelled acceleration;
-    initial_speed_std_mps: prior std of each velocity component at init.
+    initial_speed_std_mps: prior std of each velocity component at init;
+    observed_speed_std_mps: its std at an init from an observed velocity.
     """
 
     frame_period_s: float = FRAME_PERIOD_S
     position_std_m: float = 0.1
     accel_std_mps2: float = 1.5
     initial_speed_std_mps: float = 15.0
+    observed_speed_std_mps: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("frame_period_s", "position_std_m", "accel_std_mps2", "initial_speed_std_mps"):
+        names = ("frame_period_s", "position_std_m", "accel_std_mps2")
+        for name in (*names, "initial_speed_std_mps", "observed_speed_std_mps"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"KalmanConfig.{name} must be > 0, got {getattr(self, name)}")
 
@@ -187,13 +194,22 @@ class CvKalman:
 
     # ---- explicit-state online form ---------------------------------------------
 
-    def init(self, observation_xy_m: FloatArray) -> KalmanState:
-        """The state after a first (N, 2) observation: at rest, uncertain velocity."""
+    def init(
+        self, observation_xy_m: FloatArray, velocity_mps: FloatArray | None = None
+    ) -> KalmanState:
+        """The state after a first (N, 2) observation: at rest with an uncertain
+        velocity, or at the observed (N, 2) velocity where it is finite."""
         z = np.asarray(observation_xy_m, dtype=np.float64).reshape(-1, 2)
         mean = np.zeros((len(z), 4))
         mean[:, :2] = z
         cov = np.empty((len(z), 4, 4))
         cov[:] = self._p0
+        if velocity_mps is not None:
+            v = np.asarray(velocity_mps, dtype=np.float64).reshape(-1, 2)
+            known = np.isfinite(v).all(axis=1)
+            mean[known, 2:] = v[known]
+            var = self.config.observed_speed_std_mps**2
+            cov[known, 2, 2] = cov[known, 3, 3] = var
         return KalmanState(mean, cov)
 
     def advance(self, state: KalmanState, steps: int = 1) -> KalmanState:

@@ -395,6 +395,7 @@ class Pipeline:
             routes,
             obs.length_m.astype(np.float64),
             obs.width_m.astype(np.float64),
+            obs.velocity_mps.astype(np.float64),
         )
         counters["agents_reused"] += len(update.reused)
         gone = set(update.dropped) | set(update.reused)

@@ -89,9 +89,12 @@ class TrackStore:
         routes: tuple[str | None, ...],
         length_m: FloatArray,
         width_m: FloatArray,
+        velocity_mps: FloatArray | None = None,
     ) -> tuple[SceneTracks, TrackUpdate]:
         """The store after `frame` (which must be later than the last one).
-        Slots: the kept tracks in their order, then the new ones in the frame's."""
+        Slots: the kept tracks in their order, then the new ones in the frame's.
+        velocity_mps (N, 2): the observed velocities, which start the new
+        agents' filters (predictors.kalman.CvKalman.init; None: at rest)."""
         if frame <= tracks.frame:
             raise ValueError(f"frame {frame} is not after the last frame {tracks.frame}")
         cfg = self.config
@@ -162,7 +165,8 @@ class TrackStore:
                 xy[seen],
             )
         if n_new:
-            fresh = self.kalman.init(xy[new_rows])
+            v = None if velocity_mps is None else np.asarray(velocity_mps)[new_rows]
+            fresh = self.kalman.init(xy[new_rows], v)
             mean = np.concatenate([mean, fresh.mean]) if n_keep else fresh.mean
             cov = np.concatenate([cov, fresh.cov]) if n_keep else fresh.cov
         elif not n_keep:

@@ -145,3 +145,31 @@ def test_each_track_is_the_filter_of_its_own_observations() -> None:
                 tracks.history_xy_m[k, valid, 0], [observed[a][int(f)] for f in at[valid]]
             )
     assert usual > 40  # the usual frames were among them
+
+
+def test_a_new_agent_starts_at_its_observed_velocity() -> None:
+    store, tracks = TrackStore(), SceneTracks()
+    ids = np.array([1, 2], dtype=np.int64)
+    xy = np.array([[0.0, 0.0], [5.0, 5.0]])
+    sizes = np.full(2, 4.0)
+    velocity = np.array([[10.0, -2.0], [np.nan, np.nan]])  # the second: none observed
+    tracks, _ = store.update(tracks, 0, ids, (CAR, CAR), xy, (None, None), sizes, sizes, velocity)
+    config = store.kalman.config
+    np.testing.assert_array_equal(tracks.kalman.mean[_row(tracks, 1)], [0.0, 0.0, 10.0, -2.0])
+    np.testing.assert_array_equal(tracks.kalman.mean[_row(tracks, 2)], [5.0, 5.0, 0.0, 0.0])
+    velocity_var = np.diagonal(tracks.kalman.cov, axis1=1, axis2=2)[:, 2:]
+    assert velocity_var[_row(tracks, 1)].tolist() == [config.observed_speed_std_mps**2] * 2
+    assert velocity_var[_row(tracks, 2)].tolist() == [config.initial_speed_std_mps**2] * 2
+    # The first prediction drives on at the observed velocity; without one it stands.
+    mean = store.kalman.predict(tracks.kalman).mean_xy_m
+    steps_s = np.arange(1, mean.shape[1] + 1) * config.frame_period_s
+    np.testing.assert_allclose(mean[_row(tracks, 1)], np.outer(steps_s, [10.0, -2.0]))
+    np.testing.assert_allclose(mean[_row(tracks, 2)], np.tile([5.0, 5.0], (len(steps_s), 1)))
+    # A known agent is filtered, not started again from the velocity it reports.
+    later = np.array([[1.0, -0.2], [5.0, 5.0]])
+    odd = np.array([[-30.0, 0.0], [0.0, 0.0]])
+    tracks, update = store.update(
+        tracks, 1, ids, (CAR, CAR), later, (None, None), sizes, sizes, odd
+    )
+    assert not update.new.any()
+    assert tracks.kalman.mean[_row(tracks, 1), 2] > 0
