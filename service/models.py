@@ -9,9 +9,10 @@ online detector, in one folder:
                              (absent: none, the online calibration starts from 1)
     DIR/manifest.json        what they were trained on, written last
 
-This module only loads them (the daemon imports it). Training them, on first
-use by `serve`, `demo` and `bench`, is service.offline.training (train_models,
-ensure_models), which writes the folder atomically.
+This module only loads them (the daemon imports it). Making them on first use
+by `serve`, `demo` and `bench` is service.offline.first_use (ensure_models: a
+copy of the models shipped with the package, or training them with
+service.offline.training's train_models), which writes the folder atomically.
 
 The LSTM is served by an inference engine (`LstmEngine`): by default ONNX
 Runtime (predictors.lstm.onnx_engine.OnnxLstm, exported from the weights at

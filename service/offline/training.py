@@ -12,9 +12,10 @@ members and the seed. Two presets:
 used by
 - `hybrid-predict experiment` (service.offline.experiment): QUICK with --quick,
   else FULL;
-- the service's models, trained on first use by `serve`, `demo`, `shift` and
-  `bench` (`ensure_models`, `train_models`: all maps of the data unless a
-  `TrainingData` names some, no test split): QUICK;
+- the service's models, made on first use by `serve`, `demo`, `shift` and
+  `bench` (service.offline.first_use's `ensure_models`: the shipped copy, or
+  `train_models`: all maps of the data unless a `TrainingData` names some, no
+  test split): QUICK;
 - `hybrid-predict train` (service.commands.train): the data and the LSTM
   schedule of QUICK with --quick, else FULL's; it trains on every sample (no
   caps) and `train irl` fits on at most FULL's 5000 demonstrations either way.
@@ -34,9 +35,10 @@ Service models. `TrainingData` picks which of the dataset's runs they learn
 from: some maps only (`hybrid-predict shift`'s new-map streams need models that
 never saw the merge or the intersection), and on one map the targets leaving by
 one exit (experiment I's protocol, replay.splits.one_exit_filter); the manifest
-records it as `training_data`, and `ensure_models` refuses a folder made from
-other data than the one asked for. The folder service.models loads (DIR/lstm.pt,
-DIR/planner_weights.json, DIR/detector.json, DIR/manifest.json) is written by
+records it as `training_data`, and `ensure_models` (service.offline.first_use)
+refuses a folder made from other data than the one asked for. The folder
+service.models loads (DIR/lstm.pt, DIR/planner_weights.json, DIR/detector.json,
+DIR/manifest.json) is written by
 `train_models` with replay.files.atomic_folder: under a temporary name,
 renamed when complete, so a folder that exists holds a whole, consistent set.
 """
