@@ -45,7 +45,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from predictors.prediction import Prediction, Predictor
-from replay.arrays import BoolArray, FloatArray, IntArray
+from replay.arrays import BoolArray, Float32Array, FloatArray, IntArray
 from replay.types import FRAME_PERIOD_S, FUTURE_FRAMES, Sample, Source
 
 MIN_HEADING_SPEED_MPS: Final = 0.5
@@ -195,7 +195,9 @@ class CvKalman:
     # ---- explicit-state online form ---------------------------------------------
 
     def init(
-        self, observation_xy_m: FloatArray, velocity_mps: FloatArray | None = None
+        self,
+        observation_xy_m: FloatArray,
+        velocity_mps: FloatArray | Float32Array | None = None,
     ) -> KalmanState:
         """The state after a first (N, 2) observation: at rest with an uncertain
         velocity, or at the observed (N, 2) velocity where it is finite."""

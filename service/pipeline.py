@@ -395,7 +395,7 @@ class Pipeline:
             routes,
             obs.length_m.astype(np.float64),
             obs.width_m.astype(np.float64),
-            obs.velocity_mps.astype(np.float64),
+            obs.velocity_mps,
         )
         counters["agents_reused"] += len(update.reused)
         gone = set(update.dropped) | set(update.reused)

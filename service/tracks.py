@@ -19,7 +19,7 @@ from typing import Final, TypeVar
 import numpy as np
 
 from predictors.kalman import CvKalman, KalmanState
-from replay.arrays import BoolArray, FloatArray, IntArray
+from replay.arrays import BoolArray, Float32Array, FloatArray, IntArray
 from replay.types import FRAME_PERIOD_S, HISTORY_FRAMES, AgentType
 
 DROP_AFTER_FRAMES: Final = 10
@@ -89,7 +89,7 @@ class TrackStore:
         routes: tuple[str | None, ...],
         length_m: FloatArray,
         width_m: FloatArray,
-        velocity_mps: FloatArray | None = None,
+        velocity_mps: FloatArray | Float32Array | None = None,
     ) -> tuple[SceneTracks, TrackUpdate]:
         """The store after `frame` (which must be later than the last one).
         Slots: the kept tracks in their order, then the new ones in the frame's.
@@ -165,7 +165,7 @@ class TrackStore:
                 xy[seen],
             )
         if n_new:
-            v = None if velocity_mps is None else np.asarray(velocity_mps)[new_rows]
+            v = None if velocity_mps is None else velocity_mps[new_rows]
             fresh = self.kalman.init(xy[new_rows], v)
             mean = np.concatenate([mean, fresh.mean]) if n_keep else fresh.mean
             cov = np.concatenate([cov, fresh.cov]) if n_keep else fresh.cov

@@ -61,3 +61,5 @@ def test_other_training_does_not_get_the_shipped_copy(tmp_path: Path) -> None:
     assert "'0123456789ab'" in (mismatch(stale) or "")
     assert not copy_shipped(tmp_path / "models", QUICK, TrainingData(), console, stale)
     assert not (tmp_path / "models").exists()
+    assert not copy_shipped(tmp_path / "models", QUICK, TrainingData(), console, tmp_path / "no")
+    assert not (tmp_path / "models").exists()

@@ -80,7 +80,7 @@ def copy_shipped(
 ) -> bool:
     """Copy the shipped models into the absent `models_dir` (atomically) if they
     are what training `recipe` on `data` would make; whether it did."""
-    if not shipped.is_dir() or mismatch(shipped, recipe, data) is not None:
+    if mismatch(shipped, recipe, data) is not None:  # also: no such folder
         return False
     with atomic_folder(models_dir) as tmp:
         for path in sorted(shipped.iterdir()):
@@ -109,12 +109,11 @@ def ensure_models(
     error, never silently replaced; so is one made from other data than a
     `data` given."""
     if not models_dir.exists():
-        console = Console.of(log, "models")
-        if copy_shipped(models_dir, recipe, data or EVERY_MAP, console):
+        console, wanted = Console.of(log, "models"), data or EVERY_MAP
+        if copy_shipped(models_dir, recipe, wanted, console):
             return load_models(models_dir, lstm)
-        console.say(f"{models_dir} does not exist; training the models on {data or EVERY_MAP}")
-        models = train_models(models_dir, work_dir, recipe, console, data or EVERY_MAP)
-        return models.with_lstm_engine(lstm)
+        console.say(f"{models_dir} does not exist; training the models on {wanted}")
+        return train_models(models_dir, work_dir, recipe, console, wanted).with_lstm_engine(lstm)
     models = load_models(models_dir, lstm)
     if data is not None and made_from(models.manifest) != data:
         raise ValueError(
