@@ -25,7 +25,7 @@ from typing import Final
 
 import numpy as np
 
-from replay.arrays import BoolArray, FloatArray
+from replay.arrays import BoolArray, FloatArray, IntArray
 
 PATH_SPACING_M: Final = 0.5
 PATH_EXTENSION_M: Final = 60.0  # 3 s at 20 m/s: a planner overshoot stays on the path
@@ -192,7 +192,7 @@ class ReferencePath:
         seg = np.diff(self.xy_m, axis=0)
         return seg / np.hypot(seg[:, 0], seg[:, 1])[:, None]
 
-    def _segment_index(self, s_m: FloatArray) -> FloatArray:
+    def _segment_index(self, s_m: FloatArray) -> IntArray:
         return np.clip(np.searchsorted(self.s_m, s_m, side="right") - 1, 0, len(self.s_m) - 2)
 
     def point(self, s_m: FloatArray | float, d_m: FloatArray | float = 0.0) -> FloatArray:

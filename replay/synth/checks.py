@@ -118,9 +118,8 @@ def find_overlaps(recording: Recording) -> list[tuple[int, int, int]]:
     length = np.array([t.length_m or 0.0 for t in tracks])[owner]
     width = np.array([t.width_m or 0.0 for t in tracks])[owner]
     order = np.argsort(frame, kind="stable")
-    frame, owner, xy, yaw, length, width = (
-        a[order] for a in (frame, owner, xy, yaw, length, width)
-    )
+    frame, owner = frame[order], owner[order]
+    xy, yaw, length, width = (a[order] for a in (xy, yaw, length, width))
     radius = np.hypot(length, width) / 2
     starts = np.flatnonzero(np.r_[True, np.diff(frame) != 0])
     ends = np.r_[starts[1:], len(frame)]
