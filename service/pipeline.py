@@ -24,6 +24,10 @@ best; an observation's route, a comparison run's oracle, wins where it names
 one of the map's). An agent with no route gets the Kalman prediction and a
 reason counted per frame: no_route_not_a_vehicle (pedestrians, bicycles),
 no_route_off_map (no candidate: off the lanes, a parking lot), no_route_no_map.
+One with a route but not yet a full history (new to the scene) gets the Kalman
+prediction bent onto its route: as far along it as the constant velocity goes,
+at the lateral offset it has now (`_along_routes`), instead of straight ahead
+off a curving lane.
 
 Calibration. With an online calibrator (detectors.calibration) every std
 the frame publishes (and the e2e and plan stds the Rerun recording draws) is
@@ -53,6 +57,7 @@ import numpy as np
 
 from detectors.calibration import CalibrationState, OnlineCalibrator
 from detectors.online import OnlineDetector, OnlineState
+from predictors.kalman import KalmanState
 from predictors.lstm.batch import batch_from_scene
 from predictors.lstm.social_lstm import SocialLstm
 from predictors.planning.planner import MIN_STD_M, PlanningPredictor
@@ -63,7 +68,7 @@ from replay.maps import RoadMap
 from replay.path_bank import PathBank
 from replay.routes import RouteBelief, RouteIndex
 from replay.stream.wire import ObsFrame, PredFrame
-from replay.types import FUTURE_FRAMES, Source, boxes_or_default_m
+from replay.types import FRAME_PERIOD_S, FUTURE_FRAMES, Source, boxes_or_default_m
 from service.planner_worker import (
     PlanJob,
     PlanResult,
@@ -77,6 +82,7 @@ from service.tracks import SceneTracks, TrackConfig, TrackStore
 REPLAN_EVERY_FRAMES: Final = 5
 MAX_REPLANS_PER_FRAME: Final = 2
 MAX_PLAN_AGE_FRAMES: Final = 15
+ALONG_ROUTE_WINDOW_M: Final = 10.0  # around the belief's arc length, where it has one
 _GENERATIONS = itertools.count()
 
 
@@ -478,9 +484,13 @@ class Pipeline:
         # the Kalman prediction where there is no e2e one: the only rows it is used for
         cv = _Rows.empty(len(ids))
         if not full.all():
-            lone = ~full
-            kalman = self.track_store.kalman.predict(scene.tracks.kalman.select(slots[lone]))
+            lone = np.flatnonzero(~full)
+            lone_kalman = scene.tracks.kalman.select(slots[lone])
+            kalman = self.track_store.kalman.predict(lone_kalman)
             cv.mean_xy_m[lone], cv.std_xy_m[lone] = kalman.mean_xy_m, kalman.std_xy_m
+            self._along_routes(
+                scene, lone, slots[lone], lone_kalman, cv, observation.route_s_m[lone]
+            )
         score, switches = self.policy.update(scene.switching, ids, full, obs.frame, scene.detector)
         clock.lap("policy")
         sources = scene.switching.sources(ids)
@@ -589,6 +599,37 @@ class Pipeline:
         e2e.mean_xy_m[full], e2e.std_xy_m[full] = pred.mean_xy_m, pred.std_xy_m
         scene.detector = self.detector.add(scene.detector, pred, obs.frame, ids[full])
         return e2e, full
+
+    def _along_routes(
+        self,
+        scene: SceneState,
+        rows: IntArray,
+        slots: IntArray,
+        state: KalmanState,
+        cv: _Rows,
+        route_s_m: FloatArray,
+    ) -> None:
+        """The Kalman prediction of the agents of `rows` that have a route, bent
+        onto it: each step as far along the route as the filter's constant
+        velocity goes (|v| t from the filtered position's Frenet projection),
+        at the lateral offset the agent has now; the std stays the filter's.
+        route_s_m (len(rows),) the belief's arc length where known (the search
+        window's centre), else NaN."""
+        bank = scene.bank
+        if bank is None:
+            return
+        paths = [scene.paths.get(r) if r is not None else None for r in
+                 (scene.tracks.routes[k] for k in slots.tolist())]  # fmt: skip
+        on = np.array([p is not None for p in paths], dtype=bool)
+        if not on.any():
+            return
+        which = bank.rows([p for p in paths if p is not None])
+        xy = state.xy_m[on]
+        s_m, d_m = bank.project(which, xy, route_s_m[on], ALONG_ROUTE_WINDOW_M)
+        steps = cv.mean_xy_m.shape[1]
+        travelled = state.speed_mps[on, None] * FRAME_PERIOD_S * np.arange(1, steps + 1)
+        point, _ = bank.point_and_heading(which, s_m[:, None] + travelled, d_m[:, None])
+        cv.mean_xy_m[rows[on]] = point
 
     def _latest_plans(
         self,

@@ -93,3 +93,30 @@ def test_agents_with_no_route_get_the_kalman_prediction_and_a_counted_reason(
     assert counted["no_route_not_a_vehicle"] >= len(runs)
     assert counted["no_route_off_map"] >= len(runs) - 1
     assert np.all(np.isfinite(result.mean_xy_m))  # a prediction for everyone, never a crash
+
+
+def test_new_agents_are_predicted_along_their_route_at_constant_speed(pipeline_of) -> None:
+    """Until an agent has a full history its prediction is the Kalman filter's
+    constant velocity bent onto its route: |v| t along the route from where it
+    is, at the lateral offset it has now, with the filter's std."""
+    scene = synthetic_scene("merge", 0.3, seed=7, warmup_s=0.0)
+    pipeline = pipeline_of()
+    pipeline.set_map(scene.name, scene.road_map)
+    checked = curved = 0
+    for index in range(len(scene)):
+        obs = scene.obs(0, index)
+        result = pipeline.process(obs)
+        state = pipeline.scenes[scene.name]
+        kalman = state.tracks.kalman.select(result.slots)
+        straight = pipeline.track_store.kalman.predict(kalman)
+        for k in np.flatnonzero([s is Source.CV for s in result.sources]).tolist():
+            path = state.paths[result.routes[k]]
+            s0, d0 = path.project(kalman.xy_m[k])
+            ahead = s0 + kalman.speed_mps[k] * 0.1 * np.arange(1, 31)
+            s, d = path.project(result.mean_xy_m[k], s_hint_m=ahead, window_m=1.0)
+            np.testing.assert_allclose(s, ahead, atol=1e-3)
+            np.testing.assert_allclose(d, d0, atol=1e-3)
+            np.testing.assert_allclose(result.std_xy_m[k], straight.std_xy_m[k])
+            checked += 1
+            curved += np.abs(result.mean_xy_m[k] - straight.mean_xy_m[k]).max() > 0.5
+    assert checked > 30 and curved > 0  # where the lane curves the two part
