@@ -618,8 +618,8 @@ class Pipeline:
         bank = scene.bank
         if bank is None:
             return
-        paths = [scene.paths.get(r) if r is not None else None for r in
-                 (scene.tracks.routes[k] for k in slots.tolist())]  # fmt: skip
+        routes = scene.tracks.routes
+        paths = [scene.paths.get(routes[k]) if routes[k] is not None else None for k in slots]
         on = np.array([p is not None for p in paths], dtype=bool)
         if not on.any():
             return
