@@ -89,7 +89,7 @@ SERVICE_PLANNER: Final = PlannerConfig(
 MAX_OBS_WAITING: Final = 4096  # observations not yet taken by the worker; more are dropped
 MAX_MAPS_WAITING: Final = 16  # map publications not yet taken by the worker; more are dropped
 HELD_FRAMES: Final = 20  # per scene waiting for its map (2 s at 10 Hz); older ones are dropped
-PUBLISH_GRACE_S: Final = 0.002  # between a publication and the planner (_let_the_prediction_leave)
+PUBLISH_GRACE_S: Final = 0.002  # then what follows a publication (_let_the_prediction_leave)
 
 
 def default_instance() -> str:
@@ -513,6 +513,7 @@ class Service:
             t_start = time.time_ns()
             result = self.pipeline.predict(obs, self.pipeline.observe(obs))
             self._publish(obs, result, t_recv, t_taken, t_start)
+            self._let_the_prediction_leave()
             # the worker's time after the publication, by step: a frame arriving meanwhile queues
             clock = [time.perf_counter()]
             for step in (self._plan, self.pipeline.calibrate):
@@ -532,13 +533,12 @@ class Service:
 
     def _plan(self, scene: str) -> None:
         """The plans the frame just published left due: to the planner process,
-        or (planner_process off) solved here after a grace for the publication."""
+        or (planner_process off) solved here."""
         if self.planner is not None:
             job = self.pipeline.plan_job(scene)
             if job is not None:
                 self.planner.submit(job)
             return
-        self._let_the_prediction_leave()
         started = time.perf_counter()
         self.counters.update(self.pipeline.plan_now(scene))
         self.latency.add({"planner_after_publish": (time.perf_counter() - started) * 1e3})
@@ -560,9 +560,13 @@ class Service:
 
     def _let_the_prediction_leave(self) -> None:
         """Wait up to PUBLISH_GRACE_S (less when an observation arrives) before
-        the planner: started at once, the solve takes the core that Zenoh's
-        transmit thread needs to send the prediction just published (on two
-        cores this delayed it by 3.9 ms at p90 against 1.1 ms with the grace)."""
+        the work that follows a publication (the plan job, the calibrator, the
+        logs): started at once, it takes the core that Zenoh's transmit thread
+        needs to send the prediction just published. On two cores, an inline
+        solve delayed it by 3.9 ms at p90 against 1.1 ms with the grace; with
+        the planner process, the prediction's encode and transit took p50 3.4 -
+        4.5 ms without the grace against 1.4 - 2.7 ms with it (AMD EPYC, latency
+        benchmark, alternating runs)."""
         with self._cond:
             if not self._pending and not self._stop.is_set():
                 self._cond.wait(PUBLISH_GRACE_S)
