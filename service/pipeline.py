@@ -491,6 +491,7 @@ class Pipeline:
             self._along_routes(
                 scene, lone, slots[lone], lone_kalman, cv, observation.route_s_m[lone]
             )
+        clock.lap("cv")
         score, switches = self.policy.update(scene.switching, ids, full, obs.frame, scene.detector)
         clock.lap("policy")
         sources = scene.switching.sources(ids)

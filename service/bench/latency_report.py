@@ -5,8 +5,9 @@ Measured per prediction received: end to end = receipt - obs t_send_ns
 (encoding, transport, queue, pipeline, publication, transport back); obs
 transit = t_recv_ns - t_send_ns (encoding and transport); the service's stages
 (stages_ms: queue = receipt -> the worker takes it, intake = plans installed,
-decoding and checks, tracks, detector, lstm, policy, planner, service = receive
--> publish); pred transit = receipt - t_pub_ns (encoding the prediction and
+decoding and checks, routes, tracks, detector, lstm, cv (the Kalman predictions
+of the agents without an e2e one), policy, plans, calibration, service =
+receive -> publish); pred transit = receipt - t_pub_ns (encoding the prediction and
 transport); the age of the newest prediction: the newest frame sent by then
 minus the predicted frame, in frames and in send time. Counters come from the
 service's final status: every observation it received (frames_in) is
