@@ -516,7 +516,7 @@ class Service:
             self._let_the_prediction_leave()
             # the worker's time after the publication, by step: a frame arriving meanwhile queues
             clock = [time.perf_counter()]
-            for step in (self._plan, self.pipeline.calibrate):
+            for step in (self._plan, self.pipeline.learn):
                 step(obs.scene)
                 clock.append(time.perf_counter())
             self._record(obs, result, self._last_pred, self._last_pub_ns)
@@ -526,7 +526,7 @@ class Service:
                 {
                     "after_publish": float(ms.sum()),
                     "after_publish_plan_job": float(ms[0]),
-                    "after_publish_calibrate": float(ms[1]),
+                    "after_publish_learn": float(ms[1]),
                     "after_publish_record": float(ms[2]),
                 }
             )

@@ -11,7 +11,9 @@ A file of concatenated msgpack maps (read them with `read_decision_log`):
      header's "calibrated" is false; absent in logs written before it),
      "e2e_ids": [int], "e2e_mean": f4 (M, 30, 2) the e2e means of agents that
      were published from another source (so e2e-only numbers can be computed),
-     "switches": [[agent, to_source, score, detector_steps]], "stages_ms": {..}}
+     "switches": [[agent, to_source, score, detector_steps]], "stages_ms": {..},
+     "plan_weight": the plan's share of the rows published from the planner
+     (service.plan_blend; absent in logs written before it)}
     {"kind": "end", "frames": int, "counters": {..}}
 
 Arrays are the wire's array maps (replay.stream.wire.encode_array: dtype,
@@ -72,6 +74,7 @@ def frame_record(
             [s.agent_id, s.to_source.value, s.score, s.detector_steps] for s in result.switches
         ],
         "stages_ms": dict(pred.stages_ms),
+        "plan_weight": result.plan_weight,
     }
 
 

@@ -39,6 +39,14 @@ is on the frame path: the frame's observations and predictions reach the
 calibrator after publication (`calibrate`, as plan jobs are made), so a
 frame's scales are those of the observations up to the frame before.
 
+The fallback's blend. An agent on the planner is published from its plan
+blended with its own e2e prediction, the plan's share chosen per scene online
+from how each share's blends of the scene's fallback agents have done
+(service.plan_blend; 1, the plan alone, until the evidence says otherwise).
+The source stays `plan`; the share is in FrameResult.plan_weight and the
+decision log. The calibrator sees the published blend, Rerun's plan layer the
+raw plan.
+
 The planner's neighbours are the other agents' e2e predictions of this very
 frame (the paper predicts them iteratively with simpler models offline; the
 service has better ones at hand for free), projected into each planned
@@ -69,6 +77,7 @@ from replay.path_bank import PathBank
 from replay.routes import RouteBelief, RouteIndex
 from replay.stream.wire import ObsFrame, PredFrame
 from replay.types import FRAME_PERIOD_S, FUTURE_FRAMES, Source, boxes_or_default_m
+from service.plan_blend import BlendState, blend
 from service.planner_worker import (
     PlanJob,
     PlanResult,
@@ -184,6 +193,20 @@ class _ToCalibrate:
     owners: IntArray
 
 
+@dataclass(frozen=True, eq=False)
+class _Fallbacks:
+    """A predicted frame for the fallback's blend: its frame, agents (N,) and
+    their observed positions (N, 2); the agents published from the planner
+    that had an e2e prediction too (M,), their raw e2e and plan means (M, F, 2)."""
+
+    frame: int
+    ids: IntArray
+    xy_m: FloatArray
+    on_ids: IntArray
+    e2e_xy_m: FloatArray
+    plan_xy_m: FloatArray
+
+
 @dataclass(eq=False)
 class SceneState:
     """A scene's state; `generation` is new for every restart (a plan job made
@@ -207,8 +230,10 @@ class SceneState:
     planning: int | None = None
     awaiting: dict[int, int] = field(default_factory=dict)
     calibration: CalibrationState | None = None  # with a calibrator: its state
-    # the last predicted frame's observations and raw published predictions, for `calibrate`
+    # the last predicted frame's observations and raw published predictions, for `learn`
     to_calibrate: _ToCalibrate | None = None
+    blend: BlendState = field(default_factory=BlendState)  # the fallback's plan share
+    to_blend: _Fallbacks | None = None  # the last predicted frame's, for `learn`
 
 
 @dataclass(frozen=True, eq=False)
@@ -260,6 +285,7 @@ class FrameResult:
     routes: tuple[str | None, ...] = ()  # the route each agent's predictions follow
     route_p: FloatArray = field(default_factory=lambda: np.zeros(0))  # its probability (N,)
     forgotten: tuple[int, ...] = ()  # agents forgotten before this frame's decisions
+    plan_weight: float = 1.0  # the plan's share of the fallback rows (service.plan_blend)
 
     def pred_frame(
         self, t_recv_ns: int = 0, t_pub_ns: int = 0, stages_ms: dict[str, float] | None = None
@@ -358,16 +384,25 @@ class Pipeline:
         known). The daemon runs the steps itself: it publishes between predict
         and the plan job, and solves the job in its planner process."""
         result = self.predict(obs, self.observe(obs))
-        self.calibrate(obs.scene)
+        self.learn(obs.scene)
         result.counters.update(self.plan_now(obs.scene))
         return result
 
-    def calibrate(self, scene_name: str) -> None:
-        """The scene's last predicted frame to the online calibrator (module
-        docstring): its observations resolve the outstanding predictions, its
-        raw published predictions join them. Call it after publication."""
+    def learn(self, scene_name: str) -> None:
+        """The scene's last predicted frame to the fallback's blend
+        (service.plan_blend) and to the online calibrator (module docstring):
+        its observations resolve their outstanding predictions, its raw
+        predictions join them. Call it after publication."""
         scene = self.scenes.get(scene_name)
-        if self.calibrator is None or scene is None or scene.to_calibrate is None:
+        if scene is None:
+            return
+        if scene.to_blend is not None:
+            fallbacks, scene.to_blend = scene.to_blend, None
+            scene.blend.observe(fallbacks.frame, fallbacks.ids, fallbacks.xy_m)
+            scene.blend.add(
+                fallbacks.frame, fallbacks.on_ids, fallbacks.e2e_xy_m, fallbacks.plan_xy_m
+            )
+        if self.calibrator is None or scene.to_calibrate is None:
             return
         todo, scene.to_calibrate = scene.to_calibrate, None
         if scene.calibration is not None:
@@ -509,8 +544,24 @@ class Pipeline:
         )
         use_cv = np.array([s is Source.CV for s in published], dtype=bool)[:, None, None]
         use_plan = on_plan[:, None, None]
-        mean = np.where(use_cv, cv.mean_xy_m, np.where(use_plan, plan_mean, e2e.mean_xy_m))
-        std = np.where(use_cv, cv.std_xy_m, np.where(use_plan, plan_std, e2e.std_xy_m))
+        weight = scene.blend.weight()
+        fallback_mean, fallback_std = plan_mean, plan_std
+        if weight < 1.0:  # the plan blended with the e2e prediction (service.plan_blend)
+            mixed_mean, mixed_std = blend(weight, plan_mean, e2e.mean_xy_m, plan_std, e2e.std_xy_m)
+            has_e2e = np.isfinite(e2e.mean_xy_m[:, :1, :1])
+            fallback_mean = np.where(has_e2e, mixed_mean, plan_mean)
+            fallback_std = np.where(has_e2e, mixed_std, plan_std)
+        mean = np.where(use_cv, cv.mean_xy_m, np.where(use_plan, fallback_mean, e2e.mean_xy_m))
+        std = np.where(use_cv, cv.std_xy_m, np.where(use_plan, fallback_std, e2e.std_xy_m))
+        both = on_plan & np.isfinite(e2e.mean_xy_m[:, 0, 0])
+        scene.to_blend = _Fallbacks(
+            obs.frame,
+            ids,
+            obs.xy_m.astype(np.float64),
+            ids[both],
+            e2e.mean_xy_m[both],
+            plan_mean[both],
+        )
         e2e_std = e2e.std_xy_m
         clock.lap("plans")
         if self.calibrator is not None and scene.calibration is not None and len(ids):
@@ -550,6 +601,7 @@ class Pipeline:
             routes=observation.routes,
             route_p=observation.route_p,
             forgotten=observation.forgotten,
+            plan_weight=weight,
         )
 
     def _lstm(

@@ -186,7 +186,7 @@ def analyse(
         for name, key in (
             ("total", "after_publish"),
             ("plan_job", "after_publish_plan_job"),
-            ("calibrate", "after_publish_calibrate"),
+            ("learn", "after_publish_learn"),
             ("record", "after_publish_record"),
         )
     }

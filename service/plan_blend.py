@@ -1,0 +1,114 @@
+"""How much of a fallback prediction is the plan: an online choice per scene.
+
+An agent the detector has moved to the planner is published from
+
+    w * plan + (1 - w) * e2e        (means; the stds combined the same way)
+
+with one weight w per scene, taken from BLEND_WEIGHTS. The paper's switch is
+w = 1, the plan alone, and that is where every scene starts. Each weight's
+blends of the scene's fallback agents are scored against what the agents then
+do: every new observation resolves one step of each outstanding fallback
+prediction (the last FUTURE_FRAMES frames' e2e and plan of the agents then on
+the planner), and adds that step's displacement error of every weight's blend
+to the weight's loss. The losses are discounted (half-life HALF_LIFE_FRAMES),
+and w is the weight of the least loss plus a prior that holds w = 1 until the
+evidence of about PRIOR_STEPS resolved steps says otherwise, at PRIOR_MARGIN_M
+per step between w = 1 and w = 0 (follow the leader over fixed combinations,
+the ADE's own loss). Only the service's own predictions and observations are
+used: no ground truth.
+
+Why. The detector's switch is right where e2e fails outright (an unseen exit:
+the plan alone is best) and costly where e2e falters briefly or both are
+mediocre (in distribution, a new map's merge, noisy positions), where a blend
+beats either. Screened offline on the plan-only decision logs of the live
+shift streams (README, Live hybrid under shift) before it was built.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Final
+
+import numpy as np
+
+from replay.arrays import FloatArray, IntArray
+from replay.types import FUTURE_FRAMES
+
+BLEND_WEIGHTS: Final = np.linspace(0.0, 1.0, 5)  # the plan's share, candidates
+HALF_LIFE_FRAMES: Final = 300  # the losses' discount: 30 s at 10 Hz
+PRIOR_STEPS: Final = 100.0
+PRIOR_MARGIN_M: Final = 0.5
+_PRIOR_M: Final = PRIOR_STEPS * PRIOR_MARGIN_M * (1.0 - BLEND_WEIGHTS)
+_DECAY_PER_FRAME: Final = 0.5 ** (1.0 / HALF_LIFE_FRAMES)
+
+
+@dataclass(frozen=True, eq=False)
+class _Outstanding:
+    """One frame's fallback agents (M,) and their e2e and plan means (M, F, 2)."""
+
+    frame: int
+    ids: IntArray
+    e2e_xy_m: FloatArray
+    plan_xy_m: FloatArray
+
+
+@dataclass(eq=False)
+class BlendState:
+    """A scene's losses per weight (discounted m) and outstanding predictions."""
+
+    loss_m: FloatArray = field(default_factory=lambda: np.zeros(len(BLEND_WEIGHTS)))
+    resolved_steps: int = 0
+    last_frame: int | None = None
+    outstanding: deque[_Outstanding] = field(default_factory=deque)
+
+    def weight(self) -> float:
+        """The plan's share for the scene's fallback agents now."""
+        return float(BLEND_WEIGHTS[int(np.argmin(self.loss_m + _PRIOR_M))])
+
+    def observe(self, frame: int, ids: IntArray, xy_m: FloatArray) -> None:
+        """The frame's observations (ids (N,), positions (N, 2)) resolve one step
+        of every outstanding prediction of the agents seen; the losses are
+        discounted for the frames since the last call."""
+        if self.last_frame is not None and frame > self.last_frame:
+            self.loss_m *= _DECAY_PER_FRAME ** (frame - self.last_frame)
+        self.last_frame = frame
+        while self.outstanding and frame - self.outstanding[0].frame > FUTURE_FRAMES:
+            self.outstanding.popleft()
+        if not len(ids):
+            return
+        order = np.argsort(ids)
+        sorted_ids = ids[order]
+        w = BLEND_WEIGHTS[:, None, None]
+        for made in self.outstanding:
+            step = frame - made.frame - 1  # the observation `frame` is step index `step`
+            if not 0 <= step < FUTURE_FRAMES:
+                continue
+            at = np.minimum(np.searchsorted(sorted_ids, made.ids), len(ids) - 1)
+            seen = sorted_ids[at] == made.ids
+            if not seen.any():
+                continue
+            observed = xy_m[order[at[seen]]]  # (m, 2)
+            e2e, plan = made.e2e_xy_m[seen, step], made.plan_xy_m[seen, step]
+            blends = w * plan[None] + (1.0 - w) * e2e[None]  # (G, m, 2)
+            error = np.hypot(*(blends - observed[None]).transpose(2, 0, 1))
+            self.loss_m += error.sum(axis=1)
+            self.resolved_steps += int(seen.sum())
+
+    def add(self, frame: int, ids: IntArray, e2e_xy_m: FloatArray, plan_xy_m: FloatArray) -> None:
+        """The frame's fallback agents (ids (M,)) with their raw e2e and plan
+        means (M, F, 2), to be resolved by the observations that follow."""
+        if len(ids):
+            self.outstanding.append(_Outstanding(frame, ids.copy(), e2e_xy_m, plan_xy_m))
+
+
+def blend(
+    weight: float, plan: FloatArray, e2e: FloatArray, plan_std: FloatArray, e2e_std: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """The published mean and std of fallback rows: `weight` of the plan's.
+    The std is the same combination of the two stds, the one of errors that
+    move together (the online calibrator rescales the plan source's stds)."""
+    return (
+        weight * plan + (1.0 - weight) * e2e,
+        weight * plan_std + (1.0 - weight) * e2e_std,
+    )
