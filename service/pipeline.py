@@ -85,7 +85,7 @@ from service.planner_worker import (
     warm_up_planner,
     warm_up_road,
 )
-from service.policy import Switch, SwitchingConfig, SwitchingPolicy, SwitchingState, rows_of
+from service.policy import Policy, Switch, SwitchingConfig, SwitchingPolicy, SwitchingState, rows_of
 from service.tracks import SceneTracks, TrackConfig, TrackStore
 
 REPLAN_EVERY_FRAMES: Final = 5
@@ -544,7 +544,9 @@ class Pipeline:
         )
         use_cv = np.array([s is Source.CV for s in published], dtype=bool)[:, None, None]
         use_plan = on_plan[:, None, None]
-        weight = scene.blend.weight()
+        # the blend is the hybrid's: plan only publishes the plan alone
+        hybrid = self.policy.config.policy is Policy.HYBRID
+        weight = scene.blend.weight() if hybrid else 1.0
         fallback_mean, fallback_std = plan_mean, plan_std
         if weight < 1.0:  # the plan blended with the e2e prediction (service.plan_blend)
             mixed_mean, mixed_std = blend(weight, plan_mean, e2e.mean_xy_m, plan_std, e2e.std_xy_m)

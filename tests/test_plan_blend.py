@@ -81,16 +81,19 @@ def test_the_pipeline_publishes_fallback_rows_at_the_scenes_plan_share(
     service_models_dir: Path,
 ) -> None:
     models = load_models(service_models_dir)
-    pipeline = Pipeline(
-        models.lstm,
-        models.planner,
-        models.detectors["cusum"],
-        PipelineConfig(SwitchingConfig(Policy.PLAN)),
-    )
+    def pipeline(policy: Policy) -> Pipeline:  # five agents held on the planner
+        switching = SwitchingConfig(policy, force_plan_agents=5)
+        config = PipelineConfig(switching)
+        return Pipeline(models.lstm, models.planner, models.detectors["cusum"], config)
+
+    hybrid, plan_only = pipeline(Policy.HYBRID), pipeline(Policy.PLAN)
     scene = synthetic_scene("merge", 0.5, seed=3, warmup_s=30.0)
-    pipeline.set_map(scene.name, scene.road_map)
-    results = [pipeline.process(scene.obs(0, index)) for index in range(25)]
-    state = pipeline.scenes[scene.name].blend
+    for p in (hybrid, plan_only):
+        p.set_map(scene.name, scene.road_map)
+    results = [hybrid.process(scene.obs(0, index)) for index in range(25)]
+    for index in range(25):
+        plan_only.process(scene.obs(0, index))
+    state = hybrid.scenes[scene.name].blend
     assert state.resolved_steps > 0  # the plans published so far have been scored
     assert all(r.plan_weight == 1.0 for r in results)  # not enough evidence yet
     on = [i for i, s in enumerate(results[-1].sources) if s is Source.PLAN]
@@ -98,8 +101,9 @@ def test_the_pipeline_publishes_fallback_rows_at_the_scenes_plan_share(
     last = results[-1]
     np.testing.assert_array_equal(last.mean_xy_m[on], last.plan_mean_xy_m[on])
     # evidence for the half share (as if the scene had shown it), then the next frame
-    state.loss_m = np.abs(BLEND_WEIGHTS - 0.5) * 1e3
-    result = pipeline.process(scene.obs(0, 25))
+    for p in (hybrid, plan_only):
+        p.scenes[scene.name].blend.loss_m = np.abs(BLEND_WEIGHTS - 0.5) * 1e3
+    result = hybrid.process(scene.obs(0, 25))
     assert result.plan_weight == 0.5
     on = [
         i
@@ -110,3 +114,8 @@ def test_the_pipeline_publishes_fallback_rows_at_the_scenes_plan_share(
     half = 0.5 * result.plan_mean_xy_m[on] + 0.5 * result.e2e_mean_xy_m[on]
     np.testing.assert_allclose(result.mean_xy_m[on], half, atol=1e-9)
     assert np.abs(result.mean_xy_m[on] - result.plan_mean_xy_m[on]).max() > 0.01
+    # plan only stays the plan alone whatever its scene's losses say
+    alone = plan_only.process(scene.obs(0, 25))
+    rows = [i for i, s in enumerate(alone.sources) if s is Source.PLAN]
+    assert alone.plan_weight == 1.0 and rows
+    np.testing.assert_array_equal(alone.mean_xy_m[rows], alone.plan_mean_xy_m[rows])
