@@ -64,7 +64,7 @@ def test_a_short_run_accounts_for_every_frame_and_writes_its_files(
     # the worker's time after each publication, from the service's status
     after = result["after_publish_ms"]
     assert after["total"]["n"] >= result["counts"]["frames_predicted"] > 0
-    for step in ("plan_job", "calibrate", "record"):
+    for step in ("plan_job", "learn", "record"):
         assert after[step]["n"] == after["total"]["n"]
         assert after[step]["p50"] <= after["total"]["max"]
     assert stages["service"]["p50"] <= result["e2e_ms"]["max"]
@@ -143,7 +143,8 @@ def test_the_pipeline_benchmark_times_every_stage_in_both_passes(service_models_
     )
     for key in ("back_to_back_ms", "paused_ms"):
         stages = result[key]
-        assert set(stages) == {"routes", "tracks", "detector", "lstm", "policy", "plans", "frame"}
+        pipeline_stages = {"routes", "tracks", "detector", "lstm", "cv", "policy", "plans"}
+        assert set(stages) == pipeline_stages | {"frame"}
         assert all(s["n"] == 6 for s in stages.values())
         # the frame's time holds every stage's
         parts = sum(stages[name]["mean"] for name in stages if name != "frame")
