@@ -26,13 +26,12 @@ shift streams (README, Live hybrid under shift) before it was built.
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass, field
 from typing import Final
 
 import numpy as np
 
-from replay.arrays import FloatArray, IntArray
+from replay.arrays import BoolArray, FloatArray, IntArray
 from replay.types import FUTURE_FRAMES
 
 BLEND_WEIGHTS: Final = np.linspace(0.0, 1.0, 5)  # the plan's share, candidates
@@ -43,24 +42,23 @@ _PRIOR_M: Final = PRIOR_STEPS * PRIOR_MARGIN_M * (1.0 - BLEND_WEIGHTS)
 _DECAY_PER_FRAME: Final = 0.5 ** (1.0 / HALF_LIFE_FRAMES)
 
 
-@dataclass(frozen=True, eq=False)
-class _Outstanding:
-    """One frame's fallback agents (M,) and their e2e and plan means (M, F, 2)."""
-
-    frame: int
-    ids: IntArray
-    e2e_xy_m: FloatArray
-    plan_xy_m: FloatArray
+def _no_rows() -> FloatArray:
+    return np.zeros((0, FUTURE_FRAMES, 2))
 
 
 @dataclass(eq=False)
 class BlendState:
-    """A scene's losses per weight (discounted m) and outstanding predictions."""
+    """A scene's losses per weight (discounted m) and its outstanding fallback
+    predictions, one row each: the agent, the frame it was made and its e2e
+    and plan means (R, F, 2)."""
 
     loss_m: FloatArray = field(default_factory=lambda: np.zeros(len(BLEND_WEIGHTS)))
     resolved_steps: int = 0
     last_frame: int | None = None
-    outstanding: deque[_Outstanding] = field(default_factory=deque)
+    ids: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    made_frame: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    e2e_xy_m: FloatArray = field(default_factory=_no_rows)
+    plan_xy_m: FloatArray = field(default_factory=_no_rows)
 
     def weight(self) -> float:
         """The plan's share for the scene's fallback agents now."""
@@ -69,37 +67,46 @@ class BlendState:
     def observe(self, frame: int, ids: IntArray, xy_m: FloatArray) -> None:
         """The frame's observations (ids (N,), positions (N, 2)) resolve one step
         of every outstanding prediction of the agents seen; the losses are
-        discounted for the frames since the last call."""
+        discounted for the frames since the last call, and predictions whose
+        horizon has passed are dropped."""
         if self.last_frame is not None and frame > self.last_frame:
             self.loss_m *= _DECAY_PER_FRAME ** (frame - self.last_frame)
         self.last_frame = frame
-        while self.outstanding and frame - self.outstanding[0].frame > FUTURE_FRAMES:
-            self.outstanding.popleft()
-        if not len(ids):
+        step = frame - self.made_frame - 1  # the observation `frame` is this step index
+        live = step < FUTURE_FRAMES
+        if not live.all():
+            self._keep(live)
+            step = step[live]
+        if not len(ids) or not len(self.ids):
             return
         order = np.argsort(ids)
         sorted_ids = ids[order]
+        at = np.minimum(np.searchsorted(sorted_ids, self.ids), len(ids) - 1)
+        rows = np.flatnonzero((sorted_ids[at] == self.ids) & (step >= 0))
+        if not len(rows):
+            return
+        observed = xy_m[order[at[rows]]]  # (m, 2)
+        e2e = self.e2e_xy_m[rows, step[rows]]
+        plan = self.plan_xy_m[rows, step[rows]]
         w = BLEND_WEIGHTS[:, None, None]
-        for made in self.outstanding:
-            step = frame - made.frame - 1  # the observation `frame` is step index `step`
-            if not 0 <= step < FUTURE_FRAMES:
-                continue
-            at = np.minimum(np.searchsorted(sorted_ids, made.ids), len(ids) - 1)
-            seen = sorted_ids[at] == made.ids
-            if not seen.any():
-                continue
-            observed = xy_m[order[at[seen]]]  # (m, 2)
-            e2e, plan = made.e2e_xy_m[seen, step], made.plan_xy_m[seen, step]
-            blends = w * plan[None] + (1.0 - w) * e2e[None]  # (G, m, 2)
-            error = np.hypot(*(blends - observed[None]).transpose(2, 0, 1))
-            self.loss_m += error.sum(axis=1)
-            self.resolved_steps += int(seen.sum())
+        blends = w * plan[None] + (1.0 - w) * e2e[None]  # (G, m, 2)
+        error = np.hypot(*(blends - observed[None]).transpose(2, 0, 1))
+        self.loss_m += error.sum(axis=1)
+        self.resolved_steps += len(rows)
 
     def add(self, frame: int, ids: IntArray, e2e_xy_m: FloatArray, plan_xy_m: FloatArray) -> None:
         """The frame's fallback agents (ids (M,)) with their raw e2e and plan
         means (M, F, 2), to be resolved by the observations that follow."""
-        if len(ids):
-            self.outstanding.append(_Outstanding(frame, ids.copy(), e2e_xy_m, plan_xy_m))
+        if not len(ids):
+            return
+        self.ids = np.concatenate([self.ids, ids])
+        self.made_frame = np.concatenate([self.made_frame, np.full(len(ids), frame)])
+        self.e2e_xy_m = np.concatenate([self.e2e_xy_m, e2e_xy_m])
+        self.plan_xy_m = np.concatenate([self.plan_xy_m, plan_xy_m])
+
+    def _keep(self, rows: BoolArray) -> None:
+        self.ids, self.made_frame = self.ids[rows], self.made_frame[rows]
+        self.e2e_xy_m, self.plan_xy_m = self.e2e_xy_m[rows], self.plan_xy_m[rows]
 
 
 def blend(

@@ -74,13 +74,14 @@ def test_only_observed_agents_resolve_and_old_predictions_are_dropped() -> None:
     state.observe(1, AGENTS[:1], _truth(1)[:1])  # one agent seen: one step resolved
     assert state.resolved_steps == 1
     state.observe(1 + FUTURE_FRAMES + 1, AGENTS, _truth(FUTURE_FRAMES + 2))  # past the horizon
-    assert state.resolved_steps == 1 and not state.outstanding
+    assert state.resolved_steps == 1 and not len(state.ids)
 
 
 def test_the_pipeline_publishes_fallback_rows_at_the_scenes_plan_share(
     service_models_dir: Path,
 ) -> None:
     models = load_models(service_models_dir)
+
     def pipeline(policy: Policy) -> Pipeline:  # five agents held on the planner
         switching = SwitchingConfig(policy, force_plan_agents=5)
         config = PipelineConfig(switching)
