@@ -2,7 +2,7 @@
 
 An agent the detector has moved to the planner is published from
 
-    w * plan + (1 - w) * e2e        (means; the stds combined the same way)
+    w * plan + (1 - w) * e2e        (the mean of their mixture; its std the mixture's)
 
 with one weight w per scene, taken from BLEND_WEIGHTS. The paper's switch is
 w = 1, the plan alone, and that is where every scene starts. Each weight's
@@ -112,10 +112,15 @@ class BlendState:
 def blend(
     weight: float, plan: FloatArray, e2e: FloatArray, plan_std: FloatArray, e2e_std: FloatArray
 ) -> tuple[FloatArray, FloatArray]:
-    """The published mean and std of fallback rows: `weight` of the plan's.
-    The std is the same combination of the two stds, the one of errors that
-    move together (the online calibrator rescales the plan source's stds)."""
-    return (
-        weight * plan + (1.0 - weight) * e2e,
-        weight * plan_std + (1.0 - weight) * e2e_std,
+    """The published mean and std of fallback rows: the moments of the mixture
+    of the two Gaussians, `weight` of it the plan's, per axis. The mean is the
+    blend of the means; the variance holds the sources' own and their
+    disagreement, w (1 - w) (plan - e2e)^2, so the region widens where the two
+    part (the online calibrator then rescales the plan source's stds)."""
+    mean = weight * plan + (1.0 - weight) * e2e
+    variance = (
+        weight * plan_std**2
+        + (1.0 - weight) * e2e_std**2
+        + weight * (1.0 - weight) * (plan - e2e) ** 2
     )
+    return mean, np.sqrt(variance)

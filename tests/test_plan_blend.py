@@ -12,7 +12,7 @@ from replay.stream.scene import synthetic_scene
 from replay.types import FUTURE_FRAMES, Source
 from service.models import load_models
 from service.pipeline import Pipeline, PipelineConfig
-from service.plan_blend import BLEND_WEIGHTS, PRIOR_MARGIN_M, PRIOR_STEPS, BlendState
+from service.plan_blend import BLEND_WEIGHTS, PRIOR_MARGIN_M, PRIOR_STEPS, BlendState, blend
 from service.policy import Policy, SwitchingConfig
 
 AGENTS = np.arange(4, dtype=np.int64)
@@ -120,3 +120,22 @@ def test_the_pipeline_publishes_fallback_rows_at_the_scenes_plan_share(
     rows = [i for i, s in enumerate(alone.sources) if s is Source.PLAN]
     assert alone.plan_weight == 1.0 and rows
     np.testing.assert_array_equal(alone.mean_xy_m[rows], alone.plan_mean_xy_m[rows])
+
+
+def test_the_published_std_is_the_mixtures_and_widens_where_the_sources_part() -> None:
+    rng = np.random.default_rng(0)
+    plan, e2e = np.array([[1.0, -2.0]]), np.array([[0.0, 1.0]])
+    plan_std, e2e_std = np.array([[0.5, 0.3]]), np.array([[0.2, 0.4]])
+    mean, std = blend(0.25, plan, e2e, plan_std, e2e_std)
+    # draws from the mixture: a quarter from the plan's Gaussian, the rest from e2e's
+    n = 400_000
+    from_plan = rng.random(n) < 0.25
+    draws = np.where(
+        from_plan[:, None],
+        plan + plan_std * rng.standard_normal((n, 2)),
+        e2e + e2e_std * rng.standard_normal((n, 2)),
+    )
+    np.testing.assert_allclose(mean[0], draws.mean(axis=0), atol=0.01)
+    np.testing.assert_allclose(std[0], draws.std(axis=0), rtol=0.01)
+    agreeing = blend(0.25, e2e, e2e, plan_std, e2e_std)[1]
+    assert (std > agreeing).all()  # the same stds, the sources apart: wider
