@@ -36,7 +36,7 @@ calibrator watches the raw published predictions and resolves them with each
 new observation (adaptive conformal), so the scales follow a shift as it
 happens. The detector and the policy see the raw predictions. Only the scaling
 is on the frame path: the frame's observations and predictions reach the
-calibrator after publication (`calibrate`, as plan jobs are made), so a
+calibrator after publication (`learn`, as plan jobs are made), so a
 frame's scales are those of the observations up to the frame before.
 
 The fallback's blend. An agent on the planner is published from its plan
@@ -181,30 +181,29 @@ class PendingPlans:
 
 @dataclass(frozen=True, eq=False)
 class _ToCalibrate:
-    """A predicted frame for the calibrator: its frame, agents (N,) and their
-    observed positions (N, 2); the raw published predictions with a finite
-    Gaussian, their sources and agents."""
+    """The raw published predictions of a frame with a finite Gaussian, their
+    sources and agents, for the calibrator."""
 
-    frame: int
-    ids: IntArray
-    xy_m: FloatArray
     sources: tuple[Source, ...]
     raw: Prediction
     owners: IntArray
 
 
 @dataclass(frozen=True, eq=False)
-class _Fallbacks:
-    """A predicted frame for the fallback's blend: its frame, agents (N,) and
-    their observed positions (N, 2); the agents published from the planner
-    that had an e2e prediction too (M,), their raw e2e and plan means (M, F, 2)."""
+class _ToLearn:
+    """A predicted frame for `learn`: its frame, agents (N,) and their observed
+    positions (N, 2); for the fallback's blend, the agents published from the
+    planner that had an e2e prediction too (M,): none but under the hybrid
+    policy) with their raw e2e and plan means (M, F, 2); for the calibrator
+    (None without one) the frame's published predictions."""
 
     frame: int
     ids: IntArray
     xy_m: FloatArray
-    on_ids: IntArray
-    e2e_xy_m: FloatArray
-    plan_xy_m: FloatArray
+    fallback_ids: IntArray
+    fallback_e2e_xy_m: FloatArray
+    fallback_plan_xy_m: FloatArray
+    calibration: _ToCalibrate | None = None
 
 
 @dataclass(eq=False)
@@ -230,10 +229,9 @@ class SceneState:
     planning: int | None = None
     awaiting: dict[int, int] = field(default_factory=dict)
     calibration: CalibrationState | None = None  # with a calibrator: its state
-    # the last predicted frame's observations and raw published predictions, for `learn`
-    to_calibrate: _ToCalibrate | None = None
     blend: BlendState = field(default_factory=BlendState)  # the fallback's plan share
-    to_blend: _Fallbacks | None = None  # the last predicted frame's, for `learn`
+    # the last predicted frame's observations and raw predictions, for `learn`
+    to_learn: _ToLearn | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -394,21 +392,18 @@ class Pipeline:
         its observations resolve their outstanding predictions, its raw
         predictions join them. Call it after publication."""
         scene = self.scenes.get(scene_name)
-        if scene is None:
+        if scene is None or scene.to_learn is None:
             return
-        if scene.to_blend is not None:
-            fallbacks, scene.to_blend = scene.to_blend, None
-            scene.blend.observe(fallbacks.frame, fallbacks.ids, fallbacks.xy_m)
+        todo, scene.to_learn = scene.to_learn, None
+        if len(todo.fallback_ids) or len(scene.blend.ids):
+            scene.blend.observe(todo.frame, todo.ids, todo.xy_m)
             scene.blend.add(
-                fallbacks.frame, fallbacks.on_ids, fallbacks.e2e_xy_m, fallbacks.plan_xy_m
+                todo.frame, todo.fallback_ids, todo.fallback_e2e_xy_m, todo.fallback_plan_xy_m
             )
-        if self.calibrator is None or scene.to_calibrate is None:
-            return
-        todo, scene.to_calibrate = scene.to_calibrate, None
-        if scene.calibration is not None:
-            cal = self.calibrator
+        cal, made = self.calibrator, todo.calibration
+        if cal is not None and made is not None and scene.calibration is not None:
             state = cal.update(scene.calibration, todo.frame, todo.ids, todo.xy_m)
-            scene.calibration = cal.add(state, todo.sources, todo.raw, todo.frame, todo.owners)
+            scene.calibration = cal.add(state, made.sources, made.raw, todo.frame, made.owners)
 
     def plan_now(self, scene_name: str) -> Counter[str]:
         """The scene's plan job, if any, solved here and installed."""
@@ -547,37 +542,37 @@ class Pipeline:
         # the blend is the hybrid's: plan only publishes the plan alone
         hybrid = self.policy.config.policy is Policy.HYBRID
         weight = scene.blend.weight() if hybrid else 1.0
+        has_e2e = np.isfinite(e2e.mean_xy_m[:, 0, 0])
         fallback_mean, fallback_std = plan_mean, plan_std
         if weight < 1.0:  # the plan blended with the e2e prediction (service.plan_blend)
             mixed_mean, mixed_std = blend(weight, plan_mean, e2e.mean_xy_m, plan_std, e2e.std_xy_m)
-            has_e2e = np.isfinite(e2e.mean_xy_m[:, :1, :1])
-            fallback_mean = np.where(has_e2e, mixed_mean, plan_mean)
-            fallback_std = np.where(has_e2e, mixed_std, plan_std)
+            mixed = has_e2e[:, None, None]
+            fallback_mean = np.where(mixed, mixed_mean, plan_mean)
+            fallback_std = np.where(mixed, mixed_std, plan_std)
         mean = np.where(use_cv, cv.mean_xy_m, np.where(use_plan, fallback_mean, e2e.mean_xy_m))
         std = np.where(use_cv, cv.std_xy_m, np.where(use_plan, fallback_std, e2e.std_xy_m))
-        both = on_plan & np.isfinite(e2e.mean_xy_m[:, 0, 0])
-        scene.to_blend = _Fallbacks(
-            obs.frame,
-            ids,
-            obs.xy_m.astype(np.float64),
-            ids[both],
-            e2e.mean_xy_m[both],
-            plan_mean[both],
-        )
+        fallback = on_plan & has_e2e & hybrid
         e2e_std = e2e.std_xy_m
         clock.lap("plans")
+        made = None
         if self.calibrator is not None and scene.calibration is not None and len(ids):
             ok = np.isfinite(mean).all(axis=(1, 2)) & (std > 0).all(axis=(1, 2))
             watched = tuple(published[i] for i in np.flatnonzero(ok).tolist())
-            raw = Prediction(mean[ok], std[ok])
-            scene.to_calibrate = _ToCalibrate(
-                obs.frame, ids, obs.xy_m.astype(np.float64), watched, raw, ids[ok]
-            )
+            made = _ToCalibrate(watched, Prediction(mean[ok], std[ok]), ids[ok])
             cal, state = self.calibrator, scene.calibration
             std = std * cal.scales_for(state, published)[:, :, None]
             e2e_std = e2e_std * cal.scale(state, Source.E2E)[None, :, None]
             plan_std = plan_std * cal.scale(state, Source.PLAN)[None, :, None]
             clock.lap("calibration")
+        scene.to_learn = _ToLearn(
+            obs.frame,
+            ids,
+            obs.xy_m.astype(np.float64),
+            ids[fallback],
+            e2e.mean_xy_m[fallback],
+            plan_mean[fallback],
+            made,
+        )
         return FrameResult(
             scene=obs.scene,
             frame=obs.frame,
