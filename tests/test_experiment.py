@@ -259,6 +259,22 @@ def test_cached_model_reuses_a_matching_file_and_says_why_it_rebuilds(tmp_path: 
     assert get("b")[1].startswith("the model: reusing")
 
 
+def test_a_changed_schedule_changes_the_cache_key() -> None:
+    from motion_samples import make_samples
+
+    from predictors.lstm.training import QUICK_TRAIN
+    from service.offline.training import trained_fingerprint
+
+    samples = make_samples(4, seed=0)
+    key = trained_fingerprint(samples, QUICK_TRAIN)
+    assert trained_fingerprint(make_samples(4, seed=0), QUICK_TRAIN) == key
+    assert trained_fingerprint(samples, replace(QUICK_TRAIN, batch_size=64)) != key
+    assert trained_fingerprint(samples[1:], QUICK_TRAIN) != key
+    members = trained_fingerprint(samples, QUICK_TRAIN, QUICK_TRAIN)
+    shorter = trained_fingerprint(samples, QUICK_TRAIN, replace(QUICK_TRAIN, max_epochs=2))
+    assert len({key, members, shorter}) == 3
+
+
 def _source(work_dir: Path, map_name: str, seed: int) -> TrackSource:
     dataset.generated_sources(work_dir, "quick")
     return load_source(_data(work_dir) / f"{map_name}/vehicle_tracks_{seed:03d}.csv")

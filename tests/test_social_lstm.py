@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -380,6 +383,31 @@ def test_progress_is_written_to_the_stream(samples: list, val_samples: list) -> 
     lines = stream.getvalue().splitlines()
     assert len(lines) == 2 and all("val nll" in line and "ade" in line for line in lines)
     assert lines[0].startswith("lstm epoch 1/2 ") and lines[1].startswith("lstm epoch 2/2 ")
+
+
+def test_a_step_budget_sets_the_epochs(samples: list, val_samples: list) -> None:
+    import io
+
+    from service.console import Console
+
+    batches = math.ceil(len(samples) / 16)
+    budget = TrainConfig(max_epochs=10, patience_epochs=10, batch_size=16, max_steps=batches + 1)
+    assert budget.epochs(len(samples)) == 2  # the fewest epochs that reach the budget
+    assert replace(budget, max_steps=None).epochs(len(samples)) == 10
+    assert replace(budget, max_steps=100 * batches).epochs(len(samples)) == 10  # max_epochs caps
+    stream = io.StringIO()
+    _, metrics = train_lstm(
+        samples,
+        val_samples,
+        SMALL,
+        seed=0,
+        train_config=budget,
+        progress=Console(stream).training(),
+    )
+    assert len(metrics.epochs) == 2 and not metrics.stopped_early
+    assert stream.getvalue().splitlines()[-1].startswith("lstm epoch 2/2 ")
+    with pytest.raises(ValueError, match="max_steps"):
+        TrainConfig(max_steps=0)
 
 
 # ---- ensemble ---------------------------------------------------------------------------

@@ -32,6 +32,11 @@ EVAL_CHUNK: Final = 2048
 class TrainConfig:
     """Optimisation settings. `QUICK_TRAIN` is the --quick preset.
 
+    max_steps: a budget of optimiser steps (None: none). A run trains for
+    `epochs(n)` epochs, max_epochs or the fewest that reach max_steps on n
+    samples, so a small training split gets as many steps as a large one
+    within the same time.
+
     torch_threads: torch's intra-op threads while training (restored afterwards),
     0 to leave torch's setting. One by default: this model's tensors are small,
     and on a busy 2-core machine two threads ran 4-6x slower than one.
@@ -47,6 +52,7 @@ class TrainConfig:
     min_improvement_m: float = 1e-3
     lr_decay_per_epoch: float = 0.95
     torch_threads: int = 1
+    max_steps: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("max_epochs", "batch_size"):
@@ -61,6 +67,8 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.weight_decay < 0 or self.min_improvement_m < 0:
             raise ValueError("TrainConfig.weight_decay and min_improvement_m must be >= 0")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"TrainConfig.max_steps must be >= 1 or None, got {self.max_steps}")
         if self.torch_threads < 0:
             raise ValueError(f"TrainConfig.torch_threads must be >= 0, got {self.torch_threads}")
         if not 0 < self.lr_decay_per_epoch <= 1:
@@ -68,10 +76,22 @@ class TrainConfig:
                 f"TrainConfig.lr_decay_per_epoch must be in (0, 1], got {self.lr_decay_per_epoch}"
             )
 
+    def batches_per_epoch(self, n_samples: int) -> int:
+        return math.ceil(n_samples / self.batch_size)
+
+    def epochs(self, n_samples: int) -> int:
+        """The epochs a run on `n_samples` trains for at most (class docstring)."""
+        if self.max_steps is None:
+            return self.max_epochs
+        return min(self.max_epochs, math.ceil(self.max_steps / self.batches_per_epoch(n_samples)))
+
 
 DEFAULT_TRAIN: Final = TrainConfig()
-# About 2-3 s per epoch on 10k samples on 2 cores: a usable model in about a minute.
-QUICK_TRAIN: Final = TrainConfig(max_epochs=25, patience_epochs=4, batch_size=128)
+# Small batches and a budget of 5 000 steps: about 95 s on the 2 569 samples of
+# experiment I's quick split (AMD EPYC, one thread), where 25 epochs of 128 (500
+# steps) left the model far from converged (validation ADE 0.79 m against
+# 0.42 m) and below the planner.
+QUICK_TRAIN: Final = TrainConfig(max_epochs=60, patience_epochs=8, batch_size=32, max_steps=5000)
 
 
 @dataclass(frozen=True)
@@ -221,7 +241,7 @@ def train_lstm_on_batches(
     norm = normalisation or Normalisation.fit(train_batch)
     # `or`: older callers pass False for "no progress"
     sink: TrainingProgress = progress or _Silent()
-    sink.start(label, tc.max_epochs, math.ceil(len(train_batch) / tc.batch_size))
+    sink.start(label, tc.epochs(len(train_batch)), tc.batches_per_epoch(len(train_batch)))
     start_time = time.perf_counter()
     previous_threads = torch.get_num_threads()
     if tc.torch_threads:
@@ -239,7 +259,7 @@ def train_lstm_on_batches(
         data_fingerprint=fingerprint,
         epochs=tuple(epochs),
         best_epoch=best_epoch,
-        stopped_early=len(epochs) < tc.max_epochs,
+        stopped_early=len(epochs) < tc.epochs(len(train_batch)),
         seconds=time.perf_counter() - start_time,
         train_config=tc,
     )
@@ -268,8 +288,8 @@ def _fit(
     best_state = {k: v.clone() for k, v in model.state_dict().items()}
     best_ade, best_epoch, stale = math.inf, 0, 0
     n = len(train_batch)
-    n_batches = math.ceil(n / tc.batch_size)
-    for epoch in range(tc.max_epochs):
+    n_batches = tc.batches_per_epoch(n)
+    for epoch in range(tc.epochs(n)):
         t0 = time.perf_counter()
         model.train()
         order = torch.randperm(n, generator=generator).numpy()

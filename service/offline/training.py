@@ -6,8 +6,8 @@ the planner's max-ent IRL fit, the schedule of the ensemble detector's extra
 members and the seed. Two presets:
 
     preset  data          LSTM schedule   caps train/val/test   IRL   ensemble members
-    QUICK   `quick`       QUICK_TRAIN     8000 / 1500 / 1500    1500  QUICK_TRAIN, 8 epochs
-    FULL    `experiments` DEFAULT_TRAIN   60000 / 5000 / 5000   5000  QUICK_TRAIN, 12 epochs
+    QUICK   `quick`       QUICK_TRAIN     8000 / 1500 / 1500    1500  8 epochs of 128
+    FULL    `experiments` DEFAULT_TRAIN   60000 / 5000 / 5000   5000  12 epochs of 128
 
 used by
 - `hybrid-predict experiment` (service.offline.experiment): QUICK with --quick,
@@ -26,7 +26,8 @@ demonstrations (seed + 3 is experiment III's history noise, seed + 5 its
 noisy observations).
 
 Cache. `cached_model(path, fingerprint, load, build, console, what)` reuses the
-model file at `path` when it was made for exactly this training data, and
+model file at `path` when it was made for exactly this training data (and, for
+the LSTM and the ensemble, this schedule: `trained_fingerprint`), and
 otherwise builds the model, saves it there and says why it did not reuse it.
 The experiments' social LSTM, planner cost, ensemble, GAN and classifier all
 go through it.
@@ -45,6 +46,7 @@ renamed when complete, so a folder that exists holds a whole, consistent set.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import sys
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -55,6 +57,7 @@ from typing import TYPE_CHECKING, Final, TextIO, TypeVar
 import numpy as np
 
 from predictors.lstm.training import DEFAULT_TRAIN, QUICK_TRAIN, TrainConfig
+from replay.samples import sample_fingerprint
 from replay.splits import one_exit_filter, subsample
 from replay.types import Sample, Source
 from service.console import Console
@@ -149,7 +152,7 @@ QUICK: Final = TrainingRecipe(
     # The extra members are a detector's baseline, not the predictor: a short
     # schedule keeps runs within their budget (4 more full trainings of the
     # largest split would take over an hour on two cores).
-    ensemble_schedule=replace(QUICK_TRAIN, max_epochs=8),
+    ensemble_schedule=TrainConfig(max_epochs=8, patience_epochs=4, batch_size=128),
 )
 FULL: Final = TrainingRecipe(
     preset="experiments",
@@ -158,7 +161,7 @@ FULL: Final = TrainingRecipe(
     max_val_samples=5000,
     max_test_samples=5000,
     irl_samples=5000,
-    ensemble_schedule=replace(QUICK_TRAIN, max_epochs=12),
+    ensemble_schedule=TrainConfig(max_epochs=12, patience_epochs=4, batch_size=128),
 )
 
 
@@ -206,6 +209,14 @@ def fit_planner_cost(demos: list[Sample], console: Console) -> IrlResult:
 # ---- the model cache ----------------------------------------------------------
 
 
+def trained_fingerprint(samples: Sequence[Sample], *schedules: TrainConfig) -> str:
+    """The cache key of a model trained on `samples` by `schedules` (a model
+    made from others, the ensemble from the LSTM, names theirs too): a changed
+    schedule retrains as changed data does."""
+    digest = hashlib.sha256(repr(schedules).encode()).hexdigest()[:8]
+    return f"{sample_fingerprint(samples)}-{digest}"
+
+
 def cached_model(
     path: Path,
     fingerprint: str,
@@ -215,7 +226,8 @@ def cached_model(
     what: str,
 ) -> T:
     """`what`, reused from `path` when the file there was made for `fingerprint`
-    (of the training data), else built and saved to `path`.
+    (of the training data and schedule, `trained_fingerprint`), else built and
+    saved to `path`.
 
     load(path): the model and the fingerprint it was made for; raises
     ValueError (or OSError) for a file it cannot use. build(): the model and
@@ -231,8 +243,8 @@ def cached_model(
                 console.say(f"{what}: reusing {path}")
                 return model
             console.say(
-                f"{what}: rebuilding, {path} was made for other training data "
-                f"(fingerprint {made_for or 'none'}, this data's {fingerprint})"
+                f"{what}: rebuilding, {path} was made for other training data or by "
+                f"another schedule (fingerprint {made_for or 'none'}, this run's {fingerprint})"
             )
     model, save = build()
     save(path)
