@@ -2,7 +2,9 @@
 
 M members (5 by default) share the architecture, the training data and the
 normalisation; each has its own seed, hence its own initialisation and data
-order. Trained one after the other, they are then stacked into one SocialLstm
+order. Trained one after the other, or side by side on `workers` processes
+(spawned; each member on one torch thread, so the weights are those of a run
+in turn, bit for bit), they are then stacked into one SocialLstm
 with `members = M`, whose forward pass evaluates all members at once
 (predictors.lstm.stacked). `SocialLstm.predict_members` gives each member's
 prediction and, from the members' most likely final positions, the
@@ -12,12 +14,13 @@ disagreement E = max(var x_F, var y_F) that the ensemble detector thresholds.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
 from typing import Final
 
 import numpy as np
 import torch
 
-from predictors.lstm.batch import batch_from_samples
+from predictors.lstm.batch import AgentBatch, batch_from_samples
 from predictors.lstm.social_lstm import LstmConfig, Normalisation, SocialLstm
 from predictors.lstm.training import (
     DEFAULT_TRAIN,
@@ -26,6 +29,7 @@ from predictors.lstm.training import (
     TrainingProgress,
     train_lstm_on_batches,
 )
+from predictors.processes import SPAWN
 from replay.samples import sample_fingerprint
 from replay.types import Sample
 
@@ -91,19 +95,71 @@ def train_ensemble(
     val_batch = batch_from_samples(val_samples, config.inputs)
     norm = Normalisation.fit(train_batch)
     fingerprint = sample_fingerprint(train_samples)
-    trained, metrics = [], []
-    for j, member_seed in enumerate(member_seeds(seed, members)):
-        model, m = train_lstm_on_batches(
-            train_batch,
-            val_batch,
-            config,
-            member_seed,
-            train_config,
-            progress,
-            fingerprint=fingerprint,
-            normalisation=norm,
-            label=f"ensemble {j + 1}/{members}",
-        )
-        trained.append(model)
-        metrics.append(m)
+    runs = train_members(
+        train_batch,
+        val_batch,
+        config,
+        member_seeds(seed, members),
+        [f"ensemble {j + 1}/{members}" for j in range(members)],
+        train_config,
+        norm,
+        fingerprint,
+        progress=progress,
+    )
+    trained = [model for model, _ in runs]
+    metrics = [m for _, m in runs]
     return stack_members(trained), metrics
+
+
+def train_members(
+    train_batch: AgentBatch,
+    val_batch: AgentBatch,
+    config: LstmConfig,
+    seeds: Sequence[int],
+    labels: Sequence[str],
+    train_config: TrainConfig,
+    normalisation: Normalisation,
+    fingerprint: str,
+    workers: int = 1,
+    progress: TrainingProgress | None = None,
+) -> list[tuple[SocialLstm, TrainingMetrics]]:
+    """One member per seed (module docstring), in seed order, each run named by
+    its label. With workers > 1 they train side by side on spawned processes
+    and `progress` is not told their epochs (a process cannot report into it);
+    with one, in turn."""
+    jobs = [
+        (train_batch, val_batch, config, seed, train_config, fingerprint, normalisation, label)
+        for seed, label in zip(seeds, labels, strict=True)
+    ]
+    if workers <= 1 or len(jobs) <= 1:
+        return [_train_member(*job, progress=progress) for job in jobs]
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=SPAWN) as pool:
+        return list(pool.map(_train_member_job, jobs))
+
+
+def _train_member_job(job: tuple) -> tuple[SocialLstm, TrainingMetrics]:
+    return _train_member(*job)
+
+
+def _train_member(
+    train_batch: AgentBatch,
+    val_batch: AgentBatch,
+    config: LstmConfig,
+    seed: int,
+    train_config: TrainConfig,
+    fingerprint: str,
+    normalisation: Normalisation,
+    label: str,
+    progress: TrainingProgress | None = None,
+) -> tuple[SocialLstm, TrainingMetrics]:
+    return train_lstm_on_batches(
+        train_batch,
+        val_batch,
+        config,
+        seed,
+        train_config,
+        progress,
+        fingerprint=fingerprint,
+        normalisation=normalisation,
+        label=label,
+    )

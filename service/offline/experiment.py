@@ -41,6 +41,7 @@ import json
 import sys
 import time
 from collections.abc import Callable, Sequence
+from contextlib import ExitStack
 from dataclasses import dataclass, field, replace
 from enum import Enum
 from pathlib import Path
@@ -63,6 +64,7 @@ from service.offline.training import (
     fit_planner_cost,
     generated,
     train_social_lstm,
+    trained_fingerprint,
 )
 
 if TYPE_CHECKING:
@@ -182,23 +184,24 @@ def build_experiment(
 
 def trained_lstm(config: ExperimentConfig, data: ExperimentData, console: Console) -> SocialLstm:
     """The experiment's social LSTM: reused when a cached file was trained on
-    exactly this training split (same data fingerprint), else trained and saved."""
+    exactly this training split by this schedule, else trained and saved."""
     from predictors.lstm.model_io import load_model, save_trained
 
     def load(path: Path) -> tuple[SocialLstm, str]:
         model, meta = load_model(path)
         return model, meta.data_fingerprint
 
+    fingerprint = trained_fingerprint(data.train, config.recipe.schedule)
+
     def build() -> tuple[SocialLstm, Callable[[Path], None]]:
         model, metrics = train_social_lstm(data.train, data.val, config.recipe, console)
 
         def save(path: Path) -> None:
-            save_trained(path, model, metrics)
+            save_trained(path, model, replace(metrics, data_fingerprint=fingerprint))
 
         return model, save
 
     path = model_dir(config) / "lstm.pt"
-    fingerprint = sample_fingerprint(data.train)
     return cached_model(path, fingerprint, load, build, console, "the social LSTM")
 
 
@@ -340,7 +343,7 @@ def inferred_route_results(
     fitted: FittedDetectors,
     lstm: SocialLstm,
     ensemble: SocialLstm,
-    planner: PlanningPredictor,
+    planner: Predictor,
     oracle_rows: list[dict[str, Any]],
     console: Console,
 ) -> dict[str, Any]:
@@ -394,6 +397,8 @@ def run_experiment(
     """Build the data, get the models, fill the predictor and detector rows,
     draw the figures, write results.json; return it. Progress (a bar over
     STAGES, status lines) goes to `log`."""
+    from predictors.planning.pool import PlannerPool
+    from predictors.processes import available_cores
     from service.offline.experiment_detectors import (
         fit_detectors,
         score_detectors,
@@ -403,7 +408,10 @@ def run_experiment(
 
     console = Console.of(log)
     stage = iter(STAGES)
-    with console.bar(len(STAGES), f"experiment {config.experiment}", "stage") as stages:
+    with (
+        console.bar(len(STAGES), f"experiment {config.experiment}", "stage") as stages,
+        ExitStack() as stack,
+    ):
 
         def done() -> None:
             stages.update(note=next(stage))
@@ -413,7 +421,9 @@ def run_experiment(
         done()
         lstm = trained_lstm(config, data, console)
         done()
-        planner = fitted_planner(config, data, console)
+        planner = stack.enter_context(
+            PlannerPool(fitted_planner(config, data, console), available_cores())
+        )
         done()
         ensemble = trained_ensemble(
             model_dir(config) / "ensemble.pt", data, lstm, config.recipe, console

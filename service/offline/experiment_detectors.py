@@ -41,7 +41,7 @@ from replay.samples import Observed, sample_fingerprint
 from replay.splits import ExperimentData, noisy_observations
 from replay.types import Sample
 from service.console import Console
-from service.offline.training import TrainingRecipe, cached_model
+from service.offline.training import TrainingRecipe, cached_model, trained_fingerprint
 
 COMBINATION = ("classifier", Statistic.BAYES_INC.value)  # the paper's recommendation: first to fire
 
@@ -57,11 +57,11 @@ def trained_ensemble(
     split with their own seeds (the recipe's ensemble schedule), stacked;
     cached like the LSTM."""
     from predictors.lstm.batch import batch_from_samples
-    from predictors.lstm.ensemble import member_seeds, stack_members
+    from predictors.lstm.ensemble import member_seeds, stack_members, train_members
     from predictors.lstm.model_io import ModelFileError, load_model, save_model
-    from predictors.lstm.training import train_lstm_on_batches
+    from predictors.processes import available_cores
 
-    fingerprint = sample_fingerprint(data.train)
+    fingerprint = trained_fingerprint(data.train, recipe.schedule, recipe.ensemble_schedule)
 
     def load(path: Path) -> tuple[SocialLstm, str]:
         model, meta = load_model(path)
@@ -70,25 +70,26 @@ def trained_ensemble(
         return model, meta.data_fingerprint
 
     def build() -> tuple[SocialLstm, Callable[[Path], None]]:
-        console.say(f"training {ENSEMBLE_MEMBERS - 1} more ensemble members")
+        console.say(
+            f"training {ENSEMBLE_MEMBERS - 1} more ensemble members on "
+            f"{min(available_cores(), ENSEMBLE_MEMBERS - 1)} processes"
+        )
         train_batch = batch_from_samples(data.train, lstm.config.inputs)
         val_batch = batch_from_samples(data.val, lstm.config.inputs)
         seeds = member_seeds(recipe.seed, ENSEMBLE_MEMBERS)[1:]
-        progress = console.training()
-        members = [lstm]
-        for j, member_seed in enumerate(seeds):
-            model, _ = train_lstm_on_batches(
-                train_batch,
-                val_batch,
-                lstm.config,
-                member_seed,
-                recipe.ensemble_schedule,
-                progress,
-                fingerprint=fingerprint,
-                normalisation=lstm.normalisation,
-                label=f"ensemble {j + 2}/{ENSEMBLE_MEMBERS}",
-            )
-            members.append(model)
+        runs = train_members(
+            train_batch,
+            val_batch,
+            lstm.config,
+            seeds,
+            [f"ensemble {j + 2}/{ENSEMBLE_MEMBERS}" for j in range(len(seeds))],
+            recipe.ensemble_schedule,
+            lstm.normalisation,
+            fingerprint,
+            workers=available_cores(),
+            progress=console.training(),
+        )
+        members = [lstm, *(model for model, _ in runs)]
         stacked = stack_members(members)
 
         def save(path: Path) -> None:

@@ -1,0 +1,69 @@
+"""Offline work on worker processes: the planner pool gives the inline plans,
+in order, and plans inline again when a worker dies; ensemble members trained
+side by side are those trained in turn, bit for bit."""
+
+from __future__ import annotations
+
+import os
+import signal
+
+import numpy as np
+import torch
+from motion_samples import make_samples
+
+from predictors.lstm.batch import batch_from_samples
+from predictors.lstm.ensemble import train_members
+from predictors.lstm.social_lstm import LstmConfig, Normalisation
+from predictors.lstm.training import TrainConfig
+from predictors.planning.config import PlannerConfig, default_weights
+from predictors.planning.planner import PlanningPredictor
+from predictors.planning.pool import PlannerPool
+
+
+def _planner() -> PlanningPredictor:
+    config = PlannerConfig()
+    weights = default_weights(config)
+    return PlanningPredictor(config, weights)
+
+
+def test_the_pool_gives_the_inline_plans_in_order_and_survives_a_dead_worker(capsys) -> None:
+    samples = make_samples(12, seed=5)  # a few dozen targets, several chunks per worker
+    inline = _planner().predict_samples(samples)
+    with PlannerPool(_planner(), workers=2, min_samples=8) as pool:
+        pooled = pool.predict_samples(samples)
+        # order: a reversed call gives the reversed rows
+        reversed_rows = pool.predict_samples(samples[::-1])
+        assert pool._executor is not None
+        workers = list(pool._executor._processes)  # type: ignore[attr-defined]
+        assert len(workers) == 2
+        small = pool.predict_samples(samples[:3])  # under min_samples: inline
+        for pid in workers:
+            os.kill(pid, signal.SIGKILL)
+        after = pool.predict_samples(samples)
+        assert pool.workers == 1 and pool._executor is None
+    assert "a worker died" in capsys.readouterr().err
+    np.testing.assert_allclose(pooled.mean_xy_m, inline.mean_xy_m, atol=1e-3)
+    np.testing.assert_allclose(pooled.std_xy_m, inline.std_xy_m, atol=1e-3)
+    np.testing.assert_allclose(reversed_rows.mean_xy_m[::-1], inline.mean_xy_m, atol=1e-3)
+    np.testing.assert_allclose(small.mean_xy_m, inline.mean_xy_m[:3], atol=1e-3)
+    np.testing.assert_allclose(after.mean_xy_m, inline.mean_xy_m, atol=1e-6)
+    assert pooled.predictor == inline.predictor
+
+
+def test_members_trained_side_by_side_equal_those_trained_in_turn() -> None:
+    config = LstmConfig(
+        embedding_size=8, hidden_size=16, pooling_size=16, path_size=16, head_size=16
+    )
+    train = batch_from_samples(make_samples(6, seed=1), config.inputs)
+    val = batch_from_samples(make_samples(2, seed=2), config.inputs)
+    schedule = TrainConfig(max_epochs=2, patience_epochs=2, batch_size=16)
+    norm = Normalisation.fit(train)
+    args = (train, val, config, (3, 4), ("m 1/2", "m 2/2"), schedule, norm, "fp")
+    in_turn = train_members(*args, workers=1)
+    side_by_side = train_members(*args, workers=2)
+    for (a, ma), (b, mb) in zip(in_turn, side_by_side, strict=True):
+        for key, value in a.state_dict().items():
+            assert torch.equal(value, b.state_dict()[key]), key
+        assert [e.train_nll for e in ma.epochs] == [e.train_nll for e in mb.epochs]
+    first, second = (m.state_dict()["head_out.weight"] for m, _ in in_turn)
+    assert not torch.equal(first, second)  # the seeds made two members
