@@ -62,7 +62,9 @@ from detectors.calibration import (
     replay_stream,
 )
 from predictors.kalman import CvPredictor
+from predictors.planning.pool import PlannerPool
 from predictors.prediction import Prediction, Predictor
+from predictors.processes import available_cores
 from replay.arrays import FloatArray, IntArray
 from replay.samples import sample_fingerprint
 from replay.types import FUTURE_FRAMES, Sample, Source
@@ -74,6 +76,7 @@ from service.offline.experiment import (
     trained_lstm,
 )
 from service.offline.experiment_detectors import observations
+from service.offline.training import trained_fingerprint
 
 METHODS: Final = ("raw", "offline", "online")
 LEVEL_NAMES: Final = ("1-sigma", "2-sigma")
@@ -265,30 +268,31 @@ def _experiment_splits(
     exp = config.experiment(number)
     data = build_experiment(exp, console, noisy_test)
     lstm = trained_lstm(exp, data, console)
-    planner = fitted_planner(exp, data, console)
+    planner = PlannerPool(fitted_planner(exp, data, console), available_cores())
     predictors: dict[Source, Predictor] = {
         Source.E2E: lstm,
         Source.PLAN: planner,
         Source.CV: CvPredictor(),
     }
     noisy = data.noisy_test if noisy_test is None else noisy_test
-    trained = sample_fingerprint(data.train)
-    splits = []
-    for name, samples in (("val", data.val), ("test", data.test)):
-        key = hashlib.sha256(
-            f"{trained}|{sample_fingerprint(samples)}|{config.seed}|{config.quick}".encode()
-        ).hexdigest()[:16]
-        cache = config.out_dir / "predictions" / f"exp{number}-{name}-{key}.npz"
-        predictions = source_predictions(predictors, samples, cache, console)
-        seen = observations(samples, noisy and name == "test", config.seed + 5)
-        splits.append(
-            _Split(
-                predictions,
-                np.stack([s.future_xy_m for s in samples]),
-                np.stack([o.target_xy_m for o in seen]),
-                stream_frames(samples),
+    trained = trained_fingerprint(data.train, exp.recipe.schedule)
+    with planner:  # its workers stop once both splits are planned
+        splits = []
+        for name, samples in (("val", data.val), ("test", data.test)):
+            key = hashlib.sha256(
+                f"{trained}|{sample_fingerprint(samples)}|{config.seed}|{config.quick}".encode()
+            ).hexdigest()[:16]
+            cache = config.out_dir / "predictions" / f"exp{number}-{name}-{key}.npz"
+            predictions = source_predictions(predictors, samples, cache, console)
+            seen = observations(samples, noisy and name == "test", config.seed + 5)
+            splits.append(
+                _Split(
+                    predictions,
+                    np.stack([s.future_xy_m for s in samples]),
+                    np.stack([o.target_xy_m for o in seen]),
+                    stream_frames(samples),
+                )
             )
-        )
     return splits[0], splits[1]
 
 
