@@ -226,6 +226,7 @@ class Service:
         self.latency = LatencyWindow()
         self.detector_steps: deque[int] = deque(maxlen=LATENCY_WINDOW)
         self.sources_now: dict[str, Counter[str]] = {}
+        self.plan_weight_now: dict[str, float] = {}  # per scene, service.plan_blend
         self._pending: list[tuple[str, bytes, int]] = []
         self._cond = threading.Condition()
         self._stop = threading.Event()
@@ -452,6 +453,7 @@ class Service:
             self._map_queries.pop(scene, None)
             self._map_asked.pop(scene, None)
             self.sources_now.pop(scene, None)
+            self.plan_weight_now.pop(scene, None)
             pub = self._publishers.pop(scene, None)
             if pub is not None:
                 pub.undeclare()
@@ -643,6 +645,7 @@ class Service:
             if sw.to_source is Source.PLAN:
                 self.detector_steps.append(sw.detector_steps)
         self.sources_now[obs.scene] = Counter(s.value for s in result.sources)
+        self.plan_weight_now[obs.scene] = result.plan_weight
         self._last_pred, self._last_pub_ns = pred, t_pub
 
     def _record(self, obs: ObsFrame, result: FrameResult, pred: Any, t_pub: int) -> None:
@@ -699,6 +702,7 @@ class Service:
                 switch_events=events,
                 stages_ms=dict(result.stages_ms),
                 truth_xy_m=truth_xy,
+                plan_weight=result.plan_weight,
             ),
         )
 
@@ -727,6 +731,7 @@ class Service:
             "scenes": sorted(s.scene for s in scenes),
             "agents_tracked": sum(len(s.tracks) for s in scenes),
             "agents_by_source": dict(by_source),
+            "plan_weight": dict(self.plan_weight_now),
             "switches": self.counters["switches_to_plan"],
             "switches_back": self.counters["switches_to_e2e"],
             "detector_steps": {

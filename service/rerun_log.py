@@ -23,6 +23,8 @@ escaped entity path parts):
     scenes/<scene>/pred/plan/std       Ellipses2D, orange
     scenes/<scene>/truth               LineStrips2D, blue
     scenes/<scene>/events              TextLog, one row per switch event
+    scenes/<scene>/plan_weight         Scalars, the plan's share of the rows published
+                                       from the planner (service.plan_blend)
     latency/<scene>/<stage>_ms         Scalars
 
 Timelines: `frame` (sequence, the data's frame id) and `data_time` (duration,
@@ -97,6 +99,7 @@ PLAN_MEAN: Final = "pred/plan/mean"
 PLAN_STD: Final = "pred/plan/std"
 TRUTH: Final = "truth"
 EVENTS: Final = "events"
+PLAN_WEIGHT: Final = "plan_weight"
 
 FRAME_TIMELINE: Final = "frame"
 TIME_TIMELINE: Final = "data_time"
@@ -177,7 +180,8 @@ class FrameLog:
     rows for agents without one; plan_mean_xy_m / plan_std_xy_m (N, F, 2) or None,
     NaN rows where the planner did not run; score (N,) detector score, NaN where
     none; switch_events human-readable lines; stages_ms per-stage latency of
-    this frame, milliseconds; truth_xy_m (N, F, 2) or None, NaN where unknown.
+    this frame, milliseconds; truth_xy_m (N, F, 2) or None, NaN where unknown;
+    plan_weight the scene's plan share in its fallback rows, NaN for none.
     Positions world metres; time_s the data's timestamp, seconds.
     """
 
@@ -200,6 +204,7 @@ class FrameLog:
     switch_events: tuple[str, ...]
     stages_ms: dict[str, float]
     truth_xy_m: np.ndarray | None = None
+    plan_weight: float = math.nan  # the scene's share of the plan in fallback rows
 
     def __post_init__(self) -> None:
         n = len(self.agent_ids)
@@ -713,6 +718,8 @@ class RerunLog:
         score = np.asarray(frame.score, dtype=np.float64)
         for i in np.flatnonzero(np.isfinite(score)):
             values[f"/{base}/agents/{int(frame.agent_ids[i])}/score"] = float(score[i])
+        if math.isfinite(frame.plan_weight):
+            values[f"/{base}/{PLAN_WEIGHT}"] = float(frame.plan_weight)
         for stage, ms in frame.stages_ms.items():
             if math.isfinite(ms):
                 values[f"/{_stage_path(frame.scene, stage)}"] = float(ms)

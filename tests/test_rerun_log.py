@@ -33,6 +33,7 @@ from service.rerun_log import (
     MAP_ROUTES,
     PLAN_MEAN,
     PLAN_STD,
+    PLAN_WEIGHT,
     TRUTH,
     FrameLog,
     RerunLog,
@@ -108,6 +109,7 @@ def make_frame(k: int, *, plan_rows: tuple[int, ...] | None, truth: bool) -> Fra
         switch_events=("agent 11 -> plan (score 7.3)",) if k == 1 else (),
         stages_ms={s: 1.0 + k + j for j, s in enumerate(STAGES)},
         truth_xy_m=mean + 0.25 if truth else None,
+        plan_weight=math.nan if plan_rows is None else 0.25 * k,
     )
 
 
@@ -331,6 +333,12 @@ def test_scores_per_agent_finite_only(contents: Contents) -> None:
             assert series == {}
             continue
         assert series == {fr.frame: [pytest.approx(fr.score[i])] for fr in FRAMES}
+
+
+def test_the_plan_weight_of_frames_that_have_one(contents: Contents) -> None:
+    series = contents.at(f"{BASE}/{PLAN_WEIGHT}", "Scalars:scalars")
+    weighted = {fr.frame: [fr.plan_weight] for fr in FRAMES if math.isfinite(fr.plan_weight)}
+    assert series == weighted and 0 < len(weighted) < len(FRAMES)
 
 
 def test_latency_per_stage(contents: Contents) -> None:
