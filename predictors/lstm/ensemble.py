@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
-from typing import Final
+from typing import Any, Final
 
 import numpy as np
 import torch
@@ -127,39 +127,24 @@ def train_members(
     its label. With workers > 1 they train side by side on spawned processes
     and `progress` is not told their epochs (a process cannot report into it);
     with one, in turn."""
-    jobs = [
-        (train_batch, val_batch, config, seed, train_config, fingerprint, normalisation, label)
+    jobs: list[dict[str, Any]] = [
+        {
+            "train_batch": train_batch,
+            "val_batch": val_batch,
+            "config": config,
+            "seed": seed,
+            "train_config": train_config,
+            "fingerprint": fingerprint,
+            "normalisation": normalisation,
+            "label": label,
+        }
         for seed, label in zip(seeds, labels, strict=True)
     ]
     if workers <= 1 or len(jobs) <= 1:
-        return [_train_member(*job, progress=progress) for job in jobs]
+        return [train_lstm_on_batches(**job, progress=progress) for job in jobs]
     with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=SPAWN) as pool:
-        return list(pool.map(_train_member_job, jobs))
+        return list(pool.map(_train_member, jobs))
 
 
-def _train_member_job(job: tuple) -> tuple[SocialLstm, TrainingMetrics]:
-    return _train_member(*job)
-
-
-def _train_member(
-    train_batch: AgentBatch,
-    val_batch: AgentBatch,
-    config: LstmConfig,
-    seed: int,
-    train_config: TrainConfig,
-    fingerprint: str,
-    normalisation: Normalisation,
-    label: str,
-    progress: TrainingProgress | None = None,
-) -> tuple[SocialLstm, TrainingMetrics]:
-    return train_lstm_on_batches(
-        train_batch,
-        val_batch,
-        config,
-        seed,
-        train_config,
-        progress,
-        fingerprint=fingerprint,
-        normalisation=normalisation,
-        label=label,
-    )
+def _train_member(job: dict[str, Any]) -> tuple[SocialLstm, TrainingMetrics]:
+    return train_lstm_on_batches(**job)
