@@ -11,9 +11,10 @@ generator's code), "command": how it was made}. `ensure_models` copies it into
 an absent models folder when what it asks for is what the folder was made
 with: the same recipe, the same training data, data of the same fingerprint.
 Anything else (another recipe, some maps only, a changed generator) is trained
-as before. Training the folder takes 215 s on two AMD EPYC cores, the stream
-fit of the detectors' thresholds included (and gives the shipped weights again
-bit for bit there): the part of a fresh set-up this saves.
+as before. Training the folder takes 174 s on two AMD EPYC cores, the stream
+fit of the detectors' thresholds included (and gives the shipped LSTM weights
+and thresholds again bit for bit there, the calibration's scales within
+1e-10): the part of a fresh set-up this saves.
 
 Refresh it after changing the generator, the recipe or the training code
 (tests/test_first_use.py fails while the recipe or the data fingerprint
