@@ -1,5 +1,6 @@
 """Offline work on worker processes: the planner pool gives the inline plans,
-in order, and plans inline again when a worker dies; ensemble members trained
+in order, the same ones on every call, and plans inline again when a worker
+dies; ensemble members trained
 side by side are those trained in turn, bit for bit."""
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ def test_the_pool_gives_the_inline_plans_in_order_and_survives_a_dead_worker(cap
     inline = _planner().predict_samples(samples)
     with PlannerPool(_planner(), workers=2, min_samples=8) as pool:
         pooled = pool.predict_samples(samples)
+        again = pool.predict_samples(samples)  # the workers' earlier solves change nothing
         # order: a reversed call gives the reversed rows
         reversed_rows = pool.predict_samples(samples[::-1])
         assert pool._executor is not None
@@ -42,6 +44,7 @@ def test_the_pool_gives_the_inline_plans_in_order_and_survives_a_dead_worker(cap
         after = pool.predict_samples(samples)
         assert pool.workers == 1 and pool._executor is None
     assert "a worker died" in capsys.readouterr().err
+    np.testing.assert_array_equal(again.mean_xy_m, pooled.mean_xy_m)
     np.testing.assert_allclose(pooled.mean_xy_m, inline.mean_xy_m, atol=1e-3)
     np.testing.assert_allclose(pooled.std_xy_m, inline.std_xy_m, atol=1e-3)
     np.testing.assert_allclose(reversed_rows.mean_xy_m[::-1], inline.mean_xy_m, atol=1e-3)

@@ -84,6 +84,7 @@ class PlanQp:
     def __init__(self, slots: int, config: PlannerConfig) -> None:
         steps, dt = config.horizon_steps, config.dt_s
         self.slots, self.steps, self.config = slots, steps, config
+        self.cold_next = False  # the next solve starts from a fresh OSQP workspace
         shape = (slots, steps)
         self.s_var = cp.Variable(shape, name="s_var")
         self.v_var = cp.Variable(shape, name="v_var")
@@ -141,8 +142,12 @@ class PlanQp:
             # warm_start: cvxpy updates the OSQP workspace in place rather than
             # setting it up anew (about 10 % faster per stacked solve here; starting
             # from the previous agents' solution saves no iterations)
+            # A warm start makes a solve depend on the ones before it (it can
+            # hit max_iter after one history and not another): `cold_next` starts
+            # the next from scratch, so a batch planned after it gives the same
+            # plans whatever was solved before.
             kw.update(
-                warm_start=True,
+                warm_start=not self.cold_next,
                 eps_abs=c.eps,
                 eps_rel=c.eps,
                 polishing=False,
@@ -193,7 +198,9 @@ class PlanQp:
         try:
             with warnings.catch_warnings():  # "may be inaccurate": the status says so
                 warnings.simplefilter("ignore", UserWarning)
-                self.problem.solve(solver=self.config.solver.value, **self._solver_kwargs())
+                kwargs = self._solver_kwargs()
+                self.cold_next = False
+                self.problem.solve(solver=self.config.solver.value, **kwargs)
             status = str(self.problem.status)
         except (cp.SolverError, ArithmeticError, ValueError) as err:
             status = f"solver_error: {err}"
