@@ -70,13 +70,11 @@ def trained_ensemble(
         return model, meta.data_fingerprint
 
     def build() -> tuple[SocialLstm, Callable[[Path], None]]:
-        console.say(
-            f"training {ENSEMBLE_MEMBERS - 1} more ensemble members on "
-            f"{min(available_cores(), ENSEMBLE_MEMBERS - 1)} processes"
-        )
+        seeds = member_seeds(recipe.seed, ENSEMBLE_MEMBERS)[1:]
+        workers = min(available_cores(), len(seeds))
+        console.say(f"training {len(seeds)} more ensemble members on {workers} process(es)")
         train_batch = batch_from_samples(data.train, lstm.config.inputs)
         val_batch = batch_from_samples(data.val, lstm.config.inputs)
-        seeds = member_seeds(recipe.seed, ENSEMBLE_MEMBERS)[1:]
         runs = train_members(
             train_batch,
             val_batch,
@@ -86,7 +84,7 @@ def trained_ensemble(
             recipe.ensemble_schedule,
             lstm.normalisation,
             fingerprint,
-            workers=available_cores(),
+            workers=workers,
             progress=console.training(),
         )
         members = [lstm, *(model for model, _ in runs)]

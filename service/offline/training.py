@@ -142,6 +142,11 @@ class TrainingRecipe:
         return subsample(train, self.irl_samples, self.seed + 4)
 
 
+# The ensemble's extra members: a detector's baseline, not the predictor, so a
+# short schedule keeps runs within their budget (4 more full trainings of the
+# largest split would take over an hour on two cores).
+_ENSEMBLE_MEMBER_TRAIN: Final = TrainConfig(max_epochs=8, patience_epochs=4, batch_size=128)
+
 QUICK: Final = TrainingRecipe(
     preset="quick",
     schedule=QUICK_TRAIN,
@@ -149,10 +154,7 @@ QUICK: Final = TrainingRecipe(
     max_val_samples=1500,
     max_test_samples=1500,
     irl_samples=1500,
-    # The extra members are a detector's baseline, not the predictor: a short
-    # schedule keeps runs within their budget (4 more full trainings of the
-    # largest split would take over an hour on two cores).
-    ensemble_schedule=TrainConfig(max_epochs=8, patience_epochs=4, batch_size=128),
+    ensemble_schedule=_ENSEMBLE_MEMBER_TRAIN,
 )
 FULL: Final = TrainingRecipe(
     preset="experiments",
@@ -161,7 +163,7 @@ FULL: Final = TrainingRecipe(
     max_val_samples=5000,
     max_test_samples=5000,
     irl_samples=5000,
-    ensemble_schedule=TrainConfig(max_epochs=12, patience_epochs=4, batch_size=128),
+    ensemble_schedule=replace(_ENSEMBLE_MEMBER_TRAIN, max_epochs=12),
 )
 
 
