@@ -235,6 +235,7 @@ class Service:
             StreamConfig(config.max_scenes, config.scene_idle_s, config.max_frame_jump)
         )
         self._maps_in: list[bytes] = []  # map payloads (publications, replies) for the worker
+        self._plans_in = False  # the planner process has sent plans since the worker took them
         self._map_queries: dict[str, tuple[Any, float]] = {}  # scene -> (replies, deadline)
         self._map_asked: dict[str, float] = {}
         # frames of a scene whose map is on its way, held (at most HELD_FRAMES)
@@ -259,7 +260,9 @@ class Service:
 
             torch.set_num_threads(self.config.torch_threads)
         if self.config.planner_process:
-            self.planner = ProcessPlanner(SERVICE_PLANNER, self.models.planner.weights)
+            self.planner = ProcessPlanner(
+                SERVICE_PLANNER, self.models.planner.weights, on_result=self._on_plans
+            )
         self.pipeline.warm_up(planner=self.planner is None)
         if self.planner is not None:
             self.planner.warm_up()  # it warms up in parallel with the LSTM
@@ -379,6 +382,13 @@ class Service:
             self._maps_in.append(sample.payload.to_bytes())
             self._cond.notify()
 
+    def _on_plans(self) -> None:
+        """The planner's receiver thread has queued plans: the worker installs
+        them now, between frames, not at the start of the next one."""
+        with self._cond:
+            self._plans_in = True
+            self._cond.notify()
+
     # ---- maps (the worker's) ------------------------------------------------------
 
     def _take_maps(self) -> None:
@@ -467,7 +477,7 @@ class Service:
     def _work(self) -> None:
         while True:
             with self._cond:
-                while not self._pending and not self._maps_in and not self._stop.is_set():
+                while not (self._pending or self._maps_in or self._plans_in or self._stop.is_set()):
                     self._cond.wait(0.05 if self._map_queries else 0.2)
                     if self._map_queries:
                         break
@@ -480,6 +490,7 @@ class Service:
                     self._pending, self._held = [], {}
                     return
                 batch, self._pending = self._pending, []
+                self._plans_in = False
             t_taken = time.time_ns()
             self._guarded(self._poll_map_queries)
             self._guarded(self._close_idle)
@@ -546,7 +557,7 @@ class Service:
         self.latency.add({"planner_after_publish": (time.perf_counter() - started) * 1e3})
 
     def _take_plans(self) -> None:
-        """Install the plans the planner process has finished since the last frame."""
+        """Install the plans the planner process has sent since the worker last took them."""
         if self.planner is None:
             return
         done, lost = self.planner.take()
@@ -569,9 +580,12 @@ class Service:
         the planner process, the prediction's encode and transit took p50 3.4 -
         4.5 ms without the grace against 1.4 - 2.7 ms with it (AMD EPYC, latency
         benchmark, alternating runs)."""
-        with self._cond:
-            if not self._pending and not self._stop.is_set():
-                self._cond.wait(PUBLISH_GRACE_S)
+        until = time.monotonic() + PUBLISH_GRACE_S
+        with self._cond:  # plans arriving meanwhile wait for the worker's next turn
+            while not self._pending and not self._stop.is_set():
+                left_s = until - time.monotonic()
+                if left_s <= 0 or not self._cond.wait(left_s):
+                    return
 
     def _validate(self, key: str, payload: bytes, t_recv: int) -> ObsFrame | None:
         scene = scene_of(self.config.prefix, key)

@@ -5,8 +5,12 @@ the plans that frame left due (PlanJob, made by Pipeline.plan_job: the
 frame's arrays, no requests; building those, the planned agents' corridors
 and neighbours, took 12 ms at p50 and 96 ms at p99 for 50 agents on the
 worker) to the planner process and goes on with the next frame; plans come back
-asynchronously and are installed (Pipeline.install_plans) at the start of the
-next frame handled after they are ready, so a solve never holds a frame.
+asynchronously, so a solve never holds a frame. A receiver thread reads (and
+unpickles) each result as it arrives and tells the service (`on_result`),
+whose worker installs it (Pipeline.install_plans) then, between frames: a
+result that waits in the pipe until the next frame costs that frame its
+reading and installing (`take` at the start of a frame took p50 0.40 ms, AMD
+EPYC, latency benchmark, 50 agents).
 
 `ProcessPlanner` (`submit`, `take`, `close`) runs one child process
 (multiprocessing, spawn: a fork would copy Zenoh's and torch's threads in an
@@ -14,7 +18,8 @@ unknown state) with its own PlanningPredictor built from the config and
 weights; jobs and results travel over two one-way pipes, pickled. A job is
 handed to a sender thread and written by it: a job larger than the pipe's
 buffer (100 agents: over 100 kB) blocks the writer until the child, at a
-lower priority, reads it, and that wait must not be the worker's. The child
+lower priority, reads it, and that wait must not be the worker's. Each child
+has its receiver thread, which ends at the end of its pipe (the child gone). The child
 compiles its QPs before it reports ready, so the first switch does not wait
 for cvxpy. A
 child that dies (killed, out of memory) is started again on the next `take`;
@@ -33,6 +38,7 @@ import os
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any, Final
@@ -143,10 +149,17 @@ def _child(jobs: Connection, results: Connection, config: PlannerConfig, weights
 class ProcessPlanner:
     """Solves jobs in a child process (module docstring)."""
 
-    def __init__(self, config: PlannerConfig, weights: Any) -> None:
+    def __init__(
+        self, config: PlannerConfig, weights: Any, on_result: Callable[[], None] | None = None
+    ) -> None:
+        """`on_result` is called by the receiver thread after each result it
+        queues for `take` (it must not block)."""
         self.config, self.weights = config, weights
+        self._on_result = on_result
         self._context = multiprocessing.get_context("spawn")
         self._jobs: dict[int, PlanJob] = {}  # submitted, not yet answered
+        # (job id, plans, solve ms) as the receiver threads read them
+        self._inbox: queue.SimpleQueue[tuple[int, PlanPrediction, float]] = queue.SimpleQueue()
         self.restarts = 0
         # (the job pipe's writer, a job or None for the child to stop); None ends the thread
         self._outbox: queue.SimpleQueue[tuple[Connection, PlanJob | None] | None]
@@ -158,7 +171,8 @@ class ProcessPlanner:
     def _start(self) -> None:
         jobs_in, jobs_out = self._context.Pipe(duplex=False)
         results_in, results_out = self._context.Pipe(duplex=False)
-        self._jobs_out, self._conn = jobs_out, results_in
+        self._jobs_out = jobs_out
+        self._ready = threading.Event()  # this child has compiled its QPs
         self._process = self._context.Process(
             target=_child,
             args=(jobs_in, results_out, self.config, self.weights),
@@ -167,8 +181,26 @@ class ProcessPlanner:
         )
         self._process.start()
         jobs_in.close()
-        results_out.close()
-        self._ready = False
+        results_out.close()  # the child's end is then the only writer: its exit ends the pipe
+        threading.Thread(
+            target=self._receive, args=(results_in, self._ready), name="hp-plans", daemon=True
+        ).start()
+
+    def _receive(self, results: Connection, ready: threading.Event) -> None:
+        """A receiver thread: one child's results to the inbox until its pipe
+        ends (the child stopped or died); the pipe is its to close."""
+        with results:
+            while True:
+                try:
+                    message = results.recv()
+                except (EOFError, OSError):
+                    return
+                if message == "ready":
+                    ready.set()
+                    continue
+                self._inbox.put(message)
+                if self._on_result is not None:
+                    self._on_result()
 
     def _send_jobs(self) -> None:
         """The sender thread: writes the queued jobs to their pipe; a pipe closed
@@ -183,8 +215,7 @@ class ProcessPlanner:
 
     def warm_up(self) -> None:
         """Wait until the child has compiled its QPs (it warms up on its own)."""
-        if not self._ready and self._conn.poll(READY_TIMEOUT_S):
-            self._ready = self._conn.recv() == "ready"
+        self._ready.wait(READY_TIMEOUT_S)
 
     def submit(self, job: PlanJob) -> None:
         """Queue a job for the child; never blocks (module docstring)."""
@@ -194,22 +225,17 @@ class ProcessPlanner:
     def take(self) -> tuple[list[PlanResult], list[PlanJob]]:
         """(results ready now, jobs lost with a child that died); never blocks."""
         done: list[PlanResult] = []
-        try:
-            while self._conn.poll():
-                message = self._conn.recv()
-                if message == "ready":
-                    self._ready = True
-                    continue
-                job_id, prediction, solve_ms = message
-                job = self._jobs.pop(job_id, None)
-                if job is not None:
-                    done.append(PlanResult(job, prediction, solve_ms))
-        except (EOFError, OSError):
-            pass
+        while True:
+            try:
+                job_id, prediction, solve_ms = self._inbox.get_nowait()
+            except queue.Empty:
+                break
+            job = self._jobs.pop(job_id, None)  # None: declared lost with its child
+            if job is not None:
+                done.append(PlanResult(job, prediction, solve_ms))
         if self._process.is_alive():
             return done, []
         lost, self._jobs = list(self._jobs.values()), {}
-        self._conn.close()
         self._jobs_out.close()
         self.restarts += 1
         self._start()
@@ -226,5 +252,4 @@ class ProcessPlanner:
         if self._process.is_alive():
             self._process.kill()
             self._process.join(CLOSE_TIMEOUT_S)
-        self._conn.close()
         self._jobs_out.close()
