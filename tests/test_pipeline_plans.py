@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from replay.stream.scene import synthetic_scene
-from replay.types import Source
+from replay.types import FUTURE_FRAMES, Source
 from service.models import load_models
 from service.pipeline import Pipeline, PipelineConfig
 from service.planner_worker import PlanResult, solve_job
@@ -80,3 +80,45 @@ def test_a_plan_too_old_gives_way_to_the_e2e_prediction_until_a_new_one(
         if job is not None:
             solve(job)
     assert sum(s is Source.PLAN for s in result.sources) >= len(on_plan) // 2
+
+
+def test_the_planner_process_hands_over_each_result_as_it_arrives(
+    service_models_dir: Path,
+) -> None:
+    """The receiver thread reads a result when the child sends it and calls
+    on_result, so the service's worker installs plans between frames; take
+    then only drains what was read, and gives each result once."""
+    import threading
+
+    from service.daemon import SERVICE_PLANNER
+    from service.planner_worker import ProcessPlanner
+
+    models = load_models(service_models_dir)
+    pipeline = Pipeline(
+        models.lstm,
+        models.planner,
+        models.detectors["cusum"],
+        PipelineConfig(SwitchingConfig(Policy.PLAN)),
+    )
+    scene = synthetic_scene("merge", 0.5, seed=3, warmup_s=30.0)
+    pipeline.set_map(scene.name, scene.road_map)
+    job, index = None, 0
+    while job is None:
+        obs = scene.obs(0, index)
+        pipeline.predict(obs, pipeline.observe(obs))
+        job, index = pipeline.plan_job(obs.scene), index + 1
+    arrived = threading.Event()
+    planner = ProcessPlanner(SERVICE_PLANNER, models.planner.weights, on_result=arrived.set)
+    try:
+        planner.warm_up()
+        assert planner.take() == ([], [])
+        planner.submit(job)
+        assert arrived.wait(30.0), "no result read within 30 s"
+        done, lost = planner.take()
+        assert lost == [] and [r.job for r in done] == [job]
+        plans = done[0].prediction
+        assert plans.mean_xy_m.shape == (len(job.agent_ids), FUTURE_FRAMES, 2)
+        assert np.isfinite(plans.mean_xy_m).all() and done[0].solve_ms > 0
+        assert planner.take() == ([], []) and planner.in_flight() == 0
+    finally:
+        planner.close()
