@@ -777,3 +777,63 @@ def test_coverage_of_the_published_regions_per_source_and_bucket(
     report = evaluate([tmp_path / "plain.log"], _tracks(world))
     assert report["logs"][0]["coverage"] is None
     assert "the log has no published stds" in format_table(report)
+
+
+def test_when_a_bad_prediction_shows_its_failure(world: World, tmp_path: Path) -> None:
+    """A log whose odd agents' e2e predictions drift off by 0.11 m per step
+    (bad: ADE 1.7 m; error over 0.5 m from step 5; outside the 2-sigma region
+    of their 0.1 m stds, radius 2.49, from step 3) and whose even agents' miss
+    by 0.05 m throughout; every third agent is published from the planner with
+    its e2e prediction in the e2e rows (no e2e std published for it)."""
+    log = tmp_path / "drift.log"
+    decisions = DecisionLog(log, {"policy": "hybrid", "models": {"switch_threshold_m": 1.0}})
+    drift = 0.11 * np.arange(1, FUTURE_FRAMES + 1)
+    counts = {"bad": 0, "bad_on_e2e": 0}
+    for index in range(len(world.scene)):
+        obs = world.scene.obs(0, index)
+        ids, sources, means, e2e_ids, e2e_means = [], [], [], [], []
+        for agent in obs.ids:
+            future = _future(world.tracks[agent], obs.frame)
+            if future is None:
+                continue
+            e2e = future.copy()
+            e2e[:, 0] += drift if agent % 2 else 0.05
+            on_plan = agent % 3 == 0
+            ids.append(agent)
+            sources.append("plan" if on_plan else "e2e")
+            means.append(future if on_plan else e2e)
+            if on_plan:
+                e2e_ids.append(agent)
+                e2e_means.append(e2e)
+            if agent % 2:
+                counts["bad"] += 1
+                counts["bad_on_e2e"] += not on_plan
+        if ids:
+            mean = np.stack(means).astype(np.float32)
+            rows = np.stack(e2e_means) if e2e_means else np.zeros((0, FUTURE_FRAMES, 2))
+            decisions.frame(
+                {
+                    "scene": world.scene.name,
+                    "frame": obs.frame,
+                    "ids": ids,
+                    "source": sources,
+                    "mean": encode_array(mean),
+                    "std": encode_array(np.full_like(mean, 0.1)),
+                    "e2e_ids": e2e_ids,
+                    "e2e_mean": encode_array(rows.astype(np.float32)),
+                    "switches": [],
+                }
+            )
+    decisions.close()
+    assert counts["bad"] > counts["bad_on_e2e"] > 0
+    visible = evaluate_log(log, _tracks(world))["bad_e2e_visible"]
+    assert visible["error_over_m"] == 0.5
+    to_error, outside = visible["steps_to_error"], visible["steps_outside_2_sigma"]
+    assert (to_error["count"], to_error["p50"], to_error["max"]) == (counts["bad"], 5, 5)
+    assert (outside["count"], outside["p50"], outside["max"]) == (counts["bad_on_e2e"], 3, 3)
+    # with every prediction bad, the even agents' (0.05 m off: never over 0.5 m,
+    # never outside 2 sigma) count as not within the horizon
+    everything = evaluate_log(log, _tracks(world), bad_ade_m=0.01)["bad_e2e_visible"]
+    assert everything["steps_to_error"]["max"] == FUTURE_FRAMES + 1
+    assert everything["steps_outside_2_sigma"]["max"] == FUTURE_FRAMES + 1
+    assert everything["steps_to_error"]["count"] > to_error["count"]

@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from replay.types import FRAME_PERIOD_MS
+from replay.types import FRAME_PERIOD_MS, FUTURE_FRAMES
 from service.offline.evaluate import (
     CONFIDENCE,
     DEFAULT_BOOTSTRAP,
@@ -399,5 +399,15 @@ def format_table(report: dict[str, Any]) -> str:
             f"unjudged {log['switches']['unjudged']}"
             + ("" if log["complete"] else " [incomplete log]")
         )
+        visible = log["bad_e2e_visible"]
+        to_error, outside = visible["steps_to_error"], visible["steps_outside_2_sigma"]
+        if to_error["count"]:
+            lines.append(
+                f"  bad e2e predictions ({to_error['count']}): error over "
+                f"{visible['error_over_m']:g} m from step p50 {_f(to_error['p50'], 0)}, "
+                "outside the published 2-sigma region from step p50 "
+                f"{_f(outside['p50'], 0)} ({outside['count']} published from e2e; step "
+                f"{FUTURE_FRAMES + 1}: not within the horizon)"
+            )
         lines += [f"  {line}" for line in format_coverage(log["coverage"])]
     return "\n".join(lines)

@@ -48,6 +48,13 @@ Per log:
   the detector could have had evidence) is bad, *false* when some were judged
   and none is bad, *unjudged* when none could be judged. Under the plan policy
   every agent switches at once, so its switches are mostly "false" by design.
+- When a failure shows (`bad_e2e_visible`), what bounds the switch delay: over
+  the bad e2e predictions, the first step (frames after the prediction was
+  made) at which its error exceeds VISIBLE_ERROR_M, and, for those published
+  from e2e with their stds, the first step at which the recorded position
+  leaves the published 2-sigma region (FUTURE_FRAMES + 1: not within the
+  horizon). No observation-driven detector can tell a bad prediction from a
+  good one much before its error stands out of the good ones' spread.
 
 A log named *.part (the service did not close it: still running or crashed) is
 evaluated up to its last whole record, with a warning and "complete": false.
@@ -64,7 +71,7 @@ from typing import Any, Final
 
 import numpy as np
 
-from detectors.calibration import normalised_radius
+from detectors.calibration import LEVELS, normalised_radius, region_radius
 from predictors.prediction import Prediction, ade_m, fde_m
 from replay.sources import load_source
 from replay.stream.scene import ReplayScene, scene_from_source
@@ -76,6 +83,7 @@ from service.offline.live_coverage import coverage_by_source
 REPORT_VERSION: Final = 2  # 2: rows over the common agent-frames, ADE differences
 HORIZON: Final = FUTURE_FRAMES
 MISMATCH_STEP_M: Final = 10.0
+VISIBLE_ERROR_M: Final = 0.5  # bad_e2e_visible: the error that makes a failure plain
 SOURCES: Final = tuple(s.value for s in Source)  # the published sources, by code
 VERDICTS: Final = ("true", "false", "unjudged")
 CONFIDENCE: Final = 0.95
@@ -140,6 +148,11 @@ class _Joined:
     e2e_fde: list[np.ndarray] = field(default_factory=list)
     step1_m: list[np.ndarray] = field(default_factory=list)  # NaN where unknown
     radius: list[np.ndarray] = field(default_factory=list)  # (n, F) live_coverage, NaN: none
+    # bad_e2e_visible: the first step of the e2e prediction's error over
+    # VISIBLE_ERROR_M, and of the published e2e prediction outside its 2-sigma
+    # region; F + 1 not within the horizon, NaN not evaluated
+    e2e_error_step: list[np.ndarray] = field(default_factory=list)
+    e2e_outside_step: list[np.ndarray] = field(default_factory=list)
 
     def arrays(self) -> dict[str, np.ndarray]:
         sizes = [len(a) for a in self.agent]
@@ -147,7 +160,7 @@ class _Joined:
             "scene": np.repeat(np.asarray(self.scene, dtype=np.int64), sizes)
         }
         names = ("agent", "recorded", "frame", "source", "ade", "fde", "e2e_ade", "e2e_fde")
-        for name in (*names, "step1_m"):
+        for name in (*names, "step1_m", "e2e_error_step", "e2e_outside_step"):
             parts = getattr(self, name)
             out[name] = np.concatenate(parts) if parts else np.zeros(0)
         for name in ("agent", "recorded", "frame", "source"):
@@ -204,13 +217,15 @@ def _join_record(
     full = valid.all(axis=1)
     nan = np.full(len(ids), np.nan)
     ade, fde = nan.copy(), nan.copy()
-    e2e_ade, e2e_fde = nan.copy(), nan.copy()
+    e2e_ade, e2e_fde, error_step = nan.copy(), nan.copy(), nan.copy()
     if full.any():
         ade[full], fde[full] = ade_m(mean[full], future[full]), fde_m(mean[full], future[full])
         judged = full & np.isfinite(e2e[:, 0, 0])
         if judged.any():
             e2e_ade[judged] = ade_m(e2e[judged], future[judged])
             e2e_fde[judged] = fde_m(e2e[judged], future[judged])
+            error = np.hypot(*(e2e[judged] - future[judged]).transpose(2, 0, 1))
+            error_step[judged] = _first_step(error > VISIBLE_ERROR_M)
     step1 = np.where(valid[:, 0], np.hypot(*(mean[:, 0] - future[:, 0]).T), np.nan)
     radius = np.full((len(ids), FUTURE_FRAMES), np.nan)
     if "std" in rec:
@@ -225,6 +240,9 @@ def _join_record(
         except ValueError as exc:  # a std not > 0
             raise EvaluationError(f"{where}: frame {frame}: {exc}") from None
         radius = np.where(valid, normalised_radius(published, future), np.nan)
+    on_e2e = full & (code == 0) & np.isfinite(radius[:, 0])
+    outside_step = np.full(len(ids), np.nan)
+    outside_step[on_e2e] = _first_step(radius[on_e2e] > region_radius(LEVELS[1]))
     out.scene.append(scene_index)
     out.agent.append(ids)
     out.recorded.append(ids - loop * track.scene.id_stride)
@@ -236,7 +254,15 @@ def _join_record(
     out.e2e_fde.append(e2e_fde)
     out.step1_m.append(step1)
     out.radius.append(radius)
+    out.e2e_error_step.append(error_step)
+    out.e2e_outside_step.append(outside_step)
     return n, int(keep.sum())
+
+
+def _first_step(mask: np.ndarray) -> np.ndarray:
+    """(n,) the first step (1-based) of each row of the (n, F) mask that is
+    True, F + 1 where none is."""
+    return np.where(mask.any(axis=1), mask.argmax(axis=1) + 1, mask.shape[1] + 1).astype(float)
 
 
 def _match_scenes(
@@ -631,6 +657,13 @@ def score_log(
         "delay_frames": delay_frames,
         "delay_ms": delay_ms,
         "detector_steps": distribution(detector_steps),
+        "bad_e2e_visible": {
+            "error_over_m": VISIBLE_ERROR_M,
+            "steps_to_error": distribution(a["e2e_error_step"][is_bad]),
+            "steps_outside_2_sigma": distribution(
+                a["e2e_outside_step"][is_bad & np.isfinite(a["e2e_outside_step"])]
+            ),
+        },
         "coverage": coverage_by_source(a["radius"], a["source"], SOURCES),
         "step1_error_m_median": step1_median,
         "episode_list": episode_list,
