@@ -837,3 +837,45 @@ def test_when_a_bad_prediction_shows_its_failure(world: World, tmp_path: Path) -
     assert everything["steps_to_error"]["max"] == FUTURE_FRAMES + 1
     assert everything["steps_outside_2_sigma"]["max"] == FUTURE_FRAMES + 1
     assert everything["steps_to_error"]["count"] > to_error["count"]
+
+
+def test_what_waiting_for_a_plan_costs(world: World, tmp_path: Path) -> None:
+    """A hand-written log around one recorded agent: a switch recorded at +5
+    while the agent stays on e2e for two frames (3 m off along each axis), then
+    its plans (0.1 m off) from +7 on; a second switch at +40 published from the
+    planner at once waits for nothing."""
+    agent = world.jumped
+    track = world.tracks[agent]
+    start = int(track.frame_ids[0])
+    end = int(track.frame_ids[-1]) - FUTURE_FRAMES
+    assert end - start >= 60
+    log = tmp_path / "pending.log"
+    decisions = DecisionLog(log, {"policy": "hybrid", "models": {"switch_threshold_m": 1.0}})
+    for f in range(start, end + 1):
+        future = _future(track, f)
+        assert future is not None
+        k = f - start
+        source = "plan" if 7 <= k < 20 or k >= 40 else "e2e"
+        off = 3.0 if k in (5, 6) else 0.1
+        decisions.frame(
+            {
+                "scene": "anything",
+                "frame": f,
+                "ids": [agent],
+                "source": [source],
+                "mean": encode_array((future + off)[None]),
+                "e2e_ids": [agent] if source != "e2e" else [],
+                "e2e_mean": encode_array(
+                    (future + 0.1)[None] if source != "e2e" else np.zeros((0, 30, 2))
+                ),
+                "switches": [[agent, "plan", 9.0, 3]] if k in (5, 40) else [],
+            }
+        )
+    decisions.close()
+    report = evaluate_log(log, _tracks(world))
+    pending = report["pending_plan"]
+    evaluated = report["agent_frames"]["evaluated"]
+    assert pending["agent_frames"] == 2 and pending["share"] == 2 / evaluated
+    np.testing.assert_allclose(pending["ade_m"], 3.0 * np.sqrt(2), rtol=1e-5)
+    np.testing.assert_allclose(pending["first_plan_ade_m"], 0.1 * np.sqrt(2), rtol=1e-4)
+    assert [s["frame"] - start for s in report["switch_list"]] == [5, 40]

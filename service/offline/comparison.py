@@ -409,5 +409,13 @@ def format_table(report: dict[str, Any]) -> str:
                 f"{_f(outside['p50'], 0)} ({outside['count']} published from e2e; step "
                 f"{FUTURE_FRAMES + 1}: not within the horizon)"
             )
+        pending = log["pending_plan"]
+        if pending["agent_frames"]:
+            lines.append(
+                f"  waiting for a plan: {pending['agent_frames']} agent-frames "
+                f"({100 * pending['share']:.2f} %) published from e2e after a switch, ADE "
+                f"{_f(pending['ade_m'])} m; the first plans after them "
+                f"{_f(pending['first_plan_ade_m'])} m"
+            )
         lines += [f"  {line}" for line in format_coverage(log["coverage"])]
     return "\n".join(lines)

@@ -55,6 +55,13 @@ Per log:
   leaves the published 2-sigma region (FUTURE_FRAMES + 1: not within the
   horizon). No observation-driven detector can tell a bad prediction from a
   good one much before its error stands out of the good ones' spread.
+- What waiting for a plan costs (`pending_plan`): a switched agent is
+  published from its e2e prediction until its plan is in (service.pipeline).
+  Per switch, its agent-frames from the switch on that are published from
+  e2e, in consecutive frames, until the first plan row (switches with no plan
+  row right after are left out): how many of the evaluated agent-frames,
+  their ADE, and the ADE of those first plan rows, each counted once per
+  pending agent-frame (the plan's ADE had it been in at once, by proxy).
 
 A log named *.part (the service did not close it: still running or crashed) is
 evaluated up to its last whole record, with a warning and "complete": false.
@@ -325,6 +332,26 @@ class Episode:
         return None if self.switch_frame is None else self.switch_frame - self.f0
 
 
+def pending_plan_rows(
+    agent: AgentRows, switch_frames: Sequence[int]
+) -> list[tuple[list[int], int]]:
+    """Per switch frame, the agent's rows published from e2e from it on, in
+    consecutive frames, and the row of the first plan after them (module
+    docstring, pending_plan); switches with no such plan row are left out."""
+    e2e, plan = SOURCES.index("e2e"), SOURCES.index("plan")
+    frames, source = agent.frames, agent.source
+    out = []
+    for fs in switch_frames:
+        k = int(np.searchsorted(frames, fs))
+        pending: list[int] = []
+        while k < len(frames) and frames[k] == fs + len(pending) and source[k] == e2e:
+            pending.append(k)
+            k += 1
+        if pending and k < len(frames) and frames[k] == fs + len(pending) and source[k] == plan:
+            out.append((pending, k))
+    return out
+
+
 def episodes_and_switches(
     agent: AgentRows, switch_frames: set[int], horizon: int = HORIZON
 ) -> tuple[list[Episode], list[tuple[int, str]]]:
@@ -567,6 +594,8 @@ def score_log(
     starts = np.flatnonzero(np.r_[True, np.any(np.diff(key, axis=0) != 0, axis=1)])
     ends = np.r_[starts[1:], len(order)]
     bad_code = np.where(judged, is_bad.astype(np.int64), -1)
+    pending_ade: list[float] = []
+    first_plan_ade: list[float] = []
     for start, stop in zip(starts, ends):
         rows = order[start:stop]
         scene_i, agent_id = int(key[start, 0]), int(key[start, 1])
@@ -574,6 +603,12 @@ def score_log(
         episodes, verdicts = episodes_and_switches(
             agent, switch_sets.get((scene_i, agent_id), set())
         )
+        for pending, plan_row in pending_plan_rows(agent, [f for f, _ in verdicts]):
+            ade = a["ade"][rows[pending]]
+            ade = ade[np.isfinite(ade)]  # evaluated agent-frames, as every ADE here
+            if len(ade) and np.isfinite(a["ade"][rows[plan_row]]):
+                pending_ade += ade.tolist()
+                first_plan_ade += [float(a["ade"][rows[plan_row]])] * len(ade)
         who: dict[str, Any] = {"scene": scene_names[scene_i], "agent": agent_id}
         episode_list += [
             who
@@ -657,6 +692,12 @@ def score_log(
         "delay_frames": delay_frames,
         "delay_ms": delay_ms,
         "detector_steps": distribution(detector_steps),
+        "pending_plan": {
+            "agent_frames": len(pending_ade),
+            "share": len(pending_ade) / int(evaluated.sum()) if evaluated.any() else None,
+            "ade_m": mean_or_none(np.asarray(pending_ade)),
+            "first_plan_ade_m": mean_or_none(np.asarray(first_plan_ade)),
+        },
         "bad_e2e_visible": {
             "error_over_m": VISIBLE_ERROR_M,
             "steps_to_error": distribution(a["e2e_error_step"][is_bad]),
