@@ -183,17 +183,25 @@ class ProcessPlanner:
         jobs_in.close()
         results_out.close()  # the child's end is then the only writer: its exit ends the pipe
         threading.Thread(
-            target=self._receive, args=(results_in, self._ready), name="hp-plans", daemon=True
+            target=self._receive,
+            args=(results_in, self._ready, self._process),
+            name="hp-plans",
+            daemon=True,
         ).start()
 
-    def _receive(self, results: Connection, ready: threading.Event) -> None:
+    def _receive(self, results: Connection, ready: threading.Event, process: Any) -> None:
         """A receiver thread: one child's results to the inbox until its pipe
-        ends (the child stopped or died); the pipe is its to close."""
+        ends (the child stopped or died); the pipe is its to close. A message
+        that cannot be read leaves the pipe out of step: the child is killed,
+        and the next `take` starts another and returns its jobs as lost."""
         with results:
             while True:
                 try:
                     message = results.recv()
                 except (EOFError, OSError):
+                    return
+                except Exception:  # e.g. a truncated pickle
+                    process.kill()
                     return
                 if message == "ready":
                     ready.set()

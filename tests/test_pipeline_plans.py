@@ -122,3 +122,36 @@ def test_the_planner_process_hands_over_each_result_as_it_arrives(
         assert planner.take() == ([], []) and planner.in_flight() == 0
     finally:
         planner.close()
+
+
+def test_a_result_that_cannot_be_read_kills_the_planner_child() -> None:
+    """The receiver thread's pipe out of step (a truncated or foreign message):
+    it kills the child, so that the next take starts another and returns the
+    child's jobs as lost, instead of waiting for them for ever."""
+    import multiprocessing
+    import queue
+    import threading
+
+    from service.planner_worker import ProcessPlanner
+
+    class Child:
+        killed = False
+
+        def kill(self) -> None:
+            self.killed = True
+
+    class Receiver:  # the state ProcessPlanner._receive uses
+        _inbox: queue.SimpleQueue = queue.SimpleQueue()
+        _on_result = None
+
+    results, child_end = multiprocessing.Pipe(duplex=False)
+    child_end.send("ready")
+    child_end.send((7, "plans", 1.0))
+    child_end.send_bytes(b"not a pickle")
+    child_end.send((8, "never read", 1.0))
+    ready, child, receiver = threading.Event(), Child(), Receiver()
+    ProcessPlanner._receive(receiver, results, ready, child)  # type: ignore[arg-type]
+    assert ready.is_set() and child.killed
+    assert receiver._inbox.get_nowait() == (7, "plans", 1.0)
+    assert receiver._inbox.empty() and results.closed
+    child_end.close()
