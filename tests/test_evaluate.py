@@ -158,6 +158,34 @@ def _tracks(world: World) -> list[Any]:
 # ----------------------------------------------------------------------------- numbers
 
 
+def _record(
+    scene: str,
+    frame: int,
+    ids: list[int],
+    sources: list[str],
+    mean: np.ndarray,
+    std: np.ndarray | None = None,
+    e2e_ids: list[int] | None = None,
+    e2e_mean: np.ndarray | None = None,
+) -> dict[str, Any]:
+    """A frame record of a hand-written decision log (service.decision_log)."""
+    record = {
+        "scene": scene,
+        "frame": frame,
+        "ids": ids,
+        "source": sources,
+        "mean": encode_array(mean.astype(np.float32)),
+        "e2e_ids": e2e_ids or [],
+        "e2e_mean": encode_array(
+            (np.zeros((0, FUTURE_FRAMES, 2)) if e2e_mean is None else e2e_mean).astype(np.float32)
+        ),
+        "switches": [],
+    }
+    if std is not None:
+        record["std"] = encode_array(std.astype(np.float32))
+    return record
+
+
 def test_e2e_only_ade_is_the_pipelines_e2e_ade_against_the_recording(world: World) -> None:
     report = evaluate_log(world.runs["e2e"].log, _tracks(world))
     published, e2e, excluded, total = [], [], 0, 0
@@ -743,19 +771,9 @@ def test_coverage_of_the_published_regions_per_source_and_bucket(
             if not cv:
                 steps["even" if agent % 2 == 0 else "odd"] += FUTURE_FRAMES
         if ids:
-            mean = np.stack(means).astype(np.float32)
+            mean = np.stack(means)
             decisions.frame(
-                {
-                    "scene": world.scene.name,
-                    "frame": obs.frame,
-                    "ids": ids,
-                    "source": sources,
-                    "mean": encode_array(mean),
-                    "std": encode_array(np.full_like(mean, std_m)),
-                    "e2e_ids": [],
-                    "e2e_mean": encode_array(np.zeros((0, FUTURE_FRAMES, 2), np.float32)),
-                    "switches": [],
-                }
+                _record(world.scene.name, obs.frame, ids, sources, mean, np.full_like(mean, std_m))
             )
     decisions.close()
     assert steps["even"] and steps["odd"]
@@ -809,20 +827,19 @@ def test_when_a_bad_prediction_shows_its_failure(world: World, tmp_path: Path) -
                 counts["bad"] += 1
                 counts["bad_on_e2e"] += not on_plan
         if ids:
-            mean = np.stack(means).astype(np.float32)
-            rows = np.stack(e2e_means) if e2e_means else np.zeros((0, FUTURE_FRAMES, 2))
+            mean = np.stack(means)
+            rows = np.stack(e2e_means) if e2e_means else None
             decisions.frame(
-                {
-                    "scene": world.scene.name,
-                    "frame": obs.frame,
-                    "ids": ids,
-                    "source": sources,
-                    "mean": encode_array(mean),
-                    "std": encode_array(np.full_like(mean, 0.1)),
-                    "e2e_ids": e2e_ids,
-                    "e2e_mean": encode_array(rows.astype(np.float32)),
-                    "switches": [],
-                }
+                _record(
+                    world.scene.name,
+                    obs.frame,
+                    ids,
+                    sources,
+                    mean,
+                    np.full_like(mean, 0.1),
+                    e2e_ids,
+                    rows,
+                )
             )
     decisions.close()
     assert counts["bad"] > counts["bad_on_e2e"] > 0
