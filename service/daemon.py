@@ -4,8 +4,9 @@ Threads: Zenoh's callback thread only stamps the receive time and queues the
 raw payload; one worker thread validates, predicts and publishes; a status
 thread publishes the status every `status_period_s`. The planner solves in a
 process of its own (service.planner_worker; `planner_process`): the worker
-hands it the plans a frame left due after publishing the frame and installs
-the plans that have come back before each frame, so no frame waits for a solve.
+hands it the plans a frame left due after publishing the frame, and installs
+the plans that come back as they arrive (woken by the planner's receiver
+thread, between frames), so no frame waits for a solve or for its results.
 
 Latest wins under overload: the worker takes everything queued; per scene,
 every valid frame updates the tracks and detectors (Pipeline.observe) and only
