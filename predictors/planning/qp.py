@@ -141,11 +141,10 @@ class PlanQp:
         if c.solver is QpSolver.OSQP:
             # warm_start: cvxpy updates the OSQP workspace in place rather than
             # setting it up anew (about 10 % faster per stacked solve here; starting
-            # from the previous agents' solution saves no iterations)
-            # A warm start makes a solve depend on the ones before it (it can
-            # hit max_iter after one history and not another): `cold_next` starts
-            # the next from scratch, so a batch planned after it gives the same
-            # plans whatever was solved before.
+            # from the previous agents' solution saves no iterations). It also makes
+            # a solve depend on the ones before it (one can hit max_iter after one
+            # history and not another): `cold_next` starts the next from scratch,
+            # so a batch planned after it gives the same plans whatever came before.
             kw.update(
                 warm_start=not self.cold_next,
                 eps_abs=c.eps,

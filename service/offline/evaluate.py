@@ -78,8 +78,9 @@ from typing import Any, Final
 
 import numpy as np
 
+from detectors.base import NEVER, first_crossing
 from detectors.calibration import LEVELS, normalised_radius, region_radius
-from predictors.prediction import Prediction, ade_m, fde_m
+from predictors.prediction import Prediction, ade_m, displacement_m, fde_m
 from replay.sources import load_source
 from replay.stream.scene import ReplayScene, scene_from_source
 from replay.stream.wire import decode_array
@@ -156,10 +157,8 @@ class _Joined:
     step1_m: list[np.ndarray] = field(default_factory=list)  # NaN where unknown
     radius: list[np.ndarray] = field(default_factory=list)  # (n, F) live_coverage, NaN: none
     # bad_e2e_visible: the first step of the e2e prediction's error over
-    # VISIBLE_ERROR_M, and of the published e2e prediction outside its 2-sigma
-    # region; F + 1 not within the horizon, NaN not evaluated
+    # VISIBLE_ERROR_M (_steps_until), NaN where not judged
     e2e_error_step: list[np.ndarray] = field(default_factory=list)
-    e2e_outside_step: list[np.ndarray] = field(default_factory=list)
 
     def arrays(self) -> dict[str, np.ndarray]:
         sizes = [len(a) for a in self.agent]
@@ -167,7 +166,7 @@ class _Joined:
             "scene": np.repeat(np.asarray(self.scene, dtype=np.int64), sizes)
         }
         names = ("agent", "recorded", "frame", "source", "ade", "fde", "e2e_ade", "e2e_fde")
-        for name in (*names, "step1_m", "e2e_error_step", "e2e_outside_step"):
+        for name in (*names, "step1_m", "e2e_error_step"):
             parts = getattr(self, name)
             out[name] = np.concatenate(parts) if parts else np.zeros(0)
         for name in ("agent", "recorded", "frame", "source"):
@@ -229,10 +228,9 @@ def _join_record(
         ade[full], fde[full] = ade_m(mean[full], future[full]), fde_m(mean[full], future[full])
         judged = full & np.isfinite(e2e[:, 0, 0])
         if judged.any():
-            e2e_ade[judged] = ade_m(e2e[judged], future[judged])
-            e2e_fde[judged] = fde_m(e2e[judged], future[judged])
-            error = np.hypot(*(e2e[judged] - future[judged]).transpose(2, 0, 1))
-            error_step[judged] = _first_step(error > VISIBLE_ERROR_M)
+            error = displacement_m(e2e[judged], future[judged])
+            e2e_ade[judged], e2e_fde[judged] = error.mean(axis=1), error[:, -1]
+            error_step[judged] = _steps_until(error, VISIBLE_ERROR_M)
     step1 = np.where(valid[:, 0], np.hypot(*(mean[:, 0] - future[:, 0]).T), np.nan)
     radius = np.full((len(ids), FUTURE_FRAMES), np.nan)
     if "std" in rec:
@@ -247,9 +245,6 @@ def _join_record(
         except ValueError as exc:  # a std not > 0
             raise EvaluationError(f"{where}: frame {frame}: {exc}") from None
         radius = np.where(valid, normalised_radius(published, future), np.nan)
-    on_e2e = full & (code == 0) & np.isfinite(radius[:, 0])
-    outside_step = np.full(len(ids), np.nan)
-    outside_step[on_e2e] = _first_step(radius[on_e2e] > region_radius(LEVELS[1]))
     out.scene.append(scene_index)
     out.agent.append(ids)
     out.recorded.append(ids - loop * track.scene.id_stride)
@@ -262,14 +257,14 @@ def _join_record(
     out.step1_m.append(step1)
     out.radius.append(radius)
     out.e2e_error_step.append(error_step)
-    out.e2e_outside_step.append(outside_step)
     return n, int(keep.sum())
 
 
-def _first_step(mask: np.ndarray) -> np.ndarray:
-    """(n,) the first step (1-based) of each row of the (n, F) mask that is
-    True, F + 1 where none is."""
-    return np.where(mask.any(axis=1), mask.argmax(axis=1) + 1, mask.shape[1] + 1).astype(float)
+def _steps_until(values: np.ndarray, threshold: float) -> np.ndarray:
+    """(n,) the first step (1-based) at which each row of the (n, F) values
+    exceeds the threshold (detectors.base.first_crossing), F + 1 where none does."""
+    step = first_crossing(values, threshold)
+    return np.where(step == NEVER, values.shape[1] + 1, step).astype(float)
 
 
 def _match_scenes(
@@ -585,6 +580,8 @@ def score_log(
         by_source["other"] = {"agent_frames": int(other.sum()), "share": float(other.mean())}
     judged = np.isfinite(a["e2e_ade"])
     is_bad = judged & (a["e2e_ade"] > threshold)
+    # the bad predictions published from e2e with their stds (bad_e2e_visible)
+    bad_radius = a["radius"][is_bad & (a["source"] == 0) & np.isfinite(a["radius"][:, 0])]
 
     scene_names = list(matched)
     episode_list: list[dict[str, Any]] = []
@@ -702,7 +699,7 @@ def score_log(
             "error_over_m": VISIBLE_ERROR_M,
             "steps_to_error": distribution(a["e2e_error_step"][is_bad]),
             "steps_outside_2_sigma": distribution(
-                a["e2e_outside_step"][is_bad & np.isfinite(a["e2e_outside_step"])]
+                _steps_until(bad_radius, region_radius(LEVELS[1]))
             ),
         },
         "coverage": coverage_by_source(a["radius"], a["source"], SOURCES),
