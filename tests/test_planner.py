@@ -15,7 +15,13 @@ from plan_cases import (
     speeds_mps,
 )
 
-from predictors.planning.config import SAFETY, CostWeights, PlannerConfig, default_weights
+from predictors.planning.config import (
+    SAFETY,
+    CostWeights,
+    PlannerConfig,
+    QpSolver,
+    default_weights,
+)
 from predictors.planning.features import PlanRequest, feature_terms
 from predictors.planning.idm import IdmConfig, desired_gap_m, idm_rollout
 from predictors.planning.planner import PlanningPredictor, PlanStatus
@@ -194,6 +200,38 @@ def test_iteration_limit_gives_the_idm_fallback() -> None:
     assert np.all(np.diff(out.s_m, axis=1) >= 0)
 
 
+def test_a_stack_short_of_its_iteration_cap_is_solved_agent_by_agent(
+    predictor: PlanningPredictor,
+) -> None:
+    """One iteration cannot solve the stack: each agent is then solved alone,
+    to the plans the stacked solve gives when it converges."""
+    requests = [_free(10.0 + 10 * i, 5.0 + i) for i in range(6)]
+    capped = PlanningPredictor(PlannerConfig(stack_max_iter=1))
+    out, reference = capped.plan(requests), predictor.plan(requests)
+    assert out.status == (PlanStatus.OPTIMAL,) * 6
+    np.testing.assert_allclose(out.s_m, reference.s_m, atol=1e-3)
+
+
+@pytest.mark.parametrize("rescue", [True, False], ids=["clarabel", "no-rescue"])
+def test_an_agent_osqp_cannot_solve_is_rescued_by_clarabel(
+    predictor: PlanningPredictor, rescue: bool
+) -> None:
+    """A tolerance OSQP cannot reach in its iterations fails every OSQP solve;
+    the rescue solver (Clarabel) then plans each agent as the default planner
+    does, and without one each falls back to its IDM roll-out."""
+    requests = [_free(10.0, 6.0), _free(30.0, 12.0)]
+    config = PlannerConfig(eps=1e-14, max_iter=50, rescue_solver=None)
+    if rescue:
+        config = dataclasses.replace(config, rescue_solver=QpSolver.CLARABEL)
+    out = PlanningPredictor(config).plan(requests)
+    if rescue:
+        assert out.status == (PlanStatus.OPTIMAL,) * 2
+        np.testing.assert_allclose(out.s_m, predictor.plan(requests).s_m, atol=1e-3)
+    else:
+        assert out.status == (PlanStatus.FALLBACK_IDM,) * 2
+        assert out.solver_status == ("user_limit", "user_limit")
+
+
 # ---- outputs ------------------------------------------------------------------------
 
 
@@ -258,6 +296,8 @@ def test_requests_with_non_finite_state_are_refused() -> None:
 
 BAD_CONFIGS = {
     "slots": dict(slots=0),
+    "stack_max_iter": dict(stack_max_iter=0),
+    "rescue_solver": dict(rescue_solver="CLARABEL"),
     "dt_s": dict(dt_s=0.0),
     "corridor_half_width_m": dict(corridor_half_width_m=-1.0),
     "history_fit_frames": dict(history_fit_frames=1),

@@ -43,7 +43,11 @@ class PlannerConfig:
     padded slots included, in plan_bench). Solver limits: max_iter,
     time_limit_s (per solve, 0 = none: offline results must not depend on how
     loaded the machine is; the service sets one), eps (OSQP absolute and
-    relative tolerance).
+    relative tolerance). stack_max_iter caps a stacked solve's iterations
+    (at most max_iter): the stacked problem is separable, so it converges only
+    once its hardest agent does, and a stack that has not converged by then is
+    solved agent by agent instead. rescue_solver (None: none) solves an agent
+    whose single solve failed before it falls back to the IDM roll-out.
     Scene: corridor_half_width_m (|d| on a path below which another agent counts as
     in that path's lane), lead_lag_gap_m (a neighbour with an agent directly ahead
     or behind within this gap is rolled out by IDM), idm_active_gap_ratio (the
@@ -62,6 +66,8 @@ class PlannerConfig:
     stack_min_agents: int = 5
     solver: QpSolver = QpSolver.OSQP
     max_iter: int = 4000
+    stack_max_iter: int = 200
+    rescue_solver: QpSolver | None = QpSolver.CLARABEL
     time_limit_s: float = 0.0
     eps: float = 1e-6
     corridor_half_width_m: float = 2.0
@@ -77,7 +83,7 @@ class PlannerConfig:
     idm: IdmConfig = field(default_factory=IdmConfig)
 
     def __post_init__(self) -> None:
-        for name in ("horizon_steps", "slots", "stack_min_agents", "max_iter"):
+        for name in ("horizon_steps", "slots", "stack_min_agents", "max_iter", "stack_max_iter"):
             if not getattr(self, name) >= 1:
                 raise ValueError(f"PlannerConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.history_fit_frames < 2:
@@ -105,6 +111,11 @@ class PlannerConfig:
             )
         if not isinstance(self.solver, QpSolver):
             raise ValueError(f"PlannerConfig.solver must be a QpSolver, got {self.solver!r}")
+        if self.rescue_solver is not None and not isinstance(self.rescue_solver, QpSolver):
+            raise ValueError(
+                "PlannerConfig.rescue_solver must be a QpSolver or None, "
+                f"got {self.rescue_solver!r}"
+            )
 
     @property
     def times_s(self) -> FloatArray:

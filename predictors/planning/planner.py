@@ -22,8 +22,14 @@ Fallback. Where the solver fails (infeasible, numerical trouble, iteration or
 time limit, or a solution that breaks a constraint) the agent's prediction is
 its IDM roll-out along the path behind the nearest agent ahead and the stop
 line, flagged PlanStatus.FALLBACK_IDM; `plan_samples` and `plan` never raise
-for a solver failure. A stacked solve that fails is retried agent by agent so that one
-bad agent does not take its 19 slot-mates down with it.
+for a solver failure. A stacked solve that does not converge within
+PlannerConfig.stack_max_iter iterations, or converges only inaccurately, is
+retried agent by agent: the stacked problem is separable, so one hard agent
+would otherwise hold its 19 slot-mates to the iteration limit (and an
+inaccurate stacked solution can be metres from each agent's optimum). An agent
+whose own solve fails too is solved by PlannerConfig.rescue_solver (Clarabel,
+interior point: slower, but it converges where OSQP's ADMM stalls) before the
+IDM roll-out.
 
 Entry points: `predict_samples(samples)` (the Predictor interface; its detailed
 form `plan_samples` also gives arc lengths, statuses and solve times; the
@@ -146,6 +152,13 @@ class PlanningPredictor(Predictor):
     def stacked_qp(self) -> PlanQp:
         return PlanQp(self.config.slots, self.config) if self.config.slots > 1 else self.single_qp
 
+    @functools.cached_property
+    def rescue_qp(self) -> PlanQp | None:
+        rescue = self.config.rescue_solver
+        if rescue is None or rescue is self.config.solver:
+            return None
+        return PlanQp(1, dataclasses.replace(self.config, solver=rescue))
+
     # ---- public ---------------------------------------------------------------
 
     def start_cold(self) -> None:
@@ -197,7 +210,8 @@ class PlanningPredictor(Predictor):
     ) -> tuple[FloatArray, tuple[PlanStatus, ...], tuple[str, ...], float]:
         """Arc lengths travelled x (B, T), statuses, solver statuses and solve time for
         B agents' terms: chunks of `slots` solved stacked (or one by one when small),
-        a failed stack retried one by one, failures replaced by the IDM roll-out."""
+        a stack that is not optimal retried one by one, a failed single solve
+        retried by the rescue solver, failures replaced by the IDM roll-out."""
         b, steps = len(terms), self.config.horizon_steps
         x = np.full((b, steps), np.nan)
         solver_status = [""] * b
@@ -207,13 +221,19 @@ class PlanningPredictor(Predictor):
             if len(pending) >= self.config.stack_min_agents and self.config.slots > 1:
                 res = self._solve_rows(self.stacked_qp, pending, terms)
                 solve_time += res.solve_time_s
-                for i, row in zip(pending, res.x_m):
-                    x[i], solver_status[i] = row, res.status
-                pending = pending[~res.solved]
+                if res.status == "optimal":
+                    for i, row in zip(pending, res.x_m):
+                        x[i], solver_status[i] = row, res.status
+                    pending = pending[~res.solved]
             for i in pending:
-                res = self._solve_rows(self.single_qp, np.array([i]), terms)
-                solve_time += res.solve_time_s
-                x[i], solver_status[i] = res.x_m[0], res.status
+                for qp in (self.single_qp, self.rescue_qp):
+                    if qp is None:
+                        continue
+                    res = self._solve_rows(qp, np.array([i]), terms)
+                    solve_time += res.solve_time_s
+                    x[i], solver_status[i] = res.x_m[0], res.status
+                    if res.solved[0]:
+                        break
         failed = ~np.all(np.isfinite(x), axis=1)
         x[failed] = terms.idm_s_m[failed]
         status = tuple(

@@ -135,7 +135,10 @@ class PlanQp:
 
     def _solver_kwargs(self) -> dict[str, object]:
         c = self.config
-        kw: dict[str, object] = {"max_iter": c.max_iter}
+        # a stacked solve stops at stack_max_iter (PlannerConfig: its agents are
+        # then solved one at a time)
+        max_iter = min(c.max_iter, c.stack_max_iter) if self.slots > 1 else c.max_iter
+        kw: dict[str, object] = {"max_iter": max_iter}
         if c.time_limit_s > 0:
             kw["time_limit"] = c.time_limit_s
         if c.solver is QpSolver.OSQP:
