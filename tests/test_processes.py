@@ -5,20 +5,34 @@ side by side are those trained in turn, bit for bit."""
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import signal
+from contextlib import ExitStack
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 from motion_samples import make_samples
 
 from predictors.lstm.batch import batch_from_samples
-from predictors.lstm.ensemble import train_members
+from predictors.lstm.ensemble import (
+    ENSEMBLE_MEMBERS,
+    member_seeds,
+    train_members,
+    unstack_members,
+)
 from predictors.lstm.social_lstm import LstmConfig, Normalisation
-from predictors.lstm.training import TrainConfig
+from predictors.lstm.training import TrainConfig, train_lstm
 from predictors.planning.config import PlannerConfig, default_weights
 from predictors.planning.planner import PlanningPredictor
 from predictors.planning.pool import PlannerPool
+from replay.splits import ExperimentData
+from service.console import Console
+from service.offline.experiment_detectors import start_ensemble
+from service.offline.training import QUICK
 
 
 def _planner() -> PlanningPredictor:
@@ -71,3 +85,59 @@ def test_members_trained_side_by_side_equal_those_trained_in_turn() -> None:
         assert [e.train_nll for e in ma.epochs] == [e.train_nll for e in mb.epochs]
     first, second = (m.state_dict()["head_out.weight"] for m, _ in in_turn)
     assert not torch.equal(first, second)  # the seeds made two members
+
+
+def _tiny_ensemble_run(tmp_path: Path, member_epochs: int = 1):
+    """A small split and a recipe whose LSTM and members train in a second."""
+    schedule = TrainConfig(max_epochs=1, patience_epochs=1, batch_size=32)
+    members = replace(schedule, max_epochs=member_epochs, patience_epochs=member_epochs)
+    recipe = replace(QUICK, schedule=schedule, ensemble_schedule=members)
+    data = ExperimentData(1, "tiny", make_samples(6, seed=1), make_samples(2, seed=2), [])
+    return data, recipe, tmp_path / "ensemble.pt"
+
+
+def _same_weights(a: torch.nn.Module, b: torch.nn.Module) -> None:
+    for key, value in a.state_dict().items():
+        assert torch.equal(value, b.state_dict()[key]), key
+
+
+def test_ensemble_members_train_beside_the_lstm_and_are_stacked_behind_it(tmp_path) -> None:
+    """start_ensemble's members are under way (a worker process is up) before
+    the e2e LSTM is trained; each is the member trained in turn, bit for bit;
+    the saved ensemble is reused."""
+    data, recipe, path = _tiny_ensemble_run(tmp_path)
+    before = set(multiprocessing.active_children())
+    with ExitStack() as stack:
+        finish = start_ensemble(path, data, recipe, Console.of(None), stack)
+        assert set(multiprocessing.active_children()) - before, "no member under way"
+        lstm, _ = train_lstm(data.train, data.val, seed=recipe.seed, train_config=recipe.schedule)
+        ensemble = finish(lstm)
+    assert ensemble.members == ENSEMBLE_MEMBERS
+    members = unstack_members(ensemble)
+    _same_weights(members[0], lstm)
+    seeds = member_seeds(recipe.seed, ENSEMBLE_MEMBERS)[1:]
+    train = batch_from_samples(data.train, lstm.config.inputs)
+    val = batch_from_samples(data.val, lstm.config.inputs)
+    labels = [str(s) for s in seeds]
+    args = (train, val, lstm.config, seeds, labels, recipe.ensemble_schedule, lstm.normalisation)
+    in_turn = train_members(*args, "fp", workers=1)
+    for member, (alone, _) in zip(members[1:], in_turn, strict=True):
+        _same_weights(member, alone)
+    with ExitStack() as stack:  # the saved ensemble: nothing to train
+        again = start_ensemble(path, data, recipe, Console.of(None), stack)
+        assert not set(multiprocessing.active_children()) - before
+        _same_weights(again(lstm), ensemble)
+
+
+def test_a_run_that_fails_before_its_ensemble_stops_the_members(tmp_path) -> None:
+    data, recipe, path = _tiny_ensemble_run(tmp_path, member_epochs=10_000)
+    before = set(multiprocessing.active_children())
+    with pytest.raises(RuntimeError, match="the e2e LSTM failed"), ExitStack() as stack:
+        start_ensemble(path, data, recipe, Console.of(None), stack)
+        workers = set(multiprocessing.active_children()) - before
+        assert workers
+        raise RuntimeError("the e2e LSTM failed")
+    for process in workers:
+        process.join(timeout=30.0)
+        assert not process.is_alive(), "a member kept training after its run failed"
+    assert not path.exists()

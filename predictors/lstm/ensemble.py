@@ -14,7 +14,7 @@ disagreement E = max(var x_F, var y_F) that the ensemble detector thresholds.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from typing import Any, Final
 
 import numpy as np
@@ -127,7 +127,58 @@ def train_members(
     its label. With workers > 1 they train side by side on spawned processes
     and `progress` is not told their epochs (a process cannot report into it);
     with one, in turn."""
-    jobs: list[dict[str, Any]] = [
+    args = (train_batch, val_batch, config, seeds, labels, train_config, normalisation)
+    if workers <= 1 or len(seeds) <= 1:
+        jobs = _member_jobs(*args, fingerprint)
+        return [train_lstm_on_batches(**job, progress=progress) for job in jobs]
+    with member_pool(min(workers, len(seeds))) as pool:
+        return [f.result() for f in submit_members(pool, *args, fingerprint)]
+
+
+def member_pool(workers: int) -> ProcessPoolExecutor:
+    """Processes to train members on (spawned: see predictors.processes)."""
+    return ProcessPoolExecutor(workers, mp_context=SPAWN)
+
+
+def stop_members(pool: ProcessPoolExecutor) -> None:
+    """Stop a `member_pool` at once: members not started are cancelled and the
+    running ones killed (for a run that ends before it wants them)."""
+    processes = list((pool._processes or {}).values())  # no public way before Python 3.14
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        process.terminate()
+
+
+def submit_members(
+    pool: Executor,
+    train_batch: AgentBatch,
+    val_batch: AgentBatch,
+    config: LstmConfig,
+    seeds: Sequence[int],
+    labels: Sequence[str],
+    train_config: TrainConfig,
+    normalisation: Normalisation,
+    fingerprint: str,
+) -> list[Future[tuple[SocialLstm, TrainingMetrics]]]:
+    """`train_members`' runs submitted to `pool` (a `member_pool`), one future
+    per seed in seed order, so that they can train while the caller works."""
+    jobs = _member_jobs(
+        train_batch, val_batch, config, seeds, labels, train_config, normalisation, fingerprint
+    )
+    return [pool.submit(_train_member, job) for job in jobs]
+
+
+def _member_jobs(
+    train_batch: AgentBatch,
+    val_batch: AgentBatch,
+    config: LstmConfig,
+    seeds: Sequence[int],
+    labels: Sequence[str],
+    train_config: TrainConfig,
+    normalisation: Normalisation,
+    fingerprint: str,
+) -> list[dict[str, Any]]:
+    return [
         {
             "train_batch": train_batch,
             "val_batch": val_batch,
@@ -140,10 +191,6 @@ def train_members(
         }
         for seed, label in zip(seeds, labels, strict=True)
     ]
-    if workers <= 1 or len(jobs) <= 1:
-        return [train_lstm_on_batches(**job, progress=progress) for job in jobs]
-    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=SPAWN) as pool:
-        return list(pool.map(_train_member, jobs))
 
 
 def _train_member(job: dict[str, Any]) -> tuple[SocialLstm, TrainingMetrics]:

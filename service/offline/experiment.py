@@ -402,7 +402,7 @@ def run_experiment(
     from service.offline.experiment_detectors import (
         fit_detectors,
         score_detectors,
-        trained_ensemble,
+        start_ensemble,
     )
     from service.offline.figures import write_figures
 
@@ -419,15 +419,16 @@ def run_experiment(
         data = build_experiment(config, console)
         console.say(f"experiment {config.experiment}: {data.description}; samples {data.sizes()}")
         done()
+        ensemble_of = start_ensemble(
+            model_dir(config) / "ensemble.pt", data, config.recipe, console, stack
+        )
         lstm = trained_lstm(config, data, console)
         done()
         planner = stack.enter_context(
             PlannerPool(fitted_planner(config, data, console), available_cores())
         )
         done()
-        ensemble = trained_ensemble(
-            model_dir(config) / "ensemble.pt", data, lstm, config.recipe, console
-        )
+        ensemble = ensemble_of(lstm)
         done()
         predictors: list[Predictor] = [lstm, planner, CvPredictor()]
         means = predictor_means(predictors, data, console)

@@ -17,6 +17,7 @@ import hashlib
 import sys
 import time
 from collections.abc import Callable, Sequence
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, TextIO
@@ -41,24 +42,35 @@ from replay.samples import Observed, sample_fingerprint
 from replay.splits import ExperimentData, noisy_observations
 from replay.types import Sample
 from service.console import Console
-from service.offline.training import TrainingRecipe, cached_model, trained_fingerprint
+from service.offline.training import TrainingRecipe, cached_model, reusable, trained_fingerprint
 
 COMBINATION = ("classifier", Statistic.BAYES_INC.value)  # the paper's recommendation: first to fire
 
 
-def trained_ensemble(
+def start_ensemble(
     path: Path,
     data: ExperimentData,
-    lstm: SocialLstm,
     recipe: TrainingRecipe,
     console: Console,
-) -> SocialLstm:
+    stack: ExitStack,
+) -> Callable[[SocialLstm], SocialLstm]:
     """The e2e LSTM plus ENSEMBLE_MEMBERS - 1 more members trained on the same
     split with their own seeds (the recipe's ensemble schedule), stacked;
-    cached like the LSTM."""
+    cached like the LSTM. Unless `path` holds them, the other members start
+    training now, on worker processes beside the e2e LSTM's own training
+    (which takes one torch thread, one core): the returned function waits for
+    them, stacks them behind the e2e LSTM it is given and saves the ensemble.
+    `stack` stops the workers should the run end before."""
     from predictors.lstm.batch import batch_from_samples
-    from predictors.lstm.ensemble import member_seeds, stack_members, train_members
+    from predictors.lstm.ensemble import (
+        member_pool,
+        member_seeds,
+        stack_members,
+        stop_members,
+        submit_members,
+    )
     from predictors.lstm.model_io import ModelFileError, load_model, save_model
+    from predictors.lstm.social_lstm import LstmConfig, Normalisation
     from predictors.processes import available_cores
 
     fingerprint = trained_fingerprint(data.train, recipe.schedule, recipe.ensemble_schedule)
@@ -69,33 +81,42 @@ def trained_ensemble(
             raise ModelFileError(f"{path}: {model.members} members, want {ENSEMBLE_MEMBERS}")
         return model, meta.data_fingerprint
 
-    def build() -> tuple[SocialLstm, Callable[[Path], None]]:
-        seeds = member_seeds(recipe.seed, ENSEMBLE_MEMBERS)[1:]
-        workers = min(available_cores(), len(seeds))
-        console.say(f"training {len(seeds)} more ensemble members on {workers} process(es)")
-        train_batch = batch_from_samples(data.train, lstm.config.inputs)
-        val_batch = batch_from_samples(data.val, lstm.config.inputs)
-        runs = train_members(
-            train_batch,
-            val_batch,
-            lstm.config,
-            seeds,
-            [f"ensemble {j + 2}/{ENSEMBLE_MEMBERS}" for j in range(len(seeds))],
-            recipe.ensemble_schedule,
-            lstm.normalisation,
-            fingerprint,
-            workers=workers,
-            progress=console.training(),
-        )
-        members = [lstm, *(model for model, _ in runs)]
-        stacked = stack_members(members)
+    cached = reusable(path, fingerprint, load, console, "the ensemble")
+    if cached is not None:
+        return lambda lstm: cached
+    seeds = member_seeds(recipe.seed, ENSEMBLE_MEMBERS)[1:]
+    workers = max(1, min(available_cores() - 1, len(seeds)))
+    console.say(
+        f"training {len(seeds)} more ensemble members on {workers} process(es), "
+        "beside the social LSTM"
+    )
+    config = LstmConfig()  # the e2e LSTM's (service.offline.training.train_social_lstm)
+    train_batch = batch_from_samples(data.train, config.inputs)
+    val_batch = batch_from_samples(data.val, config.inputs)
+    pool = member_pool(workers)
+    stack.callback(stop_members, pool)  # a run that fails first waits for none of them
+    futures = submit_members(
+        pool,
+        train_batch,
+        val_batch,
+        config,
+        seeds,
+        [f"ensemble {j + 2}/{ENSEMBLE_MEMBERS}" for j in range(len(seeds))],
+        recipe.ensemble_schedule,
+        Normalisation.fit(train_batch),
+        fingerprint,
+    )
 
-        def save(path: Path) -> None:
-            save_model(path, stacked, data_fingerprint=fingerprint, seeds=[recipe.seed, *seeds])
+    def finish(lstm: SocialLstm) -> SocialLstm:
+        started = time.perf_counter()
+        members = [lstm, *(f.result()[0] for f in futures)]
+        pool.shutdown()
+        console.say(f"ensemble members: waited {time.perf_counter() - started:.1f} s for them")
+        stacked = stack_members(members)  # refuses a member of another config or normalisation
+        save_model(path, stacked, data_fingerprint=fingerprint, seeds=[recipe.seed, *seeds])
+        return stacked
 
-        return stacked, save
-
-    return cached_model(path, fingerprint, load, build, console, "the ensemble")
+    return finish
 
 
 @dataclass(frozen=True)

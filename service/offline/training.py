@@ -235,22 +235,38 @@ def cached_model(
     ValueError (or OSError) for a file it cannot use. build(): the model and
     how to save it (a function of the path). Why a file is not reused is said
     on `console`."""
-    if path.exists():
-        try:
-            model, made_for = load(path)
-        except (ValueError, OSError) as exc:
-            console.say(f"{what}: rebuilding, {path} is unusable: {exc}")
-        else:
-            if made_for == fingerprint:
-                console.say(f"{what}: reusing {path}")
-                return model
-            console.say(
-                f"{what}: rebuilding, {path} was made for other training data or by "
-                f"another schedule (fingerprint {made_for or 'none'}, this run's {fingerprint})"
-            )
+    model = reusable(path, fingerprint, load, console, what)
+    if model is not None:
+        return model
     model, save = build()
     save(path)
     return model
+
+
+def reusable(
+    path: Path,
+    fingerprint: str,
+    load: Callable[[Path], tuple[T, str]],
+    console: Console,
+    what: str,
+) -> T | None:
+    """`cached_model`'s reuse: the model at `path` when it was made for
+    `fingerprint`, else None (why, said on `console`)."""
+    if not path.exists():
+        return None
+    try:
+        model, made_for = load(path)
+    except (ValueError, OSError) as exc:
+        console.say(f"{what}: rebuilding, {path} is unusable: {exc}")
+        return None
+    if made_for == fingerprint:
+        console.say(f"{what}: reusing {path}")
+        return model
+    console.say(
+        f"{what}: rebuilding, {path} was made for other training data or by "
+        f"another schedule (fingerprint {made_for or 'none'}, this run's {fingerprint})"
+    )
+    return None
 
 
 # ---- the service's models -------------------------------------------------------
