@@ -20,6 +20,7 @@ from motion_samples import make_samples
 from predictors.lstm.batch import batch_from_samples
 from predictors.lstm.ensemble import (
     ENSEMBLE_MEMBERS,
+    MemberRuns,
     member_seeds,
     train_members,
     unstack_members,
@@ -76,9 +77,9 @@ def test_members_trained_side_by_side_equal_those_trained_in_turn() -> None:
     val = batch_from_samples(make_samples(2, seed=2), config.inputs)
     schedule = TrainConfig(max_epochs=2, patience_epochs=2, batch_size=16)
     norm = Normalisation.fit(train)
-    args = (train, val, config, (3, 4), ("m 1/2", "m 2/2"), schedule, norm, "fp")
-    in_turn = train_members(*args, workers=1)
-    side_by_side = train_members(*args, workers=2)
+    runs = MemberRuns(train, val, config, (3, 4), ("m 1/2", "m 2/2"), schedule, norm, "fp")
+    in_turn = train_members(runs, workers=1)
+    side_by_side = train_members(runs, workers=2)
     for (a, ma), (b, mb) in zip(in_turn, side_by_side, strict=True):
         for key, value in a.state_dict().items():
             assert torch.equal(value, b.state_dict()[key]), key
@@ -119,8 +120,10 @@ def test_ensemble_members_train_beside_the_lstm_and_are_stacked_behind_it(tmp_pa
     train = batch_from_samples(data.train, lstm.config.inputs)
     val = batch_from_samples(data.val, lstm.config.inputs)
     labels = [str(s) for s in seeds]
-    args = (train, val, lstm.config, seeds, labels, recipe.ensemble_schedule, lstm.normalisation)
-    in_turn = train_members(*args, "fp", workers=1)
+    runs = MemberRuns(
+        train, val, lstm.config, seeds, labels, recipe.ensemble_schedule, lstm.normalisation, "fp"
+    )
+    in_turn = train_members(runs, workers=1)
     for member, (alone, _) in zip(members[1:], in_turn, strict=True):
         _same_weights(member, alone)
     with ExitStack() as stack:  # the saved ensemble: nothing to train

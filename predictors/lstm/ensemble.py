@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from dataclasses import dataclass
 from typing import Any, Final
 
 import numpy as np
@@ -96,14 +97,16 @@ def train_ensemble(
     norm = Normalisation.fit(train_batch)
     fingerprint = sample_fingerprint(train_samples)
     runs = train_members(
-        train_batch,
-        val_batch,
-        config,
-        member_seeds(seed, members),
-        [f"ensemble {j + 1}/{members}" for j in range(members)],
-        train_config,
-        norm,
-        fingerprint,
+        MemberRuns(
+            train_batch,
+            val_batch,
+            config,
+            member_seeds(seed, members),
+            [f"ensemble {j + 1}/{members}" for j in range(members)],
+            train_config,
+            norm,
+            fingerprint,
+        ),
         progress=progress,
     )
     trained = [model for model, _ in runs]
@@ -111,33 +114,58 @@ def train_ensemble(
     return stack_members(trained), metrics
 
 
+@dataclass(frozen=True, eq=False)
+class MemberRuns:
+    """An ensemble's member runs: one per seed, each named by its label, on the
+    same labelled batches, config, schedule, normalisation and data
+    fingerprint."""
+
+    train_batch: AgentBatch
+    val_batch: AgentBatch
+    config: LstmConfig
+    seeds: Sequence[int]
+    labels: Sequence[str]
+    train_config: TrainConfig
+    normalisation: Normalisation
+    fingerprint: str
+
+    def jobs(self) -> list[dict[str, Any]]:
+        """train_lstm_on_batches' arguments per run, in seed order."""
+        shared = {
+            "train_batch": self.train_batch,
+            "val_batch": self.val_batch,
+            "config": self.config,
+            "train_config": self.train_config,
+            "fingerprint": self.fingerprint,
+            "normalisation": self.normalisation,
+        }
+        pairs = zip(self.seeds, self.labels, strict=True)
+        return [{**shared, "seed": seed, "label": label} for seed, label in pairs]
+
+
 def train_members(
-    train_batch: AgentBatch,
-    val_batch: AgentBatch,
-    config: LstmConfig,
-    seeds: Sequence[int],
-    labels: Sequence[str],
-    train_config: TrainConfig,
-    normalisation: Normalisation,
-    fingerprint: str,
-    workers: int = 1,
-    progress: TrainingProgress | None = None,
+    runs: MemberRuns, workers: int = 1, progress: TrainingProgress | None = None
 ) -> list[tuple[SocialLstm, TrainingMetrics]]:
-    """One member per seed (module docstring), in seed order, each run named by
-    its label. With workers > 1 they train side by side on spawned processes
-    and `progress` is not told their epochs (a process cannot report into it);
-    with one, in turn."""
-    args = (train_batch, val_batch, config, seeds, labels, train_config, normalisation)
-    if workers <= 1 or len(seeds) <= 1:
-        jobs = _member_jobs(*args, fingerprint)
-        return [train_lstm_on_batches(**job, progress=progress) for job in jobs]
-    with member_pool(min(workers, len(seeds))) as pool:
-        return [f.result() for f in submit_members(pool, *args, fingerprint)]
+    """The runs' members (module docstring), in seed order. With workers > 1
+    they train side by side on spawned processes and `progress` is not told
+    their epochs (a process cannot report into it); with one, in turn."""
+    if workers <= 1 or len(runs.seeds) <= 1:
+        return [train_lstm_on_batches(**job, progress=progress) for job in runs.jobs()]
+    with member_pool(min(workers, len(runs.seeds))) as pool:
+        return [f.result() for f in submit_members(pool, runs)]
 
 
 def member_pool(workers: int) -> ProcessPoolExecutor:
     """Processes to train members on (spawned: see predictors.processes)."""
     return ProcessPoolExecutor(workers, mp_context=SPAWN)
+
+
+def submit_members(
+    pool: Executor, runs: MemberRuns
+) -> list[Future[tuple[SocialLstm, TrainingMetrics]]]:
+    """The runs submitted to `pool` (a `member_pool`), one future per seed in
+    seed order, so that they can train while the caller works."""
+    return [pool.submit(_train_member, job) for job in runs.jobs()]
 
 
 def stop_members(pool: ProcessPoolExecutor) -> None:
@@ -147,50 +175,6 @@ def stop_members(pool: ProcessPoolExecutor) -> None:
     pool.shutdown(wait=False, cancel_futures=True)
     for process in processes:
         process.terminate()
-
-
-def submit_members(
-    pool: Executor,
-    train_batch: AgentBatch,
-    val_batch: AgentBatch,
-    config: LstmConfig,
-    seeds: Sequence[int],
-    labels: Sequence[str],
-    train_config: TrainConfig,
-    normalisation: Normalisation,
-    fingerprint: str,
-) -> list[Future[tuple[SocialLstm, TrainingMetrics]]]:
-    """`train_members`' runs submitted to `pool` (a `member_pool`), one future
-    per seed in seed order, so that they can train while the caller works."""
-    jobs = _member_jobs(
-        train_batch, val_batch, config, seeds, labels, train_config, normalisation, fingerprint
-    )
-    return [pool.submit(_train_member, job) for job in jobs]
-
-
-def _member_jobs(
-    train_batch: AgentBatch,
-    val_batch: AgentBatch,
-    config: LstmConfig,
-    seeds: Sequence[int],
-    labels: Sequence[str],
-    train_config: TrainConfig,
-    normalisation: Normalisation,
-    fingerprint: str,
-) -> list[dict[str, Any]]:
-    return [
-        {
-            "train_batch": train_batch,
-            "val_batch": val_batch,
-            "config": config,
-            "seed": seed,
-            "train_config": train_config,
-            "fingerprint": fingerprint,
-            "normalisation": normalisation,
-            "label": label,
-        }
-        for seed, label in zip(seeds, labels, strict=True)
-    ]
 
 
 def _train_member(job: dict[str, Any]) -> tuple[SocialLstm, TrainingMetrics]:

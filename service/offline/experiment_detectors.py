@@ -63,6 +63,7 @@ def start_ensemble(
     `stack` stops the workers should the run end before."""
     from predictors.lstm.batch import batch_from_samples
     from predictors.lstm.ensemble import (
+        MemberRuns,
         member_pool,
         member_seeds,
         stack_members,
@@ -95,8 +96,7 @@ def start_ensemble(
     val_batch = batch_from_samples(data.val, config.inputs)
     pool = member_pool(workers)
     stack.callback(stop_members, pool)  # a run that fails first waits for none of them
-    futures = submit_members(
-        pool,
+    runs = MemberRuns(
         train_batch,
         val_batch,
         config,
@@ -106,6 +106,7 @@ def start_ensemble(
         Normalisation.fit(train_batch),
         fingerprint,
     )
+    futures = submit_members(pool, runs)
 
     def finish(lstm: SocialLstm) -> SocialLstm:
         started = time.perf_counter()
