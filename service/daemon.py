@@ -82,8 +82,10 @@ from service.streams import (
 
 # The planner as the service runs it: stacks of up to 8 agents (a padded slot
 # costs solver time), stacked from 2 agents on, a tolerance of 1e-4 (a tenth of
-# a millimetre on metres) and at most 20 ms per solve, after which the agent
-# falls back to its IDM roll-out (counted as plan_fallbacks).
+# a millimetre on metres) and at most 20 ms per solve. A stack not optimal by
+# then (or within its 200 iterations) is solved agent by agent, an agent that
+# fails alone by Clarabel, and one that fails that too falls back to its IDM
+# roll-out (counted as plan_fallbacks).
 SERVICE_PLANNER: Final = PlannerConfig(
     slots=8, stack_min_agents=2, eps=1e-4, max_iter=2000, time_limit_s=0.02
 )

@@ -68,7 +68,7 @@ from detectors.online import OnlineDetector, OnlineState
 from predictors.kalman import KalmanState
 from predictors.lstm.batch import batch_from_scene
 from predictors.lstm.social_lstm import SocialLstm
-from predictors.planning.planner import MIN_STD_M, PlanningPredictor
+from predictors.planning.planner import MIN_STD_M, PlanningPredictor, PlanStatus
 from predictors.prediction import Prediction
 from replay.arrays import BoolArray, FloatArray, IntArray
 from replay.geometry import ReferencePath
@@ -782,7 +782,7 @@ class Pipeline:
         for agent, mean, std in zip(job.agent_ids, plans.mean_xy_m, plans.std_xy_m):
             scene.plans[agent] = Plan(job.frame, mean, np.maximum(std, MIN_STD_M))
         counters["plans_solved"] += len(job.agent_ids)
-        counters["plan_fallbacks"] += sum(s.value != "optimal" for s in plans.status)
+        counters["plan_fallbacks"] += sum(s == PlanStatus.FALLBACK_IDM for s in plans.status)
         return counters
 
     def abandon(self, job: PlanJob) -> None:
