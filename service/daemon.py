@@ -82,12 +82,22 @@ from service.streams import (
 
 # The planner as the service runs it: stacks of up to 8 agents (a padded slot
 # costs solver time), stacked from 2 agents on, a tolerance of 1e-4 (a tenth of
-# a millimetre on metres) and at most 20 ms per solve. A stack not optimal by
-# then (or within its 200 iterations) is solved agent by agent, an agent that
-# fails alone by Clarabel, and one that fails that too falls back to its IDM
-# roll-out (counted as plan_fallbacks).
+# a millimetre on metres) and at most 20 ms per solve. A stack that fails by
+# then is solved agent by agent, an agent that fails alone by Clarabel, and
+# one that fails that too falls back to its IDM roll-out (counted as
+# plan_fallbacks). Unlike the offline planner's, a stack is not capped at 200
+# iterations and keeps an inaccurate solution that honours its constraints:
+# retrying its 8 agents one by one (about 5 ms each) made the planner slower
+# than its budget allows (8.2 -> 9.1 s for 600 samples planned 8 at a time;
+# a plan-only merge run solved 978 plans against 1148).
 SERVICE_PLANNER: Final = PlannerConfig(
-    slots=8, stack_min_agents=2, eps=1e-4, max_iter=2000, time_limit_s=0.02
+    slots=8,
+    stack_min_agents=2,
+    eps=1e-4,
+    max_iter=2000,
+    stack_max_iter=2000,
+    stack_keeps_inaccurate=True,
+    time_limit_s=0.02,
 )
 MAX_OBS_WAITING: Final = 4096  # observations not yet taken by the worker; more are dropped
 MAX_MAPS_WAITING: Final = 16  # map publications not yet taken by the worker; more are dropped

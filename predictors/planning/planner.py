@@ -23,9 +23,10 @@ time limit, or a solution that breaks a constraint) the agent's prediction is
 its IDM roll-out along the path behind the nearest agent ahead and the stop
 line, flagged PlanStatus.FALLBACK_IDM; `plan_samples` and `plan` never raise
 for a solver failure. A stacked solve that does not converge within
-PlannerConfig.stack_max_iter iterations, or converges only inaccurately, is
-retried agent by agent: the stacked problem is separable, so one hard agent
-would otherwise hold its 19 slot-mates to the iteration limit (and an
+PlannerConfig.stack_max_iter iterations, or converges only inaccurately
+(unless PlannerConfig.stack_keeps_inaccurate), is retried agent by agent:
+the stacked problem is separable, so one hard agent would otherwise hold its
+19 slot-mates to the iteration limit (and an
 inaccurate stacked solution can be metres from each agent's optimum). An agent
 whose own solve fails too is solved by PlannerConfig.rescue_solver (Clarabel,
 interior point: slower, but it converges where OSQP's ADMM stalls) before the
@@ -221,7 +222,7 @@ class PlanningPredictor(Predictor):
             if len(pending) >= self.config.stack_min_agents and self.config.slots > 1:
                 res = self._solve_rows(self.stacked_qp, pending, terms)
                 solve_time += res.solve_time_s
-                if res.status == "optimal":
+                if res.status == "optimal" or self.config.stack_keeps_inaccurate:
                     for i, row in zip(pending, res.x_m):
                         x[i], solver_status[i] = row, res.status
                     pending = pending[~res.solved]
