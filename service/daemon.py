@@ -86,17 +86,14 @@ from service.streams import (
 # then is solved agent by agent, an agent that fails alone by Clarabel, and
 # one that fails that too falls back to its IDM roll-out (counted as
 # plan_fallbacks). Unlike the offline planner's, a stack is not capped at 200
-# iterations and keeps an inaccurate solution that honours its constraints:
-# retrying its 8 agents one by one (about 5 ms each) made the planner slower
-# than its budget allows (8.2 -> 9.1 s for 600 samples planned 8 at a time;
-# a plan-only merge run solved 978 plans against 1148).
+# iterations: retrying its 8 agents one by one (about 5 ms each) costs more
+# than the 20 ms a stack may take.
 SERVICE_PLANNER: Final = PlannerConfig(
     slots=8,
     stack_min_agents=2,
     eps=1e-4,
     max_iter=2000,
     stack_max_iter=2000,
-    stack_keeps_inaccurate=True,
     time_limit_s=0.02,
 )
 MAX_OBS_WAITING: Final = 4096  # observations not yet taken by the worker; more are dropped

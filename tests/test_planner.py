@@ -207,7 +207,17 @@ def test_a_stack_short_of_its_iteration_cap_is_solved_agent_by_agent(
     to the plans the stacked solve gives when it converges."""
     requests = [_free(10.0 + 10 * i, 5.0 + i) for i in range(6)]
     capped = PlanningPredictor(PlannerConfig(stack_max_iter=1))
+    single = capped.single_qp
+    solved_alone: list[int] = []
+    solve = single.solve
+
+    def counted(terms, theta):  # type: ignore[no-untyped-def]
+        solved_alone.append(len(terms))
+        return solve(terms, theta)
+
+    single.solve = counted  # type: ignore[method-assign]
     out, reference = capped.plan(requests), predictor.plan(requests)
+    assert solved_alone == [1] * 6
     assert out.status == (PlanStatus.OPTIMAL,) * 6
     np.testing.assert_allclose(out.s_m, reference.s_m, atol=1e-3)
 

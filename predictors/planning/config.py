@@ -46,11 +46,8 @@ class PlannerConfig:
     relative tolerance). stack_max_iter caps a stacked solve's iterations
     (at most max_iter): the stacked problem is separable, so it converges only
     once its hardest agent does, and a stack that has not converged by then is
-    solved agent by agent instead, as is one OSQP calls inaccurate (such a
-    solution can be metres from an agent's optimum) unless
-    stack_keeps_inaccurate (where a retry costs more than the inaccuracy: the
-    service's time budget). rescue_solver (None: none) solves an agent whose
-    single solve failed before it falls back to the IDM roll-out.
+    solved agent by agent instead. rescue_solver (None: none) solves an agent
+    whose single solve failed before it falls back to the IDM roll-out.
     Scene: corridor_half_width_m (|d| on a path below which another agent counts as
     in that path's lane), lead_lag_gap_m (a neighbour with an agent directly ahead
     or behind within this gap is rolled out by IDM), idm_active_gap_ratio (the
@@ -70,7 +67,6 @@ class PlannerConfig:
     solver: QpSolver = QpSolver.OSQP
     max_iter: int = 4000
     stack_max_iter: int = 200
-    stack_keeps_inaccurate: bool = False
     rescue_solver: QpSolver | None = QpSolver.CLARABEL
     time_limit_s: float = 0.0
     eps: float = 1e-6

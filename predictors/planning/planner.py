@@ -22,13 +22,11 @@ Fallback. Where the solver fails (infeasible, numerical trouble, iteration or
 time limit, or a solution that breaks a constraint) the agent's prediction is
 its IDM roll-out along the path behind the nearest agent ahead and the stop
 line, flagged PlanStatus.FALLBACK_IDM; `plan_samples` and `plan` never raise
-for a solver failure. A stacked solve that does not converge within
-PlannerConfig.stack_max_iter iterations, or converges only inaccurately
-(unless PlannerConfig.stack_keeps_inaccurate), is retried agent by agent:
-the stacked problem is separable, so one hard agent would otherwise hold its
-19 slot-mates to the iteration limit (and an
-inaccurate stacked solution can be metres from each agent's optimum). An agent
-whose own solve fails too is solved by PlannerConfig.rescue_solver (Clarabel,
+for a solver failure. A stacked solve that fails, or does not converge within
+PlannerConfig.stack_max_iter iterations, is retried agent by agent: the
+stacked problem is separable, so one hard agent would otherwise take its 19
+slot-mates down with it, or hold them to the iteration limit. An agent whose
+own solve fails too is solved by PlannerConfig.rescue_solver (Clarabel,
 interior point: slower, but it converges where OSQP's ADMM stalls) before the
 IDM roll-out.
 
@@ -211,8 +209,8 @@ class PlanningPredictor(Predictor):
     ) -> tuple[FloatArray, tuple[PlanStatus, ...], tuple[str, ...], float]:
         """Arc lengths travelled x (B, T), statuses, solver statuses and solve time for
         B agents' terms: chunks of `slots` solved stacked (or one by one when small),
-        a stack that is not optimal retried one by one, a failed single solve
-        retried by the rescue solver, failures replaced by the IDM roll-out."""
+        a failed stack retried one by one, a failed single solve retried by the
+        rescue solver, failures replaced by the IDM roll-out."""
         b, steps = len(terms), self.config.horizon_steps
         x = np.full((b, steps), np.nan)
         solver_status = [""] * b
@@ -222,10 +220,9 @@ class PlanningPredictor(Predictor):
             if len(pending) >= self.config.stack_min_agents and self.config.slots > 1:
                 res = self._solve_rows(self.stacked_qp, pending, terms)
                 solve_time += res.solve_time_s
-                if res.status == "optimal" or self.config.stack_keeps_inaccurate:
-                    for i, row in zip(pending, res.x_m):
-                        x[i], solver_status[i] = row, res.status
-                    pending = pending[~res.solved]
+                for i, row in zip(pending, res.x_m):
+                    x[i], solver_status[i] = row, res.status
+                pending = pending[~res.solved]
             for i in pending:
                 for qp in (self.single_qp, self.rescue_qp):
                     if qp is None:
