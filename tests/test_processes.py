@@ -17,6 +17,7 @@ import pytest
 import torch
 from motion_samples import make_samples
 
+import predictors.lstm.ensemble as ensemble_module
 from predictors.lstm.batch import batch_from_samples
 from predictors.lstm.ensemble import (
     ENSEMBLE_MEMBERS,
@@ -132,12 +133,22 @@ def test_ensemble_members_train_beside_the_lstm_and_are_stacked_behind_it(tmp_pa
         _same_weights(again(lstm), ensemble)
 
 
-def test_a_run_that_fails_before_its_ensemble_stops_the_members(tmp_path) -> None:
+def test_a_run_that_fails_before_its_ensemble_stops_the_members(tmp_path, monkeypatch) -> None:
     data, recipe, path = _tiny_ensemble_run(tmp_path, member_epochs=10_000)
-    before = set(multiprocessing.active_children())
+    # the run's own pool's processes (not every new child: a pool another test
+    # left behind may spawn one meanwhile)
+    pools = []
+    original = ensemble_module.member_pool
+
+    def recorded_pool(workers: int):
+        pools.append(original(workers))
+        return pools[-1]
+
+    monkeypatch.setattr(ensemble_module, "member_pool", recorded_pool)
     with pytest.raises(RuntimeError, match="the e2e LSTM failed"), ExitStack() as stack:
         start_ensemble(path, data, recipe, Console.of(None), stack)
-        workers = set(multiprocessing.active_children()) - before
+        (pool,) = pools
+        workers = set(pool._processes.values())
         assert workers
         raise RuntimeError("the e2e LSTM failed")
     for process in workers:
