@@ -7,52 +7,70 @@ nominal rates, offline from validation data and online from the observations
 that arrive after each prediction (detectors/ reads those already: see
 detectors/online.py).
 
-Regions. A step's Gaussian (mean m, per-axis std sx, sy, correlation rho) has
-the normalised radius of an observed position z
+Regions. A step's prediction (mean m, per-axis std sx, sy, correlation rho)
+has the normalised radius of an observed position z
 
     d = sqrt(q),  q = (ex^2 - 2 rho ex ey + ey^2) / (1 - rho^2),  e = (z - m) / s
 
 (the Mahalanobis distance; (ex/sx)^2 + (ey/sy)^2 for independent axes). Its
-`level` region is the ellipse d <= r(level), r(level) = sqrt(-2 ln(1 - level)):
-the chi-square quantile with 2 degrees of freedom, so a 2-D Gaussian puts
-exactly `level` of its mass inside. The "1-sigma" and "2-sigma" regions are
-the levels LEVELS = (68.27 %, 95.45 %), the 1-D Gaussian's +-1 and +-2 std
-shares: r = 1.515 and 2.486. Multiplying the std by a scale s divides d by s,
-so a region of the scaled Gaussian is the raw one grown by s.
+`level` region is the ellipse d <= r(level). For a 2-D Gaussian r(level) =
+sqrt(-2 ln(1 - level)), the chi-square quantile with 2 degrees of freedom.
+The "1-sigma" and "2-sigma" regions are the levels LEVELS = (68.27 %,
+95.45 %), the 1-D Gaussian's +-1 and +-2 std shares: r = 1.515 and 2.486.
 
-One scale for both levels. A published Gaussian has one std, so each (source,
-step) gets one scale, chosen to keep both levels: where the error is Gaussian
-up to a scale the two levels ask for the same one; where its tails are heavier
-or lighter they cannot both be met, and the scale splits the miss between them
-(offline: the least worst error over the levels; online: the sum of the two
-levels' ACI updates, whose fixed point is equal and opposite coverage errors).
-The per-level scales are kept in the fit as a diagnostic of that shape.
+Tails. Errors are often not Gaussian up to a scale: a mix of easy and hard
+agents (a standing car that stays put or drives off) has heavier tails, and
+then no single std puts both levels at nominal (the planner's 2-sigma level
+needed a scale 1.16 - 1.30 times its 1-sigma level's). So a published step
+is a bivariate Student-t with nu = 1 / tail degrees of freedom (tail 0: the
+Gaussian, its limit), given by its std (the std it has, not its scale) and
+its tail. Its level region, in units of the std, is
+
+    r(level, tail)^2 = (1 - 2 tail) ((1 - level)^(-2 tail) - 1) / tail
+
+((x' S^-1 x) / 2 of a 2-D t with scale S is F(2, nu) distributed, whose CDF
+is 1 - (1 + 2 f / nu)^(-nu / 2); its covariance is S nu / (nu - 2)). tail is
+at most TAIL_MAX = 0.4 (nu >= 2.5: a finite std). r(level, 0) is the
+Gaussian's radius, and r(95.45 %) / r(68.27 %) grows with the tail from
+1.641; `TailShape` turns the two radii a calibration needs into the std
+scale and tail that give them: exactly where their ratio is at least the
+Gaussian's and at most TAIL_MAX's, else the nearest tail and the scale that
+splits the miss between the levels (equal and opposite coverage errors, to
+first order).
+Multiplying the std by a scale s divides d by s, so a region of the scaled
+prediction is the raw one grown by s.
 
 Offline (`OfflineCalibration.fit`): split conformal on the normalised radius of
-validation predictions, per source and step: for each step the scale s
-minimising max_k |#{d <= s r_k} / (n + 1) - level_k| (the (n + 1) is the
-split-conformal finite-sample correction: with one level this is the conformal
-quantile of d / r_k). Saved and loaded as JSON, atomically (replay.files); a
-file that is not a calibration is refused with its name in the error.
+validation predictions, per source, step and level: the conformal quantile of
+d / r_k (the ceil((n + 1) level)-th smallest: the split-conformal finite-sample
+correction), then `TailShape` makes the two level radii one std scale and tail.
+Saved and loaded as JSON, atomically (replay.files); a file that is not a
+calibration is refused with its name in the error. Version 1 files (one
+Gaussian scale per step, before the tails) are read as tail 0.
 
-Online (`OnlineCalibrator`): adaptive conformal inference (Gibbs & Candes 2021)
-on the log of a per-(source, horizon bucket) correction c on top of the offline
-per-step scale, published std = raw std * offline[step] * exp(c[bucket]). The
+Online (`OnlineCalibrator`): adaptive conformal inference (Gibbs & Candes 2021),
+one tracker per level: the log of a per-(level, source, horizon bucket)
+correction c_k on top of the offline radius of that level, R_k = offline
+scale[step] * r(level_k, offline tail[step]) * exp(c_k[bucket]); the published
+std scale and tail are `TailShape`'s of (R_1, R_2). The
 observation of an agent at frame t resolves step j = t - t0 of every
 outstanding prediction of that agent made at t0 = t - j (j = 1..F). After each
 frame, per (source, bucket) with resolved steps,
 
-    c += gamma * sum_k (mean over the frame's resolved steps of miss_k - alpha_k)
+    c_k += gamma_k * (mean over the frame's resolved steps of miss_k - alpha_k)
 
-with alpha_k = 1 - level_k and miss_k = 1 where d > scale * r_k. A frame counts
+with alpha_k = 1 - level_k, miss_k = 1 where d > R_k and gamma_k = gamma
+alpha_1 / alpha_k: a region too wide (no miss) narrows by gamma_k alpha_k =
+gamma alpha_1 per frame at every level (at gamma alone the 2-sigma level, with
+alpha_2 = 4.5 %, would take seven times as long as the 1-sigma level). A frame counts
 once whatever the number of agents in it (gamma is per frame: 1 / gamma frames
 is the time constant, the same for 5 agents as for 100). The miss is judged
 with the scale in effect when the step resolves (a quantile tracker), not the
 one the prediction was published with: feedback arrives up to F frames late,
 and an integrator acting on F-frame-old decisions would oscillate at any
-useful gamma. As in ACI, while c stays bounded the long-run average of miss_k
-- alpha_k summed over the levels goes to 0 at rate 1 / (gamma T). c is clipped
-to +-max_log_correction (a factor of 100 either way).
+useful gamma. As in ACI, while c_k stays bounded the long-run average of
+miss_k - alpha_k goes to 0 at rate 1 / (gamma T), for each level. c_k is
+clipped to +-max_log_correction (a factor of 100 either way).
 
 Defaults (OnlineCalibrationConfig): buckets of one step and gamma = 0.05 per
 frame. On the QUICK experiments' validation streams (no shift, where the
@@ -91,20 +109,93 @@ BUCKET_STEPS: Final = 10  # horizon buckets of 1 s: steps 1-10, 11-20, 21-30
 SOURCES: Final = tuple(Source)  # the order of every per-source table
 _SOURCE_INDEX: Final[dict[str, int]] = {s: i for i, s in enumerate(SOURCES)}  # also by value
 DENSE_IDS: Final = 1 << 20  # owners below this are found by a lookup table, others by search
+TAIL_MAX: Final = 0.4  # 1 / nu at most: nu >= 2.5, a finite std
 FORMAT: Final = "hybrid-predict calibration"
-VERSION: Final = 1
+VERSION: Final = 2
+READABLE_VERSIONS: Final = (1, 2)  # 1: Gaussian scales only (tail 0)
 
 
-def region_radius(level: float) -> float:
-    """The normalised radius of the 2-D Gaussian's `level` region (module docstring)."""
+def region_radii(level: float, tail: FloatArray | float = 0.0) -> FloatArray:
+    """The `level` region's radius in units of the std, per tail (module
+    docstring: the Student-t with 1 / tail degrees of freedom; 0: the
+    Gaussian); tails are clipped to [0, TAIL_MAX]."""
     if not 0 < level < 1:
         raise ValueError(f"a coverage level must be in (0, 1), got {level}")
-    return math.sqrt(-2.0 * math.log1p(-level))
+    xi = np.clip(np.asarray(tail, dtype=np.float64), 0.0, TAIL_MAX)
+    g = -math.log1p(-level)
+    heavy = xi > 1e-12
+    r2 = np.where(heavy, np.expm1(2.0 * g * xi) / np.where(heavy, xi, 1.0), 2.0 * g)
+    return np.asarray(np.sqrt(r2 * (1.0 - 2.0 * xi)))
+
+
+def gaussian_radius(radius: FloatArray, tail: FloatArray | float = 0.0) -> FloatArray:
+    """The radius a Gaussian puts at the level a Student-t of that tail puts
+    `radius` (both in units of the std): d <= region_radii(p, tail) exactly
+    where gaussian_radius(d, tail) <= region_radius(p), for every level p
+    (the t's radius CDF, 1 - (1 + tail q / (1 - 2 tail))^(-1 / (2 tail)) at
+    q = d^2, read back through the Gaussian's). Tail 0 returns the radius."""
+    d = np.asarray(radius, dtype=np.float64)
+    xi = np.clip(np.asarray(tail, dtype=np.float64), 0.0, TAIL_MAX)
+    heavy = xi > 1e-12
+    safe = np.where(heavy, xi, 0.25)  # any valid tail: the Gaussian rows are replaced
+    q = d * d
+    g2 = np.where(heavy, np.log1p(safe * q / (1.0 - 2.0 * safe)) / safe, q)
+    return np.asarray(np.sqrt(g2))
+
+
+def region_radius(level: float, tail: float = 0.0) -> float:
+    """`region_radii` of one tail (0: the 2-D Gaussian's radius)."""
+    return float(region_radii(level, tail))
+
+
+class TailShape:
+    """The std scale and tail whose two `levels` regions have given radii
+    (module docstring, Tails): `fit(r_low, r_high)` for radii in units of the
+    raw std, elementwise."""
+
+    GRID: Final = 2001
+
+    def __init__(self, levels: Sequence[float] = LEVELS) -> None:
+        if len(levels) != 2 or not levels[0] < levels[1]:
+            raise ValueError(f"TailShape needs two rising levels, got {tuple(levels)}")
+        self.levels = (float(levels[0]), float(levels[1]))
+        self._tail = np.linspace(0.0, TAIL_MAX, self.GRID)
+        self._ratio = region_radii(self.levels[1], self._tail) / region_radii(
+            self.levels[0], self._tail
+        )
+
+    def fit(self, r_low: FloatArray, r_high: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """(scale, tail), each shaped as the radii."""
+        low = np.asarray(r_low, dtype=np.float64)
+        high = np.asarray(r_high, dtype=np.float64)
+        tail = np.interp(high / low, self._ratio, self._tail)  # clamped to the grid's ends
+        r_low, r_high = region_radii(self.levels[0], tail), region_radii(self.levels[1], tail)
+        # each level's own log scale, weighted by how fast its coverage moves with
+        # it: equal and opposite coverage errors to first order (they are equal
+        # scales unless the tail was clamped)
+        w_low, w_high = _coverage_slope(r_low, tail), _coverage_slope(r_high, tail)
+        log_scale = (w_low * np.log(low / r_low) + w_high * np.log(high / r_high)) / (
+            w_low + w_high
+        )
+        return np.exp(log_scale), tail
+
+
+def _coverage_slope(radius: FloatArray, tail: FloatArray) -> FloatArray:
+    """d coverage / d ln radius of the Student-t of `tail` at `radius` (std units):
+    d^2 u^(-1 / (2 tail) - 1) / (1 - 2 tail), u = 1 + tail d^2 / (1 - 2 tail)
+    (the Gaussian's d^2 exp(-d^2 / 2) at tail 0)."""
+    xi = np.asarray(tail, dtype=np.float64)
+    q = np.asarray(radius, dtype=np.float64) ** 2
+    heavy = xi > 1e-12
+    safe = np.where(heavy, xi, 0.25)  # any valid tail: the Gaussian rows are replaced
+    log_u = np.log1p(safe * q / (1.0 - 2.0 * safe))
+    t_slope = q * np.exp(-(1.0 / (2.0 * safe) + 1.0) * log_u) / (1.0 - 2.0 * safe)
+    return np.asarray(np.where(heavy, t_slope, q * np.exp(-0.5 * q)))
 
 
 def normalised_radius(prediction: Prediction, truth_xy_m: FloatArray) -> FloatArray:
     """(B, F') Mahalanobis distance d of the (B, F', 2) positions (F' <= F) from
-    each step's Gaussian; NaN where a position is NaN."""
+    each step's mean, in units of its std; NaN where a position is NaN."""
     truth = np.asarray(truth_xy_m, dtype=np.float64)
     if truth.ndim != 3 or truth.shape[0] != len(prediction) or truth.shape[1] > prediction.steps:
         raise ValueError(
@@ -140,11 +231,13 @@ def coverage_by_bucket(
     scale: FloatArray | float = 1.0,
     level: float = LEVELS[0],
     bucket_steps: int = BUCKET_STEPS,
+    tail: FloatArray | float = 0.0,
 ) -> FloatArray:
-    """(buckets,) share of the finite (B, F) radii inside the `level` region of
-    the Gaussian with its std times `scale` ((F,), (B, F) or a number)."""
+    """(buckets,) share of the finite (B, F) radii (in units of the raw std)
+    inside the `level` region of the prediction with its std times `scale`
+    and that `tail` (each (F,), (B, F) or a number; tail 0: the Gaussian)."""
     d = np.asarray(radius, dtype=np.float64)
-    inside = d <= np.asarray(scale, dtype=np.float64) * region_radius(level)
+    inside = d <= np.asarray(scale, dtype=np.float64) * region_radii(level, tail)
     finite = np.isfinite(d)
     bucket = bucket_of_step(d.shape[1], bucket_steps)
     hits = np.bincount(bucket, (inside & finite).sum(axis=0))
@@ -156,8 +249,10 @@ def coverage_by_bucket(
 def conformal_scale(
     radius: FloatArray, levels: Sequence[float] = LEVELS
 ) -> tuple[float, list[float]]:
-    """The one scale for `levels` (module docstring) of the finite radii (N,),
-    and each level's own split-conformal scale."""
+    """The one Gaussian scale for `levels` of the finite radii (N,), the one
+    minimising max_k |#{d <= s r_k} / (n + 1) - level_k| (a diagnostic: what a
+    Gaussian could do), and each level's own split-conformal scale (what the
+    calibration fits)."""
     d = np.sort(np.asarray(radius, dtype=np.float64).ravel())
     d = d[np.isfinite(d)]
     n = d.size
@@ -186,9 +281,10 @@ class CalibrationFileError(ValueError):
 
 @dataclass(frozen=True, eq=False)
 class OfflineCalibration:
-    """Per source a (F,) scale on the std (module docstring). A source it holds
-    no scale for is published as it is (scale 1). level_scales: per source the
-    (L, F) scale each level alone would need (a diagnostic); samples: per
+    """Per source a (F,) scale on the std and a (F,) tail (module docstring). A
+    source it holds no scale for is published as it is (scale 1, tail 0), one
+    with no tail as a Gaussian. level_scales: per source the (L, F) scale each
+    level alone needs in a Gaussian (what the fit starts from); samples: per
     source the number of validation predictions fitted on; meta: what the
     caller wants kept with it (data fingerprint, experiment, ...)."""
 
@@ -198,8 +294,10 @@ class OfflineCalibration:
     level_scales: dict[Source, FloatArray] = field(default_factory=dict)
     samples: dict[Source, int] = field(default_factory=dict)
     meta: dict[str, Any] = field(default_factory=dict)
+    tails: dict[Source, FloatArray] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        TailShape(self.levels)
         for p in self.levels:
             region_radius(p)
         for source, scale in self.scales.items():
@@ -209,6 +307,14 @@ class OfflineCalibration:
                 raise ValueError(
                     f"calibration: the {source.value} scales must be {self.steps} finite "
                     f"positive numbers, got shape {scale.shape}"
+                )
+        for source, tail in self.tails.items():
+            if source not in self.scales:
+                raise ValueError(f"calibration: a {source!r} tail with no scale")
+            if tail.shape != (self.steps,) or not np.all((tail >= 0) & (tail <= TAIL_MAX)):
+                raise ValueError(
+                    f"calibration: the {source.value} tails must be {self.steps} numbers "
+                    f"in [0, {TAIL_MAX}], got shape {tail.shape}"
                 )
 
     @classmethod
@@ -225,22 +331,26 @@ class OfflineCalibration:
         levels: Sequence[float] = LEVELS,
         meta: Mapping[str, Any] | None = None,
     ) -> OfflineCalibration:
-        """Per source and step the conformal scale of the (N, F) normalised radii
-        of validation predictions (`normalised_radius`)."""
+        """Per source and step the conformal scale of each level of the (N, F)
+        normalised radii of validation predictions (`normalised_radius`), made
+        one std scale and tail (`TailShape`)."""
         if not radii:
             raise ValueError("OfflineCalibration.fit needs the radii of at least one source")
         steps = {np.asarray(d).shape[1] for d in radii.values()}
         if len(steps) != 1:
             raise ValueError(f"OfflineCalibration.fit: the sources have different steps {steps}")
         (f,) = steps
-        scales, level_scales, samples = {}, {}, {}
+        shape = TailShape(levels)
+        gauss = np.array([region_radius(p) for p in shape.levels])[:, None]
+        scales, tails, level_scales, samples = {}, {}, {}, {}
         for source, radius in radii.items():
             d = np.asarray(radius, dtype=np.float64)
-            fitted = [conformal_scale(d[:, j], levels) for j in range(f)]
-            scales[Source(source)] = np.array([best for best, _ in fitted])
-            level_scales[Source(source)] = np.array([own for _, own in fitted]).T
-            samples[Source(source)] = int(d.shape[0])
-        return cls(scales, tuple(levels), f, level_scales, samples, dict(meta or {}))
+            own = np.array([conformal_scale(d[:, j], levels)[1] for j in range(f)]).T  # (L, F)
+            key = Source(source)
+            scales[key], tails[key] = shape.fit(own[0] * gauss[0], own[1] * gauss[1])
+            level_scales[key] = own
+            samples[key] = int(d.shape[0])
+        return cls(scales, tuple(levels), f, level_scales, samples, dict(meta or {}), tails)
 
     @classmethod
     def fit_samples(
@@ -266,9 +376,18 @@ class OfflineCalibration:
         held = self.scales.get(Source(source))
         return np.ones(self.steps) if held is None else held
 
+    def tail(self, source: Source) -> FloatArray:
+        """(F,) `source`'s tails (zeros, the Gaussian, where not fitted)."""
+        held = self.tails.get(Source(source))
+        return np.zeros(self.steps) if held is None else held
+
     def table(self) -> FloatArray:
         """(len(SOURCES), F) the scales in SOURCES order."""
         return np.stack([self.scale(s) for s in SOURCES])
+
+    def tail_table(self) -> FloatArray:
+        """(len(SOURCES), F) the tails in SOURCES order."""
+        return np.stack([self.tail(s) for s in SOURCES])
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -277,6 +396,7 @@ class OfflineCalibration:
             "levels": list(self.levels),
             "steps": self.steps,
             "scales": {s.value: v.tolist() for s, v in self.scales.items()},
+            "tails": {s.value: v.tolist() for s, v in self.tails.items()},
             "level_scales": {s.value: v.tolist() for s, v in self.level_scales.items()},
             "samples": {s.value: n for s, n in self.samples.items()},
             "meta": self.meta,
@@ -286,9 +406,10 @@ class OfflineCalibration:
     def from_json(cls, doc: object, name: str = "<calibration>") -> OfflineCalibration:
         if not isinstance(doc, dict) or doc.get("format") != FORMAT:
             raise CalibrationFileError(f"{name}: not a calibration file (no format {FORMAT!r})")
-        if doc.get("version") != VERSION:
+        if doc.get("version") not in READABLE_VERSIONS:
             raise CalibrationFileError(
-                f"{name}: calibration version {doc.get('version')!r}, this code reads {VERSION}"
+                f"{name}: calibration version {doc.get('version')!r}, this code reads "
+                f"{' and '.join(map(str, READABLE_VERSIONS))}"
             )
         try:
             steps = int(doc["steps"])
@@ -299,11 +420,14 @@ class OfflineCalibration:
                 Source(k): np.asarray(v, dtype=np.float64)
                 for k, v in dict(doc.get("level_scales", {})).items()
             }
+            tails = {
+                Source(k): np.asarray(v, dtype=np.float64)
+                for k, v in dict(doc.get("tails", {})).items()
+            }
             samples = {Source(k): int(v) for k, v in dict(doc.get("samples", {})).items()}
             meta = dict(doc.get("meta", {}))
-            return cls(
-                scales, tuple(float(p) for p in doc["levels"]), steps, level_scales, samples, meta
-            )
+            levels = tuple(float(p) for p in doc["levels"])
+            return cls(scales, levels, steps, level_scales, samples, meta, tails)
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationFileError(f"{name}: not a usable calibration ({exc})") from exc
 
@@ -324,7 +448,7 @@ class OfflineCalibration:
 
 @dataclass(frozen=True)
 class OnlineCalibrationConfig:
-    """gamma: the ACI step on the log correction, per frame; bucket_steps: the
+    """gamma: the ACI step on the 1-sigma log correction, per frame; bucket_steps: the
     horizon steps sharing one correction (module docstring: defaults);
     max_log_correction: |c| bound; capacity: initial rows per frame of the
     ring (it grows when needed)."""
@@ -349,7 +473,7 @@ class OnlineCalibrationConfig:
 class CalibrationState:
     """One scene's online calibration.
 
-    log_correction (sources, buckets): c, in SOURCES order. The outstanding raw
+    log_correction (levels, sources, buckets): c_k, in SOURCES order. The outstanding raw
     predictions, in a ring of R = F + 1 frames of C rows: made_frame (R,) the
     frame a ring slot holds (-1: none), used (R,) its rows in use, live (R, C)
     rows still watched, owner (R, C) the agent, source (R, C) its SOURCES
@@ -405,13 +529,17 @@ class OnlineCalibrator:
         self.steps = self.offline.steps
         self.levels = self.offline.levels
         self.alpha = 1.0 - np.asarray(self.levels)
-        self.radius2 = np.array([region_radius(p) ** 2 for p in self.levels])
+        self.gamma = config.gamma * self.alpha[0] / self.alpha  # per level (module docstring)
+        self.shape = TailShape(self.levels)
         self.bucket = bucket_of_step(self.steps, config.bucket_steps)
         self.buckets = int(self.bucket[-1]) + 1
-        self.offline_table = self.offline.table()  # (sources, F)
+        # (levels, sources, F) each level's offline radius in units of the raw std
+        offline_tail = self.offline.tail_table()
+        self.offline_radius = np.stack(
+            [self.offline.table() * region_radii(p, offline_tail) for p in self.levels]
+        )
         # (source, step) -> its (source, bucket) cell, flat
         self.cell_of = (np.arange(len(SOURCES))[:, None] * self.buckets + self.bucket).ravel()
-        self.alpha_sum = float(self.alpha.sum())
         self.ring = np.arange(self.steps + 1)  # the ring's slots, for the blocks
 
     # -- state ------------------------------------------------------------------------
@@ -426,7 +554,7 @@ class OnlineCalibrator:
             self.buckets,
         )
         return CalibrationState(
-            log_correction=np.zeros((ns, nb)),
+            log_correction=np.zeros((len(self.levels), ns, nb)),
             made_frame=np.full(ring, -1, np.int64),
             used=np.zeros(ring, np.int64),
             live=np.zeros((ring, cap), bool),
@@ -550,62 +678,49 @@ class OnlineCalibrator:
     def _resolve(
         self, state: CalibrationState, src: IntArray, j: IntArray, q: FloatArray, hit: BoolArray
     ) -> None:
-        """The ACI step for the resolved rows `hit` (R, C) of the ring: their
-        SOURCES index src (R, C), each slot's step j (R,) (0-based) and the
-        squared raw radius q (R, C)."""
+        """The ACI step of every level for the resolved rows `hit` (R, C) of the
+        ring: their SOURCES index src (R, C), each slot's step j (R,) (0-based)
+        and the squared raw radius q (R, C)."""
         rows = hit.ravel()
         at = np.compress(rows, (src * self.steps + j[:, None]).ravel())  # (source, step)
-        table = self.scale_table(state)  # (sources, F)
-        scaled = np.compress(rows, q.ravel()) / np.take((table * table).ravel(), at)
-        # levels missed per resolved step (the regions are nested: 0, 1 or 2 for two levels)
-        missed = (scaled > self.radius2[0]).astype(np.int64)  # (beats searchsorted here)
-        for r2 in self.radius2[1:]:
-            missed += scaled > r2
+        q_hit = np.compress(rows, q.ravel())
+        radius = self.level_radii(state)  # (levels, sources, F)
         cell = at if self.buckets == self.steps else np.take(self.cell_of, at)
-        nl = self.radius2.size
-        ncell = state.log_correction.size
-        hist = np.bincount(cell * (nl + 1) + missed, minlength=ncell * (nl + 1))
-        hist = hist.reshape(ncell, nl + 1)
-        # (columns summed one by one: numpy's reductions over a short last axis are slow)
-        beyond = hist[:, nl].copy()  # outside level k's region: missed > k, from the top
-        drift = np.zeros(ncell)
-        for k in range(nl - 1, -1, -1):
-            state.missed[k] += beyond.reshape(state.resolved.shape)
-            drift += beyond
-            beyond += hist[:, k]
-        count = beyond  # every resolved step
+        ncell = state.resolved.size
+        count = np.bincount(cell, minlength=ncell)
         state.resolved += count.reshape(state.resolved.shape)
-        drift -= self.alpha_sum * count
-        correction = state.log_correction.reshape(-1)
-        correction += self.config.gamma * drift / np.maximum(count, 1)
+        per_frame = 1.0 / np.maximum(count, 1)
         limit = self.config.max_log_correction
-        np.clip(correction, -limit, limit, out=correction)
+        for k in range(len(self.levels)):
+            r = np.take(radius[k].ravel(), at)
+            missed = np.bincount(np.compress(q_hit > r * r, cell), minlength=ncell)
+            state.missed[k] += missed.reshape(state.resolved.shape)
+            correction = state.log_correction[k].reshape(-1)  # a view: updated in place
+            correction += self.gamma[k] * per_frame * (missed - self.alpha[k] * count)
+            np.clip(correction, -limit, limit, out=correction)
 
     # -- what to publish ------------------------------------------------------------
 
+    def level_radii(self, state: CalibrationState) -> FloatArray:
+        """(levels, sources, F) each level's radius in units of the raw std."""
+        return self.offline_radius * np.exp(np.take(state.log_correction, self.bucket, axis=2))
+
+    def shape_table(self, state: CalibrationState) -> tuple[FloatArray, FloatArray]:
+        """(sources, F) the multipliers of the raw std and the tails, SOURCES order."""
+        radius = self.level_radii(state)
+        return self.shape.fit(radius[0], radius[1])
+
     def scale_table(self, state: CalibrationState) -> FloatArray:
         """(sources, F) the multipliers of the raw std, SOURCES order."""
-        return self.offline_table * np.exp(np.take(state.log_correction, self.bucket, axis=1))
+        return self.shape_table(state)[0]
 
     def scale(self, state: CalibrationState, source: Source) -> FloatArray:
         """(F,) the multipliers to apply to `source`'s raw std before publication."""
         return self.scale_table(state)[_SOURCE_INDEX[source]]
 
-    def scales_for(self, state: CalibrationState, sources: Sequence[Source]) -> FloatArray:
-        """(N, F) the multipliers of N agents' raw stds, by each agent's source."""
-        index = np.fromiter((_SOURCE_INDEX[s] for s in sources), np.int64, len(sources))
-        return np.take(self.scale_table(state), index, axis=0)
-
-    def calibrated(
-        self, state: CalibrationState, source: Source, prediction: Prediction
-    ) -> Prediction:
-        """`prediction` (raw, of `source`) with its std scaled for publication."""
-        return Prediction(
-            prediction.mean_xy_m,
-            prediction.std_xy_m * self.scale(state, source)[None, :, None],
-            prediction.rho,
-            prediction.predictor,
-        )
+    def tail(self, state: CalibrationState, source: Source) -> FloatArray:
+        """(F,) the tails `source`'s predictions are published with."""
+        return self.shape_table(state)[1][_SOURCE_INDEX[source]]
 
 
 def _observation_index(state: CalibrationState, ids: IntArray, owners: IntArray) -> IntArray:
@@ -647,12 +762,13 @@ def replay_stream(
     observed_xy_m: FloatArray,
     made_frame: IntArray,
     state: CalibrationState | None = None,
-) -> tuple[dict[Source, FloatArray], CalibrationState]:
+) -> tuple[dict[Source, FloatArray], dict[Source, FloatArray], CalibrationState]:
     """Offline, the service's loop over N independent predictions (one per
     sample, its own owner) made at `made_frame` (N,) by each source: frame by
     frame, the observations (N, F, 2) due then update the calibrator, then the
-    frame's predictions are published at the scales in effect (recorded) and
-    watched. Returns per source the (N, F) published multipliers, and the state."""
+    frame's predictions are published at the scales and tails in effect
+    (recorded) and watched. Returns per source the (N, F) published
+    multipliers, per source their (N, F) tails, and the state."""
     made = np.asarray(made_frame, dtype=np.int64)
     observed = np.asarray(observed_xy_m, dtype=np.float64)
     n, f = made.shape[0], calibrator.steps
@@ -667,8 +783,9 @@ def replay_stream(
     order = np.argsort(made, kind="stable")
     sorted_made = made[order]
     published = {Source(s): np.ones((n, f)) for s in predictions}
+    tails = {Source(s): np.zeros((n, f)) for s in predictions}
     if n == 0:
-        return published, state
+        return published, tails, state
     frames = np.unique((sorted_made[:, None] + np.arange(f + 1)).ravel())
     for t in frames.tolist():
         lo, hi = np.searchsorted(sorted_made, [t - f, t])
@@ -678,7 +795,9 @@ def replay_stream(
         a, b = np.searchsorted(sorted_made, [t, t + 1])
         if b > a:  # made at t
             rows = order[a:b]
+            scale, tail = calibrator.shape_table(state)
             for source, prediction in predictions.items():
-                published[Source(source)][rows] = calibrator.scale(state, source)
+                published[Source(source)][rows] = scale[_SOURCE_INDEX[source]]
+                tails[Source(source)][rows] = tail[_SOURCE_INDEX[source]]
                 calibrator.add(state, source, prediction.select(rows), t, rows)
-    return published, state
+    return published, tails, state

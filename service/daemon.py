@@ -727,6 +727,8 @@ class Service:
                 stages_ms=dict(result.stages_ms),
                 truth_xy_m=truth_xy,
                 plan_weight=result.plan_weight,
+                e2e_tail=result.e2e_tail,
+                plan_tail=result.plan_tail,
             ),
         )
 

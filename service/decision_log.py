@@ -9,6 +9,8 @@ A file of concatenated msgpack maps (read them with `read_decision_log`):
      "since_frame": [int], "mean": f4 (N, 30, 2) the published means,
      "std": f4 (N, 30, 2) their stds as published (calibrated unless the
      header's "calibrated" is false; absent in logs written before it),
+     "tail": f4 (N, 30) the tails published with them (wire version 4: each
+     step a Student-t; absent in logs written before them: Gaussians),
      "e2e_ids": [int], "e2e_mean": f4 (M, 30, 2) the e2e means of agents that
      were published from another source (so e2e-only numbers can be computed),
      "switches": [[agent, to_source, score, detector_steps]], "stages_ms": {..},
@@ -68,6 +70,7 @@ def frame_record(
         "since_frame": list(pred.since_frame),
         "mean": encode_array(pred.mean_xy_m),
         "std": encode_array(pred.std_xy_m),
+        "tail": encode_array(pred.tail),
         "e2e_ids": [obs.ids[i] for i in np.flatnonzero(other)],
         "e2e_mean": encode_array(result.e2e_mean_xy_m[other]),
         "switches": [

@@ -31,8 +31,9 @@ off a curving lane.
 
 Calibration. With an online calibrator (detectors.calibration) every std
 the frame publishes (and the e2e and plan stds the Rerun recording draws) is
-the raw one times the calibrator's scale for its source and horizon step; the
-calibrator watches the raw published predictions and resolves them with each
+the raw one times the calibrator's scale for its source and horizon step, and
+is published with that step's tail (a Student-t; 0, the Gaussian, without a
+calibrator); the calibrator watches the raw published predictions and resolves them with each
 new observation (adaptive conformal), so the scales follow a shift as it
 happens. The detector and the policy see the raw predictions. Only the scaling
 is on the frame path: the frame's observations and predictions reach the
@@ -63,7 +64,7 @@ from typing import Final
 
 import numpy as np
 
-from detectors.calibration import CalibrationState, OnlineCalibrator
+from detectors.calibration import SOURCES, CalibrationState, OnlineCalibrator
 from detectors.online import OnlineDetector, OnlineState
 from predictors.kalman import KalmanState
 from predictors.lstm.batch import batch_from_scene
@@ -284,6 +285,11 @@ class FrameResult:
     route_p: FloatArray = field(default_factory=lambda: np.zeros(0))  # its probability (N,)
     forgotten: tuple[int, ...] = ()  # agents forgotten before this frame's decisions
     plan_weight: float = 1.0  # the plan's share of the fallback rows (service.plan_blend)
+    # the published tails (N, F) (detectors.calibration; empty: 0, Gaussian, for
+    # every agent), and the e2e and plan layers' (F,)
+    tail: FloatArray = field(default_factory=lambda: np.zeros(0))
+    e2e_tail: FloatArray = field(default_factory=lambda: np.zeros(FUTURE_FRAMES))
+    plan_tail: FloatArray = field(default_factory=lambda: np.zeros(FUTURE_FRAMES))
 
     def pred_frame(
         self, t_recv_ns: int = 0, t_pub_ns: int = 0, stages_ms: dict[str, float] | None = None
@@ -306,6 +312,7 @@ class FrameResult:
             epoch=self.epoch,
             routes=self.routes,
             route_p=self.route_p.astype(np.float32),
+            tail=self.tail.astype(np.float32),
         )
 
 
@@ -555,14 +562,21 @@ class Pipeline:
         e2e_std = e2e.std_xy_m
         clock.lap("plans")
         made = None
+        tail = np.zeros(0)
+        e2e_tail = plan_tail = np.zeros(FUTURE_FRAMES)
         if self.calibrator is not None and scene.calibration is not None and len(ids):
             ok = np.isfinite(mean).all(axis=(1, 2)) & (std > 0).all(axis=(1, 2))
             watched = tuple(published[i] for i in np.flatnonzero(ok).tolist())
             made = _ToCalibrate(watched, Prediction(mean[ok], std[ok]), ids[ok])
             cal, state = self.calibrator, scene.calibration
-            std = std * cal.scales_for(state, published)[:, :, None]
-            e2e_std = e2e_std * cal.scale(state, Source.E2E)[None, :, None]
-            plan_std = plan_std * cal.scale(state, Source.PLAN)[None, :, None]
+            scale_of, tail_of = cal.shape_table(state)  # (sources, F)
+            rows = np.fromiter((SOURCES.index(s) for s in published), np.int64, len(published))
+            std = std * np.take(scale_of, rows, axis=0)[:, :, None]
+            tail = np.take(tail_of, rows, axis=0)
+            e2e_row, plan_row = SOURCES.index(Source.E2E), SOURCES.index(Source.PLAN)
+            e2e_std = e2e_std * scale_of[e2e_row][None, :, None]
+            plan_std = plan_std * scale_of[plan_row][None, :, None]
+            e2e_tail, plan_tail = tail_of[e2e_row], tail_of[plan_row]
             clock.lap("calibration")
         scene.to_learn = _ToLearn(
             obs.frame,
@@ -598,6 +612,9 @@ class Pipeline:
             routes=observation.routes,
             route_p=observation.route_p,
             forgotten=observation.forgotten,
+            tail=tail,
+            e2e_tail=e2e_tail,
+            plan_tail=plan_tail,
             plan_weight=weight,
         )
 

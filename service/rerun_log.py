@@ -17,8 +17,10 @@ escaped entity path parts):
     scenes/<scene>/agents/history      LineStrips2D, observed positions
     scenes/<scene>/agents/<id>/score   Scalars, the detector score (finite ones only)
     scenes/<scene>/pred/e2e/mean       LineStrips2D, gray, one per agent with one
-    scenes/<scene>/pred/e2e/std        Ellipses2D, 1-sigma at every fifth step
-                                       (0.5 s apart; axis aligned: no rho)
+    scenes/<scene>/pred/e2e/std        Ellipses2D, the 1-sigma region at every fifth
+                                       step (0.5 s apart; axis aligned: no rho): the
+                                       published std times the 68.27 % radius of the
+                                       step's Student-t (detectors.calibration)
     scenes/<scene>/pred/plan/mean      LineStrips2D, orange
     scenes/<scene>/pred/plan/std       Ellipses2D, orange
     scenes/<scene>/truth               LineStrips2D, blue
@@ -75,6 +77,7 @@ import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
+from detectors.calibration import LEVELS, region_radii
 from replay.maps import RoadMap
 from replay.types import AgentType, boxes_or_default_m
 
@@ -181,7 +184,9 @@ class FrameLog:
     NaN rows where the planner did not run; score (N,) detector score, NaN where
     none; switch_events human-readable lines; stages_ms per-stage latency of
     this frame, milliseconds; truth_xy_m (N, F, 2) or None, NaN where unknown;
-    plan_weight the scene's plan share in its fallback rows, NaN for none.
+    plan_weight the scene's plan share in its fallback rows, NaN for none;
+    e2e_tail / plan_tail (F,) the tails the layers' stds are published with
+    (None: 0, Gaussian).
     Positions world metres; time_s the data's timestamp, seconds.
     """
 
@@ -205,6 +210,8 @@ class FrameLog:
     stages_ms: dict[str, float]
     truth_xy_m: np.ndarray | None = None
     plan_weight: float = math.nan  # the scene's share of the plan in fallback rows
+    e2e_tail: np.ndarray | None = None
+    plan_tail: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.agent_ids)
@@ -651,10 +658,11 @@ class RerunLog:
             )
             drawn.add(AGENT_HISTORY)
 
-        for mean, std, mean_path, std_path, rgba, std_rgba, order in (
+        for mean, std, tail, mean_path, std_path, rgba, std_rgba, order in (
             (
                 frame.e2e_mean_xy_m,
                 frame.e2e_std_xy_m,
+                frame.e2e_tail,
                 E2E_MEAN,
                 E2E_STD,
                 _E2E_COLOR,
@@ -664,13 +672,14 @@ class RerunLog:
             (
                 frame.plan_mean_xy_m,
                 frame.plan_std_xy_m,
+                frame.plan_tail,
                 PLAN_MEAN,
                 PLAN_STD,
                 _PLAN_COLOR,
                 _PLAN_STD_COLOR,
                 "plan",
             ),
-            (frame.truth_xy_m, None, TRUTH, None, _TRUTH_COLOR, None, "truth"),
+            (frame.truth_xy_m, None, None, TRUTH, None, _TRUTH_COLOR, None, "truth"),
         ):
             if mean is None:
                 continue
@@ -692,13 +701,15 @@ class RerunLog:
                 continue
             std = np.asarray(std, dtype=np.float64)
             mean, std = mean[:, STD_STEPS], std[:, STD_STEPS]
-            ok = np.isfinite(mean).all(-1) & np.isfinite(std).all(-1) & (std > 0).all(-1)
+            step_tail = 0.0 if tail is None else np.asarray(tail, dtype=np.float64)[STD_STEPS]
+            half = std * region_radii(LEVELS[0], step_tail)[..., None]  # the 1-sigma region
+            ok = np.isfinite(mean).all(-1) & np.isfinite(half).all(-1) & (half > 0).all(-1)
             if ok.any():
                 rec.log(
                     f"{base}/{std_path}",
                     rr.Ellipses2D(
                         centers=mean[ok],
-                        half_sizes=std[ok],
+                        half_sizes=half[ok],
                         colors=std_rgba,
                         line_radii=STD_RADIUS_UI,
                         draw_order=DRAW_ORDER[order],

@@ -13,13 +13,17 @@ import pytest
 from detectors.calibration import (
     LEVELS,
     SOURCES,
+    TAIL_MAX,
     CalibrationFileError,
     OfflineCalibration,
     OnlineCalibrationConfig,
     OnlineCalibrator,
+    TailShape,
     conformal_scale,
     coverage_by_bucket,
+    gaussian_radius,
     normalised_radius,
+    region_radii,
     region_radius,
     replay_stream,
 )
@@ -86,6 +90,108 @@ def test_one_scale_splits_the_miss_of_heavy_tails_between_the_levels() -> None:
     # a single level: the split-conformal quantile
     single, (q,) = conformal_scale(d, [0.9])
     assert single == pytest.approx(q, rel=1e-3)
+
+
+def _student_t_errors(
+    rng: np.random.Generator, shape: tuple[int, ...], dof: float, std: np.ndarray | float = 1.0
+) -> np.ndarray:
+    """(*shape, 2) bivariate Student-t errors with `dof` degrees of freedom and
+    per-axis std `std` (a Gaussian over a shared chi-square mixing variable)."""
+    z = rng.normal(size=(*shape, 2))
+    w = np.sqrt(rng.chisquare(dof, size=shape) / dof)[..., None]
+    return z / w * np.sqrt((dof - 2) / dof) * std
+
+
+def test_the_student_t_regions_cover_at_their_levels_and_tail_0_is_the_gaussian() -> None:
+    rng = np.random.default_rng(11)
+    for dof in (2.5, 4.0, 10.0):
+        d = np.hypot(*np.moveaxis(_student_t_errors(rng, (200_000,), dof), -1, 0))
+        for p in LEVELS:
+            assert np.mean(d <= region_radius(p, 1 / dof)) == pytest.approx(p, abs=0.004)
+        # the Gaussian 1-sigma region (tail 0) of the same std holds more: a
+        # t is more peaked than the Gaussian of its std
+        assert np.mean(d <= region_radius(LEVELS[0])) > LEVELS[0] + 0.02
+    # a t's radius read as a Gaussian's: inside the same regions at every level
+    d = np.linspace(0.0, 8.0, 4001)
+    for tail in (0.0, 0.1, 0.3, TAIL_MAX):
+        g = gaussian_radius(d, tail)
+        for p in (0.3, *LEVELS, 0.99):
+            np.testing.assert_array_equal(
+                d <= region_radius(p, tail) * (1 - 1e-12), g <= region_radius(p) * (1 - 1e-12)
+            )
+    np.testing.assert_array_equal(gaussian_radius(d, 0.0), d)
+    assert region_radius(LEVELS[0], 0.0) == pytest.approx(1.5152, abs=1e-4)
+    np.testing.assert_allclose(region_radii(LEVELS[1], [0.0, 1e-9]), 2.4860, atol=1e-4)
+
+
+def test_the_tail_shape_hits_both_radii_where_a_student_t_can() -> None:
+    shape = TailShape()
+    tail = np.array([0.0, 0.05, 0.2, TAIL_MAX])
+    scale = np.array([1.0, 0.7, 2.0, 1.3])
+    r_low = scale * region_radii(LEVELS[0], tail)
+    r_high = scale * region_radii(LEVELS[1], tail)
+    got_scale, got_tail = shape.fit(r_low, r_high)
+    np.testing.assert_allclose(got_tail, tail, atol=1e-4)
+    np.testing.assert_allclose(got_scale, scale, rtol=1e-4)
+    # lighter than a Gaussian, or heavier than TAIL_MAX: the nearest tail, the
+    # scale between the two levels' own
+    light_scale, light_tail = shape.fit(np.array([1.0 * 1.5152]), np.array([0.8 * 2.4860]))
+    assert light_tail[0] == 0.0 and 0.8 < light_scale[0] < 1.0
+    heavy_scale, heavy_tail = shape.fit(np.array([1.0]), np.array([10.0]))
+    assert heavy_tail[0] == TAIL_MAX
+    assert 1.0 / region_radius(LEVELS[0], TAIL_MAX) < heavy_scale[0]
+    assert heavy_scale[0] < 10.0 / region_radius(LEVELS[1], TAIL_MAX)
+    with pytest.raises(ValueError, match="two rising levels"):
+        TailShape([0.9])
+
+
+def test_the_offline_fit_meets_both_levels_of_heavy_tails_where_one_gaussian_cannot() -> None:
+    rng = np.random.default_rng(12)
+    std = _std(1)[0]  # (F, 2)
+
+    def radii(n: int) -> np.ndarray:
+        err = _student_t_errors(rng, (n, F), 4.0, 1.7 * std)  # too wide and heavy-tailed
+        return np.hypot(*np.moveaxis(err / std, -1, 0))
+
+    fit = OfflineCalibration.fit({Source.PLAN: radii(4000)})
+    np.testing.assert_allclose(fit.tail(Source.PLAN), 0.25, atol=0.07)  # nu = 4
+    np.testing.assert_allclose(fit.scale(Source.PLAN), 1.7, rtol=0.1)
+    test = radii(4000)
+    gaussian = np.array([conformal_scale(test[:, j])[0] for j in range(F)])
+    for p in LEVELS:
+        fitted = coverage_by_bucket(test, fit.scale(Source.PLAN), p, tail=fit.tail(Source.PLAN))
+        np.testing.assert_allclose(fitted, p, atol=0.015)
+        # the best single Gaussian scale, fitted on the test radii themselves
+        assert np.all(np.abs(coverage_by_bucket(test, gaussian, p) - p) > 0.02)
+
+
+def test_the_online_calibrator_learns_the_tails_of_a_stream() -> None:
+    rng = np.random.default_rng(13)
+    agents, frames = 20, 500
+    pos = np.cumsum(rng.normal(size=(agents, frames + F + 1, 2)), axis=1)
+    std = _std(agents)
+    calibrator = OnlineCalibrator()
+    state = calibrator.init()
+    ids = np.arange(agents)
+    radius, scales, tails = [], [], []
+    for t in range(frames):
+        calibrator.update(state, t, ids, pos[:, t])
+        truth = pos[:, t + 1 : t + F + 1]
+        pred = Prediction(truth - _student_t_errors(rng, (agents, F), 3.0, std), std)
+        scales.append(calibrator.scale(state, Source.E2E))
+        tails.append(calibrator.tail(state, Source.E2E))
+        radius.append(normalised_radius(pred, truth))
+        calibrator.add(state, Source.E2E, pred, t, ids)
+    late = slice(200, None)
+    d = np.stack(radius)[late].reshape(-1, F)
+    published = np.repeat(np.array(scales)[late], agents, axis=0)
+    tail = np.repeat(np.array(tails)[late], agents, axis=0)
+    assert np.median(tail) > 0.2  # nu = 3: a tail of 1/3 (TAIL_MAX clips at 0.4)
+    for p in LEVELS:
+        covered = coverage_by_bucket(d, published, p, 1, tail)
+        assert np.all(np.abs(covered - p) < 0.04)
+    # the same stds read as Gaussians: the 1-sigma region holds far too much
+    assert np.mean(coverage_by_bucket(d, published, LEVELS[0], 1)) > LEVELS[0] + 0.08
 
 
 def _stream(
@@ -165,13 +271,14 @@ def _reference_loop(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The online update written plainly: a list of outstanding predictions,
     every agent and prediction visited in Python."""
-    correction = np.zeros((len(SOURCES), calibrator.buckets))
-    resolved = np.zeros_like(correction, dtype=np.int64)
-    missed = np.zeros((len(LEVELS), *correction.shape), dtype=np.int64)
+    correction = np.zeros((len(LEVELS), len(SOURCES), calibrator.buckets))
+    resolved = np.zeros(correction.shape[1:], dtype=np.int64)
+    missed = np.zeros(correction.shape, dtype=np.int64)
     outstanding: list[_Outstanding] = []
     gamma, limit = calibrator.config.gamma, calibrator.config.max_log_correction
+    alpha = [1 - p for p in LEVELS]
     for frame, ids, xy, adds in frames:
-        count = np.zeros_like(correction)
+        count = np.zeros(correction.shape[1:])
         drift = np.zeros_like(correction)
         for agent, position in zip(ids.tolist(), xy):
             for item in outstanding:
@@ -184,15 +291,19 @@ def _reference_loop(
                 z = (position - item.mean_xy_m[j]) / item.std_xy_m[j]
                 r = item.rho[j]
                 q = (z[0] ** 2 - 2 * r * z[0] * z[1] + z[1] ** 2) / (1 - r**2)
-                scale = calibrator.offline.scale(item.source)[j] * np.exp(correction[src, b])
+                scale = calibrator.offline.scale(item.source)[j]
+                tail = calibrator.offline.tail(item.source)[j]
                 count[src, b] += 1
                 resolved[src, b] += 1
                 for k, p in enumerate(LEVELS):
-                    miss = q > (scale * region_radius(p)) ** 2
+                    radius = scale * region_radius(p, tail) * np.exp(correction[k, src, b])
+                    miss = q > radius**2
                     missed[k, src, b] += miss
-                    drift[src, b] += miss - (1 - p)
+                    drift[k, src, b] += miss - alpha[k]
         seen = count > 0
-        correction[seen] += gamma * drift[seen] / count[seen]
+        for k in range(len(LEVELS)):
+            step = gamma * alpha[0] / alpha[k]
+            correction[k][seen] += step * drift[k][seen] / count[seen]
         correction = np.clip(correction, -limit, limit)
         for source, pred, owners in adds:
             for i, owner in enumerate(owners.tolist()):
@@ -213,7 +324,8 @@ def _reference_loop(
 def test_the_vectorised_update_equals_a_per_agent_loop(correlated: bool, bucket_steps: int) -> None:
     rng = np.random.default_rng(5)
     offline = OfflineCalibration(
-        {s: np.exp(rng.normal(0, 0.3, F)) for s in (Source.E2E, Source.PLAN)}
+        {s: np.exp(rng.normal(0, 0.3, F)) for s in (Source.E2E, Source.PLAN)},
+        tails={Source.PLAN: rng.uniform(0.0, 0.3, F)},
     )
     calibrator = OnlineCalibrator(
         offline, OnlineCalibrationConfig(gamma=0.1, bucket_steps=bucket_steps, capacity=4)
@@ -267,9 +379,10 @@ def test_replay_stream_publishes_at_the_scale_of_each_frame() -> None:
     pred, truth = _predictions(rng, n, 2.0)
     made = np.sort(rng.integers(0, 900, n))
     calibrator = OnlineCalibrator()
-    published, state = replay_stream(calibrator, {Source.E2E: pred}, truth, made)
+    published, tails, state = replay_stream(calibrator, {Source.E2E: pred}, truth, made)
     scale = published[Source.E2E]
-    assert scale.shape == (n, F)
+    assert scale.shape == (n, F) and tails[Source.E2E].shape == (n, F)
+    np.testing.assert_array_equal(tails[Source.E2E][0], np.zeros(F))
     np.testing.assert_array_equal(scale[0], np.ones(F))  # nothing observed before the first
     assert np.all(scale[-50:] > 1.4)  # learnt that the stds are too narrow
     assert state.resolved[SOURCES.index(Source.E2E)].sum() == n * F
@@ -286,10 +399,27 @@ def test_a_calibration_round_trips_through_its_json_file(tmp_path: Path) -> None
     back = OfflineCalibration.load(path)
     for s in SOURCES:
         np.testing.assert_array_equal(back.scale(s), fit.scale(s))
+        np.testing.assert_array_equal(back.tail(s), fit.tail(s))
         np.testing.assert_array_equal(back.level_scales[s], fit.level_scales[s])
     assert back.levels == fit.levels and back.samples == fit.samples
     assert back.meta == {"experiment": 2}
     assert not list(tmp_path.glob(".*.part"))  # written atomically, nothing left behind
+
+
+def test_a_version_1_calibration_file_is_read_as_gaussian(tmp_path: Path) -> None:
+    path = tmp_path / "calibration.json"
+    scales = np.linspace(0.8, 1.6, F)
+    doc = {
+        "format": "hybrid-predict calibration",
+        "version": 1,
+        "levels": list(LEVELS),
+        "steps": F,
+        "scales": {"plan": scales.tolist()},
+    }
+    path.write_text(json.dumps(doc))
+    back = OfflineCalibration.load(path)
+    np.testing.assert_array_equal(back.scale(Source.PLAN), scales)
+    np.testing.assert_array_equal(back.tail(Source.PLAN), np.zeros(F))
 
 
 @pytest.mark.parametrize(
@@ -320,6 +450,23 @@ def test_a_calibration_round_trips_through_its_json_file(tmp_path: Path) -> None
                 }
             ),
             "lidar",
+        ),
+        (
+            json.dumps(
+                {
+                    "format": "hybrid-predict calibration",
+                    "version": 2,
+                    "levels": list(LEVELS),
+                    "steps": F,
+                    "scales": {"cv": [1.0] * F},
+                    "tails": {"cv": [0.6] * F},
+                }
+            ),
+            "cv tails",
+        ),
+        (
+            json.dumps({"format": "hybrid-predict calibration", "version": 3}),
+            "version 3",
         ),
     ],
 )
@@ -373,12 +520,12 @@ def test_fit_samples_fits_each_sources_predictions_against_the_recorded_future()
     assert fitted.samples[Source.CV] == len(samples) and fitted.meta == {"data": "test"}
 
     # on what it was fitted on, the worse level is nearer its nominal rate than raw
-    def worst(scale: np.ndarray | float) -> float:
+    def worst(scale: np.ndarray | float, tail: np.ndarray | float = 0.0) -> float:
         return max(
-            float(np.nanmax(np.abs(coverage_by_bucket(radius, scale, level, 1) - level)))
+            float(np.nanmax(np.abs(coverage_by_bucket(radius, scale, level, 1, tail) - level)))
             for level in LEVELS
         )
 
-    assert worst(fitted.scale(Source.CV)) < worst(1.0)
+    assert worst(fitted.scale(Source.CV), fitted.tail(Source.CV)) < worst(1.0)
     with pytest.raises(ValueError, match="at least one sample"):
         OfflineCalibration.fit_samples({Source.CV: cv}, [])

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 import rerun as rr
 
+from detectors.calibration import LEVELS, region_radius
 from replay.maps import Boundary, RoadMap, Route
 from replay.types import DEFAULT_BOX_M, AgentType
 from service.bench.rerun import bench_rerun
@@ -110,6 +111,7 @@ def make_frame(k: int, *, plan_rows: tuple[int, ...] | None, truth: bool) -> Fra
         stages_ms={s: 1.0 + k + j for j, s in enumerate(STAGES)},
         truth_xy_m=mean + 0.25 if truth else None,
         plan_weight=math.nan if plan_rows is None else 0.25 * k,
+        e2e_tail=None if k % 2 else np.linspace(0.0, 0.3, F),  # Gaussian in odd frames
     )
 
 
@@ -269,9 +271,15 @@ def test_e2e_strips_and_uncertainty_match_the_inputs(contents: Contents) -> None
             fr.e2e_mean_xy_m[with_pred][:, steps].reshape(-1, 2),
             atol=1e-4,
         )
-        np.testing.assert_allclose(
-            np.array(half[fr.frame]), fr.e2e_std_xy_m[with_pred][:, steps].reshape(-1, 2), rtol=1e-6
-        )
+        # the 1-sigma region: the std times the 68.27 % radius of the step's tail
+        tail = np.zeros(F) if fr.e2e_tail is None else fr.e2e_tail
+        radius = np.array([region_radius(LEVELS[0], float(tail[j])) for j in steps])
+        want = fr.e2e_std_xy_m[with_pred][:, steps] * radius[None, :, None]
+        np.testing.assert_allclose(np.array(half[fr.frame]), want.reshape(-1, 2), rtol=1e-6)
+        if fr.e2e_tail is not None:  # a t's 1-sigma region is tighter than its std's Gaussian's
+            gaussian = fr.e2e_std_xy_m[with_pred][:, steps[-1]] * region_radius(LEVELS[0])
+            drawn = np.array(half[fr.frame]).reshape(len(with_pred), -1, 2)[:, -1]
+            assert np.all(drawn < gaussian)
 
 
 def test_plan_only_where_given_and_cleared_after(contents: Contents) -> None:

@@ -88,6 +88,7 @@ def make_pred(n: int = 3) -> PredFrame:
         stages_ms={"lstm": 1.5, "planner": 3.25},
         routes=tuple(["east->north", None, "west->south"][i % 3] for i in range(n)),
         route_p=np.array([[0.75, np.nan, 1.0][i % 3] for i in range(n)], np.float32),
+        tail=RNG.uniform(0, 0.4, (n, 30)).astype(np.float32),
     )
 
 
@@ -154,9 +155,15 @@ def test_pred_round_trip() -> None:
     assert (back.t_send_ns, back.t_recv_ns, back.t_pub_ns) == (5, 6, 99)
     assert back.sources == ("e2e", "plan", "cv") and back.switched == (False, True, False)
     assert back.since_frame == (0, 1, 2) and back.stages_ms == {"lstm": 1.5, "planner": 3.25}
-    for name in ("mean_xy_m", "std_xy_m", "score", "route_p"):
+    for name in ("mean_xy_m", "std_xy_m", "tail", "score", "route_p"):
         np.testing.assert_array_equal(getattr(back, name), getattr(pred, name))
     assert back.routes == ("east->north", None, "west->south")
+
+
+def test_a_pred_built_without_tails_publishes_gaussians() -> None:
+    pred = PredFrame(**{**make_pred().__dict__, "tail": np.zeros(0, np.float32)})
+    back = decode_pred(encode_pred(pred))
+    np.testing.assert_array_equal(back.tail, np.zeros((3, 30), np.float32))
 
 
 def test_a_pred_without_routes_says_none_with_nan_probability() -> None:
@@ -463,6 +470,10 @@ PRED_REJECTIONS: dict[str, tuple[Mutation, str, str]] = {
     "route_p negative": (_array_value("route_p", (2,), -0.1), "range", "agents.route_p[2]"),
     "route_p inf": (_array_value("route_p", (1,), np.inf), "non_finite", "agents.route_p[1]"),
     "missing route": (_delete("agents.route"), "schema", "agents.route"),
+    "tail negative": (_array_value("tail", (1, 4), -0.1), "range", "agents.tail[1]"),
+    "tail at 1/2": (_array_value("tail", (2, 0), 0.5), "range", "agents.tail[2]"),
+    "tail NaN": (_array_value("tail", (0, 7), np.nan), "non_finite", "agents.tail[0]"),
+    "missing tail": (_delete("agents.tail"), "schema", "agents.tail"),
 }
 
 

@@ -39,6 +39,9 @@ infinite).
     pred   t_send_ns (the obs's, echoed), t_recv_ns, t_pub_ns: ints >= 0
            agents: id, source [str] in {"e2e", "plan", "cv"} (replay.types.Source),
                    mean f4 (N, 30, 2) m, std f4 (N, 30, 2) m (>= 0),
+                   tail f4 (N, 30) in [0, 0.5): each step is a bivariate
+                   Student-t with 1 / tail degrees of freedom and that std
+                   (0: the Gaussian; detectors.calibration gives its regions),
                    score f4 (N,) the detector's alarm (NaN: no prediction of
                    the agent's current source scored yet), switched [bool] (on the
                    planner because the detector fired),
@@ -53,10 +56,10 @@ infinite).
     map    map: RoadMap.to_json() (replay.maps), read back by RoadMap.from_json;
            frame: the first frame the map applies to
 
-Versions: 3 (this one) adds the chosen route and its probability to pred;
-2 added "epoch" and gave "no score" and "size unknown" as NaN; version 1 had
-no stream epoch and sent 0 for both, which hid the detector's zero and
-negative scores.
+Versions: 4 (this one) adds the tail to pred (its steps were Gaussians); 3
+added the chosen route and its probability to pred; 2 added "epoch" and gave
+"no score" and "size unknown" as NaN; version 1 had no stream epoch and sent
+0 for both, which hid the detector's zero and negative scores.
 
 Unknown fields are rejected (a new field is a new version). In Python, arrays
 decode to read-only float32 (bool for future_valid): the wire's precision,
@@ -98,7 +101,8 @@ from replay.arrays import BoolArray, Float32Array
 from replay.maps import MapFileError, RoadMap
 from replay.types import FUTURE_FRAMES, AgentType, Source
 
-WIRE_VERSION: Final = 3
+WIRE_VERSION: Final = 4
+MAX_TAIL: Final = 0.5  # a pred's tail is below it: nu > 2, a finite std
 DEFAULT_PREFIX: Final = "hp"
 MAX_MESSAGE_BYTES: Final = 8 * 1024 * 1024
 MAX_MAP_BYTES: Final = 64 * 1024 * 1024
@@ -409,7 +413,8 @@ class TruthFrame:
 @dataclass(frozen=True, eq=False)
 class PredFrame:
     """Predictions for one frame (module docstring, "pred"): per agent the chosen
-    source, mean and std (N, 30, 2) world metres, the detector's score (N,),
+    source, mean and std (N, 30, 2) world metres, the tail (N, 30) (empty: 0,
+    Gaussian, for every agent), the detector's score (N,),
     whether it is on the planner because its detector fired (switched), the
     frame at which its current source was chosen, the route followed (None
     where none; empty: none for every agent) and its probability (N,) (NaN
@@ -431,11 +436,19 @@ class PredFrame:
     epoch: int = 0
     routes: tuple[str | None, ...] = ()
     route_p: Float32Array = field(default_factory=lambda: np.zeros(0, np.float32))
+    tail: Float32Array = field(default_factory=lambda: np.zeros(0, np.float32))
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
         n = _check_head_and_ids(self)
         frame = self.frame
+        no_tail = isinstance(self.tail, np.ndarray) and self.tail.shape == (0,)
+        tail = np.zeros((n, FUTURE_FRAMES), np.float32) if no_tail else self.tail
+        tail = _float_array(tail, "agents.tail", (n, FUTURE_FRAMES), True)
+        heavy = tail >= MAX_TAIL
+        if np.any(heavy):
+            raise WireError("range", f"agents.tail[{_first(heavy)}]: not below {MAX_TAIL}")
+        set_(self, "tail", tail)
         routes = _seq(self.routes or (None,) * n, "agents.route", n)
         set_(
             self,
@@ -572,6 +585,7 @@ def encode_pred(pred: PredFrame, t_pub_ns: int | None = None) -> bytes:
         "source": [s.value for s in pred.sources],
         "mean": encode_array(pred.mean_xy_m, "f4"),
         "std": encode_array(pred.std_xy_m, "f4"),
+        "tail": encode_array(pred.tail, "f4"),
         "score": encode_array(pred.score, "f4"),
         "switched": list(pred.switched),
         "since_frame": list(pred.since_frame),
@@ -756,7 +770,7 @@ def decode_truth(payload: bytes | bytearray | memoryview) -> TruthFrame:
 
 
 _PRED_AGENTS: Final = frozenset(
-    {"source", "mean", "std", "score", "switched", "since_frame", "route", "route_p"}
+    {"source", "mean", "std", "tail", "score", "switched", "since_frame", "route", "route_p"}
 )
 
 
@@ -783,6 +797,7 @@ def decode_pred(payload: bytes | bytearray | memoryview) -> PredFrame:
         sources=_seq(agents["source"], "agents.source", n),  # type: ignore[arg-type]
         mean_xy_m=_wire_array(agents, "mean", "f4", (n, FUTURE_FRAMES, 2)),
         std_xy_m=_wire_array(agents, "std", "f4", (n, FUTURE_FRAMES, 2)),
+        tail=_wire_array(agents, "tail", "f4", (n, FUTURE_FRAMES)),
         score=_wire_array(agents, "score", "f4", (n,)),
         switched=_seq(agents["switched"], "agents.switched", n),  # type: ignore[arg-type]
         since_frame=_seq(agents["since_frame"], "agents.since_frame", n),  # type: ignore[arg-type]

@@ -2,14 +2,14 @@
 
 Per setting, source (e2e, plan, cv) and horizon bucket (steps 1-10, 11-20,
 21-30: 0-1 s, 1-2 s, 2-3 s), the share of future positions inside the 1-sigma
-and 2-sigma regions (68.27 % and 95.45 % ellipses of the step's Gaussian,
-detectors.calibration) of each prediction, three ways:
+and 2-sigma regions (68.27 % and 95.45 % ellipses of the step's published
+distribution, detectors.calibration) of each prediction, three ways:
 
-- raw: the predictor's std as it is;
-- offline: times the per-step split-conformal scale fitted on the
-  experiment's validation split (`OfflineCalibration.fit`, saved as
-  OUT/calibration-exp<N>.json);
-- online: the offline scale times the ACI correction, the test split run as a
+- raw: the predictor's Gaussian as it is;
+- offline: its std times the per-step split-conformal scale, with the tail
+  (a Student-t) fitted with it on the experiment's validation split
+  (`OfflineCalibration.fit`, saved as OUT/calibration-exp<N>.json);
+- online: the offline shape moved by the ACI corrections, the test split run as a
   stream (`replay_stream`: samples in frame order per run, runs one after the
   other; the observation at frame t + j resolves step j of the prediction
   made at t), each prediction scored at the scale published at its frame.
@@ -24,11 +24,12 @@ data, the same cached models, QUICK with quick=True):
   fed the noisy observations (all a service has); coverage is of the recorded
   future (the labels) and, as a second setting, of those noisy observations.
 
-Each row also has `tail`: the 2-sigma level's own conformal scale over the
-1-sigma level's on the scored data (median over the bucket's steps). A
-Gaussian whose std is right up to a scale has 1.00; errors with heavier tails
-(a mix of easy and hard agents) have more, and then no single std scale can
-put both levels within a few points: the calibrations split the miss.
+Each row also has `tail`: the 2-sigma level's own Gaussian conformal scale
+over the 1-sigma level's on the scored data (median over the bucket's steps).
+A Gaussian whose std is right up to a scale has 1.00; errors with heavier
+tails (a mix of easy and hard agents) have more, and then no single Gaussian
+std can put both levels within a few points: that is what the calibrations'
+Student-t tails are for.
 
 `coverage_rows` and `format_table` work on any radii and scales;
 `run_coverage` runs the whole thing and writes OUT/coverage.json. Run it as
@@ -52,6 +53,7 @@ import numpy as np
 
 from detectors.calibration import (
     LEVELS,
+    SOURCES,
     OfflineCalibration,
     OnlineCalibrationConfig,
     OnlineCalibrator,
@@ -132,16 +134,26 @@ def coverage_rows(
     scales: Mapping[str, Mapping[Source, FloatArray]],
     levels: Sequence[float] = LEVELS,
     bucket_steps: int = 10,
+    tails: Mapping[str, Mapping[Source, FloatArray]] | None = None,
 ) -> list[dict[str, Any]]:
     """One row per source and horizon bucket: the coverage of each level under
-    each method's scales ((F,) or (N, F) per source; a missing source is 1),
-    as `<method>_<level name>` keys, with the number of predictions."""
+    each method's scales and tails ((F,) or (N, F) per source; a missing
+    scale is 1, a missing tail 0: the Gaussian), as `<method>_<level name>`
+    keys, with the number of predictions."""
+    tails = tails or {}
     rows = []
     names = [f"{round(100 * p, 2):g}%" for p in levels]
     for source, d in radius.items():
         cover = {
             method: [
-                coverage_by_bucket(d, per_source.get(source, 1.0), p, bucket_steps) for p in levels
+                coverage_by_bucket(
+                    d,
+                    per_source.get(source, 1.0),
+                    p,
+                    bucket_steps,
+                    tails.get(method, {}).get(source, 0.0),
+                )
+                for p in levels
             ]
             for method, per_source in scales.items()
         }
@@ -326,7 +338,7 @@ def run_coverage(
             fitted[setting.experiment] = offline
         offline = fitted[setting.experiment]
         calibrator = OnlineCalibrator(offline, config.online)
-        published, state = replay_stream(
+        published, published_tails, state = replay_stream(
             calibrator, test.predictions, test.observed_xy_m, test.made_frame
         )
         scales = {
@@ -334,9 +346,16 @@ def run_coverage(
             "offline": {s: offline.scale(s) for s in Source},
             "online": published,
         }
-        rows += coverage_rows(setting.name, _radii(test, setting.of_observations), scales)
+        tails = {"offline": {s: offline.tail(s) for s in Source}, "online": published_tails}
+        radii = _radii(test, setting.of_observations)
+        rows += coverage_rows(setting.name, radii, scales, tails=tails)
+        final_scale, final_tail = calibrator.shape_table(state)
         online_state[setting.name] = {
-            s.value: calibrator.scale(state, s).round(3).tolist() for s in Source
+            s.value: {
+                "scale": final_scale[i].round(3).tolist(),
+                "tail": final_tail[i].round(3).tolist(),
+            }
+            for i, s in enumerate(SOURCES)
         }
         console.say(f"{setting.name}: done")
     results = {
@@ -346,6 +365,9 @@ def run_coverage(
         "rows": rows,
         "offline_scales": {
             n: {s.value: c.scale(s).round(3).tolist() for s in Source} for n, c in fitted.items()
+        },
+        "offline_tails": {
+            n: {s.value: c.tail(s).round(3).tolist() for s in Source} for n, c in fitted.items()
         },
         "final_online_scales": online_state,
     }

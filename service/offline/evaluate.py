@@ -79,7 +79,7 @@ from typing import Any, Final
 import numpy as np
 
 from detectors.base import NEVER, first_crossing
-from detectors.calibration import LEVELS, normalised_radius, region_radius
+from detectors.calibration import LEVELS, gaussian_radius, normalised_radius, region_radius
 from predictors.prediction import Prediction, ade_m, displacement_m, fde_m
 from replay.sources import load_source
 from replay.stream.scene import ReplayScene, scene_from_source
@@ -244,7 +244,18 @@ def _join_record(
             published = Prediction(mean, std)
         except ValueError as exc:  # a std not > 0
             raise EvaluationError(f"{where}: frame {frame}: {exc}") from None
-        radius = np.where(valid, normalised_radius(published, future), np.nan)
+        tail = np.zeros(mean.shape[:2])
+        if "tail" in rec:
+            try:
+                tail = decode_array(rec["tail"], "tail").astype(np.float64)[keep]
+            except (TypeError, ValueError) as exc:
+                raise EvaluationError(f"{where}: malformed tail ({exc!r})") from None
+            if tail.shape != mean.shape[:2]:
+                raise EvaluationError(f"{where}: frame {frame}: tail disagrees with the ids")
+        # as a Gaussian's radius: the published t's regions are the Gaussian's there
+        radius = np.where(
+            valid, gaussian_radius(normalised_radius(published, future), tail), np.nan
+        )
     out.scene.append(scene_index)
     out.agent.append(ids)
     out.recorded.append(ids - loop * track.scene.id_stride)

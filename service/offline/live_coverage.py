@@ -1,14 +1,15 @@
 """How well the stds a service published mean what they say: the coverage of
-their 1- and 2-sigma regions (detectors.calibration: the 2-D Gaussian's
-68.27 % and 95.45 % ellipses) over the recorded positions, per published
+their 1- and 2-sigma regions (detectors.calibration: the 68.27 % and 95.45 %
+ellipses of each step's published Student-t) over the recorded positions, per published
 source and horizon bucket, from a decision log's "std" (`hybrid-predict
 evaluate`, the report's "coverage").
 
 An agent-frame's step counts where the recording has the agent's position at
 that step (not only where its whole future is recorded: the coverage of the
 early steps would otherwise leave out every agent about to leave). The radii
-are detectors.calibration.normalised_radius of the published Gaussians, with
-independent axes (the service publishes no correlation).
+are detectors.calibration.normalised_radius of the published predictions, with
+independent axes (the service publishes no correlation), made the radius a
+Gaussian puts at the same level (`gaussian_radius`, from the log's "tail").
 """
 
 from __future__ import annotations
