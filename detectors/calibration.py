@@ -48,29 +48,32 @@ Saved and loaded as JSON, atomically (replay.files); a file that is not a
 calibration is refused with its name in the error. Version 1 files (one
 Gaussian scale per step, before the tails) are read as tail 0.
 
-Online (`OnlineCalibrator`): adaptive conformal inference (Gibbs & Candes 2021),
-one tracker per level: the log of a per-(level, source, horizon bucket)
-correction c_k on top of the offline radius of that level, R_k = offline
-scale[step] * r(level_k, offline tail[step]) * exp(c_k[bucket]); the published
-std scale and tail are `TailShape`'s of (R_1, R_2). The
+Online (`OnlineCalibrator`): adaptive conformal inference (Gibbs & Candes 2021)
+on the two coordinates of the shape, per (source, horizon bucket): the log
+of a correction c on top of the offline scale, and a correction t on top of
+the offline tail, published std = raw std * offline scale[step] * exp(c[bucket])
+and tail = offline tail[step] + t[bucket] (clipped to [0, TAIL_MAX]). The
 observation of an agent at frame t resolves step j = t - t0 of every
 outstanding prediction of that agent made at t0 = t - j (j = 1..F). After each
-frame, per (source, bucket) with resolved steps,
+frame, per (source, bucket) with resolved steps, with e_k the mean over the
+frame's resolved steps of miss_k - alpha_k (alpha_k = 1 - level_k, miss_k =
+1 where d lies outside the level's region of the shape in effect),
 
-    c_k += gamma_k * (mean over the frame's resolved steps of miss_k - alpha_k)
+    c += gamma (e_1 + e_2),    t += gamma_tail (e_2 - e_1):
 
-with alpha_k = 1 - level_k, miss_k = 1 where d > R_k and gamma_k = gamma
-alpha_1 / alpha_k: a region too wide (no miss) narrows by gamma_k alpha_k =
-gamma alpha_1 per frame at every level (at gamma alone the 2-sigma level, with
-alpha_2 = 4.5 %, would take seven times as long as the 1-sigma level). A frame counts
+the scale grows while the regions miss more than they should and the tail
+while the 2-sigma region misses more than the 1-sigma one, so the fixed point
+is both levels at nominal (where the tail is clipped, at 0 or TAIL_MAX: equal
+and opposite errors). Under an abrupt widening both levels miss and the scale
+moves first; the tail moves only by the difference. A frame counts
 once whatever the number of agents in it (gamma is per frame: 1 / gamma frames
 is the time constant, the same for 5 agents as for 100). The miss is judged
-with the scale in effect when the step resolves (a quantile tracker), not the
+with the shape in effect when the step resolves (a quantile tracker), not the
 one the prediction was published with: feedback arrives up to F frames late,
 and an integrator acting on F-frame-old decisions would oscillate at any
-useful gamma. As in ACI, while c_k stays bounded the long-run average of
-miss_k - alpha_k goes to 0 at rate 1 / (gamma T), for each level. c_k is
-clipped to +-max_log_correction (a factor of 100 either way).
+useful gamma. As in ACI, while c and t stay bounded the long-run average of
+each e_k goes to 0 at rate 1 / (gamma T). c is clipped to
++-max_log_correction (a factor of 100 either way), t to +-TAIL_MAX.
 
 Defaults (OnlineCalibrationConfig): buckets of one step and gamma = 0.05 per
 frame. On the QUICK experiments' validation streams (no shift, where the
@@ -78,7 +81,10 @@ online correction should leave the offline fit alone) 10-step buckets moved
 the in-distribution coverage off by up to 7.9 points at gamma 0.05 (10.2 at
 0.1): one correction for ten steps undoes the per-step offline fit whenever
 the steps of a bucket disagree; one-step buckets stayed within 4.7 at every
-gamma tried (0.01-0.1). gamma 0.05: about 2 s to follow a shift.
+gamma tried (0.01-0.1). gamma 0.05: about 2 s to follow a shift. gamma_tail
+= 0.02: on the quick coverage table (service.offline.coverage) no online
+cell moved by more than 1.2 points in distribution and 3.5 under shift
+between 0.005 and 0.05.
 
 State is explicit (`init` / `add` / `update` / `forget`, like the online
 detector's OnlineState): a `CalibrationState` holds the corrections and the
@@ -448,19 +454,23 @@ class OfflineCalibration:
 
 @dataclass(frozen=True)
 class OnlineCalibrationConfig:
-    """gamma: the ACI step on the 1-sigma log correction, per frame; bucket_steps: the
-    horizon steps sharing one correction (module docstring: defaults);
-    max_log_correction: |c| bound; capacity: initial rows per frame of the
-    ring (it grows when needed)."""
+    """gamma: the ACI step on the log scale correction, per frame; gamma_tail:
+    on the tail correction; bucket_steps: the horizon steps sharing one
+    correction (module docstring: defaults); max_log_correction: |c| bound;
+    capacity: initial rows per frame of the ring (it grows when needed)."""
 
     gamma: float = 0.05
+    gamma_tail: float = 0.02
     bucket_steps: int = 1
     max_log_correction: float = math.log(100.0)
     capacity: int = 128
 
     def __post_init__(self) -> None:
-        if not self.gamma > 0:
-            raise ValueError(f"OnlineCalibrationConfig.gamma must be > 0, got {self.gamma}")
+        if not (self.gamma > 0 and self.gamma_tail >= 0):
+            raise ValueError(
+                f"OnlineCalibrationConfig: gamma must be > 0 and gamma_tail >= 0, "
+                f"got {self.gamma}, {self.gamma_tail}"
+            )
         if self.bucket_steps < 1:
             raise ValueError("OnlineCalibrationConfig.bucket_steps must be >= 1")
         if not self.max_log_correction > 0:
@@ -473,7 +483,8 @@ class OnlineCalibrationConfig:
 class CalibrationState:
     """One scene's online calibration.
 
-    log_correction (levels, sources, buckets): c_k, in SOURCES order. The outstanding raw
+    log_correction (sources, buckets): c, in SOURCES order; tail_correction
+    (sources, buckets): t. The outstanding raw
     predictions, in a ring of R = F + 1 frames of C rows: made_frame (R,) the
     frame a ring slot holds (-1: none), used (R,) its rows in use, live (R, C)
     rows still watched, owner (R, C) the agent, source (R, C) its SOURCES
@@ -485,6 +496,7 @@ class CalibrationState:
     max_owner / dense_ids: how `update` finds an owner's observation."""
 
     log_correction: FloatArray
+    tail_correction: FloatArray
     made_frame: IntArray
     used: IntArray
     live: BoolArray
@@ -529,15 +541,11 @@ class OnlineCalibrator:
         self.steps = self.offline.steps
         self.levels = self.offline.levels
         self.alpha = 1.0 - np.asarray(self.levels)
-        self.gamma = config.gamma * self.alpha[0] / self.alpha  # per level (module docstring)
-        self.shape = TailShape(self.levels)
+        TailShape(self.levels)  # two rising levels
         self.bucket = bucket_of_step(self.steps, config.bucket_steps)
         self.buckets = int(self.bucket[-1]) + 1
-        # (levels, sources, F) each level's offline radius in units of the raw std
-        offline_tail = self.offline.tail_table()
-        self.offline_radius = np.stack(
-            [self.offline.table() * region_radii(p, offline_tail) for p in self.levels]
-        )
+        self.offline_table = self.offline.table()  # (sources, F)
+        self.offline_tail = self.offline.tail_table()
         # (source, step) -> its (source, bucket) cell, flat
         self.cell_of = (np.arange(len(SOURCES))[:, None] * self.buckets + self.bucket).ravel()
         self.ring = np.arange(self.steps + 1)  # the ring's slots, for the blocks
@@ -554,7 +562,8 @@ class OnlineCalibrator:
             self.buckets,
         )
         return CalibrationState(
-            log_correction=np.zeros((len(self.levels), ns, nb)),
+            log_correction=np.zeros((ns, nb)),
+            tail_correction=np.zeros((ns, nb)),
             made_frame=np.full(ring, -1, np.int64),
             used=np.zeros(ring, np.int64),
             live=np.zeros((ring, cap), bool),
@@ -678,37 +687,39 @@ class OnlineCalibrator:
     def _resolve(
         self, state: CalibrationState, src: IntArray, j: IntArray, q: FloatArray, hit: BoolArray
     ) -> None:
-        """The ACI step of every level for the resolved rows `hit` (R, C) of the
-        ring: their SOURCES index src (R, C), each slot's step j (R,) (0-based)
-        and the squared raw radius q (R, C)."""
+        """The ACI step for the resolved rows `hit` (R, C) of the ring: their
+        SOURCES index src (R, C), each slot's step j (R,) (0-based) and the
+        squared raw radius q (R, C)."""
         rows = hit.ravel()
         at = np.compress(rows, (src * self.steps + j[:, None]).ravel())  # (source, step)
         q_hit = np.compress(rows, q.ravel())
-        radius = self.level_radii(state)  # (levels, sources, F)
+        scale, tail = self.shape_table(state)
         cell = at if self.buckets == self.steps else np.take(self.cell_of, at)
         ncell = state.resolved.size
         count = np.bincount(cell, minlength=ncell)
         state.resolved += count.reshape(state.resolved.shape)
-        per_frame = 1.0 / np.maximum(count, 1)
-        limit = self.config.max_log_correction
-        for k in range(len(self.levels)):
-            r = np.take(radius[k].ravel(), at)
+        error = []  # per level: missed - alpha count, per cell
+        for k, level in enumerate(self.levels):
+            r = np.take((scale * region_radii(level, tail)).ravel(), at)
             missed = np.bincount(np.compress(q_hit > r * r, cell), minlength=ncell)
             state.missed[k] += missed.reshape(state.resolved.shape)
-            correction = state.log_correction[k].reshape(-1)  # a view: updated in place
-            correction += self.gamma[k] * per_frame * (missed - self.alpha[k] * count)
-            np.clip(correction, -limit, limit, out=correction)
+            error.append(missed - self.alpha[k] * count)
+        per_frame = 1.0 / np.maximum(count, 1)
+        limit = self.config.max_log_correction
+        correction = state.log_correction.reshape(-1)  # views: updated in place
+        correction += self.config.gamma * per_frame * (error[0] + error[1])
+        np.clip(correction, -limit, limit, out=correction)
+        tail_correction = state.tail_correction.reshape(-1)
+        tail_correction += self.config.gamma_tail * per_frame * (error[1] - error[0])
+        np.clip(tail_correction, -TAIL_MAX, TAIL_MAX, out=tail_correction)
 
     # -- what to publish ------------------------------------------------------------
 
-    def level_radii(self, state: CalibrationState) -> FloatArray:
-        """(levels, sources, F) each level's radius in units of the raw std."""
-        return self.offline_radius * np.exp(np.take(state.log_correction, self.bucket, axis=2))
-
     def shape_table(self, state: CalibrationState) -> tuple[FloatArray, FloatArray]:
         """(sources, F) the multipliers of the raw std and the tails, SOURCES order."""
-        radius = self.level_radii(state)
-        return self.shape.fit(radius[0], radius[1])
+        scale = self.offline_table * np.exp(np.take(state.log_correction, self.bucket, axis=1))
+        tail = self.offline_tail + np.take(state.tail_correction, self.bucket, axis=1)
+        return scale, np.clip(tail, 0.0, TAIL_MAX)
 
     def scale_table(self, state: CalibrationState) -> FloatArray:
         """(sources, F) the multipliers of the raw std, SOURCES order."""

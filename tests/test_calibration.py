@@ -271,15 +271,16 @@ def _reference_loop(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The online update written plainly: a list of outstanding predictions,
     every agent and prediction visited in Python."""
-    correction = np.zeros((len(LEVELS), len(SOURCES), calibrator.buckets))
-    resolved = np.zeros(correction.shape[1:], dtype=np.int64)
-    missed = np.zeros(correction.shape, dtype=np.int64)
+    correction = np.zeros((len(SOURCES), calibrator.buckets))
+    tail_correction = np.zeros_like(correction)
+    resolved = np.zeros(correction.shape, dtype=np.int64)
+    missed = np.zeros((len(LEVELS), *correction.shape), dtype=np.int64)
     outstanding: list[_Outstanding] = []
-    gamma, limit = calibrator.config.gamma, calibrator.config.max_log_correction
+    config = calibrator.config
     alpha = [1 - p for p in LEVELS]
     for frame, ids, xy, adds in frames:
-        count = np.zeros(correction.shape[1:])
-        drift = np.zeros_like(correction)
+        count = np.zeros(correction.shape)
+        error = np.zeros((len(LEVELS), *correction.shape))
         for agent, position in zip(ids.tolist(), xy):
             for item in outstanding:
                 step = frame - item.made
@@ -291,20 +292,20 @@ def _reference_loop(
                 z = (position - item.mean_xy_m[j]) / item.std_xy_m[j]
                 r = item.rho[j]
                 q = (z[0] ** 2 - 2 * r * z[0] * z[1] + z[1] ** 2) / (1 - r**2)
-                scale = calibrator.offline.scale(item.source)[j]
-                tail = calibrator.offline.tail(item.source)[j]
+                scale = calibrator.offline.scale(item.source)[j] * np.exp(correction[src, b])
+                tail = calibrator.offline.tail(item.source)[j] + tail_correction[src, b]
+                tail = min(max(tail, 0.0), TAIL_MAX)
                 count[src, b] += 1
                 resolved[src, b] += 1
                 for k, p in enumerate(LEVELS):
-                    radius = scale * region_radius(p, tail) * np.exp(correction[k, src, b])
-                    miss = q > radius**2
+                    miss = q > (scale * region_radius(p, tail)) ** 2
                     missed[k, src, b] += miss
-                    drift[k, src, b] += miss - alpha[k]
+                    error[k, src, b] += miss - alpha[k]
         seen = count > 0
-        for k in range(len(LEVELS)):
-            step = gamma * alpha[0] / alpha[k]
-            correction[k][seen] += step * drift[k][seen] / count[seen]
-        correction = np.clip(correction, -limit, limit)
+        correction[seen] += config.gamma * (error[0] + error[1])[seen] / count[seen]
+        correction = np.clip(correction, -config.max_log_correction, config.max_log_correction)
+        tail_correction[seen] += config.gamma_tail * (error[1] - error[0])[seen] / count[seen]
+        tail_correction = np.clip(tail_correction, -TAIL_MAX, TAIL_MAX)
         for source, pred, owners in adds:
             for i, owner in enumerate(owners.tolist()):
                 outstanding.append(
@@ -317,7 +318,7 @@ def _reference_loop(
                         pred.correlation[i],
                     )
                 )
-    return correction, resolved, missed
+    return correction, tail_correction, resolved, missed
 
 
 @pytest.mark.parametrize("correlated, bucket_steps", [(True, 10), (False, 1)])
@@ -349,10 +350,11 @@ def test_the_vectorised_update_equals_a_per_agent_loop(correlated: bool, bucket_
         for source, pred, who in adds:
             calibrator.add(state, source, pred, t, who)
     assert state.capacity > 4  # the ring grew
-    correction, resolved, missed = _reference_loop(calibrator, frames)
+    correction, tail_correction, resolved, missed = _reference_loop(calibrator, frames)
     np.testing.assert_array_equal(state.resolved, resolved)
     np.testing.assert_array_equal(state.missed, missed)
     np.testing.assert_allclose(state.log_correction, correction, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(state.tail_correction, tail_correction, rtol=1e-12, atol=1e-12)
 
 
 def test_forgotten_agents_and_stale_predictions_resolve_nothing() -> None:

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from detectors.calibration import LEVELS, OnlineCalibrator, region_radius
+from detectors.calibration import LEVELS, OnlineCalibrator, region_radii
 from replay.stream.scene import ReplayScene, synthetic_scene
 from replay.types import FUTURE_FRAMES, Source
 from service.models import load_models
@@ -55,14 +55,16 @@ def runs(service_models_dir: Path, scene: ReplayScene) -> dict[str, list]:
 
 def _coverage(run: list, source: Source, first_frame: int) -> tuple[float, float, int]:
     """The share of later observations inside the published 1- and 2-sigma
-    regions of `source`'s predictions made from `first_frame` on."""
+    regions (each step's std and tail) of `source`'s predictions made from
+    `first_frame` on."""
     position = {
         (obs.frame, agent): obs.xy_m[i].astype(np.float64)
         for obs, _ in run
         for i, agent in enumerate(obs.ids)
     }
-    radii = []
+    radii, tails = [], []
     for obs, result in run[first_frame:]:
+        tail = result.tail if len(result.tail) else np.zeros((len(result.ids), FUTURE_FRAMES))
         for i, agent in enumerate(result.ids):
             if result.sources[i] is not source:
                 continue
@@ -71,10 +73,11 @@ def _coverage(run: list, source: Source, first_frame: int) -> tuple[float, float
                 if seen is not None:
                     z = (seen - result.mean_xy_m[i, j]) / result.std_xy_m[i, j]
                     radii.append(float(np.hypot(*z)))
-    d = np.array(radii)
+                    tails.append(float(tail[i, j]))
+    d, t = np.array(radii), np.array(tails)
     return (
-        float(np.mean(d <= region_radius(LEVELS[0]))),
-        float(np.mean(d <= region_radius(LEVELS[1]))),
+        float(np.mean(d <= region_radii(LEVELS[0], t))),
+        float(np.mean(d <= region_radii(LEVELS[1], t))),
         len(d),
     )
 
@@ -86,6 +89,7 @@ def test_under_noise_the_calibrated_regions_cover_at_their_nominal_rates(runs) -
     # the raw stds were learned on clean tracks: far too narrow for the noise
     assert raw_one < LEVELS[0] - 0.2
     # 100 frames after a cold start (gamma 0.05 per frame: a 20-frame time constant)
+    print(f"calibrated {one:.3f} / {two:.3f}, raw {raw_one:.3f} / {raw_two:.3f} of {n} steps")
     assert abs(one - LEVELS[0]) < 0.08 and abs(two - LEVELS[1]) < 0.08
     assert abs(one - LEVELS[0]) < 0.5 * abs(raw_one - LEVELS[0])
     assert abs(two - LEVELS[1]) < 0.5 * abs(raw_two - LEVELS[1])
@@ -123,9 +127,13 @@ def test_the_trained_models_carry_the_calibration_the_service_starts_from(
     # the online calibrator starts from it: before any observation its scales are the fit's
     calibrator = OnlineCalibrator(calibration)
     state = calibrator.init()
-    np.testing.assert_array_equal(
-        calibrator.scale(state, Source.PLAN), calibration.scale(Source.PLAN)
-    )
+    for source in (Source.E2E, Source.PLAN, Source.CV):  # (through TailShape's grid)
+        np.testing.assert_allclose(
+            calibrator.scale(state, source), calibration.scale(source), rtol=1e-6
+        )
+        np.testing.assert_allclose(
+            calibrator.tail(state, source), calibration.tail(source), atol=1e-6
+        )
     broken = tmp_path / "models"
     shutil.copytree(service_models_dir, broken)
     (broken / "calibration.json").write_text("{not json")
