@@ -36,9 +36,8 @@ Gaussian's radius, and r(95.45 %) / r(68.27 %) grows with the tail from
 scale and tail that give them: exactly where their ratio is at least the
 Gaussian's and at most TAIL_MAX's, else the nearest tail and the scale that
 splits the miss between the levels (equal and opposite coverage errors, to
-first order).
-Multiplying the std by a scale s divides d by s, so a region of the scaled
-prediction is the raw one grown by s.
+first order). Multiplying the std by a scale s divides d by s, so a region
+of the scaled prediction is the raw one grown by s.
 
 Offline (`OfflineCalibration.fit`): split conformal on the normalised radius of
 validation predictions, per source, step and level: the conformal quantile of
