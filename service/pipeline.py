@@ -182,12 +182,43 @@ class PendingPlans:
 
 @dataclass(frozen=True, eq=False)
 class _ToCalibrate:
-    """The raw published predictions of a frame with a finite Gaussian, their
-    sources and agents, for the calibrator."""
+    """The raw predictions of a frame the calibrator watches (`_to_calibrate`),
+    their sources and agents."""
 
     sources: tuple[Source, ...]
     raw: Prediction
     owners: IntArray
+
+
+def _to_calibrate(
+    published: tuple[Source, ...],
+    mean: FloatArray,
+    std: FloatArray,
+    ids: IntArray,
+    e2e: _Rows,
+    has_e2e: BoolArray,
+) -> _ToCalibrate:
+    """What the calibrator watches of a frame: every published prediction with
+    a finite Gaussian, and the raw e2e prediction of every agent published
+    from another source. A source's scale is learnt from all of its
+    predictions, not only from those the policy kept: under noise the hybrid
+    publishes e2e for a frame or two before the detector fires, too few
+    resolved steps to learn the e2e scale from (its published e2e regions
+    held 0 - 5 % of the later positions at 1 sigma, README)."""
+
+    def finite(m: FloatArray, s: FloatArray) -> BoolArray:
+        return np.asarray(np.isfinite(m).all(axis=(1, 2)) & (s > 0).all(axis=(1, 2)))
+
+    ok = finite(mean, std)
+    other = has_e2e & np.array([s is not Source.E2E for s in published], dtype=bool)
+    other &= finite(e2e.mean_xy_m, e2e.std_xy_m)
+    sources = tuple(published[i] for i in np.flatnonzero(ok).tolist())
+    sources += (Source.E2E,) * int(other.sum())
+    raw = Prediction(
+        np.concatenate([mean[ok], e2e.mean_xy_m[other]]),
+        np.concatenate([std[ok], e2e.std_xy_m[other]]),
+    )
+    return _ToCalibrate(sources, raw, np.concatenate([ids[ok], ids[other]]))
 
 
 @dataclass(frozen=True, eq=False)
@@ -565,9 +596,7 @@ class Pipeline:
         tail = np.zeros(0)
         e2e_tail = plan_tail = np.zeros(FUTURE_FRAMES)
         if self.calibrator is not None and scene.calibration is not None and len(ids):
-            ok = np.isfinite(mean).all(axis=(1, 2)) & (std > 0).all(axis=(1, 2))
-            watched = tuple(published[i] for i in np.flatnonzero(ok).tolist())
-            made = _ToCalibrate(watched, Prediction(mean[ok], std[ok]), ids[ok])
+            made = _to_calibrate(published, mean, std, ids, e2e, has_e2e)
             cal, state = self.calibrator, scene.calibration
             scale_of, tail_of = cal.shape_table(state)  # (sources, F)
             rows = np.fromiter((SOURCES.index(s) for s in published), np.int64, len(published))

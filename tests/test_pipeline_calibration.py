@@ -139,3 +139,26 @@ def test_the_trained_models_carry_the_calibration_the_service_starts_from(
     (broken / "calibration.json").write_text("{not json")
     with pytest.raises(ValueError, match="calibration.json"):
         load_models(broken)
+
+
+def test_the_calibrator_watches_the_e2e_predictions_published_from_another_source() -> None:
+    """Every e2e prediction teaches the e2e scale, not only those the policy
+    published (under noise the hybrid publishes e2e too briefly to learn from)."""
+    from service.pipeline import _Rows, _to_calibrate
+
+    n = 4
+    rng = np.random.default_rng(1)
+    mean = rng.normal(size=(n, FUTURE_FRAMES, 2))
+    std = np.full((n, FUTURE_FRAMES, 2), 0.5)
+    e2e = _Rows.empty(n)
+    e2e.mean_xy_m[:3] = mean[:3] + 1.0  # agent 3 has no e2e prediction (cv)
+    e2e.std_xy_m[:3] = 0.3
+    published = (Source.E2E, Source.PLAN, Source.PLAN, Source.CV)
+    std[2, 5] = 0.0  # a published row without a usable Gaussian is not watched
+    ids = np.array([10, 11, 12, 13])
+    has_e2e = np.isfinite(e2e.mean_xy_m[:, 0, 0])
+    made = _to_calibrate(published, mean, std, ids, e2e, has_e2e)
+    assert made.sources == (Source.E2E, Source.PLAN, Source.CV, Source.E2E, Source.E2E)
+    np.testing.assert_array_equal(made.owners, [10, 11, 13, 11, 12])
+    np.testing.assert_array_equal(made.raw.mean_xy_m[3:], e2e.mean_xy_m[1:3])
+    np.testing.assert_array_equal(made.raw.std_xy_m[:3], std[[0, 1, 3]])
