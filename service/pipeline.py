@@ -33,12 +33,14 @@ Calibration. With an online calibrator (detectors.calibration) every std
 the frame publishes (and the e2e and plan stds the Rerun recording draws) is
 the raw one times the calibrator's scale for its source and horizon step, and
 is published with that step's tail (a Student-t; 0, the Gaussian, without a
-calibrator); the calibrator watches the raw published predictions and resolves them with each
-new observation (adaptive conformal), so the scales follow a shift as it
-happens. The detector and the policy see the raw predictions. Only the scaling
-is on the frame path: the frame's observations and predictions reach the
-calibrator after publication (`learn`, as plan jobs are made), so a
-frame's scales are those of the observations up to the frame before.
+calibrator); the calibrator watches the raw published predictions, and
+the raw e2e ones of agents published from another source (`_to_calibrate`),
+and resolves them with each new observation (adaptive conformal), so the
+scales follow a shift as it happens. The detector and the policy see the raw
+predictions. Only the scaling is on the frame path: the frame's observations
+and predictions reach the calibrator after publication (`learn`, as plan jobs
+are made), so a frame's scales are those of the observations up to the frame
+before.
 
 The fallback's blend. An agent on the planner is published from its plan
 blended with its own e2e prediction, the plan's share chosen per scene online
