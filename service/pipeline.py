@@ -61,7 +61,9 @@ from __future__ import annotations
 import itertools
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Final
 
 import numpy as np
@@ -237,7 +239,7 @@ class _ToLearn:
     fallback_ids: IntArray
     fallback_e2e_xy_m: FloatArray
     fallback_plan_xy_m: FloatArray
-    calibration: _ToCalibrate | None = None
+    calibration: Callable[[], _ToCalibrate] | None = None  # built in `learn`, off the frame path
 
 
 @dataclass(eq=False)
@@ -443,7 +445,10 @@ class Pipeline:
         cal, made = self.calibrator, todo.calibration
         if cal is not None and made is not None and scene.calibration is not None:
             state = cal.update(scene.calibration, todo.frame, todo.ids, todo.xy_m)
-            scene.calibration = cal.add(state, made.sources, made.raw, todo.frame, made.owners)
+            watched = made()
+            scene.calibration = cal.add(
+                state, watched.sources, watched.raw, todo.frame, watched.owners
+            )
 
     def plan_now(self, scene_name: str) -> Counter[str]:
         """The scene's plan job, if any, solved here and installed."""
@@ -598,7 +603,7 @@ class Pipeline:
         tail = np.zeros(0)
         e2e_tail = plan_tail = np.zeros(FUTURE_FRAMES)
         if self.calibrator is not None and scene.calibration is not None and len(ids):
-            made = _to_calibrate(published, mean, std, ids, e2e, has_e2e)
+            made = partial(_to_calibrate, published, mean, std, ids, e2e, has_e2e)
             cal, state = self.calibrator, scene.calibration
             scale_of, tail_of = cal.shape_table(state)  # (sources, F)
             rows = np.fromiter((SOURCES.index(s) for s in published), np.int64, len(published))
