@@ -139,13 +139,20 @@ def gaussian_radius(radius: FloatArray, tail: FloatArray | float = 0.0) -> Float
     where gaussian_radius(d, tail) <= region_radius(p), for every level p
     (the t's radius CDF, 1 - (1 + tail q / (1 - 2 tail))^(-1 / (2 tail)) at
     q = d^2, read back through the Gaussian's). Tail 0 returns the radius."""
-    d = np.asarray(radius, dtype=np.float64)
+    q = np.asarray(radius, dtype=np.float64) ** 2
+    heavy, safe, log_u = _t_log_u(q, tail)
+    return np.asarray(np.sqrt(np.where(heavy, log_u / safe, q)))
+
+
+def _t_log_u(q: FloatArray, tail: FloatArray | float) -> tuple[BoolArray, FloatArray, FloatArray]:
+    """ln u, u = 1 + tail q / (1 - 2 tail), of squared std-unit radii q: the
+    Student-t's radius CDF is 1 - u^(-1 / (2 tail)). Returns (heavy, safe,
+    ln u): where the tail is 0 (not heavy) safe holds a stand-in tail and the
+    caller takes the Gaussian's value instead."""
     xi = np.clip(np.asarray(tail, dtype=np.float64), 0.0, TAIL_MAX)
     heavy = xi > 1e-12
-    safe = np.where(heavy, xi, 0.25)  # any valid tail: the Gaussian rows are replaced
-    q = d * d
-    g2 = np.where(heavy, np.log1p(safe * q / (1.0 - 2.0 * safe)) / safe, q)
-    return np.asarray(np.sqrt(g2))
+    safe = np.where(heavy, xi, 0.25)
+    return heavy, safe, np.log1p(safe * q / (1.0 - 2.0 * safe))
 
 
 def region_radius(level: float, tail: float = 0.0) -> float:
@@ -189,11 +196,8 @@ def _coverage_slope(radius: FloatArray, tail: FloatArray) -> FloatArray:
     """d coverage / d ln radius of the Student-t of `tail` at `radius` (std units):
     d^2 u^(-1 / (2 tail) - 1) / (1 - 2 tail), u = 1 + tail d^2 / (1 - 2 tail)
     (the Gaussian's d^2 exp(-d^2 / 2) at tail 0)."""
-    xi = np.asarray(tail, dtype=np.float64)
     q = np.asarray(radius, dtype=np.float64) ** 2
-    heavy = xi > 1e-12
-    safe = np.where(heavy, xi, 0.25)  # any valid tail: the Gaussian rows are replaced
-    log_u = np.log1p(safe * q / (1.0 - 2.0 * safe))
+    heavy, safe, log_u = _t_log_u(q, tail)
     t_slope = q * np.exp(-(1.0 / (2.0 * safe) + 1.0) * log_u) / (1.0 - 2.0 * safe)
     return np.asarray(np.where(heavy, t_slope, q * np.exp(-0.5 * q)))
 
@@ -256,25 +260,37 @@ def conformal_scale(
 ) -> tuple[float, list[float]]:
     """The one Gaussian scale for `levels` of the finite radii (N,), the one
     minimising max_k |#{d <= s r_k} / (n + 1) - level_k| (a diagnostic: what a
-    Gaussian could do), and each level's own split-conformal scale (what the
-    calibration fits)."""
-    d = np.sort(np.asarray(radius, dtype=np.float64).ravel())
-    d = d[np.isfinite(d)]
+    Gaussian could do), and each level's own split-conformal scale
+    (`conformal_level_scales`: what the calibration fits)."""
+    d = _sorted_finite(radius)
     n = d.size
-    if n == 0:
-        raise ValueError("conformal_scale: no finite radius to fit on")
     radii = np.array([region_radius(p) for p in levels])
     nominal = np.asarray(levels, dtype=np.float64)
     # the coverage is a step function of s: its jumps are the candidates
     candidates = np.unique((d[None, :] / radii[:, None]).ravel())
     counts = np.searchsorted(d, candidates[None, :] * radii[:, None], side="right")
     error = np.abs(counts / (n + 1) - nominal[:, None]).max(axis=0)
-    best = float(candidates[int(np.argmin(error))])
+    return float(candidates[int(np.argmin(error))]), conformal_level_scales(d, levels)
+
+
+def conformal_level_scales(radius: FloatArray, levels: Sequence[float] = LEVELS) -> list[float]:
+    """Each level's own split-conformal Gaussian scale of the finite radii (N,):
+    the ceil((n + 1) level)-th smallest over the Gaussian's radius."""
+    d = _sorted_finite(radius)
+    n = d.size
     own = []
-    for p, r in zip(levels, radii):
+    for p in levels:
         k = min(n, math.ceil((n + 1) * p))  # the conformal order statistic, 1-based
-        own.append(float(d[k - 1] / r))
-    return best, own
+        own.append(float(d[k - 1] / region_radius(p)))
+    return own
+
+
+def _sorted_finite(radius: FloatArray) -> FloatArray:
+    d = np.sort(np.asarray(radius, dtype=np.float64).ravel())
+    d = d[np.isfinite(d)]
+    if d.size == 0:
+        raise ValueError("conformal scale: no finite radius to fit on")
+    return d
 
 
 # ---- offline ----------------------------------------------------------------------
@@ -302,9 +318,7 @@ class OfflineCalibration:
     tails: dict[Source, FloatArray] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        TailShape(self.levels)
-        for p in self.levels:
-            region_radius(p)
+        TailShape(self.levels)  # two rising levels in (0, 1)
         for source, scale in self.scales.items():
             if not isinstance(source, Source):
                 raise ValueError(f"calibration: {source!r} is not a Source")
@@ -350,7 +364,7 @@ class OfflineCalibration:
         scales, tails, level_scales, samples = {}, {}, {}, {}
         for source, radius in radii.items():
             d = np.asarray(radius, dtype=np.float64)
-            own = np.array([conformal_scale(d[:, j], levels)[1] for j in range(f)]).T  # (L, F)
+            own = np.array([conformal_level_scales(d[:, j], levels) for j in range(f)]).T  # (L, F)
             key = Source(source)
             scales[key], tails[key] = shape.fit(own[0] * gauss[0], own[1] * gauss[1])
             level_scales[key] = own
@@ -540,7 +554,6 @@ class OnlineCalibrator:
         self.steps = self.offline.steps
         self.levels = self.offline.levels
         self.alpha = 1.0 - np.asarray(self.levels)
-        TailShape(self.levels)  # two rising levels
         self.bucket = bucket_of_step(self.steps, config.bucket_steps)
         self.buckets = int(self.bucket[-1]) + 1
         self.offline_table = self.offline.table()  # (sources, F)

@@ -58,7 +58,7 @@ from detectors.calibration import (
     OnlineCalibrationConfig,
     OnlineCalibrator,
     bucket_names,
-    conformal_scale,
+    conformal_level_scales,
     coverage_by_bucket,
     normalised_radius,
     replay_stream,
@@ -179,7 +179,7 @@ def _tail_ratio(radius: FloatArray, levels: Sequence[float]) -> FloatArray:
     from 1, the more one std scale must miss one level to meet the other."""
     ratio = []
     for j in range(radius.shape[1]):
-        _, own = conformal_scale(radius[:, j], levels)
+        own = conformal_level_scales(radius[:, j], levels)
         ratio.append(own[-1] / own[0])
     return np.array(ratio)
 
