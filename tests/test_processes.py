@@ -8,6 +8,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import signal
+import time
 from contextlib import ExitStack
 from dataclasses import replace
 from pathlib import Path
@@ -133,6 +134,19 @@ def test_ensemble_members_train_beside_the_lstm_and_are_stacked_behind_it(tmp_pa
         _same_weights(again(lstm), ensemble)
 
 
+def _ends_within(process: multiprocessing.process.BaseProcess, timeout_s: float) -> bool:
+    """Whether `process` has an exit code within `timeout_s`. Polled, not
+    join() then is_alive(): the pool's manager thread joins the same process,
+    and when its waitpid reaps the child first, ours fails (ECHILD) and
+    is_alive() says True until that thread records the exit code."""
+    deadline = time.monotonic() + timeout_s
+    while process.exitcode is None:
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.02)
+    return True
+
+
 def test_a_run_that_fails_before_its_ensemble_stops_the_members(tmp_path, monkeypatch) -> None:
     data, recipe, path = _tiny_ensemble_run(tmp_path, member_epochs=10_000)
     # the run's own pool's processes (not every new child: a pool another test
@@ -152,6 +166,5 @@ def test_a_run_that_fails_before_its_ensemble_stops_the_members(tmp_path, monkey
         assert workers
         raise RuntimeError("the e2e LSTM failed")
     for process in workers:
-        process.join(timeout=30.0)
-        assert not process.is_alive(), "a member kept training after its run failed"
+        assert _ends_within(process, 30.0), "a member kept training after its run failed"
     assert not path.exists()
