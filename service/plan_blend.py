@@ -4,8 +4,9 @@ An agent the detector has moved to the planner is published from
 
     w * plan + (1 - w) * e2e        (the mean of their mixture; its std the mixture's)
 
-with one weight w per scene, taken from BLEND_WEIGHTS. The paper's switch is
-w = 1, the plan alone, and that is where every scene starts. Each weight's
+with one weight w per scene, taken from BLEND_WEIGHTS (0, 0.1, ..., 1). The
+paper's switch is w = 1, the plan alone, and that is where every scene
+starts. Each weight's
 blends of the scene's fallback agents are scored against what the agents then
 do: every new observation resolves one step of each outstanding fallback
 prediction (the last FUTURE_FRAMES frames' e2e and plan of the agents then on
@@ -21,7 +22,10 @@ Why. The detector's switch is right where e2e fails outright (an unseen exit:
 the plan alone is best) and costly where e2e falters briefly or both are
 mediocre (in distribution, a new map's merge, noisy positions), where a blend
 beats either. Screened offline on the plan-only decision logs of the live
-shift streams (README, Live hybrid under shift) before it was built.
+shift streams (README, Live hybrid under shift) before it was built. The
+grid was 0.25 apart at first; the best share lay between its points (0.9 on
+a new map's merge, 0.8 - 0.85 under noise, where 0.25 apart took 1 and
+0.75), and 0.1 apart gives it for a loss array of 11 instead of 5.
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ import numpy as np
 from replay.arrays import BoolArray, FloatArray, IntArray
 from replay.types import FUTURE_FRAMES
 
-BLEND_WEIGHTS: Final = np.linspace(0.0, 1.0, 5)  # the plan's share, candidates
+BLEND_WEIGHTS: Final = np.linspace(0.0, 1.0, 11)  # the plan's share, candidates, 0.1 apart
 HALF_LIFE_FRAMES: Final = 300  # the losses' discount: 30 s at 10 Hz
 PRIOR_STEPS: Final = 100.0
 PRIOR_MARGIN_M: Final = 0.5
