@@ -237,6 +237,7 @@ class Service:
         self.detector_steps: deque[int] = deque(maxlen=LATENCY_WINDOW)
         self.sources_now: dict[str, Counter[str]] = {}
         self.plan_weight_now: dict[str, float] = {}  # per scene, service.plan_blend
+        self.cv_weight_now: dict[str, float] = {}  # likewise, the Kalman prediction's share
         self._pending: list[tuple[str, bytes, int]] = []
         self._cond = threading.Condition()
         self._stop = threading.Event()
@@ -474,6 +475,7 @@ class Service:
             self._map_asked.pop(scene, None)
             self.sources_now.pop(scene, None)
             self.plan_weight_now.pop(scene, None)
+            self.cv_weight_now.pop(scene, None)
             pub = self._publishers.pop(scene, None)
             if pub is not None:
                 pub.undeclare()
@@ -670,6 +672,7 @@ class Service:
                 self.detector_steps.append(sw.detector_steps)
         self.sources_now[obs.scene] = Counter(s.value for s in result.sources)
         self.plan_weight_now[obs.scene] = result.plan_weight
+        self.cv_weight_now[obs.scene] = result.cv_weight
         self._last_pred, self._last_pub_ns = pred, t_pub
 
     def _record(self, obs: ObsFrame, result: FrameResult, pred: Any, t_pub: int) -> None:
@@ -758,6 +761,7 @@ class Service:
             "agents_tracked": sum(len(s.tracks) for s in scenes),
             "agents_by_source": dict(by_source),
             "plan_weight": dict(self.plan_weight_now),
+            "cv_weight": dict(self.cv_weight_now),
             "switches": self.counters["switches_to_plan"],
             "switches_back": self.counters["switches_to_e2e"],
             "detector_steps": {

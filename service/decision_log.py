@@ -15,7 +15,8 @@ A file of concatenated msgpack maps (read them with `read_decision_log`):
      were published from another source (so e2e-only numbers can be computed),
      "switches": [[agent, to_source, score, detector_steps]], "stages_ms": {..},
      "plan_weight": the plan's share of the rows published from the planner
-     (service.plan_blend; absent in logs written before it)}
+     (service.plan_blend; absent in logs written before it), "cv_weight" the
+     Kalman prediction's share of them (absent before it joined the blend)}
     {"kind": "end", "frames": int, "counters": {..}}
 
 Arrays are the wire's array maps (replay.stream.wire.encode_array: dtype,
@@ -78,6 +79,7 @@ def frame_record(
         ],
         "stages_ms": dict(pred.stages_ms),
         "plan_weight": result.plan_weight,
+        "cv_weight": result.cv_weight,
     }
 
 

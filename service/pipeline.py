@@ -43,11 +43,11 @@ are made), so a frame's scales are those of the observations up to the frame
 before.
 
 The fallback's blend. An agent on the planner is published from its plan
-blended with its own e2e prediction, the plan's share chosen per scene online
-from how each share's blends of the scene's fallback agents have done
-(service.plan_blend; 1, the plan alone, until the evidence says otherwise).
-The source stays `plan`; the share is in FrameResult.plan_weight and the
-decision log. The calibrator sees the published blend, Rerun's plan layer the
+blended with its own e2e and Kalman predictions, the shares chosen per scene
+online from how each set of shares' blends of the scene's fallback agents have
+done (service.plan_blend; the plan alone until the evidence says otherwise).
+The source stays `plan`; the shares are in FrameResult.plan_weight and
+cv_weight and the decision log. The calibrator sees the published blend, Rerun's plan layer the
 raw plan.
 
 The planner's neighbours are the other agents' e2e predictions of this very
@@ -82,7 +82,7 @@ from replay.path_bank import PathBank
 from replay.routes import RouteBelief, RouteIndex
 from replay.stream.wire import ObsFrame, PredFrame
 from replay.types import FRAME_PERIOD_S, FUTURE_FRAMES, Source, boxes_or_default_m
-from service.plan_blend import BlendState, blend
+from service.plan_blend import CV, PLAN, SHARES, BlendState, blend
 from service.planner_worker import (
     PlanJob,
     PlanResult,
@@ -230,15 +230,14 @@ class _ToLearn:
     """A predicted frame for `learn`: its frame, agents (N,) and their observed
     positions (N, 2); for the fallback's blend, the agents published from the
     planner that had an e2e prediction too (M,): none but under the hybrid
-    policy) with their raw e2e and plan means (M, F, 2); for the calibrator
+    policy) with their raw plan, e2e and Kalman means (M, 3, F, 2); for the calibrator
     (None without one) the frame's published predictions."""
 
     frame: int
     ids: IntArray
     xy_m: FloatArray
     fallback_ids: IntArray
-    fallback_e2e_xy_m: FloatArray
-    fallback_plan_xy_m: FloatArray
+    fallback_means_xy_m: FloatArray
     calibration: Callable[[], _ToCalibrate] | None = None  # built in `learn`, off the frame path
 
 
@@ -320,6 +319,7 @@ class FrameResult:
     route_p: FloatArray = field(default_factory=lambda: np.zeros(0))  # its probability (N,)
     forgotten: tuple[int, ...] = ()  # agents forgotten before this frame's decisions
     plan_weight: float = 1.0  # the plan's share of the fallback rows (service.plan_blend)
+    cv_weight: float = 0.0  # the Kalman prediction's share of them (e2e's: the rest)
     # the published tails (N, F) (detectors.calibration; empty: 0, Gaussian, for
     # every agent), and the e2e and plan layers' (F,)
     tail: FloatArray = field(default_factory=lambda: np.zeros(0))
@@ -439,9 +439,7 @@ class Pipeline:
         todo, scene.to_learn = scene.to_learn, None
         if len(todo.fallback_ids) or len(scene.blend.ids):
             scene.blend.observe(todo.frame, todo.ids, todo.xy_m)
-            scene.blend.add(
-                todo.frame, todo.fallback_ids, todo.fallback_e2e_xy_m, todo.fallback_plan_xy_m
-            )
+            scene.blend.add(todo.frame, todo.fallback_ids, todo.fallback_means_xy_m)
         cal, made = self.calibrator, todo.calibration
         if cal is not None and made is not None and scene.calibration is not None:
             state = cal.update(scene.calibration, todo.frame, todo.ids, todo.xy_m)
@@ -559,13 +557,7 @@ class Pipeline:
         # the Kalman prediction where there is no e2e one: the only rows it is used for
         cv = _Rows.empty(len(ids))
         if not full.all():
-            lone = np.flatnonzero(~full)
-            lone_kalman = scene.tracks.kalman.select(slots[lone])
-            kalman = self.track_store.kalman.predict(lone_kalman)
-            cv.mean_xy_m[lone], cv.std_xy_m[lone] = kalman.mean_xy_m, kalman.std_xy_m
-            self._along_routes(
-                scene, lone, slots[lone], lone_kalman, cv, observation.route_s_m[lone]
-            )
+            self._kalman(scene, np.flatnonzero(~full), slots, cv, observation.route_s_m)
         clock.lap("cv")
         score, switches = self.policy.update(scene.switching, ids, full, obs.frame, scene.detector)
         clock.lap("policy")
@@ -586,17 +578,20 @@ class Pipeline:
         use_plan = on_plan[:, None, None]
         # the blend is the hybrid's: plan only publishes the plan alone
         hybrid = self.policy.config.policy is Policy.HYBRID
-        weight = scene.blend.weight() if hybrid else 1.0
+        shares = scene.blend.shares() if hybrid else SHARES[0]
         has_e2e = np.isfinite(e2e.mean_xy_m[:, 0, 0])
+        fallback = on_plan & has_e2e & hybrid  # blended rows (service.plan_blend)
+        blended = np.flatnonzero(fallback)
+        self._kalman(scene, blended, slots, cv, observation.route_s_m)
+        sources_of = (plan_mean, e2e.mean_xy_m, cv.mean_xy_m)  # SHARES' column order
+        means = np.stack([m[blended] for m in sources_of], axis=1)  # (M, 3, F, 2)
         fallback_mean, fallback_std = plan_mean, plan_std
-        if weight < 1.0:  # the plan blended with the e2e prediction (service.plan_blend)
-            mixed_mean, mixed_std = blend(weight, plan_mean, e2e.mean_xy_m, plan_std, e2e.std_xy_m)
-            mixed = has_e2e[:, None, None]
-            fallback_mean = np.where(mixed, mixed_mean, plan_mean)
-            fallback_std = np.where(mixed, mixed_std, plan_std)
+        if shares[PLAN] < 1.0 and len(blended):
+            stds = np.stack([s[blended] for s in (plan_std, e2e.std_xy_m, cv.std_xy_m)], axis=1)
+            fallback_mean, fallback_std = plan_mean.copy(), plan_std.copy()
+            fallback_mean[blended], fallback_std[blended] = blend(shares, means, stds)
         mean = np.where(use_cv, cv.mean_xy_m, np.where(use_plan, fallback_mean, e2e.mean_xy_m))
         std = np.where(use_cv, cv.std_xy_m, np.where(use_plan, fallback_std, e2e.std_xy_m))
-        fallback = on_plan & has_e2e & hybrid
         e2e_std = e2e.std_xy_m
         clock.lap("plans")
         made = None
@@ -618,9 +613,8 @@ class Pipeline:
             obs.frame,
             ids,
             obs.xy_m.astype(np.float64),
-            ids[fallback],
-            e2e.mean_xy_m[fallback],
-            plan_mean[fallback],
+            ids[blended],
+            means,
             made,
         )
         return FrameResult(
@@ -651,7 +645,8 @@ class Pipeline:
             tail=tail,
             e2e_tail=e2e_tail,
             plan_tail=plan_tail,
-            plan_weight=weight,
+            plan_weight=float(shares[PLAN]),
+            cv_weight=float(shares[CV]),
         )
 
     def _lstm(
@@ -702,6 +697,18 @@ class Pipeline:
         e2e.mean_xy_m[full], e2e.std_xy_m[full] = pred.mean_xy_m, pred.std_xy_m
         scene.detector = self.detector.add(scene.detector, pred, obs.frame, ids[full])
         return e2e, full
+
+    def _kalman(
+        self, scene: SceneState, rows: IntArray, slots: IntArray, cv: _Rows, route_s_m: FloatArray
+    ) -> None:
+        """The Kalman prediction of the frame's `rows` into `cv`, along their
+        routes where they have one (`_along_routes`)."""
+        if not len(rows):
+            return
+        state = scene.tracks.kalman.select(slots[rows])
+        kalman = self.track_store.kalman.predict(state)
+        cv.mean_xy_m[rows], cv.std_xy_m[rows] = kalman.mean_xy_m, kalman.std_xy_m
+        self._along_routes(scene, rows, slots[rows], state, cv, route_s_m[rows])
 
     def _along_routes(
         self,
