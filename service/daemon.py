@@ -730,6 +730,7 @@ class Service:
                 stages_ms=dict(result.stages_ms),
                 truth_xy_m=truth_xy,
                 plan_weight=result.plan_weight,
+                cv_weight=result.cv_weight,
                 e2e_tail=result.e2e_tail,
                 plan_tail=result.plan_tail,
             ),

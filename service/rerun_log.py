@@ -27,6 +27,7 @@ escaped entity path parts):
     scenes/<scene>/events              TextLog, one row per switch event
     scenes/<scene>/plan_weight         Scalars, the plan's share of the rows published
                                        from the planner (service.plan_blend)
+    scenes/<scene>/cv_weight           Scalars, the Kalman prediction's share of them
     latency/<scene>/<stage>_ms         Scalars
 
 Timelines: `frame` (sequence, the data's frame id) and `data_time` (duration,
@@ -103,6 +104,7 @@ PLAN_STD: Final = "pred/plan/std"
 TRUTH: Final = "truth"
 EVENTS: Final = "events"
 PLAN_WEIGHT: Final = "plan_weight"
+CV_WEIGHT: Final = "cv_weight"
 
 FRAME_TIMELINE: Final = "frame"
 TIME_TIMELINE: Final = "data_time"
@@ -184,7 +186,8 @@ class FrameLog:
     NaN rows where the planner did not run; score (N,) detector score, NaN where
     none; switch_events human-readable lines; stages_ms per-stage latency of
     this frame, milliseconds; truth_xy_m (N, F, 2) or None, NaN where unknown;
-    plan_weight the scene's plan share in its fallback rows, NaN for none;
+    plan_weight the scene's plan share in its fallback rows, NaN for none,
+    cv_weight the Kalman prediction's share (e2e's: the rest);
     e2e_tail / plan_tail (F,) the tails the layers' stds are published with
     (None: 0, Gaussian).
     Positions world metres; time_s the data's timestamp, seconds.
@@ -210,6 +213,7 @@ class FrameLog:
     stages_ms: dict[str, float]
     truth_xy_m: np.ndarray | None = None
     plan_weight: float = math.nan  # the scene's share of the plan in fallback rows
+    cv_weight: float = math.nan  # and of the Kalman prediction
     e2e_tail: np.ndarray | None = None
     plan_tail: np.ndarray | None = None
 
@@ -729,8 +733,9 @@ class RerunLog:
         score = np.asarray(frame.score, dtype=np.float64)
         for i in np.flatnonzero(np.isfinite(score)):
             values[f"/{base}/agents/{int(frame.agent_ids[i])}/score"] = float(score[i])
-        if math.isfinite(frame.plan_weight):
-            values[f"/{base}/{PLAN_WEIGHT}"] = float(frame.plan_weight)
+        for path, share in ((PLAN_WEIGHT, frame.plan_weight), (CV_WEIGHT, frame.cv_weight)):
+            if math.isfinite(share):
+                values[f"/{base}/{path}"] = float(share)
         for stage, ms in frame.stages_ms.items():
             if math.isfinite(ms):
                 values[f"/{_stage_path(frame.scene, stage)}"] = float(ms)

@@ -27,6 +27,7 @@ from service.bench.rerun import bench_rerun
 from service.rerun_log import (
     AGENT_BOXES,
     AGENT_HISTORY,
+    CV_WEIGHT,
     E2E_MEAN,
     E2E_STD,
     EVENTS,
@@ -111,6 +112,7 @@ def make_frame(k: int, *, plan_rows: tuple[int, ...] | None, truth: bool) -> Fra
         stages_ms={s: 1.0 + k + j for j, s in enumerate(STAGES)},
         truth_xy_m=mean + 0.25 if truth else None,
         plan_weight=math.nan if plan_rows is None else 0.25 * k,
+        cv_weight=math.nan if plan_rows is None else 0.1 * k,
         e2e_tail=None if k % 2 else np.linspace(0.0, 0.3, F),  # Gaussian in odd frames
     )
 
@@ -343,10 +345,12 @@ def test_scores_per_agent_finite_only(contents: Contents) -> None:
         assert series == {fr.frame: [pytest.approx(fr.score[i])] for fr in FRAMES}
 
 
-def test_the_plan_weight_of_frames_that_have_one(contents: Contents) -> None:
-    series = contents.at(f"{BASE}/{PLAN_WEIGHT}", "Scalars:scalars")
-    weighted = {fr.frame: [fr.plan_weight] for fr in FRAMES if math.isfinite(fr.plan_weight)}
-    assert series == weighted and 0 < len(weighted) < len(FRAMES)
+def test_the_blend_shares_of_frames_that_have_them(contents: Contents) -> None:
+    for path, share in ((PLAN_WEIGHT, "plan_weight"), (CV_WEIGHT, "cv_weight")):
+        series = contents.at(f"{BASE}/{path}", "Scalars:scalars")
+        weights = {fr.frame: getattr(fr, share) for fr in FRAMES}
+        weighted = {f: [pytest.approx(w)] for f, w in weights.items() if math.isfinite(w)}
+        assert series == weighted and 0 < len(weighted) < len(FRAMES), path
 
 
 def test_latency_per_stage(contents: Contents) -> None:
