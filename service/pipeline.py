@@ -554,14 +554,18 @@ class Pipeline:
         slots = observation.slots
         e2e, full = self._lstm(scene, obs, ids, slots, observation.route_s_m)
         clock.lap("lstm")
-        # the Kalman prediction where there is no e2e one: the only rows it is used for
-        cv = _Rows.empty(len(ids))
-        if not full.all():
-            self._kalman(scene, np.flatnonzero(~full), slots, cv, observation.route_s_m)
-        clock.lap("cv")
         score, switches = self.policy.update(scene.switching, ids, full, obs.frame, scene.detector)
         clock.lap("policy")
         sources = scene.switching.sources(ids)
+        # the Kalman prediction where there is no e2e one, and under the hybrid
+        # of the agents on the planner (the fallback's blend): one call for both
+        hybrid = self.policy.config.policy is Policy.HYBRID
+        kalman = ~full
+        if hybrid:
+            kalman |= np.fromiter((s is Source.PLAN for s in sources), bool, len(sources))
+        cv = _Rows.empty(len(ids))
+        self._kalman(scene, np.flatnonzero(kalman), slots, cv, observation.route_s_m)
+        clock.lap("cv")
         plan_mean, plan_std, on_plan = self._latest_plans(
             scene, obs, ids, slots, sources, e2e, cv, observation.counters
         )
@@ -577,12 +581,10 @@ class Pipeline:
         use_cv = np.array([s is Source.CV for s in published], dtype=bool)[:, None, None]
         use_plan = on_plan[:, None, None]
         # the blend is the hybrid's: plan only publishes the plan alone
-        hybrid = self.policy.config.policy is Policy.HYBRID
         shares = scene.blend.shares() if hybrid else SHARES[0]
         has_e2e = np.isfinite(e2e.mean_xy_m[:, 0, 0])
         fallback = on_plan & has_e2e & hybrid  # blended rows (service.plan_blend)
         blended = np.flatnonzero(fallback)
-        self._kalman(scene, blended, slots, cv, observation.route_s_m)
         sources_of = (plan_mean, e2e.mean_xy_m, cv.mean_xy_m)  # SHARES' column order
         means = np.stack([m[blended] for m in sources_of], axis=1)  # (M, 3, F, 2)
         fallback_mean, fallback_std = plan_mean, plan_std

@@ -64,6 +64,7 @@ PRIOR_STEPS: Final = 100.0
 PRIOR_MARGIN_M: Final = 0.5
 _PRIOR_M: Final = PRIOR_STEPS * PRIOR_MARGIN_M * (1.0 - SHARES[:, PLAN] + SHARES[:, CV])
 _DECAY_PER_FRAME: Final = 0.5 ** (1.0 / HALF_LIFE_FRAMES)
+_PAIRS: Final = np.einsum("gk,gl->gkl", SHARES, SHARES).reshape(len(SHARES), -1)  # (G, 9)
 
 
 def _no_rows() -> FloatArray:
@@ -110,10 +111,11 @@ class BlendState:
         if not len(rows):
             return
         observed = xy_m[order[at[rows]]]  # (m, 2)
-        means = self.means_xy_m[rows, :, step[rows]]  # (m, 3, 2)
-        blends = np.einsum("gk,mkc->gmc", SHARES, means)  # (G, m, 2)
-        error = np.hypot(*(blends - observed[None]).transpose(2, 0, 1))
-        self.loss_m += error.sum(axis=1)
+        misses = self.means_xy_m[rows, :, step[rows]] - observed[:, None]  # (m, 3, 2)
+        # a blend's miss |sum_k w_k miss_k|^2 = sum_kl w_k w_l <miss_k, miss_l>: one
+        # (G, 9) @ (9, m) product, no (G, m, 2) array (4x slower, mostly page faults)
+        gram = np.einsum("mkc,mlc->klm", misses, misses).reshape(_PAIRS.shape[1], len(rows))
+        self.loss_m += np.sqrt(np.maximum(_PAIRS @ gram, 0.0)).sum(axis=1)
         self.resolved_steps += len(rows)
 
     def add(self, frame: int, ids: IntArray, means_xy_m: FloatArray) -> None:
