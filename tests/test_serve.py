@@ -24,7 +24,7 @@ from replay.stream.wire import decode_array, decode_pred, encode_obs, keys, stat
 from service.daemon import ServeConfig, Service
 from service.decision_log import read_decision_log
 from service.models import load_models
-from service.plan_blend import BLEND_WEIGHTS
+from service.plan_blend import CV, PLAN, SHARES
 from service.zenoh_session import free_port, loopback_config
 
 TIMEOUT_S = 20.0
@@ -165,8 +165,9 @@ def test_a_failing_prediction_switches_that_agent_to_the_planner(
     mine = [(p.frame, p.sources[p.ids.index(agent)], p) for p in preds if agent in p.ids]
     on_plan = [(f, p) for f, src, p in mine if src == "plan"]
     assert status["switches"] >= 1 and on_plan, "the veering agent never reached the planner"
-    assert status["plan_weight"].keys() == {scene.name}  # the blend's share, per scene
-    assert status["plan_weight"][scene.name] in BLEND_WEIGHTS.tolist()
+    assert status["plan_weight"].keys() == status["cv_weight"].keys() == {scene.name}
+    shares = [status["plan_weight"][scene.name], status["cv_weight"][scene.name]]  # per scene
+    assert shares in SHARES[:, [PLAN, CV]].tolist()
     first_plan_frame = on_plan[0][0]
     assert veer_frame < first_plan_frame <= veer_frame + 15  # caught within 1.5 s
     before = [src for f, src, _ in mine if f < veer_frame]
