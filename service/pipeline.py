@@ -557,10 +557,10 @@ class Pipeline:
         score, switches = self.policy.update(scene.switching, ids, full, obs.frame, scene.detector)
         clock.lap("policy")
         sources = scene.switching.sources(ids)
-        # the Kalman prediction where there is no e2e one, and under the hybrid
-        # of the agents on the planner (the fallback's blend): one call for both
+        # the Kalman prediction of the agents on it, and under the hybrid of the
+        # agents on the planner (the fallback's blend): one call for both
         hybrid = self.policy.config.policy is Policy.HYBRID
-        kalman = ~full
+        kalman = np.fromiter((s is Source.CV for s in sources), bool, len(sources))
         if hybrid:
             kalman |= np.fromiter((s is Source.PLAN for s in sources), bool, len(sources))
         cv = _Rows.empty(len(ids))

@@ -20,7 +20,9 @@ predictions made since the switch back can send it to the planner again.
 
 `Policy` fixes the rule: HYBRID is the above; E2E never switches (the
 baseline without a fallback); PLAN puts every agent whose e2e prediction has
-been scored on the planner (the baseline without the LSTM).
+been scored on the planner (the baseline without the LSTM); CV keeps every
+agent on the Kalman filter (the baseline without either predictor: the
+hybrid's fallback blends it in, service.plan_blend).
 
 The state is explicit (waymax's actor style): `init()` gives an empty
 `SwitchingState`, `update(state, ...)` decides one frame and returns the
@@ -66,6 +68,7 @@ class Policy(str, Enum):
     HYBRID = "hybrid"
     E2E = "e2e"
     PLAN = "plan"
+    CV = "cv"
 
 
 @dataclass(frozen=True)
@@ -225,7 +228,7 @@ class SwitchingPolicy:
     def fires_all(self, alarms: FloatArray) -> BoolArray:
         """`fires` of each of these alarms."""
         policy = self.config.policy
-        if policy is Policy.E2E:
+        if policy in (Policy.E2E, Policy.CV):
             return np.zeros(alarms.shape, bool)
         if policy is Policy.PLAN:
             return alarms > -np.inf
@@ -252,7 +255,7 @@ class SwitchingPolicy:
         source, since = state.source[at], state.since_frame[at]
         # Without a full history and a route: the Kalman filter; with one, off it.
         to_cv = ~full & (source != _CV)
-        to_e2e = full & (source == _CV)
+        to_e2e = full & (source == _CV) & (self.config.policy is not Policy.CV)
         source[to_cv], source[to_e2e] = _CV, _E2E
         since[to_cv | to_e2e] = frame
         # Each agent's alarm: the largest statistic over its predictions made since

@@ -1,6 +1,6 @@
 """The switching policy (service.policy) against the rule written out agent by
 agent, on random scenes: agents coming and going, detector alarms, forced
-planner agents, every policy."""
+planner agents, every policy (cv: every agent stays on the Kalman filter)."""
 
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ def _reference(agents, config, threshold, ids, full, frame, det):
     """The module docstring's rule, one agent at a time."""
 
     def fires(alarm: float) -> bool:
-        if config.policy is Policy.E2E:
+        if config.policy in (Policy.E2E, Policy.CV):
             return False
         if config.policy is Policy.PLAN:
             return alarm > -np.inf
@@ -39,7 +39,7 @@ def _reference(agents, config, threshold, ids, full, frame, det):
         if not full[i]:
             if a.source is not Source.CV:
                 a.source, a.since_frame = Source.CV, frame
-        elif a.source is Source.CV:
+        elif a.source is Source.CV and config.policy is not Policy.CV:
             a.source, a.since_frame = Source.E2E, frame
         mine.append(a)
     scores, switches = np.full(len(ids), np.nan), []
@@ -82,8 +82,9 @@ def _reference(agents, config, threshold, ids, full, frame, det):
         SwitchingConfig(switch_back_frames=2, force_plan_agents=2),
         SwitchingConfig(policy=Policy.PLAN),
         SwitchingConfig(policy=Policy.E2E),
+        SwitchingConfig(policy=Policy.CV),
     ],
-    ids=["hybrid", "forced", "plan", "e2e"],
+    ids=["hybrid", "forced", "plan", "e2e", "cv"],
 )
 def test_policy_follows_the_rule_agent_by_agent(config: SwitchingConfig) -> None:
     rng = np.random.default_rng(11)

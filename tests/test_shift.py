@@ -1,7 +1,7 @@
 """`hybrid-predict shift` and the demo: real serve processes on loopback, a tiny
 generated roundabout and the tiny session models. One live run of the demo
-(the in-distribution and the noise stream side by side, three policies) feeds
-the live tests; the option checks start no service."""
+(the in-distribution and the noise stream side by side, three policies and the
+Kalman-only baseline) feeds the live tests; the option checks start no service."""
 
 from __future__ import annotations
 
@@ -64,7 +64,8 @@ def short_scenario(config: ShiftConfig) -> None:
 
 @pytest.fixture(scope="module")
 def demo(service_models_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    """The demo's two streams, side by side (three serve runs, not six)."""
+    """The demo's two streams, side by side (four serve runs: the demo's three
+    policies and the Kalman-only baseline, not eight)."""
     out = tmp_path_factory.mktemp("demo")
     config = ShiftConfig(
         out_dir=out,
@@ -74,6 +75,7 @@ def demo(service_models_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> 
         minutes=0.05,
         side_by_side=True,
         rerun=True,
+        cv_baseline=True,
     )
     short_scenario(config)
     return run_shift(config, log=None) | {"out": out}
@@ -92,19 +94,28 @@ def test_the_demo_is_shift_on_its_two_streams(
     assert (config.out_dir, config.minutes, config.speed) == (tmp_path, 0.5, 3.0)
 
 
-def test_each_stream_is_scored_over_the_same_agent_frames_of_three_logs(
+def test_each_stream_is_scored_over_the_same_agent_frames_of_every_log(
     demo: dict[str, Any],
 ) -> None:
     assert [row["stream"] for row in demo["rows"]] == ["in_distribution", "noise"]
     for row in demo["rows"]:
         report = row["report"]
-        assert [r["policy"] for r in report["rows"]] == ["hybrid", "e2e", "plan"]
-        assert len({r["log"] for r in report["rows"]}) == 3
-        assert report["common"]["logs"] == 3
+        assert [r["policy"] for r in report["rows"]] == ["hybrid", "e2e", "plan", "cv"]
+        assert len({r["log"] for r in report["rows"]}) == 4
+        assert report["common"]["logs"] == 4
         assert row["agent_frames"] == report["common"]["agent_frames"] > 0
         assert all(r["agent_frames"] == row["agent_frames"] for r in report["rows"])
         assert all(r["own_agent_frames"] >= row["agent_frames"] for r in report["rows"])
-        assert {k for k, v in row["ade_m"].items() if v is not None} == {"hybrid", "e2e", "plan"}
+        assert {k for k, v in row["ade_m"].items() if v is not None} == {
+            "hybrid",
+            "e2e",
+            "plan",
+            "cv",
+        }
+        assert row["hybrid_over_cv"] == pytest.approx(row["ade_m"]["hybrid"] / row["ade_m"]["cv"])
+        # the ratio target stays min(e2e, plan): the baseline is reported, not a target
+        (ratio,) = report["comparison"]["ade_ratio"]
+        assert [Path(p).parent.name for p in ratio["against"]] == ["e2e", "plan"]
         for target in row["targets"].values():
             assert target["met"] in (True, False, None)
     shift = json.loads((demo["out"] / "shift.json").read_text())
@@ -113,7 +124,7 @@ def test_each_stream_is_scored_over_the_same_agent_frames_of_three_logs(
 
 def test_noise_changes_what_the_service_observed(demo: dict[str, Any]) -> None:
     (runs,) = demo["runs"].values()
-    for policy in ("hybrid", "e2e", "plan"):
+    for policy in ("hybrid", "e2e", "plan", "cv"):
         clean, noisy = (s["observed"] for s in runs[policy]["streams"])
         assert clean["frames"] == noisy["frames"] > 0
         assert clean["position_m"]["max"] < 1e-3  # float32 rounding at most
@@ -124,10 +135,22 @@ def test_noise_changes_what_the_service_observed(demo: dict[str, Any]) -> None:
     assert step1[1] > step1[0]  # the noisy stream's predictions start off the recording
 
 
+def test_the_kalman_baseline_publishes_every_agent_from_the_filter(demo: dict[str, Any]) -> None:
+    from service.decision_log import read_decision_log
+
+    path = demo["out"] / "in_distribution+noise" / "cv" / "decisions.msgpack"
+    frames = [r for r in read_decision_log(path) if r["kind"] == "frame"]
+    sources = {s for r in frames for s in r["source"]}
+    assert frames and sources == {"cv"}
+    assert sum(len(r["e2e_ids"]) for r in frames) > 0  # the LSTM still ran (logged beside)
+
+
 def test_table_and_demo_name_each_stream(demo: dict[str, Any]) -> None:
     table = format_table(demo)
     assert "| in_distribution |" in table and "| noise |" in table
     assert "hybrid / e2e <= 1.03" in table and "hybrid / min(e2e, plan) <= 0.9" in table
+    assert "| cv ADE m | hybrid / cv |" in table
+    assert {len(line.split("|")) for line in table.splitlines() if line.startswith("|")} == {15}
     text = format_demo(demo)
     assert "end-to-end latency" in text and "noise 0.5,0.1 m" in text
     rerun = Path(sys.executable).with_name("rerun")

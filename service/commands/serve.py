@@ -43,8 +43,8 @@ max_scenes, scene_idle_s, max_frame_jump); command-line options override it.
 matches part of a name): instances
 with disjoint --scenes split the scenes between them through Zenoh's routing
 (e.g. all joined to a router).
---policy e2e (never switch) and plan (always the planner) give the baselines
-that `hybrid-predict evaluate` compares with.
+--policy e2e (never switch), plan (always the planner) and cv (the Kalman
+filter alone) give the baselines that `hybrid-predict evaluate` compares with.
 The published stds are calibrated online (adaptive conformal per source and
 horizon step, from the models' calibration.json where there is one) so that
 their 1- and 2-sigma regions cover what is observed at their nominal rates,

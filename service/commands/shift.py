@@ -85,6 +85,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "but the plan-only service falls behind with two scenes (a quick look, biased "
         "for the hybrid)",
     )
+    p.add_argument(
+        "--cv-baseline",
+        action="store_true",
+        help="a fourth run per stream, the Kalman filter alone (serve --policy cv): what the "
+        "hybrid's fallback blend owes to the filter",
+    )
     p.set_defaults(run=run)
 
 
@@ -119,6 +125,7 @@ def run(args: argparse.Namespace) -> int:
             recording_map=args.map,
             bootstrap=args.bootstrap,
             side_by_side=args.side_by_side,
+            cv_baseline=args.cv_baseline,
         )
         result = run_shift(config)
     except (RuntimeError, ValueError, OSError) as exc:  # bad files and options, serve failing

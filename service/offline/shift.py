@@ -6,6 +6,10 @@ only, plan only; the three services start together and are replayed one after
 another -- and the three decision logs are scored together by
 service.offline.comparison.evaluate over the agent-frames all three evaluated
 (the same track file, wire frame and agent, with a whole recorded future).
+`cv_baseline` adds a fourth run per stream, the Kalman filter alone (`serve
+--policy cv`): the hybrid's fallback blends the filter in (service.plan_blend),
+so it is the baseline that says what the blend owes to the filter; its ADE
+and hybrid / cv are reported beside the targets, which stay the issue's.
 
 Streams (`STREAMS`; every generated one is the scenario of `seed`, `minutes`
 of arrivals, a seed none of the models' training runs of that map used):
@@ -95,6 +99,7 @@ class ShiftConfig:
     bootstrap: int = 1000
     side_by_side: bool = False  # streams of the same models in one serve run (`groups`)
     rerun: bool = False  # every run writes a Rerun recording (the same load on each policy)
+    cv_baseline: bool = False  # a fourth run per stream: the Kalman filter alone (--policy cv)
 
     def __post_init__(self) -> None:
         known = (*STREAMS, RECORDING)
@@ -216,15 +221,16 @@ def score(stream: Stream, logs: dict[Policy, Path], bootstrap: int, seed: int) -
     from service.offline.evaluate import load_track_scene
 
     track = load_track_scene(stream.live.tracks, stream.live.scene)
-    ordered = [logs[p] for p in POLICIES]
+    ordered = list(logs.values())
     report = evaluate(
         ordered, [track], None, baseline=logs[Policy.E2E], bootstrap=bootstrap, seed=seed
     )
     rows = {Policy(r["policy"]): r for r in report["rows"]}
-    ade = {p.value: rows[p]["ade_m"] for p in POLICIES}
+    ade = {p.value: rows[p]["ade_m"] for p in logs}
     hybrid = rows[Policy.HYBRID]
     ratio = report["comparison"]["ade_ratio"][0] if report["comparison"]["ade_ratio"] else {}
     over_e2e = _ratio(ade["hybrid"], ade["e2e"])
+    over_cv = _ratio(ade["hybrid"], ade["cv"]) if "cv" in ade else None
     over_min = ratio.get("ratio")
     delay_s = _seconds(hybrid["delay_frames"]["p50"])
     false_share = _false_share(hybrid["switches"])
@@ -248,6 +254,7 @@ def score(stream: Stream, logs: dict[Policy, Path], bootstrap: int, seed: int) -
         "hybrid_over_min_ci95": ratio.get("ci95"),
         "oracle_over_min": ratio.get("oracle_ratio"),
         "hybrid_over_e2e": over_e2e,
+        "hybrid_over_cv": over_cv,
         "switch_delay_p50_s": delay_s,
         "switches": hybrid["switches"],
         "episodes": hybrid["episodes"],
@@ -319,7 +326,8 @@ def groups(streams: Sequence[Stream], side_by_side: bool) -> list[list[Stream]]:
 
 
 def run_shift(config: ShiftConfig, log: TextIO | Console | None = sys.stderr) -> dict[str, Any]:
-    """Every stream through the three policies, scored (module docstring);
+    """Every stream through the three policies (four with cv_baseline), scored
+    (module docstring);
     writes OUT/shift.json atomically and returns what it holds."""
     console = Console.of(log, "shift")
     streams = plan_streams(config)
@@ -331,6 +339,7 @@ def run_shift(config: ShiftConfig, log: TextIO | Console | None = sys.stderr) ->
     (config.out_dir / "shift.json").unlink(missing_ok=True)
     rows: list[dict[str, Any]] = []
     runs: dict[str, dict[str, Any]] = {}
+    policies = POLICIES + ((Policy.CV,) if config.cv_baseline else ())
     for group in groups(streams, config.side_by_side):
         name = "+".join(s.name for s in group)
         lives = run_lives(
@@ -343,12 +352,12 @@ def run_shift(config: ShiftConfig, log: TextIO | Console | None = sys.stderr) ->
                     config.speed,
                     rerun=config.rerun,
                 )
-                for policy in POLICIES
+                for policy in policies
             ],
             console,
         )
-        logs = {policy: live.decisions for policy, live in zip(POLICIES, lives)}
-        runs[name] = {policy.value: live.to_json() for policy, live in zip(POLICIES, lives)}
+        logs = {policy: live.decisions for policy, live in zip(policies, lives, strict=True)}
+        runs[name] = {p.value: live.to_json() for p, live in zip(policies, lives, strict=True)}
         for stream in group:
             rows.append(score(stream, logs, config.bootstrap, config.seed) | {"runs": name})
             console.say(f"{stream.name}: {format_row(rows[-1])}")
@@ -361,6 +370,7 @@ def run_shift(config: ShiftConfig, log: TextIO | Console | None = sys.stderr) ->
             "train_exit": config.train_exit,
             "side_by_side": config.side_by_side,
             "bootstrap": config.bootstrap,
+            "cv_baseline": config.cv_baseline,
         },
         "rows": rows,
         "all": pooled(rows),
@@ -387,8 +397,9 @@ def _verdict(target: dict[str, Any]) -> str:
 
 def format_row(row: dict[str, Any]) -> str:
     ade = row["ade_m"]
+    cv = f" cv {_f(ade['cv'])}" if "cv" in ade else ""
     return (
-        f"ADE m hybrid {_f(ade['hybrid'])} e2e {_f(ade['e2e'])} plan {_f(ade['plan'])} "
+        f"ADE m hybrid {_f(ade['hybrid'])} e2e {_f(ade['e2e'])} plan {_f(ade['plan'])}{cv} "
         f"over {row['agent_frames']} agent-frames; {row['targets']['ade']['what']}: "
         f"{_f(row['targets']['ade']['value'])} {_verdict(row['targets']['ade'])}"
     )
@@ -396,11 +407,14 @@ def format_row(row: dict[str, Any]) -> str:
 
 def format_table(result: dict[str, Any]) -> str:
     """One line per stream, each against the issue's targets, then the pooled switches."""
+    with_cv = any("cv" in row["ade_m"] for row in result["rows"])
     head = (
         "| stream | hybrid ADE m | e2e ADE m | plan ADE m | agent-frames | hybrid / min(e2e, plan) "
         "| oracle / min | hybrid / e2e | ADE target | switch delay p50 s | false switches |"
     )
-    lines = [head, "| " + " | ".join(["---"] * 11) + " |"]
+    if with_cv:
+        head += " cv ADE m | hybrid / cv |"
+    lines = [head, "| " + " | ".join(["---"] * (13 if with_cv else 11)) + " |"]
     for row in result["rows"]:
         ade, targets = row["ade_m"], row["targets"]
         ci = row["hybrid_over_min_ci95"]
@@ -416,6 +430,8 @@ def format_table(result: dict[str, Any]) -> str:
             f"| {_share(share)} of {row['switches']['true'] + row['switches']['false']} "
             f"({_verdict(targets['false_switch_share'])}) |"
         )
+        if with_cv:
+            lines[-1] += f" {_f(ade.get('cv'))} | {_f(row.get('hybrid_over_cv'))} |"
     pool = result["all"]
     sw = pool["switches"]
     lines.append(
@@ -424,12 +440,14 @@ def format_table(result: dict[str, Any]) -> str:
         f"| {_share(pool['false_switch_share'])} of {sw['true'] + sw['false']} "
         f"({_verdict(pool['targets']['false_switch_share'])}) |"
     )
+    if with_cv:
+        lines[-1] += " | |"
     lines.append("")
     lines.append(
         f"targets: shifted streams hybrid <= {SHIFTED_RATIO_TARGET:g} x min(e2e, plan), in "
         f"distribution hybrid <= {IN_DISTRIBUTION_RATIO_TARGET:g} x e2e; switch delay p50 <= "
         f"{DELAY_P50_TARGET_S:g} s at <= {100 * FALSE_SHARE_TARGET:.0f} % false switches (of the "
-        "judged ones). ADE over the agent-frames all three runs of a stream evaluated; "
+        "judged ones). ADE over the agent-frames all runs of a stream evaluated; "
         "[95 % bootstrap interval over agents]; oracle: the better of e2e and plan only at "
         "every agent-frame (no hybrid that publishes one of them goes below it); switches "
         "over the hybrid run's own frames."
