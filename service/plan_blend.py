@@ -21,8 +21,8 @@ share (follow the leader over fixed combinations, the ADE's own loss). The
 second term keeps the filter out of a blend until it has earned its place:
 with the plan's term alone, the first fallback agents of a stream in
 distribution (e2e's failures, by the detector's choice) gave it up to 0.6 of
-their blend for a minute. Only the service's own predictions and observations are used: no
-ground truth.
+their blend for a minute. Only the service's own predictions and observations
+are used: no ground truth.
 
 Why. The detector's switch is right where e2e fails outright (an unseen exit:
 the plan alone is best) and costly where e2e falters briefly or both are
@@ -34,8 +34,9 @@ the blend because under noisy positions it is the best of the three for the
 fallback agents: the LSTM and the planner start from the raw noisy history,
 the filter from its smoothed state (in process, the shipped models, the
 seed-7 roundabout with replay --noise 0.5,0.1: fallback rows' ADE plan 1.94,
-e2e 3.79, Kalman 1.49 m; the best plan-e2e blend 1.81, the best of the three
-1.44).
+e2e 3.79, Kalman 1.49 m; the best fixed plan-e2e blend in hindsight 1.81,
+the best of the three 1.44). It is also the baseline `serve --policy cv`
+runs (`shift --cv-baseline`).
 """
 
 from __future__ import annotations
