@@ -236,8 +236,8 @@ class Service:
         self.latency = LatencyWindow()
         self.detector_steps: deque[int] = deque(maxlen=LATENCY_WINDOW)
         self.sources_now: dict[str, Counter[str]] = {}
-        self.plan_weight_now: dict[str, float] = {}  # per scene, service.plan_blend
-        self.cv_weight_now: dict[str, float] = {}  # likewise, the Kalman prediction's share
+        # per scene, the fallback blend's plan and Kalman shares (service.plan_blend)
+        self.shares_now: dict[str, tuple[float, float]] = {}
         self._pending: list[tuple[str, bytes, int]] = []
         self._cond = threading.Condition()
         self._stop = threading.Event()
@@ -474,8 +474,7 @@ class Service:
             self._map_queries.pop(scene, None)
             self._map_asked.pop(scene, None)
             self.sources_now.pop(scene, None)
-            self.plan_weight_now.pop(scene, None)
-            self.cv_weight_now.pop(scene, None)
+            self.shares_now.pop(scene, None)
             pub = self._publishers.pop(scene, None)
             if pub is not None:
                 pub.undeclare()
@@ -671,8 +670,7 @@ class Service:
             if sw.to_source is Source.PLAN:
                 self.detector_steps.append(sw.detector_steps)
         self.sources_now[obs.scene] = Counter(s.value for s in result.sources)
-        self.plan_weight_now[obs.scene] = result.plan_weight
-        self.cv_weight_now[obs.scene] = result.cv_weight
+        self.shares_now[obs.scene] = (result.plan_weight, result.cv_weight)
         self._last_pred, self._last_pub_ns = pred, t_pub
 
     def _record(self, obs: ObsFrame, result: FrameResult, pred: Any, t_pub: int) -> None:
@@ -747,6 +745,7 @@ class Service:
             by_source.update(counts)
         steps = np.array(list(self.detector_steps), dtype=float)
         scenes = list(self.pipeline.scenes.values())
+        shares_now = dict(self.shares_now)
         return {
             "v": 1,
             "kind": "status",
@@ -761,8 +760,8 @@ class Service:
             "scenes": sorted(s.scene for s in scenes),
             "agents_tracked": sum(len(s.tracks) for s in scenes),
             "agents_by_source": dict(by_source),
-            "plan_weight": dict(self.plan_weight_now),
-            "cv_weight": dict(self.cv_weight_now),
+            "plan_weight": {scene: plan for scene, (plan, _) in shares_now.items()},
+            "cv_weight": {scene: cv for scene, (_, cv) in shares_now.items()},
             "switches": self.counters["switches_to_plan"],
             "switches_back": self.counters["switches_to_e2e"],
             "detector_steps": {

@@ -47,8 +47,8 @@ blended with its own e2e and Kalman predictions, the shares chosen per scene
 online from how each set of shares' blends of the scene's fallback agents have
 done (service.plan_blend; the plan alone until the evidence says otherwise).
 The source stays `plan`; the shares are in FrameResult.plan_weight and
-cv_weight and the decision log. The calibrator sees the published blend, Rerun's plan layer the
-raw plan.
+cv_weight and the decision log. The calibrator sees the published blend,
+Rerun's plan layer the raw plan.
 
 The planner's neighbours are the other agents' e2e predictions of this very
 frame (the paper predicts them iteratively with simpler models offline; the
@@ -560,9 +560,8 @@ class Pipeline:
         # the Kalman prediction of the agents on it, and under the hybrid of the
         # agents on the planner (the fallback's blend): one call for both
         hybrid = self.policy.config.policy is Policy.HYBRID
-        kalman = np.fromiter((s is Source.CV for s in sources), bool, len(sources))
-        if hybrid:
-            kalman |= np.fromiter((s is Source.PLAN for s in sources), bool, len(sources))
+        wanted = (Source.CV, Source.PLAN) if hybrid else (Source.CV,)
+        kalman = np.fromiter((s in wanted for s in sources), bool, len(sources))
         cv = _Rows.empty(len(ids))
         self._kalman(scene, np.flatnonzero(kalman), slots, cv, observation.route_s_m)
         clock.lap("cv")

@@ -114,7 +114,7 @@ class BlendState:
         observed = xy_m[order[at[rows]]]  # (m, 2)
         misses = self.means_xy_m[rows, :, step[rows]] - observed[:, None]  # (m, 3, 2)
         # a blend's miss |sum_k w_k miss_k|^2 = sum_kl w_k w_l <miss_k, miss_l>: one
-        # (G, 9) @ (9, m) product, no (G, m, 2) array (4x slower, mostly page faults)
+        # (G, 9) @ (9, m) product, no (G, m, 2) array (4x slower, 560 against 133 us at m = 372)
         gram = np.einsum("mkc,mlc->klm", misses, misses).reshape(_PAIRS.shape[1], len(rows))
         self.loss_m += np.sqrt(np.maximum(_PAIRS @ gram, 0.0)).sum(axis=1)
         self.resolved_steps += len(rows)
