@@ -26,6 +26,8 @@ agent, and the tests check the two agree.
 
 Uses:
 - `CvPredictor`: filter the history, predict F steps (mean and std);
+- `CvRoutePredictor` (and the service's Kalman source, `along_paths_xy_m`):
+  the same filter's prediction carried along the agent's path;
 - `CvKalman.estimate`: clean current position, velocity, speed and heading of
   noisy histories (experiment III), plus the RTS-smoothed history. For this
   model the smoother leaves the last step's estimate unchanged (the smoothed
@@ -46,6 +48,7 @@ from filterpy.kalman import KalmanFilter
 
 from predictors.prediction import Prediction, Predictor
 from replay.arrays import BoolArray, Float32Array, FloatArray, IntArray
+from replay.path_bank import PathBank
 from replay.types import FRAME_PERIOD_S, FUTURE_FRAMES, Sample, Source
 
 MIN_HEADING_SPEED_MPS: Final = 0.5
@@ -434,3 +437,44 @@ class CvPredictor(Predictor):
         if not samples:
             raise ValueError("predict_samples needs at least one sample")
         return self.predict_histories(np.stack([s.history_xy_m for s in samples]))
+
+
+def along_paths_xy_m(
+    bank: PathBank,
+    which: IntArray,
+    state: KalmanState,
+    steps: int = FUTURE_FRAMES,
+    s_hint_m: FloatArray | None = None,
+    window_m: FloatArray | float = 0.0,
+) -> FloatArray:
+    """(N, steps, 2) the constant-velocity prediction of the N filtered states
+    along their paths (bank rows `which` (N,)): each step as far along the path
+    as the filter's speed goes, |v| t from the filtered position's Frenet
+    projection (with `PathBank.project`'s optional hints), at the lateral
+    offset the agent has now."""
+    travelled = state.speed_mps[:, None] * FRAME_PERIOD_S * np.arange(1, steps + 1)
+    return bank.carried(which, state.xy_m, travelled, s_hint_m, window_m)
+
+
+class CvRoutePredictor(Predictor):
+    """The `cv_route` baseline: the service's Kalman source offline. The
+    filter of `CvPredictor` over each target's history, its prediction carried
+    along the target's reference path (`along_paths_xy_m`); the std stays the
+    filter's."""
+
+    name = "cv_route"
+
+    def __init__(
+        self, config: KalmanConfig = DEFAULT_KALMAN, future_frames: int = FUTURE_FRAMES
+    ) -> None:
+        self.kalman = CvKalman(config)
+        self.future_frames = future_frames
+
+    def predict_samples(self, samples: Sequence[Sample]) -> Prediction:
+        if not samples:
+            raise ValueError("predict_samples needs at least one sample")
+        state = self.kalman.filter_state(np.stack([s.history_xy_m for s in samples]))
+        straight = self.kalman.predict(state, self.future_frames, self.name)
+        bank, which = PathBank.of([s.reference_path for s in samples])
+        mean = along_paths_xy_m(bank, which, state, self.future_frames)
+        return Prediction(mean, straight.std_xy_m, None, predictor=self.name)

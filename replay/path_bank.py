@@ -133,6 +133,21 @@ class PathBank:
             point = point + d[..., None] * np.stack([-t[..., 1], t[..., 0]], axis=-1)
         return point, np.arctan2(t[..., 1], t[..., 0])
 
+    def carried(
+        self,
+        which: IntArray,
+        xy_m: FloatArray,
+        distance_m: FloatArray,
+        s_hint_m: FloatArray | None = None,
+        window_m: FloatArray | float = 0.0,
+    ) -> FloatArray:
+        """(N, T, 2) each of the points xy_m (N, 2) carried along its row's path
+        by distance_m (N, T) at the lateral offset it has now (its Frenet
+        projection, with the optional hints of `project`)."""
+        s, d = self.project(which, xy_m, s_hint_m, window_m)
+        point, _ = self.point_and_heading(which, s[:, None] + distance_m, d[:, None])
+        return point
+
     # ---- projection ---------------------------------------------------------------
 
     def project(

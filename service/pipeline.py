@@ -70,7 +70,7 @@ import numpy as np
 
 from detectors.calibration import SOURCES, CalibrationState, OnlineCalibrator
 from detectors.online import OnlineDetector, OnlineState
-from predictors.kalman import KalmanState
+from predictors.kalman import KalmanState, along_paths_xy_m
 from predictors.lstm.batch import batch_from_scene
 from predictors.lstm.social_lstm import SocialLstm
 from predictors.planning.planner import MIN_STD_M, PlanningPredictor, PlanStatus
@@ -81,7 +81,7 @@ from replay.maps import RoadMap
 from replay.path_bank import PathBank
 from replay.routes import RouteBelief, RouteIndex
 from replay.stream.wire import ObsFrame, PredFrame
-from replay.types import FRAME_PERIOD_S, FUTURE_FRAMES, Source, boxes_or_default_m
+from replay.types import FUTURE_FRAMES, Source, boxes_or_default_m
 from service.plan_blend import CV, PLAN, SHARES, BlendState, blend
 from service.planner_worker import (
     PlanJob,
@@ -735,12 +735,14 @@ class Pipeline:
         if not on.any():
             return
         which = bank.rows([p for p in paths if p is not None])
-        xy = state.xy_m[on]
-        s_m, d_m = bank.project(which, xy, route_s_m[on], ALONG_ROUTE_WINDOW_M)
-        steps = cv.mean_xy_m.shape[1]
-        travelled = state.speed_mps[on, None] * FRAME_PERIOD_S * np.arange(1, steps + 1)
-        point, _ = bank.point_and_heading(which, s_m[:, None] + travelled, d_m[:, None])
-        cv.mean_xy_m[rows[on]] = point
+        cv.mean_xy_m[rows[on]] = along_paths_xy_m(
+            bank,
+            which,
+            state.select(np.flatnonzero(on)),
+            cv.mean_xy_m.shape[1],
+            route_s_m[on],
+            ALONG_ROUTE_WINDOW_M,
+        )
 
     def _latest_plans(
         self,

@@ -101,6 +101,7 @@ def test_experiment_three_adds_noise_to_test_histories_only(work_dir: Path) -> N
     assert not train_keys & set(clean)  # the noisy test runs are never trained on
 
 
+PREDICTOR_ROWS = ["e2e", "plan", "cv", "cv_route"]
 DETECTOR_ROWS = [
     "ensemble",
     "gan",
@@ -122,8 +123,8 @@ def test_run_writes_every_row_and_figure_and_reuses_models(work_dir: Path) -> No
     on_disk = json.loads((config.out_dir / "results.json").read_text())
     assert on_disk == results
     rows = {r["method"]: r for r in results["rows"]}
-    assert list(rows) == ["e2e", "plan", "cv", *DETECTOR_ROWS]
-    for name in ("e2e", "plan", "cv"):
+    assert list(rows) == [*PREDICTOR_ROWS, *DETECTOR_ROWS]
+    for name in PREDICTOR_ROWS:
         row = rows[name]
         for key in ("val_ade", "test_ade", "val_fde", "test_fde"):
             assert np.isfinite(row[key]) and row[key] > 0
@@ -138,6 +139,7 @@ def test_run_writes_every_row_and_figure_and_reuses_models(work_dir: Path) -> No
             assert row[f"{split}_ade"] <= max(e2e, plan) + 1e-9
             assert 0 <= row[f"{split}_false_alarm_rate"] <= 1
         assert rows["oracle"][f"{split}_ade"] <= min(e2e, plan) + 1e-9
+        _check_blend_rows(rows, split)
         # offline detectors decide at prediction time: the delay changes nothing
         for name in ("ensemble", "gan", "classifier"):
             assert rows[name][f"{split}_ade_delayed"] == pytest.approx(rows[name][f"{split}_ade"])
@@ -165,10 +167,30 @@ def test_run_writes_every_row_and_figure_and_reuses_models(work_dir: Path) -> No
         again["rows"] + again["inferred_routes"]["rows"],
         strict=True,
     ):
+        # a share is a discrete choice those moves may tip: the same recordings chose one
+        shares = [k for k in first if k.endswith("_blend_shares")]
+        assert {k: set(first[k]) for k in shares} == {k: set(second.pop(k)) for k in shares}
         assert second == {
             k: v if isinstance(v, str) or v is None else pytest.approx(v, rel=2e-2, abs=1e-6)
             for k, v in first.items()
+            if k not in shares
         }
+
+
+def _check_blend_rows(rows: dict, split: str) -> None:
+    """The hybrid with the service's blended fallback (experiment_blend): each
+    sample a convex blend of e2e, plan and cv_route, so within their sum; the
+    last shares of each recording (a track file) one of SHARES."""
+    from service.plan_blend import SHARES
+
+    bound = sum(rows[name][f"{split}_ade"] for name in ("e2e", "plan", "cv_route"))
+    for name in DETECTOR_ROWS:
+        row = rows[name]
+        assert 0 < row[f"{split}_ade_blend"] <= bound
+        assert row[f"{split}_fde_blend"] >= 0
+        shares = row[f"{split}_blend_shares"]
+        assert all(Path(recording).is_file() for recording in shares)
+        assert all(list(w) in SHARES.tolist() for w in shares.values())
 
 
 def _check_inferred_table(results: dict) -> None:
@@ -188,7 +210,7 @@ def _check_inferred_table(results: dict) -> None:
         assert entry["test_ade_ratio"] == pytest.approx(
             rows[name]["test_ade"] / oracle[name]["test_ade"]
         )
-    for name in ("e2e", "plan", "cv"):
+    for name in PREDICTOR_ROWS:
         assert np.isfinite(rows[name]["test_ade"]) and rows[name]["test_ade"] > 0
     assert rows["cv"] == oracle["cv"]  # the Kalman filter follows no route
     for split in ("val", "test"):
@@ -197,7 +219,7 @@ def _check_inferred_table(results: dict) -> None:
         assert 0 <= found["unrouted"] <= found["samples"]
         assert 0 < found["route_top1"] <= found["route_same_way"] <= 1
         for name in methods:  # a hybrid picks e2e or plan per sample: within the oracle and worst
-            if name not in ("e2e", "plan", "cv"):
+            if name not in PREDICTOR_ROWS:
                 e2e, plan = rows["e2e"][f"{split}_ade"], rows["plan"][f"{split}_ade"]
                 assert rows["oracle"][f"{split}_ade"] - 1e-9 <= rows[name][f"{split}_ade"]
                 assert rows[name][f"{split}_ade"] <= max(e2e, plan) + 1e-9

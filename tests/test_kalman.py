@@ -10,6 +10,7 @@ from motion_samples import make_samples
 from predictors.kalman import (
     CvKalman,
     CvPredictor,
+    CvRoutePredictor,
     KalmanConfig,
     filterpy_filter,
 )
@@ -47,6 +48,22 @@ def test_baseline_is_worse_on_curves_than_on_lines() -> None:
     err = ade_m(pred, np.stack([s.future_xy_m for s in samples]))
     assert err.shape == (len(samples),) and np.all(err >= 0)
     assert err.mean() > 0.3  # arcs and speed changes are not constant velocity
+
+
+def test_route_baseline_carries_the_filter_along_the_path() -> None:
+    samples = make_samples(40, seed=3)
+    truth = np.stack([s.future_xy_m for s in samples])
+    straight = CvPredictor().predict_samples(samples)
+    along = CvRoutePredictor().predict_samples(samples)
+    assert along.predictor == "cv_route"
+    np.testing.assert_array_equal(along.std_xy_m, straight.std_xy_m)  # the filter's
+    assert ade_m(along, truth).mean() < 0.6 * ade_m(straight, truth).mean()  # the arcs
+    state = CvKalman().filter_state(np.stack([s.history_xy_m for s in samples]))
+    for sample, mean, speed, now in zip(samples, along.mean_xy_m, state.speed_mps, state.xy_m):
+        s_m, d_m = sample.reference_path.project(np.vstack([now, mean]))
+        # each step the filter's speed further along, at the offset the agent has now
+        np.testing.assert_allclose(np.diff(s_m), speed * FRAME_PERIOD_S, atol=0.01)
+        np.testing.assert_allclose(d_m, d_m[0], atol=1e-4)
 
 
 def test_process_noise_is_filterpys_white_noise_acceleration() -> None:

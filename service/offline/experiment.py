@@ -7,7 +7,9 @@ recipe (service.offline.training: QUICK with --quick, else FULL), or reuses the
 models cached for exactly that training data (training.cached_model); then it
 predicts every validation and test sample with each predictor and writes
 `results.json` (atomically) with one row per predictor (named by its `name`)
-and per detector:
+and per detector (the `cv_route` row: the Kalman filter along the route, the
+service's Kalman source; each detector row's `*_blend` metrics: the hybrid
+with the service's blended fallback, service.offline.experiment_blend):
 
     {"experiment": 1, "quick": bool, "sizes": {...}, "rows": [
         {"method": "e2e", "val_ade": .., "test_ade": .., "val_fde": .., "test_fde": ..,
@@ -49,13 +51,14 @@ from typing import TYPE_CHECKING, Any, Final, TextIO
 
 import numpy as np
 
-from predictors.kalman import CvPredictor
+from predictors.kalman import CvPredictor, CvRoutePredictor
 from predictors.prediction import Predictor, ade_m, fde_m
 from replay.files import atomic_write_text
 from replay.samples import SampleConfig, sample_fingerprint
 from replay.sources import TrackSource, load_source
 from replay.splits import EXPERIMENTS, ExperimentData, add_history_noise
 from service.console import Console
+from service.offline.experiment_blend import add_blend_metrics
 from service.offline.training import (
     FULL,
     QUICK,
@@ -282,6 +285,8 @@ TABLE_COLUMNS: Final = (
     ("test_ade", "Test ADE", "{:.3f}"),
     ("val_ade_delayed", "Val ADE*", "{:.3f}"),
     ("test_ade_delayed", "Test ADE*", "{:.3f}"),
+    ("val_ade_blend", "Val blend", "{:.3f}"),
+    ("test_ade_blend", "Test blend", "{:.3f}"),
     ("val_delay_frames", "Val dly", "{:.1f}"),
     ("test_delay_frames", "Delay", "{:.1f}"),
     ("test_detection_rate", "Caught", "{:.1%}"),
@@ -291,13 +296,13 @@ TABLE_COLUMNS: Final = (
 
 
 def _rows_table(rows: Sequence[dict[str, Any]]) -> list[str]:
-    lines = [f"{'Method':<18}" + "".join(f"{head:>10}" for _, head, _ in TABLE_COLUMNS)]
+    lines = [f"{'Method':<20}" + "".join(f"{head:>11}" for _, head, _ in TABLE_COLUMNS)]
     for row in rows:
         cells = "".join(
-            f"{'-':>10}" if row.get(key) is None else f"{fmt.format(row[key]):>10}"
+            f"{'-':>11}" if row.get(key) is None else f"{fmt.format(row[key]):>11}"
             for key, _, fmt in TABLE_COLUMNS
         )
-        lines.append(f"{row['method']:<18}{cells}")
+        lines.append(f"{row['method']:<20}{cells}")
     return lines
 
 
@@ -367,7 +372,8 @@ def inferred_route_results(
         )
     )
     e2e, plan = CvWhereUnrouted(lstm), CvWhereUnrouted(planner)
-    means = predictor_means([e2e, plan, CvPredictor()], inferred, console)
+    cv_route = CvWhereUnrouted(CvRoutePredictor())
+    means = predictor_means([e2e, plan, CvPredictor(), cv_route], inferred, console)
     detected = score_detectors(
         fitted,
         inferred.val,
@@ -380,6 +386,7 @@ def inferred_route_results(
         console,
         means[row_name(plan)],
     )
+    add_blend_metrics(detected.rows, detected.decisions, detected.splits, means["cv_route"])
     rows = method_rows(means, inferred) + detected.rows
     return {
         "route": inferred.route_truth,
@@ -430,7 +437,7 @@ def run_experiment(
         done()
         ensemble = ensemble_of(lstm)
         done()
-        predictors: list[Predictor] = [lstm, planner, CvPredictor()]
+        predictors: list[Predictor] = [lstm, planner, CvPredictor(), CvRoutePredictor()]
         means = predictor_means(predictors, data, console)
         done()
         fitted = fit_detectors(data, lstm, ensemble, model_dir(config), config.seed, console)
@@ -446,6 +453,7 @@ def run_experiment(
             console,
             means[row_name(planner)],
         )
+        add_blend_metrics(detected.rows, detected.decisions, detected.splits, means["cv_route"])
         done()
         results: dict[str, Any] = {
             "experiment": config.experiment,

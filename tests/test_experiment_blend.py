@@ -1,0 +1,67 @@
+"""The offline replay of the service's blended fallback: shares learnt per
+recording, from what was observed before each sample's current frame only."""
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from replay.types import FUTURE_FRAMES
+from service.offline.experiment_blend import blended_fallback
+from service.plan_blend import SHARES
+
+STRIDE = 5  # frames between samples, as the experiments' windows
+
+
+def _split(n: int, recordings: tuple[str, ...] = ("a",), seed: int = 0):
+    """n samples per recording, one every STRIDE frames; what is observed after
+    each is a straight drive the Kalman mean gets exactly, the plan 1.5 m to
+    one side and the e2e mean 3 m to the same side."""
+    rng = np.random.default_rng(seed)
+    samples, observed = [], []
+    for name in recordings:
+        for k in range(n):
+            samples.append(SimpleNamespace(source=name, frame_id=100 + STRIDE * k))
+            start = rng.normal(0.0, 50.0, 2)
+            steps = np.arange(1, FUTURE_FRAMES + 1)[:, None]
+            observed.append(start + steps * np.array([1.0, 0.0]))
+    observed = np.stack(observed)
+    side = np.array([0.0, 1.0])
+    means = np.stack([observed + 1.5 * side, observed + 3.0 * side, observed], axis=1)
+    return samples, observed, means
+
+
+def _miss_m(blended: np.ndarray, observed: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(blended - observed, axis=-1).mean(axis=1)
+
+
+def test_each_recording_learns_the_best_blend_from_its_own_past() -> None:
+    samples, observed, means = _split(300, ("a", "b"))
+    fired = np.ones(len(samples), dtype=bool)
+    fired[1::7] = False  # not on the fallback: e2e in the hybrid, and nothing learnt
+    out, last = blended_fallback(samples, observed, fired, means)
+    assert set(last) == {"a", "b"}
+    for name, shares in last.items():
+        assert shares in SHARES.tolist()
+        assert shares[2] >= 0.5  # the source that was right has the largest share
+        first = next(i for i, s in enumerate(samples) if s.source == name and fired[i])
+        np.testing.assert_array_equal(out[first], means[first, 0])  # the plan alone at first
+    np.testing.assert_array_equal(out[~fired], means[~fired, 0])
+    late = fired & (np.arange(len(samples)) % 300 > 150)
+    assert _miss_m(out[late], observed[late]).mean() < 0.5 * 1.5  # better than the plan alone
+
+
+def test_shares_use_only_what_was_observed_before_the_sample() -> None:
+    samples, observed, means = _split(120)
+    fired = np.ones(len(samples), dtype=bool)
+    out, _ = blended_fallback(samples, observed, fired, means)
+    # From frame `cut` on, the observations follow the e2e mean instead.
+    cut = 100 + STRIDE * 60
+    made = np.array([s.frame_id for s in samples])
+    frame_of_step = made[:, None] + np.arange(1, FUTURE_FRAMES + 1)[None]
+    changed = observed.copy()
+    later = frame_of_step > cut
+    changed[later] = means[:, 1][later]
+    again, _ = blended_fallback(samples, changed, fired, means)
+    before = made <= cut
+    np.testing.assert_array_equal(again[before], out[before])
+    assert not np.array_equal(again[~before], out[~before])
