@@ -47,7 +47,7 @@ class SplitOutcome:
     plan_xy_m: FloatArray
     switch: BoolArray
     planner: Predictor
-    _later: dict[tuple[int, int], FloatArray] = field(default_factory=dict)
+    _later: dict[tuple[str, int, int], FloatArray] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -55,13 +55,21 @@ class SplitOutcome:
     def later_plans(self, rows: IntArray, steps: IntArray) -> list[FloatArray]:
         """The planner's mean (F - k, 2) made k = steps[i] frames after sample
         rows[i]'s current frame (0 < k < F), planned in one batch where missing."""
-        wanted = list(zip(rows.tolist(), steps.tolist()))
+        return self.later_means(self.planner, rows, steps)
+
+    def later_means(
+        self, predictor: Predictor, rows: IntArray, steps: IntArray
+    ) -> list[FloatArray]:
+        """`later_plans` of any predictor (kept per predictor name): its mean
+        (F - k, 2) made from sample rows[i] advanced by k = steps[i] observations."""
+        name = str(predictor.name)
+        wanted = [(name, i, k) for i, k in zip(rows.tolist(), steps.tolist())]
         missing = sorted({w for w in wanted if w not in self._later})
         if missing:
-            advanced = [advance(self.samples[i], k, self.observed[i]) for i, k in missing]
-            means = np.asarray(self.planner.predict_samples(advanced).mean_xy_m)
-            for (i, k), mean in zip(missing, means):
-                self._later[(i, k)] = mean[: self.truth_xy_m.shape[1] - k]
+            advanced = [advance(self.samples[i], k, self.observed[i]) for _, i, k in missing]
+            means = np.asarray(predictor.predict_samples(advanced).mean_xy_m)
+            for (_, i, k), mean in zip(missing, means):
+                self._later[(name, i, k)] = mean[: self.truth_xy_m.shape[1] - k]
         return [self._later[w] for w in wanted]
 
     def delayed_hybrid_xy_m(self, fire_step: IntArray) -> FloatArray:

@@ -179,15 +179,17 @@ def test_run_writes_every_row_and_figure_and_reuses_models(work_dir: Path) -> No
 
 def _check_blend_rows(rows: dict, split: str) -> None:
     """The hybrid with the service's blended fallback (experiment_blend): each
-    sample a convex blend of e2e, plan and cv_route, so within their sum; the
+    sample a convex blend of e2e, plan and cv_route, so within their sum (the
+    delay-aware one: of e2e, then of the later three, bounded loosely); the
     last shares of each recording (a track file) one of SHARES."""
     from service.plan_blend import SHARES
 
     bound = sum(rows[name][f"{split}_ade"] for name in ("e2e", "plan", "cv_route"))
     for name in DETECTOR_ROWS:
         row = rows[name]
-        assert 0 < row[f"{split}_ade_blend"] <= bound
-        assert row[f"{split}_fde_blend"] >= 0
+        for key in ("ade_blend", "ade_blend_delayed"):
+            assert 0 < row[f"{split}_{key}"] <= bound + rows["e2e"][f"{split}_ade"]
+        assert row[f"{split}_fde_blend"] >= 0 and row[f"{split}_fde_blend_delayed"] >= 0
         shares = row[f"{split}_blend_shares"]
         assert all(Path(recording).is_file() for recording in shares)
         assert all(list(w) in SHARES.tolist() for w in shares.values())

@@ -4,9 +4,14 @@ recording, from what was observed before each sample's current frame only."""
 from types import SimpleNamespace
 
 import numpy as np
+from motion_samples import make_samples
 
+from detectors.base import NEVER
+from detectors.evaluation import SplitOutcome
+from predictors.prediction import Prediction
+from replay.samples import Observed, advance
 from replay.types import FUTURE_FRAMES
-from service.offline.experiment_blend import blended_fallback
+from service.offline.experiment_blend import _delayed, blended_fallback
 from service.plan_blend import SHARES
 
 STRIDE = 5  # frames between samples, as the experiments' windows
@@ -38,7 +43,8 @@ def test_each_recording_learns_the_best_blend_from_its_own_past() -> None:
     samples, observed, means = _split(300, ("a", "b"))
     fired = np.ones(len(samples), dtype=bool)
     fired[1::7] = False  # not on the fallback: e2e in the hybrid, and nothing learnt
-    out, last = blended_fallback(samples, observed, fired, means)
+    replay = blended_fallback(samples, observed, fired, means)
+    out, last = replay.fallback_xy_m, replay.last_shares()
     assert set(last) == {"a", "b"}
     for name, shares in last.items():
         assert shares in SHARES.tolist()
@@ -53,7 +59,7 @@ def test_each_recording_learns_the_best_blend_from_its_own_past() -> None:
 def test_shares_use_only_what_was_observed_before_the_sample() -> None:
     samples, observed, means = _split(120)
     fired = np.ones(len(samples), dtype=bool)
-    out, _ = blended_fallback(samples, observed, fired, means)
+    out = blended_fallback(samples, observed, fired, means).fallback_xy_m
     # From frame `cut` on, the observations follow the e2e mean instead.
     cut = 100 + STRIDE * 60
     made = np.array([s.frame_id for s in samples])
@@ -61,7 +67,50 @@ def test_shares_use_only_what_was_observed_before_the_sample() -> None:
     changed = observed.copy()
     later = frame_of_step > cut
     changed[later] = means[:, 1][later]
-    again, _ = blended_fallback(samples, changed, fired, means)
+    again = blended_fallback(samples, changed, fired, means).fallback_xy_m
     before = made <= cut
     np.testing.assert_array_equal(again[before], out[before])
     assert not np.array_equal(again[~before], out[~before])
+
+
+class _Shifted:
+    """A stand-in predictor: the target's last position moved by `offset_m`
+    each step ahead (so later predictions differ from earlier ones)."""
+
+    def __init__(self, name: str, offset_m: tuple[float, float]) -> None:
+        self.name, self.offset = name, np.array(offset_m)
+
+    def predict_samples(self, samples):
+        steps = np.arange(1, FUTURE_FRAMES + 1)[None, :, None]
+        mean = np.stack([s.history_xy_m[-1] for s in samples])[:, None] + steps * self.offset
+        return Prediction(mean, np.ones_like(mean), None, self.name)
+
+
+def test_what_a_robot_had_is_e2e_until_the_fire_step_then_the_blend_made_then() -> None:
+    samples = make_samples(6, seed=2)[:8]
+    plan, e2e, cv = _Shifted("p", (1.0, 0.0)), _Shifted("e", (0.0, 1.0)), _Shifted("c", (1, 1))
+    observed = [Observed.recorded(s) for s in samples]
+    truth = np.stack([s.future_xy_m for s in samples])
+    means = {p: p.predict_samples(samples).mean_xy_m for p in (plan, e2e, cv)}
+    split = SplitOutcome(
+        samples, observed, truth, means[e2e], means[plan], np.ones(len(samples), bool), plan
+    )
+    steps = np.array([NEVER, 0, 5, 12, FUTURE_FRAMES, 5, 0, NEVER][: len(samples)])
+    fired = steps != NEVER
+    stacked = np.stack([means[plan], means[e2e], means[cv]], axis=1)
+    replay = blended_fallback(samples, truth, fired, stacked)
+    had = _delayed(replay, split, steps, e2e, cv)
+    for i, k in enumerate(steps.tolist()):
+        if k == NEVER or k >= FUTURE_FRAMES:
+            np.testing.assert_array_equal(had[i], means[e2e][i])
+        elif k == 0:
+            np.testing.assert_array_equal(had[i], replay.fallback_xy_m[i])
+        else:
+            np.testing.assert_array_equal(had[i, :k], means[e2e][i, :k])
+            later = advance(samples[i], k, observed[i])
+            w = replay.shares_at(samples[i].source, samples[i].frame_id + k)
+            want = sum(
+                share * p.predict_samples([later]).mean_xy_m[0, : FUTURE_FRAMES - k]
+                for share, p in zip(w, (plan, e2e, cv))
+            )
+            np.testing.assert_allclose(had[i, k:], want)

@@ -287,6 +287,7 @@ TABLE_COLUMNS: Final = (
     ("test_ade_delayed", "Test ADE*", "{:.3f}"),
     ("val_ade_blend", "Val blend", "{:.3f}"),
     ("test_ade_blend", "Test blend", "{:.3f}"),
+    ("test_ade_blend_delayed", "Test blend*", "{:.3f}"),
     ("val_delay_frames", "Val dly", "{:.1f}"),
     ("test_delay_frames", "Delay", "{:.1f}"),
     ("test_detection_rate", "Caught", "{:.1%}"),
@@ -296,10 +297,10 @@ TABLE_COLUMNS: Final = (
 
 
 def _rows_table(rows: Sequence[dict[str, Any]]) -> list[str]:
-    lines = [f"{'Method':<20}" + "".join(f"{head:>11}" for _, head, _ in TABLE_COLUMNS)]
+    lines = [f"{'Method':<20}" + "".join(f"{head:>12}" for _, head, _ in TABLE_COLUMNS)]
     for row in rows:
         cells = "".join(
-            f"{'-':>11}" if row.get(key) is None else f"{fmt.format(row[key]):>11}"
+            f"{'-':>12}" if row.get(key) is None else f"{fmt.format(row[key]):>12}"
             for key, _, fmt in TABLE_COLUMNS
         )
         lines.append(f"{row['method']:<20}{cells}")
@@ -309,7 +310,8 @@ def _rows_table(rows: Sequence[dict[str, Any]]) -> list[str]:
 def format_table(results: dict[str, Any]) -> str:
     """The paper's Table I layout (Val acc, Test acc, Val ADE, Test ADE), then
     ours: the delay-aware hybrid ADE (*: what a robot had, the planner from the
-    step the detector fired), the switch delay in frames over the switch cases
+    step the detector fired), the hybrid with the service's blended fallback
+    (service.offline.experiment_blend), the switch delay in frames over the switch cases
     (a miss counts as the whole horizon, 30), the share caught on test, and the
     false-alarm rates. Twice where there are inferred routes: with the
     ground-truth route, then with the route inferred from the history, and the
@@ -338,6 +340,10 @@ def format_table(results: dict[str, Any]) -> str:
         lines += ["", f"no inferred-route table: {results['inferred_routes_skipped']}"]
     lines.append(
         "* delay-aware: e2e until the detector fires, then the planner's prediction made then"
+    )
+    lines.append(
+        "blend: the hybrid with the service's fallback, plan, e2e and cv_route blended at the "
+        "shares each recording learnt online (blend*: delay-aware)"
     )
     return "\n".join(lines)
 
@@ -386,7 +392,9 @@ def inferred_route_results(
         console,
         means[row_name(plan)],
     )
-    add_blend_metrics(detected.rows, detected.decisions, detected.splits, means["cv_route"])
+    add_blend_metrics(
+        detected.rows, detected.decisions, detected.splits, e2e, cv_route, means["cv_route"]
+    )
     rows = method_rows(means, inferred) + detected.rows
     return {
         "route": inferred.route_truth,
@@ -437,7 +445,8 @@ def run_experiment(
         done()
         ensemble = ensemble_of(lstm)
         done()
-        predictors: list[Predictor] = [lstm, planner, CvPredictor(), CvRoutePredictor()]
+        cv_route = CvRoutePredictor()
+        predictors: list[Predictor] = [lstm, planner, CvPredictor(), cv_route]
         means = predictor_means(predictors, data, console)
         done()
         fitted = fit_detectors(data, lstm, ensemble, model_dir(config), config.seed, console)
@@ -453,7 +462,9 @@ def run_experiment(
             console,
             means[row_name(planner)],
         )
-        add_blend_metrics(detected.rows, detected.decisions, detected.splits, means["cv_route"])
+        add_blend_metrics(
+            detected.rows, detected.decisions, detected.splits, lstm, cv_route, means["cv_route"]
+        )
         done()
         results: dict[str, Any] = {
             "experiment": config.experiment,

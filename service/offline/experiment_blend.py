@@ -16,25 +16,48 @@ the service's Kalman source.
 
 Rows get `{split}_ade_blend` and `{split}_fde_blend`: the paper's hybrid
 (the switch decided over the horizon, the prediction made at the sample's
-current frame) with the blend in place of the plan alone, and
-`{split}_blend_shares`, the scene shares of the last fallback sample per
-recording, (plan, e2e, cv).
+current frame) with the blend in place of the plan alone;
+`{split}_ade_blend_delayed` and `{split}_fde_blend_delayed`: what a robot
+had, as the delay-aware rows of detectors.evaluation (e2e until the detector
+fires k observations in, then the blend of the three predictions made from
+those k observations, at the shares the scene has then); and
+`{split}_blend_shares`, each recording's shares at its end, (plan, e2e,
+cv). The shares are learnt from the fallback samples'
+predictions made at their current frames in both.
 """
 
 from __future__ import annotations
 
 from collections import defaultdict
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from detectors.base import Decisions
 from detectors.evaluation import SplitOutcome
-from predictors.prediction import displacement_m
-from replay.arrays import BoolArray, FloatArray
+from predictors.prediction import Predictor, displacement_m
+from replay.arrays import BoolArray, FloatArray, IntArray
 from replay.types import Sample
-from service.plan_blend import BlendState
+from service.plan_blend import SHARES, BlendState
+
+
+@dataclass(frozen=True, eq=False)
+class BlendReplay:
+    """The fallback of a split's fired samples: their blended means (B, F, 2)
+    (the plan where not fired) and each recording's shares over its frames,
+    (first frame, (T, 3)): the shares a sample made at first + t would take."""
+
+    fallback_xy_m: FloatArray
+    shares: dict[str, tuple[int, FloatArray]]
+
+    def shares_at(self, recording: str, frame: int) -> FloatArray:
+        first, trace = self.shares[recording]
+        return trace[min(max(frame - first, 0), len(trace) - 1)]
+
+    def last_shares(self) -> dict[str, list[float]]:
+        return {name: [float(w) for w in trace[-1]] for name, (_, trace) in self.shares.items()}
 
 
 def blended_fallback(
@@ -42,15 +65,14 @@ def blended_fallback(
     observed_xy_m: FloatArray,
     fired: BoolArray,
     means_xy_m: FloatArray,
-) -> tuple[FloatArray, dict[str, list[float]]]:
-    """(B, F, 2) the blend of each fired sample's plan, e2e and Kalman means
-    (B, 3, F, 2) (SHARES' column order) at its scene's shares when it was
-    made (module docstring); rows not fired hold the plan. observed_xy_m (B, F,
-    2) what was observed of each target after its current frame. Also each
-    recording's last shares."""
+) -> BlendReplay:
+    """The blend of each fired sample's plan, e2e and Kalman means (B, 3, F,
+    2) (SHARES' column order) at its scene's shares when it was made (module
+    docstring). observed_xy_m (B, F, 2): what was observed of each target
+    after its current frame."""
     horizon = means_xy_m.shape[2]
     out = means_xy_m[:, 0].copy()
-    last_shares: dict[str, list[float]] = {}
+    traces: dict[str, tuple[int, FloatArray]] = {}
     by_recording: dict[str, list[int]] = defaultdict(list)
     for i in np.flatnonzero(fired).tolist():
         by_recording[samples[i].source].append(i)
@@ -59,43 +81,72 @@ def blended_fallback(
         order = np.argsort(made, kind="stable")
         rows_sorted, made = np.asarray(rows)[order], made[order]
         state = BlendState()
+        frames = range(int(made[0]), int(made[-1]) + horizon + 1)
+        trace = np.empty((len(frames), SHARES.shape[1]))
         start = 0
-        for frame in range(int(made[0]), int(made[-1]) + horizon + 1):
+        for t, frame in enumerate(frames):
             step = frame - state.made_frame - 1
             seen = (step >= 0) & (step < horizon)
             ids = state.ids[seen]
             state.observe(frame, ids, observed_xy_m[ids, step[seen]])
+            trace[t] = shares = state.shares()
             stop = int(np.searchsorted(made, frame, side="right"))
             if stop > start:
                 new = rows_sorted[start:stop]
-                shares = state.shares()
                 out[new] = np.einsum("k,nkfc->nfc", shares, means_xy_m[new])
                 state.add(frame, new, means_xy_m[new])
-                last_shares[recording] = [float(w) for w in shares]
                 start = stop
-    return out, last_shares
+        traces[recording] = (frames.start, trace)
+    return BlendReplay(out, traces)
+
+
+def _delayed(
+    replay: BlendReplay,
+    split: SplitOutcome,
+    fire_step: IntArray,
+    e2e: Predictor,
+    cv_route: Predictor,
+) -> FloatArray:
+    """(B, F, 2) what a robot had (module docstring)."""
+    horizon = split.truth_xy_m.shape[1]
+    out = split.e2e_xy_m.copy()
+    now = fire_step == 0
+    out[now] = replay.fallback_xy_m[now]
+    later = np.flatnonzero((fire_step > 0) & (fire_step < horizon))
+    steps = fire_step[later]
+    sources = [split.later_plans(later, steps)]
+    sources += [split.later_means(p, later, steps) for p in (e2e, cv_route)]
+    for i, k, plan, own, kalman in zip(later.tolist(), steps.tolist(), *sources):
+        sample = split.samples[i]
+        shares = replay.shares_at(sample.source, sample.frame_id + k)
+        out[i, k:] = shares[0] * plan + shares[1] * own + shares[2] * kalman
+    return out
 
 
 def add_blend_metrics(
     rows: list[dict[str, Any]],
     decisions: dict[str, dict[str, Decisions]],
     splits: dict[str, SplitOutcome],
+    e2e: Predictor,
+    cv_route: Predictor,
     cv_route_xy_m: dict[str, FloatArray],
 ) -> None:
-    """Write each detector row's blend metrics (module docstring) in place;
-    cv_route_xy_m: split -> the Kalman means along the route (B, F, 2)."""
+    """Write each detector row's blend metrics (module docstring) in place.
+    e2e and cv_route: the predictors (their later predictions for the
+    delay-aware rows); cv_route_xy_m: split -> cv_route's means (B, F, 2)."""
     for row in rows:
         per_split = decisions.get(row["method"])
         if per_split is None:
             continue
         for name, split in splits.items():
             fired = per_split[name].fired
-            e2e, plan = split.e2e_xy_m, split.plan_xy_m
-            means = np.stack([plan, e2e, cv_route_xy_m[name]], axis=1)
+            means = np.stack([split.plan_xy_m, split.e2e_xy_m, cv_route_xy_m[name]], axis=1)
             observed = np.stack([o.target_xy_m for o in split.observed])
-            fallback, shares = blended_fallback(split.samples, observed, fired, means)
-            hybrid = np.where(fired[:, None, None], fallback, e2e)
-            d = displacement_m(hybrid, split.truth_xy_m)
-            row[f"{name}_ade_blend"] = float(d.mean())
-            row[f"{name}_fde_blend"] = float(d[:, -1].mean())
-            row[f"{name}_blend_shares"] = shares
+            replay = blended_fallback(split.samples, observed, fired, means)
+            picked = np.where(fired[:, None, None], replay.fallback_xy_m, split.e2e_xy_m)
+            delayed = _delayed(replay, split, per_split[name].fire_step, e2e, cv_route)
+            for suffix, hybrid in (("", picked), ("_delayed", delayed)):
+                d = displacement_m(hybrid, split.truth_xy_m)
+                row[f"{name}_ade_blend{suffix}"] = float(d.mean())
+                row[f"{name}_fde_blend{suffix}"] = float(d[:, -1].mean())
+            row[f"{name}_blend_shares"] = replay.last_shares()
