@@ -134,14 +134,20 @@ def add_blend_metrics(
     """Write each detector row's blend metrics (module docstring) in place.
     e2e and cv_route: the predictors (their later predictions for the
     delay-aware rows); cv_route_xy_m: split -> cv_route's means (B, F, 2)."""
+    sources = {
+        name: (
+            np.stack([split.plan_xy_m, split.e2e_xy_m, cv_route_xy_m[name]], axis=1),
+            np.stack([o.target_xy_m for o in split.observed]),
+        )
+        for name, split in splits.items()
+    }
     for row in rows:
         per_split = decisions.get(row["method"])
         if per_split is None:
             continue
         for name, split in splits.items():
             fired = per_split[name].fired
-            means = np.stack([split.plan_xy_m, split.e2e_xy_m, cv_route_xy_m[name]], axis=1)
-            observed = np.stack([o.target_xy_m for o in split.observed])
+            means, observed = sources[name]
             replay = blended_fallback(split.samples, observed, fired, means)
             picked = np.where(fired[:, None, None], replay.fallback_xy_m, split.e2e_xy_m)
             delayed = _delayed(replay, split, per_split[name].fire_step, e2e, cv_route)
