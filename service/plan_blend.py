@@ -36,7 +36,8 @@ the filter from its smoothed state (in process, the shipped models, the
 seed-7 roundabout with replay --noise 0.5,0.1: fallback rows' ADE plan 1.94,
 e2e 3.79, Kalman 1.49 m; the best fixed plan-e2e blend in hindsight 1.81,
 the best of the three 1.44). It is also the baseline `serve --policy cv`
-runs (`shift --cv-baseline`).
+runs (`shift --cv-baseline`). The experiments' blend columns replay this
+state over their test recordings (service.offline.experiment_blend).
 """
 
 from __future__ import annotations
