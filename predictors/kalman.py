@@ -442,18 +442,19 @@ class CvPredictor(Predictor):
 def along_paths_xy_m(
     bank: PathBank,
     which: IntArray,
-    state: KalmanState,
+    xy_m: FloatArray,
+    speed_mps: FloatArray,
     steps: int = FUTURE_FRAMES,
     s_hint_m: FloatArray | None = None,
     window_m: FloatArray | float = 0.0,
 ) -> FloatArray:
-    """(N, steps, 2) the constant-velocity prediction of the N filtered states
-    along their paths (bank rows `which` (N,)): each step as far along the path
-    as the filter's speed goes, |v| t from the filtered position's Frenet
-    projection (with `PathBank.project`'s optional hints), at the lateral
-    offset the agent has now."""
-    travelled = state.speed_mps[:, None] * FRAME_PERIOD_S * np.arange(1, steps + 1)
-    return bank.carried(which, state.xy_m, travelled, s_hint_m, window_m)
+    """(N, steps, 2) the constant-velocity prediction of N filtered states
+    (positions (N, 2), speeds (N,)) along their paths (bank rows `which` (N,)):
+    each step as far along the path as the speed goes, |v| t from the
+    position's Frenet projection (with `PathBank.project`'s optional hints),
+    at the lateral offset the agent has now."""
+    travelled = speed_mps[:, None] * FRAME_PERIOD_S * np.arange(1, steps + 1)
+    return bank.carried(which, xy_m, travelled, s_hint_m, window_m)
 
 
 class CvRoutePredictor(Predictor):
@@ -476,5 +477,5 @@ class CvRoutePredictor(Predictor):
         state = self.kalman.filter_state(np.stack([s.history_xy_m for s in samples]))
         straight = self.kalman.predict(state, self.future_frames, self.name)
         bank, which = PathBank.of([s.reference_path for s in samples])
-        mean = along_paths_xy_m(bank, which, state, self.future_frames)
+        mean = along_paths_xy_m(bank, which, state.xy_m, state.speed_mps, self.future_frames)
         return Prediction(mean, straight.std_xy_m, None, predictor=self.name)

@@ -738,7 +738,8 @@ class Pipeline:
         cv.mean_xy_m[rows[on]] = along_paths_xy_m(
             bank,
             which,
-            state.select(np.flatnonzero(on)),
+            state.xy_m[on],
+            state.speed_mps[on],
             cv.mean_xy_m.shape[1],
             route_s_m[on],
             ALONG_ROUTE_WINDOW_M,
