@@ -22,8 +22,8 @@ had, as the delay-aware rows of detectors.evaluation (e2e until the detector
 fires k observations in, then the blend of the three predictions made from
 those k observations, at the shares the scene has then); and
 `{split}_blend_shares`, each recording's shares at its end, (plan, e2e,
-cv). The shares are learnt from the fallback samples'
-predictions made at their current frames in both.
+cv). The shares are learnt from the fallback samples' predictions made at
+their current frames in both.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from detectors.evaluation import SplitOutcome
 from predictors.prediction import Predictor, displacement_m
 from replay.arrays import BoolArray, FloatArray, IntArray
 from replay.types import Sample
-from service.plan_blend import SHARES, BlendState
+from service.plan_blend import CV, E2E, PLAN, SHARES, BlendState
 
 
 @dataclass(frozen=True, eq=False)
@@ -119,7 +119,7 @@ def _delayed(
     for i, k, plan, own, kalman in zip(later.tolist(), steps.tolist(), *sources):
         sample = split.samples[i]
         shares = replay.shares_at(sample.source, sample.frame_id + k)
-        out[i, k:] = shares[0] * plan + shares[1] * own + shares[2] * kalman
+        out[i, k:] = shares[PLAN] * plan + shares[E2E] * own + shares[CV] * kalman
     return out
 
 
