@@ -11,7 +11,7 @@ from detectors.evaluation import SplitOutcome
 from predictors.prediction import Prediction
 from replay.samples import Observed, advance
 from replay.types import FUTURE_FRAMES
-from service.offline.experiment_blend import _delayed, blended_fallback
+from service.offline.experiment_blend import BlendReplay, _delayed, blended_fallback
 from service.plan_blend import SHARES
 
 STRIDE = 5  # frames between samples, as the experiments' windows
@@ -98,7 +98,10 @@ def test_what_a_robot_had_is_e2e_until_the_fire_step_then_the_blend_made_then() 
     steps = np.array([NEVER, 0, 5, 12, FUTURE_FRAMES, 5, 0, NEVER][: len(samples)])
     fired = steps != NEVER
     stacked = np.stack([means[plan], means[e2e], means[cv]], axis=1)
-    replay = blended_fallback(samples, truth, fired, stacked)
+    learnt = blended_fallback(samples, truth, fired, stacked)
+    # shares that weigh every source (these short scenes keep the plan alone)
+    trace = np.tile([0.2, 0.3, 0.5], (1000, 1))
+    replay = BlendReplay(learnt.fallback_xy_m, {s.source: (0, trace) for s in samples})
     had = _delayed(replay, split, steps, e2e, cv)
     for i, k in enumerate(steps.tolist()):
         if k == NEVER or k >= FUTURE_FRAMES:
