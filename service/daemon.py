@@ -69,7 +69,7 @@ from service.decision_log import DecisionLog, frame_record
 from service.models import ServiceModels
 from service.pipeline import FrameResult, Pipeline, PipelineConfig
 from service.planner_worker import ProcessPlanner
-from service.policy import SWITCH_BACK_FRAMES, Policy, SwitchingConfig
+from service.policy import START_ON_PLAN_SHARE, SWITCH_BACK_FRAMES, Policy, SwitchingConfig
 from service.stats import LATENCY_WINDOW, LatencyWindow
 from service.streams import (
     MAX_FRAME_JUMP,
@@ -116,6 +116,9 @@ class ServeConfig:
     detector: Statistic = Statistic.CUSUM
     policy: Policy = Policy.HYBRID
     switch_back_frames: int = SWITCH_BACK_FRAMES
+    # the stream's e2e failure share above which new agents start on the planner
+    # (service.policy; 1: never)
+    start_on_plan_share: float = START_ON_PLAN_SHARE
     plan_agents: int = 0  # hold this many agents on the planner (latency experiments)
     torch_threads: int = 1  # the model's tensors are small; more threads contend with Zenoh's
     # the published stds rescaled online per source and horizon step (adaptive
@@ -156,6 +159,10 @@ class ServeConfig:
                 ) from None
         if self.switch_back_frames < 1 or self.status_period_s <= 0:
             raise ValueError("switch_back_frames must be >= 1 and status_period_s > 0")
+        if not 0.0 <= self.start_on_plan_share <= 1.0:
+            raise ValueError(
+                f"start_on_plan_share must be in [0, 1], got {self.start_on_plan_share}"
+            )
         StreamConfig(self.max_scenes, self.scene_idle_s, self.max_frame_jump)  # checks them
 
     @classmethod
@@ -207,7 +214,12 @@ class Service:
             PlanningPredictor(SERVICE_PLANNER, models.planner.weights),
             detector,
             PipelineConfig(
-                SwitchingConfig(config.policy, config.switch_back_frames, config.plan_agents)
+                SwitchingConfig(
+                    config.policy,
+                    config.switch_back_frames,
+                    config.plan_agents,
+                    config.start_on_plan_share,
+                )
             ),
             OnlineCalibrator(models.calibration) if config.calibrate else None,
         )
@@ -762,6 +774,7 @@ class Service:
             "agents_by_source": dict(by_source),
             "plan_weight": {scene: plan for scene, (plan, _) in shares_now.items()},
             "cv_weight": {scene: cv for scene, (_, cv) in shares_now.items()},
+            "e2e_failure_share": {s.scene: round(s.switching.trials.share, 4) for s in scenes},
             "switches": self.counters["switches_to_plan"],
             "switches_back": self.counters["switches_to_e2e"],
             "detector_steps": {

@@ -4,7 +4,9 @@
     the map and what it has done so far, unless the observation names one)
     -> track store -> online detector update with the new observation -> one
     batched LSTM pass (Kalman cv prediction for agents without a full history
-    or a route) -> switching policy (service.policy) -> the prediction message
+    or a route) -> switching policy (service.policy; the agents it starts on
+    the planner, the stream having shown the LSTM failing, are counted as
+    agents_started_on_plan) -> the prediction message
     (agents on the planner from their latest plan) -> [published] -> a plan
     job (service.planner_worker.PlanJob) for the agents that have just switched
     and the stalest plans -> the planner (one stacked cvxpy solve) -> its plans
@@ -554,7 +556,11 @@ class Pipeline:
         slots = observation.slots
         e2e, full = self._lstm(scene, obs, ids, slots, observation.route_s_m)
         clock.lap("lstm")
+        started = scene.switching.trials.started_on_plan
         score, switches = self.policy.update(scene.switching, ids, full, obs.frame, scene.detector)
+        observation.counters["agents_started_on_plan"] += (
+            scene.switching.trials.started_on_plan - started
+        )
         clock.lap("policy")
         sources = scene.switching.sources(ids)
         # the Kalman prediction of the agents on it, and under the hybrid of the

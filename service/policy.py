@@ -18,6 +18,37 @@ Predictions made before the switch keep failing until they leave the horizon,
 so they cannot hold an agent on the planner; likewise, back on e2e, only the
 predictions made since the switch back can send it to the planner again.
 
+A stream that has shown the LSTM failing on most of its agents starts its new
+agents on the planner (the hybrid only). Every agent's trial is the
+TRIAL_FRAMES frames from the one its history first became full (with a route),
+whatever its source: the trial fails if the detector fires on the agent's e2e
+predictions within it (the same alarm as above: an agent on the planner is
+scored on the e2e predictions made since), else it passes at its end; an agent
+forgotten before its trial ends is not counted. The scene's failure share is
+the mean of a Beta posterior over the trials, discounted by half every
+TRIAL_HALF_LIFE trials so that it follows the stream,
+    share = (PRIOR_FAILED + sum_k w_k failed_k) / (PRIOR_TRIALS + sum_k w_k),
+and an agent whose history becomes full while share > start_on_plan_share
+(0.5: failing is more likely than not) starts on the planner instead of e2e;
+while the share stays above it, no agent on the planner returns to e2e (its
+own quiet 3 s weigh less than the stream's record: on the merge below, the
+agents started on the planner went back and were published from e2e until
+their detectors fired again, 907 e2e agent-frames against 369 with the hold,
+ADE 0.588 against 0.560 m). The prior (a share of 0.25, worth four trials)
+takes three failed trials in a row to tip a new stream. Why: each agent's
+detector starts from no evidence, so every agent of a shifted stream was first
+published from the failing LSTM until its own detector fired (on the new map's
+merge 20 % of the agent-frames, at 0.96 m against the plan's 0.56 m on the
+same frames), though the stream had shown it long before. In process
+(`Pipeline.process`, the seed-7, 8 and 9 one-minute scenes, the shipped and
+the roundabout-only models, each agent-frame scored against the recording),
+hybrid ADE without the rule -> with it: the merge 0.598 -> 0.560 m (15 of 23
+agents started on the planner), 0.385 -> 0.352 (12) and 0.466 -> 0.434 (17);
+in distribution and on the intersection (seeds 7 to 9), and on the held-out
+exits (seed 7), the share stays under 0.3 (a discounted 0 to 3.3 of 4.7 to 21
+trials failed) and nothing changes; under noise (seed 7, every trial fails)
+1.4843 -> 1.4842 m, with 3 switches instead of 14.
+
 `Policy` fixes the rule: HYBRID is the above; E2E never switches (the
 baseline without a fallback); PLAN puts every agent whose e2e prediction has
 been scored on the planner (the baseline without the LSTM); CV keeps every
@@ -31,7 +62,7 @@ frame's alarms and switches; `forget(state, agents)` drops agents that left.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Final, NamedTuple, Protocol
@@ -44,6 +75,13 @@ from replay.types import FUTURE_FRAMES, Source
 from service.tracks import rows_of as rows_of  # re-exported: the pipeline's lookups
 
 SWITCH_BACK_FRAMES: Final = FUTURE_FRAMES  # module docstring
+# the stream's failure share (module docstring)
+TRIAL_FRAMES: Final = FUTURE_FRAMES
+TRIAL_HALF_LIFE: Final = 20.0  # trials
+PRIOR_FAILED: Final = 1.0
+PRIOR_TRIALS: Final = 4.0
+START_ON_PLAN_SHARE: Final = 0.5
+_NO_TRIAL, _TRIED = -1, -2  # SwitchingState.trial_from before and after an agent's trial
 
 
 class Outstanding(Protocol):
@@ -76,11 +114,14 @@ class SwitchingConfig:
     """policy: the rule; switch_back_frames: frames the post-switch e2e
     predictions must stay under the threshold before an agent returns to e2e;
     force_plan_agents: keep this many agents (lowest ids with a full history and
-    a route) on the planner whatever the detector says (latency experiments)."""
+    a route) on the planner whatever the detector says (latency experiments);
+    start_on_plan_share: the scene's failure share above which the hybrid
+    starts new agents on the planner (module docstring; 1 never does)."""
 
     policy: Policy = Policy.HYBRID
     switch_back_frames: int = SWITCH_BACK_FRAMES
     force_plan_agents: int = 0
+    start_on_plan_share: float = START_ON_PLAN_SHARE
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "policy", Policy(self.policy))
@@ -88,6 +129,10 @@ class SwitchingConfig:
             raise ValueError(f"switch_back_frames must be >= 1, got {self.switch_back_frames}")
         if self.force_plan_agents < 0:
             raise ValueError(f"force_plan_agents must be >= 0, got {self.force_plan_agents}")
+        if not 0.0 <= self.start_on_plan_share <= 1.0:
+            raise ValueError(
+                f"start_on_plan_share must be in [0, 1], got {self.start_on_plan_share}"
+            )
 
 
 _SOURCES: Final = (Source.CV, Source.E2E, Source.PLAN)
@@ -110,17 +155,43 @@ def _no_ids() -> IntArray:
     return np.zeros(0, np.int64)
 
 
+@dataclass
+class StreamTrials:
+    """A scene's trials (module docstring): their discounted count and
+    failures, and how many agents were started on the planner for it."""
+
+    failed: float = 0.0
+    trials: float = 0.0
+    started_on_plan: int = 0
+
+    @property
+    def share(self) -> float:
+        """The posterior mean failure share."""
+        return (PRIOR_FAILED + self.failed) / (PRIOR_TRIALS + self.trials)
+
+    def add(self, failed: Iterable[bool]) -> None:
+        """Resolved trials, in order."""
+        keep = 0.5 ** (1.0 / TRIAL_HALF_LIFE)
+        for f in failed:
+            self.failed = keep * self.failed + float(f)
+            self.trials = keep * self.trials + 1.0
+
+
 @dataclass(eq=False)
 class SwitchingState:
     """Every agent of a scene, one row each, by increasing id: ids (K,), source
     (K,) the code of its source (_CV, _E2E, _PLAN: the index in _SOURCES),
-    since_frame, regained_frames and detector_steps (K,) as in AgentPolicy."""
+    since_frame, regained_frames and detector_steps (K,) as in AgentPolicy,
+    trial_from (K,) the frame its trial began (_NO_TRIAL before, _TRIED after);
+    trials: the scene's (module docstring)."""
 
     ids: IntArray = field(default_factory=_no_ids)
     source: IntArray = field(default_factory=_no_ids)
     since_frame: IntArray = field(default_factory=_no_ids)
     regained_frames: IntArray = field(default_factory=_no_ids)
     detector_steps: IntArray = field(default_factory=_no_ids)
+    trial_from: IntArray = field(default_factory=_no_ids)
+    trials: StreamTrials = field(default_factory=StreamTrials)
 
     _agents: dict[int, AgentPolicy] | None = field(default=None, init=False, repr=False)
     # The last update's agents and their rows (sources and since_frames of the
@@ -185,12 +256,13 @@ class SwitchingState:
         self.since_frame = np.concatenate([self.since_frame, zeros + frame])[order]
         self.regained_frames = np.concatenate([self.regained_frames, zeros])[order]
         self.detector_steps = np.concatenate([self.detector_steps, zeros])[order]
+        self.trial_from = np.concatenate([self.trial_from, zeros + _NO_TRIAL])[order]
         self._agents = self._frame = None
 
     def _keep(self, rows: BoolArray) -> None:
         self.ids, self.source = self.ids[rows], self.source[rows]
         self.since_frame, self.regained_frames = self.since_frame[rows], self.regained_frames[rows]
-        self.detector_steps = self.detector_steps[rows]
+        self.detector_steps, self.trial_from = self.detector_steps[rows], self.trial_from[rows]
         self._agents = self._frame = None
 
 
@@ -253,11 +325,18 @@ class SwitchingPolicy:
             state._insert(ids[~known], frame)
             at, _ = state.find(ids)
         source, since = state.source[at], state.since_frame[at]
-        # Without a full history and a route: the Kalman filter; with one, off it.
+        trial_from = state.trial_from[at]
+        # Without a full history and a route: the Kalman filter; with one, off it
+        # (under the hybrid to the planner while the stream's share is high).
         to_cv = ~full & (source != _CV)
         to_e2e = full & (source == _CV) & (self.config.policy is not Policy.CV)
         source[to_cv], source[to_e2e] = _CV, _E2E
+        if self.config.policy is Policy.HYBRID and to_e2e.any():
+            if state.trials.share > self.config.start_on_plan_share:
+                source[to_e2e] = _PLAN
+                state.trials.started_on_plan += int(to_e2e.sum())
         since[to_cv | to_e2e] = frame
+        trial_from[to_e2e & (trial_from == _NO_TRIAL)] = frame
         # Each agent's alarm: the largest statistic over its predictions made since
         # its current source was chosen (those made before a switch have had their
         # say: no flapping on old evidence). Per row of the state: `mine`, each
@@ -277,11 +356,19 @@ class SwitchingPolicy:
         counted_row[counted_rows] = True
         alarms, counted = alarm_row[at], counted_row[at]
         fires = self.fires_all(alarms)
+        on_trial = full & (trial_from >= 0)
+        failed = on_trial & fires
+        resolved = failed | (on_trial & (frame - trial_from >= TRIAL_FRAMES))
+        if resolved.any():
+            state.trials.add(failed[resolved].tolist())
+            trial_from[resolved] = _TRIED
         to_plan = full & (source == _E2E) & fires
         on_plan = full & (source == _PLAN)
         regained = state.regained_frames[at]
         regained[on_plan] = np.where(counted & ~fires, regained + 1, 0)[on_plan]
         back = on_plan & (regained >= self.config.switch_back_frames)
+        if self.config.policy is Policy.HYBRID:
+            back &= state.trials.share <= self.config.start_on_plan_share  # the hold
         steps = state.detector_steps[at]
         switches: list[Switch] = []
         for i in np.flatnonzero(to_plan | back).tolist():
@@ -304,6 +391,7 @@ class SwitchingPolicy:
             source[held], since[held], regained[held] = _PLAN, frame, 0
         state.source[at], state.since_frame[at] = source, since
         state.regained_frames[at], state.detector_steps[at] = regained, steps
+        state.trial_from[at] = trial_from
         state.changed()
         state._frame = (ids.copy(), at)
         return np.where(counted, alarms, np.nan), switches

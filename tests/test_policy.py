@@ -4,7 +4,7 @@ planner agents, every policy (cv: every agent stays on the Kalman filter)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import SimpleNamespace
 
 import numpy as np
@@ -12,7 +12,15 @@ import pytest
 
 from detectors.online import OnlineDetector
 from replay.types import Source
-from service.policy import Policy, SwitchingConfig, SwitchingPolicy
+from service.policy import (
+    PRIOR_FAILED,
+    PRIOR_TRIALS,
+    TRIAL_FRAMES,
+    TRIAL_HALF_LIFE,
+    Policy,
+    SwitchingConfig,
+    SwitchingPolicy,
+)
 
 
 @dataclass
@@ -21,10 +29,29 @@ class _Agent:
     since_frame: int = 0
     regained_frames: int = 0
     detector_steps: int = 0
+    trial_from: int | None = None  # the frame its trial began
+    tried: bool = False
 
 
-def _reference(agents, config, threshold, ids, full, frame, det):
+@dataclass
+class _Stream:
+    """The scene's trials, the formula of the module docstring."""
+
+    outcomes: list = field(default_factory=list)  # resolved trials, in order
+    started_on_plan: int = 0
+
+    def share(self) -> float:
+        keep = 0.5 ** (1.0 / TRIAL_HALF_LIFE)
+        n = len(self.outcomes)
+        weights = [keep ** (n - 1 - k) for k in range(n)]
+        failed = sum(w for w, f in zip(weights, self.outcomes) if f)
+        return (PRIOR_FAILED + failed) / (PRIOR_TRIALS + sum(weights))
+
+
+def _reference(agents, stream, config, threshold, ids, full, frame, det):
     """The module docstring's rule, one agent at a time."""
+    hybrid = config.policy is Policy.HYBRID
+    high = hybrid and stream.share() > config.start_on_plan_share
 
     def fires(alarm: float) -> bool:
         if config.policy in (Policy.E2E, Policy.CV):
@@ -40,8 +67,12 @@ def _reference(agents, config, threshold, ids, full, frame, det):
             if a.source is not Source.CV:
                 a.source, a.since_frame = Source.CV, frame
         elif a.source is Source.CV and config.policy is not Policy.CV:
-            a.source, a.since_frame = Source.E2E, frame
+            a.source, a.since_frame = (Source.PLAN if high else Source.E2E), frame
+            stream.started_on_plan += high
+            if a.trial_from is None and not a.tried:
+                a.trial_from = frame
         mine.append(a)
+    alarms, counted = [], []
     scores, switches = np.full(len(ids), np.nan), []
     for i, a in enumerate(mine):
         rows = [
@@ -53,8 +84,18 @@ def _reference(agents, config, threshold, ids, full, frame, det):
             and full[i]
         ]
         alarm = max((det.statistic[p] for p in rows), default=-np.inf)
+        alarms.append(alarm)
+        counted.append(rows)
         if rows:
             scores[i] = alarm
+        if full[i] and a.trial_from is not None:
+            failed = fires(alarm)
+            if failed or frame - a.trial_from >= TRIAL_FRAMES:
+                stream.outcomes.append(failed)
+                a.trial_from, a.tried = None, True
+    hold = hybrid and stream.share() > config.start_on_plan_share
+    for i, a in enumerate(mine):
+        alarm, rows = alarms[i], counted[i]
         if not full[i]:
             continue
         if a.source is Source.E2E and fires(alarm):
@@ -65,7 +106,7 @@ def _reference(agents, config, threshold, ids, full, frame, det):
         elif a.source is Source.PLAN:
             regained = bool(rows) and not fires(alarm)
             a.regained_frames = a.regained_frames + 1 if regained else 0
-            if a.regained_frames >= config.switch_back_frames:
+            if a.regained_frames >= config.switch_back_frames and not hold:
                 a.source, a.since_frame = Source.E2E, frame
                 switches.append((int(ids[i]), frame, Source.E2E, alarm, 0))
     for agent in sorted(int(x) for x in ids[full])[: config.force_plan_agents]:
@@ -79,19 +120,22 @@ def _reference(agents, config, threshold, ids, full, frame, det):
     "config",
     [
         SwitchingConfig(switch_back_frames=3),
+        SwitchingConfig(switch_back_frames=3, start_on_plan_share=1.0),
+        SwitchingConfig(switch_back_frames=3, start_on_plan_share=0.3),
         SwitchingConfig(switch_back_frames=2, force_plan_agents=2),
         SwitchingConfig(policy=Policy.PLAN),
         SwitchingConfig(policy=Policy.E2E),
         SwitchingConfig(policy=Policy.CV),
     ],
-    ids=["hybrid", "forced", "plan", "e2e", "cv"],
+    ids=["hybrid", "no-stream-rule", "low-share", "forced", "plan", "e2e", "cv"],
 )
 def test_policy_follows_the_rule_agent_by_agent(config: SwitchingConfig) -> None:
     rng = np.random.default_rng(11)
     detector = OnlineDetector()
     detector.threshold = 2.0
     policy = SwitchingPolicy(detector, config)
-    state, agents = policy.init(), {}
+    state, agents, stream = policy.init(), {}, _Stream()
+    shares = []
     made, owner, stat, seen = [], [], [], []
     for frame in range(120):
         ids = rng.permutation(np.arange(100, 130))[: rng.integers(8, 20)]
@@ -116,7 +160,7 @@ def test_policy_follows_the_rule_agent_by_agent(config: SwitchingConfig) -> None
         )
         scores, switches = policy.update(state, ids, full, frame, det)  # type: ignore[arg-type]
         want_scores, want_switches = _reference(
-            agents, config, detector.threshold, ids, full, frame, det
+            agents, stream, config, detector.threshold, ids, full, frame, det
         )
         np.testing.assert_array_equal(scores, want_scores)
         got = [(s.agent_id, s.frame, s.to_source, s.score, s.detector_steps) for s in switches]
@@ -126,6 +170,8 @@ def test_policy_follows_the_rule_agent_by_agent(config: SwitchingConfig) -> None
         assert len(got_sources) == len(ids)
         assert state.since_frames(ids) == tuple(agents[a].since_frame for a in ids.tolist())
         assert set(state.agents) == set(agents)
+        assert state.trials.started_on_plan == stream.started_on_plan
+        assert state.trials.share == pytest.approx(stream.share(), rel=1e-12)
         for a, want in agents.items():
             view = state.agents[a]
             assert (view.source, view.since_frame, view.regained_frames) == (
@@ -134,6 +180,61 @@ def test_policy_follows_the_rule_agent_by_agent(config: SwitchingConfig) -> None
                 want.regained_frames,
             )
             assert view.detector_steps == want.detector_steps
+        shares.append(stream.share())
+    if config.policy is Policy.HYBRID:  # the random scenes pass the share both ways
+        tipped = min(shares) <= config.start_on_plan_share < max(shares)
+        assert (stream.started_on_plan > 0) == tipped
     assert 999 not in state.agents and "x" not in state.agents
     with pytest.raises(KeyError):
         state.sources(np.array([999]))
+
+
+def _outstanding(alarms: dict[int, float], frame: int) -> SimpleNamespace:
+    """One prediction per agent, made this frame, with the given statistic."""
+    ids = list(alarms)
+    return SimpleNamespace(
+        owner=np.array(ids, np.int64),
+        made_frame=np.full(len(ids), frame, np.int64),
+        statistic=np.array([alarms[a] for a in ids], float),
+        seen=np.ones(len(ids), np.int64),
+    )
+
+
+def test_a_stream_whose_lstm_fails_starts_new_agents_on_the_planner() -> None:
+    detector = OnlineDetector()
+    detector.threshold = 1.0
+    policy = SwitchingPolicy(detector, SwitchingConfig(switch_back_frames=2))
+    state = policy.init()
+    frame = 0
+
+    def run(ids: list[int], alarm: float, frames: int) -> None:
+        nonlocal frame
+        for _ in range(frames):
+            frame += 1
+            arr = np.array(ids, np.int64)
+            policy.update(
+                state,
+                arr,
+                np.ones(len(ids), bool),
+                frame,
+                _outstanding(dict.fromkeys(ids, alarm), frame),
+            )  # type: ignore[arg-type]
+
+    # three agents whose e2e fails at once: three failed trials tip the share
+    run([1, 2, 3], 5.0, 1)
+    assert state.sources(np.array([1, 2, 3])) == (Source.PLAN,) * 3
+    assert state.trials.share > 0.5 and state.trials.started_on_plan == 0
+    # a new agent starts on the planner, and no one goes back while the share is high,
+    # though their e2e predictions stay quiet for longer than switch_back_frames
+    run([1, 2, 3, 4], 0.0, 5)
+    assert state.sources(np.array([1, 2, 3, 4])) == (Source.PLAN,) * 4
+    assert state.trials.started_on_plan == 1
+    # agents whose trials pass bring the share down; then the held ones return
+    for agent in range(10, 16):
+        run([agent], 0.0, TRIAL_FRAMES + 1)
+    # (10 started on the planner, its trial passing took the share to 0.5, and
+    # then on: the later ones started on e2e)
+    assert state.trials.share < 0.5 and state.trials.started_on_plan == 2
+    assert state.sources(np.array([10, 11, 15])) == (Source.E2E,) * 3
+    run([1, 2, 3, 4], 0.0, 2)
+    assert state.sources(np.array([1, 2, 3, 4])) == (Source.E2E,) * 4

@@ -59,7 +59,8 @@ def test_simulated_switches_are_the_pipelines_own(
     threshold = _low_threshold(frames)
     detector = models.detectors["cusum"]
     detector_at = type(detector).from_json(detector.to_json() | {"threshold": threshold})
-    hybrid = Pipeline(models.lstm, models.planner, detector_at, PipelineConfig())
+    config = PipelineConfig(SwitchingConfig(start_on_plan_share=1.0))  # the detector's alone
+    hybrid = Pipeline(models.lstm, models.planner, detector_at, config)
     hybrid.set_map(scene.name, scene.road_map)
     live = []
     for index in range(len(scene)):

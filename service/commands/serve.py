@@ -36,7 +36,8 @@ load them in seconds. The LSTM runs on ONNX
 Runtime, exported from its weights at start (--lstm-engine torch: on torch).
 
 --config FILE is a JSON object of settings (keys: prefix, instance, scenes,
-detector, policy, switch_back_frames, plan_agents, torch_threads, calibrate,
+detector, policy, switch_back_frames, start_on_plan_share, plan_agents,
+torch_threads, calibrate,
 block_when_congested, status_period_s, map_query_timeout_s, log_every_s,
 max_scenes, scene_idle_s, max_frame_jump); command-line options override it.
 --scenes is a key expression for the scene name, e.g. 'junction-$*' ($*
@@ -45,6 +46,9 @@ with disjoint --scenes split the scenes between them through Zenoh's routing
 (e.g. all joined to a router).
 --policy e2e (never switch), plan (always the planner) and cv (the Kalman
 filter alone) give the baselines that `hybrid-predict evaluate` compares with.
+Under the hybrid, once a scene's LSTM has failed on more than
+--start-on-plan-share (0.5) of its agents' first 3 s, new agents start on the
+planner and none returns to e2e while that holds (1: never).
 The published stds are calibrated online (adaptive conformal per source and
 horizon step, from the models' calibration.json where there is one) so that
 their 1- and 2-sigma regions cover what is observed at their nominal rates,
@@ -69,6 +73,7 @@ SETTINGS = (
     "detector",
     "policy",
     "switch_back_frames",
+    "start_on_plan_share",
     "calibrate",
 )
 
@@ -101,6 +106,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--policy", choices=[p.value for p in Policy], default=None, help="switching")
     p.add_argument("--switch-back-frames", type=int, default=None, help="frames to regain e2e")
+    p.add_argument(
+        "--start-on-plan-share",
+        type=float,
+        default=None,
+        metavar="SHARE",
+        help="the scene's e2e failure share above which new agents start on the planner",
+    )
     p.add_argument(
         "--raw-std",
         dest="calibrate",

@@ -181,7 +181,11 @@ def simulate(
 ) -> StreamOutcome:
     """Step 2 of the module docstring: the hybrid policy at `threshold`."""
     trial = _with_threshold(detector, threshold)
-    policy = SwitchingPolicy(trial, SwitchingConfig(Policy.HYBRID, switch_back_frames))
+    # the detector's switches alone: the stream rule (service.policy) would
+    # hide a low threshold's false alarms behind agents started on the planner
+    policy = SwitchingPolicy(
+        trial, SwitchingConfig(Policy.HYBRID, switch_back_frames, start_on_plan_share=1.0)
+    )
     on_e2e = switches = false = unjudged = episodes = switched_episodes = 0
     delays: list[int] = []
     switched: list[tuple[int, int, int]] = []
