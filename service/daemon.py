@@ -694,6 +694,9 @@ class Service:
                 else ")"
             )
             for s in result.switches
+        ) + tuple(
+            f"agent {a} starts on plan (the scene's e2e failure share is high)"
+            for a in result.started_on_plan
         )
         if self.rerun is not None:
             self._log_rerun(obs, result, events)

@@ -13,7 +13,10 @@ A file of concatenated msgpack maps (read them with `read_decision_log`):
      step a Student-t; absent in logs written before them: Gaussians),
      "e2e_ids": [int], "e2e_mean": f4 (M, 30, 2) the e2e means of agents that
      were published from another source (so e2e-only numbers can be computed),
-     "switches": [[agent, to_source, score, detector_steps]], "stages_ms": {..},
+     "switches": [[agent, to_source, score, detector_steps]],
+     "started_on_plan": [int] the agents the policy started on the planner
+     (service.policy: the stream's record, no detector switch; absent in logs
+     written before it), "stages_ms": {..},
      "plan_weight": the plan's share of the rows published from the planner
      (service.plan_blend; absent in logs written before it), "cv_weight" the
      Kalman prediction's share of them (absent before it joined the blend)}
@@ -77,6 +80,7 @@ def frame_record(
         "switches": [
             [s.agent_id, s.to_source.value, s.score, s.detector_steps] for s in result.switches
         ],
+        "started_on_plan": list(result.started_on_plan),
         "stages_ms": dict(pred.stages_ms),
         "plan_weight": result.plan_weight,
         "cv_weight": result.cv_weight,

@@ -320,6 +320,7 @@ class FrameResult:
     routes: tuple[str | None, ...] = ()  # the route each agent's predictions follow
     route_p: FloatArray = field(default_factory=lambda: np.zeros(0))  # its probability (N,)
     forgotten: tuple[int, ...] = ()  # agents forgotten before this frame's decisions
+    started_on_plan: tuple[int, ...] = ()  # agents the policy started on the planner
     plan_weight: float = 1.0  # the plan's share of the fallback rows (service.plan_blend)
     cv_weight: float = 0.0  # the Kalman prediction's share of them (e2e's: the rest)
     # the published tails (N, F) (detectors.calibration; empty: 0, Gaussian, for
@@ -556,11 +557,9 @@ class Pipeline:
         slots = observation.slots
         e2e, full = self._lstm(scene, obs, ids, slots, observation.route_s_m)
         clock.lap("lstm")
-        started = scene.switching.trials.started_on_plan
         score, switches = self.policy.update(scene.switching, ids, full, obs.frame, scene.detector)
-        observation.counters["agents_started_on_plan"] += (
-            scene.switching.trials.started_on_plan - started
-        )
+        started = tuple(scene.switching.started.tolist())
+        observation.counters["agents_started_on_plan"] += len(started)
         clock.lap("policy")
         sources = scene.switching.sources(ids)
         # the Kalman prediction of the agents on it, and under the hybrid of the
@@ -649,6 +648,7 @@ class Pipeline:
             routes=observation.routes,
             route_p=observation.route_p,
             forgotten=observation.forgotten,
+            started_on_plan=started,
             tail=tail,
             e2e_tail=e2e_tail,
             plan_tail=plan_tail,

@@ -183,7 +183,8 @@ class SwitchingState:
     (K,) the code of its source (_CV, _E2E, _PLAN: the index in _SOURCES),
     since_frame, regained_frames and detector_steps (K,) as in AgentPolicy,
     trial_from (K,) the frame its trial began (_NO_TRIAL before, _TRIED after);
-    trials: the scene's (module docstring)."""
+    trials: the scene's (module docstring); started: the ids the last update
+    started on the planner."""
 
     ids: IntArray = field(default_factory=_no_ids)
     source: IntArray = field(default_factory=_no_ids)
@@ -192,6 +193,7 @@ class SwitchingState:
     detector_steps: IntArray = field(default_factory=_no_ids)
     trial_from: IntArray = field(default_factory=_no_ids)
     trials: StreamTrials = field(default_factory=StreamTrials)
+    started: IntArray = field(default_factory=_no_ids)
 
     _agents: dict[int, AgentPolicy] | None = field(default=None, init=False, repr=False)
     # The last update's agents and their rows (sources and since_frames of the
@@ -331,10 +333,12 @@ class SwitchingPolicy:
         to_cv = ~full & (source != _CV)
         to_e2e = full & (source == _CV) & (self.config.policy is not Policy.CV)
         source[to_cv], source[to_e2e] = _CV, _E2E
+        state.started = _no_ids()
         if self.config.policy is Policy.HYBRID and to_e2e.any():
             if state.trials.share > self.config.start_on_plan_share:
                 source[to_e2e] = _PLAN
-                state.trials.started_on_plan += int(to_e2e.sum())
+                state.started = ids[to_e2e]
+                state.trials.started_on_plan += len(state.started)
         since[to_cv | to_e2e] = frame
         trial_from[to_e2e & (trial_from == _NO_TRIAL)] = frame
         # Each agent's alarm: the largest statistic over its predictions made since

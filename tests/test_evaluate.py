@@ -320,6 +320,50 @@ def test_episode_delay_and_false_switch_definitions(world: World, tmp_path: Path
     assert evaluate_log(log, _tracks(world), bad_ade_m=5.0)["episodes"]["count"] == 0
 
 
+def test_an_agent_started_on_the_planner_did_not_switch(world: World, tmp_path: Path) -> None:
+    """The policy's start record (service.policy: the stream's record): the
+    agent's bad e2e rows while it waits for its first plan open no episode, and
+    that plan row is no switch; without the record the same rows are a bad
+    episode and a switch to the planner."""
+    agent = world.jumped
+    track = world.tracks[agent]
+    start = int(track.frame_ids[0])
+    end = start + 40
+
+    def write(log: Path, started: bool) -> dict:
+        decisions = DecisionLog(log, {"policy": "hybrid", "models": {"switch_threshold_m": 1.0}})
+        for f in range(start, end + 1):
+            future = _future(track, f)
+            assert future is not None
+            source = "e2e" if f < start + 3 else "plan"  # waits 3 frames for its plan
+            mean = future + (3.0 if source == "e2e" else 0.1)
+            decisions.frame(
+                {
+                    "scene": "anything",
+                    "frame": f,
+                    "ids": [agent],
+                    "source": [source],
+                    "mean": encode_array(mean[None]),
+                    "e2e_ids": [agent] if source != "e2e" else [],
+                    "e2e_mean": encode_array(
+                        (future + 3.0)[None] if source != "e2e" else np.zeros((0, 30, 2))
+                    ),
+                    "switches": [],
+                    "started_on_plan": [agent] if started and f == start else [],
+                }
+            )
+        decisions.close()
+        return evaluate_log(log, _tracks(world))
+
+    plain = write(tmp_path / "plain.log", started=False)
+    assert [(s["frame"] - start, s["verdict"]) for s in plain["switch_list"]] == [(3, "true")]
+    assert plain["episodes"]["count"] == 1
+    started = write(tmp_path / "started.log", started=True)
+    assert started["switch_list"] == [] and started["episodes"]["count"] == 0
+    assert started["switches"]["to_plan"] == 0
+    assert started["ade_m"] == plain["ade_m"]
+
+
 def test_a_second_loop_pass_maps_back_to_the_recording(world: World, tmp_path: Path) -> None:
     """Pass 1 of `replay --loop`: frame ids + span, agent ids + the id stride."""
     scene = world.scene

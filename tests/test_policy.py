@@ -39,6 +39,7 @@ class _Stream:
 
     outcomes: list = field(default_factory=list)  # resolved trials, in order
     started_on_plan: int = 0
+    started_now: list = field(default_factory=list)  # the agents started this frame
 
     def share(self) -> float:
         keep = 0.5 ** (1.0 / TRIAL_HALF_LIFE)
@@ -52,6 +53,7 @@ def _reference(agents, stream, config, threshold, ids, full, frame, det):
     """The module docstring's rule, one agent at a time."""
     hybrid = config.policy is Policy.HYBRID
     high = hybrid and stream.share() > config.start_on_plan_share
+    stream.started_now = []
 
     def fires(alarm: float) -> bool:
         if config.policy in (Policy.E2E, Policy.CV):
@@ -69,6 +71,8 @@ def _reference(agents, stream, config, threshold, ids, full, frame, det):
         elif a.source is Source.CV and config.policy is not Policy.CV:
             a.source, a.since_frame = (Source.PLAN if high else Source.E2E), frame
             stream.started_on_plan += high
+            if high:
+                stream.started_now.append(agent)
             if a.trial_from is None and not a.tried:
                 a.trial_from = frame
         mine.append(a)
@@ -171,6 +175,7 @@ def test_policy_follows_the_rule_agent_by_agent(config: SwitchingConfig) -> None
         assert state.since_frames(ids) == tuple(agents[a].since_frame for a in ids.tolist())
         assert set(state.agents) == set(agents)
         assert state.trials.started_on_plan == stream.started_on_plan
+        assert state.started.tolist() == stream.started_now
         assert state.trials.share == pytest.approx(stream.share(), rel=1e-12)
         for a, want in agents.items():
             view = state.agents[a]

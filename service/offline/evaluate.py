@@ -48,6 +48,10 @@ Per log:
   the detector could have had evidence) is bad, *false* when some were judged
   and none is bad, *unjudged* when none could be judged. Under the plan policy
   every agent switches at once, so its switches are mostly "false" by design.
+  An agent the policy started on the planner (the frame record's
+  `started_on_plan`: the stream's record, service.policy) did not switch: its
+  first plan row is no switch, and its e2e rows until then (the wait for
+  that plan) open no episode.
 - When a failure shows (`bad_e2e_visible`), what bounds the switch delay: over
   the bad e2e predictions, the first step (frames after the prediction was
   made) at which its error exceeds VISIBLE_ERROR_M, and, for those published
@@ -359,10 +363,16 @@ def pending_plan_rows(
 
 
 def episodes_and_switches(
-    agent: AgentRows, switch_frames: set[int], horizon: int = HORIZON
+    agent: AgentRows,
+    switch_frames: set[int],
+    horizon: int = HORIZON,
+    start_frames: set[int] | frozenset[int] = frozenset(),
 ) -> tuple[list[Episode], list[tuple[int, str]]]:
     """One agent's episodes and its switches to the planner with their verdicts
-    ("true", "false", "unjudged"), in frame order (module docstring)."""
+    ("true", "false", "unjudged"), in frame order (module docstring).
+    start_frames: where the policy started the agent on the planner (the
+    stream's record, no switch): its rows until the first plan row are its
+    wait for that plan, no e2e choice, and that plan row no switch."""
     frames, source, bad = agent.frames, agent.source, agent.bad
     plan = SOURCES.index("plan")
     turned = {
@@ -373,13 +383,18 @@ def episodes_and_switches(
     # The service plans after publishing: a switch recorded at fs is published
     # from the planner from a later frame on. That first plan row is the same
     # switch, not another one (no plan row lies between the record and it).
+    # Likewise after a start.
     plan_frames = frames[source == plan]
-    records = sorted(switch_frames)
+    waiting = np.zeros(len(frames), dtype=bool)
+    for fs in start_frames:
+        first_plan = plan_frames[plan_frames >= fs]
+        waiting |= (frames >= fs) & (frames < (first_plan[0] if len(first_plan) else np.inf))
+    records = sorted(set(switch_frames) | set(start_frames))
     for t in sorted(turned - set(records)):
         before = [fs for fs in records if fs < t]
         if before and not np.any((plan_frames >= before[-1]) & (plan_frames < t)):
             turned.discard(t)
-    switches = sorted(set(switch_frames) | turned)
+    switches = sorted(set(switch_frames) | (turned - set(start_frames)))
     judged_frames = frames[bad >= 0]
     bad_frames = frames[bad == 1]
     verdicts: list[tuple[int, str]] = []
@@ -408,7 +423,7 @@ def episodes_and_switches(
                 episodes.append(Episode(*opened, f, "switched"))
                 opened = None
             next_switch = next(pending, None)
-        if source[k] == 0 and bad[k] == 1:
+        if source[k] == 0 and bad[k] == 1 and not waiting[k]:
             opened = (f, f) if opened is None else (opened[0], f)
     if opened is not None:  # did the detector see every observation of its bad predictions?
         seen_all = int(frames[-1]) >= opened[1] + horizon
@@ -525,6 +540,7 @@ def score_log(
     scene_ids = {s: i for i, s in enumerate(matched)}
     joined = _Joined()
     switch_sets: dict[tuple[int, int], set[int]] = {}
+    start_sets: dict[tuple[int, int], set[int]] = {}
     detector_steps: list[float] = []
     logged = joined_n = 0
     switches_back = 0
@@ -548,6 +564,10 @@ def score_log(
                     detector_steps.append(float(steps))
                 elif to_source == "e2e":
                     switches_back += 1
+            for agent_id in rec.get("started_on_plan") or ():
+                start_sets.setdefault((scene_ids[scene], int(agent_id)), set()).add(
+                    int(rec["frame"])
+                )
         except (TypeError, ValueError) as exc:
             raise EvaluationError(f"{where}: malformed switches ({exc})") from None
     files = ", ".join(str(tracks[i].path) for i in sorted(set(matched.values())))
@@ -609,7 +629,9 @@ def score_log(
         scene_i, agent_id = int(key[start, 0]), int(key[start, 1])
         agent = AgentRows(a["frame"][rows], a["source"][rows], bad_code[rows])
         episodes, verdicts = episodes_and_switches(
-            agent, switch_sets.get((scene_i, agent_id), set())
+            agent,
+            switch_sets.get((scene_i, agent_id), set()),
+            start_frames=start_sets.get((scene_i, agent_id), set()),
         )
         for pending, plan_row in pending_plan_rows(agent, [f for f, _ in verdicts]):
             ade = a["ade"][rows[pending]]
