@@ -264,6 +264,22 @@ def test_the_hybrid_log_gives_the_same_e2e_numbers_and_catches_the_jump(world: W
     assert lost[0]["first_bad_frame"] == f0 and lost[0]["outcome"] == "missed"
 
 
+def _one_agent(agent: int, frame: int, source: str, mean: np.ndarray, e2e_mean: np.ndarray) -> dict:
+    """A hand-written frame record of one agent (one log scene, one track file:
+    paired), its e2e mean logged where it is published from another source."""
+    other = source != "e2e"
+    return {
+        "scene": "anything",
+        "frame": frame,
+        "ids": [agent],
+        "source": [source],
+        "mean": encode_array(mean[None]),
+        "e2e_ids": [agent] if other else [],
+        "e2e_mean": encode_array(e2e_mean[None] if other else np.zeros((0, 30, 2))),
+        "switches": [],
+    }
+
+
 def test_episode_delay_and_false_switch_definitions(world: World, tmp_path: Path) -> None:
     """A log written by hand around one recorded agent: truth + offsets make its
     e2e predictions good or bad at chosen frames."""
@@ -286,20 +302,8 @@ def test_episode_delay_and_false_switch_definitions(world: World, tmp_path: Path
         assert future is not None
         mean = future + (3.0 if f in bad_at else 0.1)
         source = plan.get(f, "e2e")
-        decisions.frame(
-            {
-                "scene": "anything",  # one log scene, one track file: paired
-                "frame": f,
-                "ids": [agent],
-                "source": [source],
-                "mean": encode_array(mean[None]),
-                "e2e_ids": [agent] if source != "e2e" else [],
-                "e2e_mean": encode_array(
-                    (future + 0.1)[None] if source != "e2e" else np.zeros((0, 30, 2))
-                ),
-                "switches": [[agent, "plan", 9.0, 3]] if source == "plan" != previous else [],
-            }
-        )
+        switches = [[agent, "plan", 9.0, 3]] if source == "plan" != previous else []
+        decisions.frame(_one_agent(agent, f, source, mean, future + 0.1) | {"switches": switches})
         previous = source
     decisions.close()
     report = evaluate_log(log, _tracks(world))
@@ -337,21 +341,8 @@ def test_an_agent_started_on_the_planner_did_not_switch(world: World, tmp_path: 
             assert future is not None
             source = "e2e" if f < start + 3 else "plan"  # waits 3 frames for its plan
             mean = future + (3.0 if source == "e2e" else 0.1)
-            decisions.frame(
-                {
-                    "scene": "anything",
-                    "frame": f,
-                    "ids": [agent],
-                    "source": [source],
-                    "mean": encode_array(mean[None]),
-                    "e2e_ids": [agent] if source != "e2e" else [],
-                    "e2e_mean": encode_array(
-                        (future + 3.0)[None] if source != "e2e" else np.zeros((0, 30, 2))
-                    ),
-                    "switches": [],
-                    "started_on_plan": [agent] if started and f == start else [],
-                }
-            )
+            record = _one_agent(agent, f, source, mean, future + 3.0)
+            decisions.frame(record | {"started_on_plan": [agent] if started and f == start else []})
         decisions.close()
         return evaluate_log(log, _tracks(world))
 
