@@ -21,12 +21,12 @@ predictions made since the switch back can send it to the planner again.
 A stream that has shown the LSTM failing on most of its agents starts its new
 agents on the planner (the hybrid only). Every agent's trial is the
 TRIAL_FRAMES frames from the one its history first became full (with a route),
-whatever its source: the trial fails if the detector fires on the agent's e2e
-predictions within it (the same alarm as above: an agent on the planner is
-scored on the e2e predictions made since), else it passes at its end; an agent
-forgotten before its trial ends is not counted. The scene's failure share is
-the mean of a Beta posterior over the trials, discounted by half every
-TRIAL_HALF_LIFE trials so that it follows the stream,
+whatever its source and policy: the trial fails if the detector fires on the
+agent's e2e predictions within it (the same alarm as above: an agent on the
+planner is scored on the e2e predictions made since), else it passes at its
+end; an agent forgotten before its trial ends is not counted. The scene's
+failure share is the mean of a Beta posterior over the trials, discounted by
+half every TRIAL_HALF_LIFE trials so that it follows the stream,
     share = (PRIOR_FAILED + sum_k w_k failed_k) / (PRIOR_TRIALS + sum_k w_k),
 and an agent whose history becomes full while share > start_on_plan_share
 (0.5: failing is more likely than not) starts on the planner instead of e2e;
@@ -361,7 +361,7 @@ class SwitchingPolicy:
         alarms, counted = alarm_row[at], counted_row[at]
         fires = self.fires_all(alarms)
         on_trial = full & (trial_from >= 0)
-        failed = on_trial & fires
+        failed = on_trial & (alarms > self.detector.threshold)  # whatever the policy
         resolved = failed | (on_trial & (frame - trial_from >= TRIAL_FRAMES))
         if resolved.any():
             state.trials.add(failed[resolved].tolist())

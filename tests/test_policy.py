@@ -93,7 +93,7 @@ def _reference(agents, stream, config, threshold, ids, full, frame, det):
         if rows:
             scores[i] = alarm
         if full[i] and a.trial_from is not None:
-            failed = fires(alarm)
+            failed = alarm > threshold  # the detector's verdict under every policy
             if failed or frame - a.trial_from >= TRIAL_FRAMES:
                 stream.outcomes.append(failed)
                 a.trial_from, a.tried = None, True
