@@ -569,7 +569,9 @@ def score_log(
                     int(rec["frame"])
                 )
         except (TypeError, ValueError) as exc:
-            raise EvaluationError(f"{where}: malformed switches ({exc})") from None
+            raise EvaluationError(
+                f"{where}: malformed switches or started_on_plan ({exc})"
+            ) from None
     files = ", ".join(str(tracks[i].path) for i in sorted(set(matched.values())))
     if not matched:
         names = ", ".join(repr(s) for s in log_scenes) or "none"
