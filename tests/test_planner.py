@@ -122,6 +122,22 @@ def test_agent_already_stopped_at_the_line_goes_on(predictor: PlanningPredictor)
     assert np.all(moving.s_m[0] <= STOP_S_M + 1e-3)  # still rolling: it must stop
 
 
+def test_agent_starting_from_a_stop_older_than_its_history_goes_on(
+    predictor: PlanningPredictor,
+) -> None:
+    """Speeding up at 1.5 m/s^2 and at 2 m/s now, it was at rest 1.33 s ago,
+    before its 1 s history, 1.33 m behind where it is: within stop_zone_m of the
+    line when it is 1 m from it (it made its stop), not when it is 2.9 m from it
+    (its standstill lies 4.2 m before the line: it has not stopped there yet)."""
+    started = Mover(STOP_PATH, STOP_S_M - 1.0, 2.0, a0_mps2=1.5)
+    assert np.all(np.diff(started.s_at(np.linspace(-0.9, 0.0, 10))) > 0)  # never at rest
+    out = predictor.plan_samples([make_sample(started)])
+    assert out.s_m[0, -1] > STOP_S_M + 3.0
+    farther = Mover(STOP_PATH, STOP_S_M - 2.9, 2.0, a0_mps2=1.5)
+    out = predictor.plan_samples([make_sample(farther)])
+    assert np.all(out.s_m[0] <= STOP_S_M + 1e-3)
+
+
 def test_follower_keeps_its_distance_behind_a_slow_leader(predictor: PlanningPredictor) -> None:
     leader = Mover(STRAIGHT, 75.0, 5.0)
     follower = Mover(STRAIGHT, 50.0, 9.0)

@@ -54,7 +54,8 @@ class PlannerConfig:
     IDM-headway feature is on where the IDM roll-out's gap is below this multiple
     of s*), safety_gap_m + safety_headway_s * v (the bumper gap below which the
     safety hinge is active). Stop lines: an agent is released from a stop line once
-    it has been within stop_zone_m before it at or below stopped_speed_mps.
+    it has been within stop_zone_m before it at or below stopped_speed_mps (seen
+    in its history, or a start from rest there before it: features.stop_to_respect).
     lateral_decay_s: the lateral offset decays as d0 * exp(-t / lateral_decay_s).
     history_fit_frames: frames of history fitted (quadratic in time) for v0, a0;
     max_abs_accel_mps2 clips that a0.

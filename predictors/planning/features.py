@@ -41,6 +41,7 @@ stop line the agent must still stop at.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Final
 
 import numpy as np
 
@@ -110,7 +111,8 @@ class PlanRequest:
 @dataclass(frozen=True)
 class FrenetState:
     """An agent's state on a path, from its history: s0_m, d0_m, v0_mps, a0_mps2 now;
-    s_history_m, speed_history_mps (H',) over its valid history frames."""
+    s_history_m, speed_history_mps, t_history_s (H',) over its valid history
+    frames (t: seconds, 0 now)."""
 
     s0_m: float
     d0_m: float
@@ -118,6 +120,7 @@ class FrenetState:
     a0_mps2: float
     s_history_m: FloatArray
     speed_history_mps: FloatArray
+    t_history_s: FloatArray
 
 
 def frenet_state(
@@ -141,21 +144,49 @@ def frenet_state(
         v0 = float(np.polyfit(t[fit], s[fit], 1)[0])
     a0 = float(np.clip(a0, -config.max_abs_accel_mps2, config.max_abs_accel_mps2))
     speed = np.gradient(s, t) if len(idx) >= 2 else np.zeros(1)
-    return FrenetState(float(s[-1]), float(d[-1]), max(v0, 0.0), a0, s, speed)
+    return FrenetState(float(s[-1]), float(d[-1]), max(v0, 0.0), a0, s, speed, t.astype(np.float64))
 
 
 def stop_to_respect(path: ReferencePath, state: FrenetState, config: PlannerConfig) -> float | None:
     """The stop line an agent must still stop at: the first at or ahead of s0, unless
     the agent has already made its stop there, i.e. some history frame found it
-    within stop_zone_m before the line at or below stopped_speed_mps; it is then
-    free to go and the next line (if any) counts."""
+    within stop_zone_m before the line at or below stopped_speed_mps, or its
+    history is a start from a standstill within that zone that lies before the
+    history (`_started_from_rest_in`); it is then free to go and the next line
+    (if any) counts. Without the second case a car that waited at the line for
+    more than the history's second was held there again by its plan as it drove
+    off: on the generated intersection (seed-7, 8 and 9 one-minute scenes,
+    models trained on the roundabout, in process) the plan-only ADE was 1.016,
+    1.240 and 0.927 m, and is 0.898, 1.097 and 0.778 with it."""
     stop = path.next_stop_s_m(state.s0_m)
     if stop is None or stop - state.s0_m > config.stop_zone_m:
         return stop
-    near = state.s_history_m >= stop - config.stop_zone_m
-    if np.any(near & (state.speed_history_mps <= config.stopped_speed_mps)):
+    zone = stop - config.stop_zone_m
+    s, v = state.s_history_m, state.speed_history_mps
+    if np.any((s >= zone) & (v <= config.stopped_speed_mps)) or _started_from_rest_in(state, zone):
         return path.next_stop_s_m(stop + 1e-6)
     return stop
+
+
+# a history speeding up by less than this is no start (noise on a rolling agent)
+START_ACCEL_MPS2: Final = 0.1
+
+
+def _started_from_rest_in(state: FrenetState, zone_start_m: float) -> bool:
+    """Whether the history is a start from rest at or past zone_start_m that
+    began before the history did: speeding up (its speeds' least-squares
+    slope a over the history above START_ACCEL_MPS2), and the constant-acceleration
+    standstill behind its first frame, s_first - v_first^2 / (2 a), within the
+    zone. A 1 s history does not reach back to a stop that lasted until more
+    than a second ago."""
+    t, v = state.t_history_s, state.speed_history_mps
+    if len(t) < 3:
+        return False
+    accel = float(np.polyfit(t, v, 1)[0])
+    if not accel > START_ACCEL_MPS2:
+        return False
+    rest_m = state.s_history_m[0] - max(float(v[0]), 0.0) ** 2 / (2.0 * accel)
+    return bool(rest_m >= zone_start_m)
 
 
 def difference_operators(steps: int, dt_s: float) -> FloatArray:
