@@ -159,11 +159,14 @@ class ServeConfig:
                 ) from None
         if self.switch_back_frames < 1 or self.status_period_s <= 0:
             raise ValueError("switch_back_frames must be >= 1 and status_period_s > 0")
-        if not 0.0 <= self.start_on_plan_share <= 1.0:
-            raise ValueError(
-                f"start_on_plan_share must be in [0, 1], got {self.start_on_plan_share}"
-            )
+        self.switching()  # checks the switching settings
         StreamConfig(self.max_scenes, self.scene_idle_s, self.max_frame_jump)  # checks them
+
+    def switching(self) -> SwitchingConfig:
+        """The switching policy's settings (service.policy)."""
+        return SwitchingConfig(
+            self.policy, self.switch_back_frames, self.plan_agents, self.start_on_plan_share
+        )
 
     @classmethod
     def from_json(cls, doc: Any, source: str) -> ServeConfig:
@@ -213,14 +216,7 @@ class Service:
             models.lstm,
             PlanningPredictor(SERVICE_PLANNER, models.planner.weights),
             detector,
-            PipelineConfig(
-                SwitchingConfig(
-                    config.policy,
-                    config.switch_back_frames,
-                    config.plan_agents,
-                    config.start_on_plan_share,
-                )
-            ),
+            PipelineConfig(config.switching()),
             OnlineCalibrator(models.calibration) if config.calibrate else None,
         )
         self.decisions = (

@@ -157,12 +157,10 @@ def _no_ids() -> IntArray:
 
 @dataclass
 class StreamTrials:
-    """A scene's trials (module docstring): their discounted count and
-    failures, and how many agents were started on the planner for it."""
+    """A scene's trials (module docstring): their discounted count and failures."""
 
     failed: float = 0.0
     trials: float = 0.0
-    started_on_plan: int = 0
 
     @property
     def share(self) -> float:
@@ -338,7 +336,6 @@ class SwitchingPolicy:
             if state.trials.share > self.config.start_on_plan_share:
                 source[to_e2e] = _PLAN
                 state.started = ids[to_e2e]
-                state.trials.started_on_plan += len(state.started)
         since[to_cv | to_e2e] = frame
         trial_from[to_e2e & (trial_from == _NO_TRIAL)] = frame
         # Each agent's alarm: the largest statistic over its predictions made since

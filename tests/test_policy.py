@@ -139,7 +139,7 @@ def test_policy_follows_the_rule_agent_by_agent(config: SwitchingConfig) -> None
     detector.threshold = 2.0
     policy = SwitchingPolicy(detector, config)
     state, agents, stream = policy.init(), {}, _Stream()
-    shares = []
+    shares, started_on_plan = [], 0
     made, owner, stat, seen = [], [], [], []
     for frame in range(120):
         ids = rng.permutation(np.arange(100, 130))[: rng.integers(8, 20)]
@@ -174,7 +174,8 @@ def test_policy_follows_the_rule_agent_by_agent(config: SwitchingConfig) -> None
         assert len(got_sources) == len(ids)
         assert state.since_frames(ids) == tuple(agents[a].since_frame for a in ids.tolist())
         assert set(state.agents) == set(agents)
-        assert state.trials.started_on_plan == stream.started_on_plan
+        started_on_plan += len(state.started)
+        assert started_on_plan == stream.started_on_plan
         assert state.started.tolist() == stream.started_now
         assert state.trials.share == pytest.approx(stream.share(), rel=1e-12)
         for a, want in agents.items():
@@ -210,10 +211,10 @@ def test_a_stream_whose_lstm_fails_starts_new_agents_on_the_planner() -> None:
     detector.threshold = 1.0
     policy = SwitchingPolicy(detector, SwitchingConfig(switch_back_frames=2))
     state = policy.init()
-    frame = 0
+    frame = started_on_plan = 0
 
     def run(ids: list[int], alarm: float, frames: int) -> None:
-        nonlocal frame
+        nonlocal frame, started_on_plan
         for _ in range(frames):
             frame += 1
             arr = np.array(ids, np.int64)
@@ -224,22 +225,23 @@ def test_a_stream_whose_lstm_fails_starts_new_agents_on_the_planner() -> None:
                 frame,
                 _outstanding(dict.fromkeys(ids, alarm), frame),
             )  # type: ignore[arg-type]
+            started_on_plan += len(state.started)
 
     # three agents whose e2e fails at once: three failed trials tip the share
     run([1, 2, 3], 5.0, 1)
     assert state.sources(np.array([1, 2, 3])) == (Source.PLAN,) * 3
-    assert state.trials.share > 0.5 and state.trials.started_on_plan == 0
+    assert state.trials.share > 0.5 and started_on_plan == 0
     # a new agent starts on the planner, and no one goes back while the share is high,
     # though their e2e predictions stay quiet for longer than switch_back_frames
     run([1, 2, 3, 4], 0.0, 5)
     assert state.sources(np.array([1, 2, 3, 4])) == (Source.PLAN,) * 4
-    assert state.trials.started_on_plan == 1
+    assert started_on_plan == 1
     # agents whose trials pass bring the share down; then the held ones return
     for agent in range(10, 16):
         run([agent], 0.0, TRIAL_FRAMES + 1)
     # (10 started on the planner, its trial passing took the share to 0.5, and
     # then on: the later ones started on e2e)
-    assert state.trials.share < 0.5 and state.trials.started_on_plan == 2
+    assert state.trials.share < 0.5 and started_on_plan == 2
     assert state.sources(np.array([10, 11, 15])) == (Source.E2E,) * 3
     run([1, 2, 3, 4], 0.0, 2)
     assert state.sources(np.array([1, 2, 3, 4])) == (Source.E2E,) * 4
