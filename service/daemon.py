@@ -774,6 +774,7 @@ class Service:
             "plan_weight": {scene: plan for scene, (plan, _) in shares_now.items()},
             "cv_weight": {scene: cv for scene, (_, cv) in shares_now.items()},
             "e2e_failure_share": {s.scene: round(s.switching.trials.share, 4) for s in scenes},
+            "scenes_tipped": sorted(s.scene for s in scenes if s.switching.trials.tipped),
             "switches": self.counters["switches_to_plan"],
             "switches_back": self.counters["switches_to_e2e"],
             "detector_steps": {

@@ -28,13 +28,22 @@ end; an agent forgotten before its trial ends is not counted. The scene's
 failure share is the mean of a Beta posterior over the trials, discounted by
 half every TRIAL_HALF_LIFE trials so that it follows the stream,
     share = (PRIOR_FAILED + sum_k w_k failed_k) / (PRIOR_TRIALS + sum_k w_k),
-and an agent whose history becomes full while share > start_on_plan_share
-(0.5: failing is more likely than not) starts on the planner instead of e2e;
-while the share stays above it, no agent on the planner returns to e2e (its
-own quiet 3 s weigh less than the stream's record: on the merge below, the
-agents started on the planner went back and were published from e2e until
-their detectors fired again, 907 e2e agent-frames against 369 with the hold,
-ADE 0.588 against 0.560 m). The prior (a share of 0.25, worth four trials)
+and the scene *tips* once share > start_on_plan_share (0.5: failing is more
+likely than not). While it is tipped, an agent whose history becomes full
+starts on the planner instead of e2e, and no agent on the planner returns to
+e2e (its own quiet 3 s weigh less than the stream's record: on the merge
+below, the agents started on the planner went back and were published from
+e2e until their detectors fired again, 907 e2e agent-frames against 369 with
+the hold, ADE 0.588 against 0.560 m). It untips once the share is a posterior
+standard deviation below the threshold, sqrt(share (1 - share) / (n + 1))
+with n = PRIOR_TRIALS + the discounted trials (about 0.09 in a long stream,
+0.15 after a few trials): a share that has merely dipped under 0.5 is no
+evidence that the LSTM has recovered. Untipping at the threshold itself,
+the merge's share dipped under 0.5 and back in three of six one-minute scenes
+(in process as below, seeds 7 to 12): held agents returned to e2e and
+switched again (5, 10 and 12 switches back). With the band, none did, and the
+hybrid went 0.560 -> 0.538 m (seed 7), 0.563 -> 0.519 (10) and 0.495 ->
+0.453 (12); the other three, and every other stream, are unchanged. The prior (a share of 0.25, worth four trials)
 takes three failed trials in a row to tip a new stream. Why: each agent's
 detector starts from no evidence, so every agent of a shifted stream was first
 published from the failing LSTM until its own detector fired (on the new map's
@@ -45,8 +54,9 @@ the roundabout-only models, each agent-frame scored against the recording),
 hybrid ADE without the rule -> with it: the merge 0.598 -> 0.560 m (15 of 23
 agents started on the planner), 0.385 -> 0.352 (12) and 0.466 -> 0.434 (17);
 in distribution and on the intersection (seeds 7 to 9), and on the held-out
-exits (seed 7), the share stays under 0.3 (a discounted 0 to 3.3 of 4.7 to 21
-trials failed) and nothing changes; under noise (seed 7, every trial fails)
+exits (seed 7), the share ends under 0.3 and never passes 0.5 (its most,
+0.497, in distribution with seed 9 after its first two trials failed), and
+nothing changes; under noise (seed 7, every trial fails)
 1.4843 -> 1.4842 m, with 3 switches instead of 14.
 
 `Policy` fixes the rule: HYBRID is the above; E2E never switches (the
@@ -157,15 +167,33 @@ def _no_ids() -> IntArray:
 
 @dataclass
 class StreamTrials:
-    """A scene's trials (module docstring): their discounted count and failures."""
+    """A scene's trials (module docstring): their discounted count and failures,
+    and whether the scene is tipped (its new agents start on the planner)."""
 
     failed: float = 0.0
     trials: float = 0.0
+    tipped: bool = False
 
     @property
     def share(self) -> float:
         """The posterior mean failure share."""
         return (PRIOR_FAILED + self.failed) / (PRIOR_TRIALS + self.trials)
+
+    @property
+    def share_std(self) -> float:
+        """The posterior's standard deviation of the failure share."""
+        mean, count = self.share, PRIOR_TRIALS + self.trials
+        return float(np.sqrt(mean * (1.0 - mean) / (count + 1.0)))
+
+    def tip(self, start_on_plan_share: float) -> bool:
+        """Whether the scene is tipped now: it tips once the share exceeds
+        `start_on_plan_share`, and untips once the share is a posterior standard
+        deviation below it (module docstring)."""
+        if self.tipped:
+            self.tipped = self.share >= start_on_plan_share - self.share_std
+        else:
+            self.tipped = self.share > start_on_plan_share
+        return self.tipped
 
     def add(self, failed: Iterable[bool]) -> None:
         """Resolved trials, in order."""
@@ -332,10 +360,10 @@ class SwitchingPolicy:
         to_e2e = full & (source == _CV) & (self.config.policy is not Policy.CV)
         source[to_cv], source[to_e2e] = _CV, _E2E
         state.started = _no_ids()
-        if self.config.policy is Policy.HYBRID and to_e2e.any():
-            if state.trials.share > self.config.start_on_plan_share:
-                source[to_e2e] = _PLAN
-                state.started = ids[to_e2e]
+        hybrid = self.config.policy is Policy.HYBRID
+        if hybrid and state.trials.tip(self.config.start_on_plan_share) and to_e2e.any():
+            source[to_e2e] = _PLAN
+            state.started = ids[to_e2e]
         since[to_cv | to_e2e] = frame
         trial_from[to_e2e & (trial_from == _NO_TRIAL)] = frame
         # Each agent's alarm: the largest statistic over its predictions made since
@@ -368,8 +396,8 @@ class SwitchingPolicy:
         regained = state.regained_frames[at]
         regained[on_plan] = np.where(counted & ~fires, regained + 1, 0)[on_plan]
         back = on_plan & (regained >= self.config.switch_back_frames)
-        if self.config.policy is Policy.HYBRID:
-            back &= state.trials.share <= self.config.start_on_plan_share  # the hold
+        if hybrid and state.trials.tip(self.config.start_on_plan_share):
+            back[:] = False  # the hold
         steps = state.detector_steps[at]
         switches: list[Switch] = []
         for i in np.flatnonzero(to_plan | back).tolist():

@@ -41,18 +41,35 @@ class _Stream:
     started_on_plan: int = 0
     started_now: list = field(default_factory=list)  # the agents started this frame
 
-    def share(self) -> float:
+    tipped: bool = False
+
+    def _posterior(self) -> tuple[float, float]:
         keep = 0.5 ** (1.0 / TRIAL_HALF_LIFE)
         n = len(self.outcomes)
         weights = [keep ** (n - 1 - k) for k in range(n)]
         failed = sum(w for w, f in zip(weights, self.outcomes) if f)
-        return (PRIOR_FAILED + failed) / (PRIOR_TRIALS + sum(weights))
+        return PRIOR_FAILED + failed, PRIOR_TRIALS + sum(weights)
+
+    def share(self) -> float:
+        failed, count = self._posterior()
+        return failed / count
+
+    def tip(self, start_on_plan_share: float) -> bool:
+        """Tipped above the threshold, untipped a posterior std below it."""
+        failed, count = self._posterior()
+        a, b = failed, count - failed  # the Beta's parameters
+        std = np.sqrt(a * b / ((a + b) ** 2 * (a + b + 1)))
+        if self.tipped:
+            self.tipped = failed / count >= start_on_plan_share - std
+        else:
+            self.tipped = failed / count > start_on_plan_share
+        return self.tipped
 
 
 def _reference(agents, stream, config, threshold, ids, full, frame, det):
     """The module docstring's rule, one agent at a time."""
     hybrid = config.policy is Policy.HYBRID
-    high = hybrid and stream.share() > config.start_on_plan_share
+    high = hybrid and stream.tip(config.start_on_plan_share)
     stream.started_now = []
 
     def fires(alarm: float) -> bool:
@@ -97,7 +114,7 @@ def _reference(agents, stream, config, threshold, ids, full, frame, det):
             if failed or frame - a.trial_from >= TRIAL_FRAMES:
                 stream.outcomes.append(failed)
                 a.trial_from, a.tried = None, True
-    hold = hybrid and stream.share() > config.start_on_plan_share
+    hold = hybrid and stream.tip(config.start_on_plan_share)
     for i, a in enumerate(mine):
         alarm, rows = alarms[i], counted[i]
         if not full[i]:
@@ -139,7 +156,7 @@ def test_policy_follows_the_rule_agent_by_agent(config: SwitchingConfig) -> None
     detector.threshold = 2.0
     policy = SwitchingPolicy(detector, config)
     state, agents, stream = policy.init(), {}, _Stream()
-    shares, started_on_plan = [], 0
+    shares, started_on_plan, in_band, dipped, ever_tipped = [], 0, 0, 0, False
     made, owner, stat, seen = [], [], [], []
     for frame in range(120):
         ids = rng.permutation(np.arange(100, 130))[: rng.integers(8, 20)]
@@ -186,10 +203,17 @@ def test_policy_follows_the_rule_agent_by_agent(config: SwitchingConfig) -> None
                 want.regained_frames,
             )
             assert view.detector_steps == want.detector_steps
+        assert state.trials.tipped == stream.tipped
         shares.append(stream.share())
+        under = stream.share() <= config.start_on_plan_share
+        in_band += stream.tipped and under
+        ever_tipped |= stream.tipped
+        dipped += ever_tipped and under
     if config.policy is Policy.HYBRID:  # the random scenes pass the share both ways
         tipped = min(shares) <= config.start_on_plan_share < max(shares)
         assert (stream.started_on_plan > 0) == tipped
+        # where the share came back under the threshold, it did so in the band first
+        assert (in_band > 0) == (dipped > 0)
     assert 999 not in state.agents and "x" not in state.agents
     with pytest.raises(KeyError):
         state.sources(np.array([999]))
@@ -236,12 +260,18 @@ def test_a_stream_whose_lstm_fails_starts_new_agents_on_the_planner() -> None:
     run([1, 2, 3, 4], 0.0, 5)
     assert state.sources(np.array([1, 2, 3, 4])) == (Source.PLAN,) * 4
     assert started_on_plan == 1
-    # agents whose trials pass bring the share down; then the held ones return
+    # agents whose trials pass bring the share down; the scene stays tipped until
+    # the share is a posterior std below 0.5, then the held ones return
+    started_in_band = False
     for agent in range(10, 16):
+        share_before, started_before = state.trials.share, started_on_plan
         run([agent], 0.0, TRIAL_FRAMES + 1)
-    # (10 started on the planner, its trial passing took the share to 0.5, and
-    # then on: the later ones started on e2e)
-    assert state.trials.share < 0.5 and started_on_plan == 2
-    assert state.sources(np.array([10, 11, 15])) == (Source.E2E,) * 3
-    run([1, 2, 3, 4], 0.0, 2)
-    assert state.sources(np.array([1, 2, 3, 4])) == (Source.E2E,) * 4
+        started_in_band |= started_on_plan > started_before and share_before < 0.5
+    assert started_in_band
+    assert not state.trials.tipped
+    assert state.trials.share < 0.5 - state.trials.share_std
+    assert state.sources(np.array([14, 15])) == (Source.E2E,) * 2
+    held = [1, 2, 3, 4, 10, 11]
+    assert state.sources(np.array(held)) == (Source.PLAN,) * len(held)
+    run(held, 0.0, 2)
+    assert state.sources(np.array(held)) == (Source.E2E,) * len(held)

@@ -168,6 +168,9 @@ def test_a_failing_prediction_switches_that_agent_to_the_planner(
     assert status["plan_weight"].keys() == status["cv_weight"].keys() == {scene.name}
     shares = [status["plan_weight"][scene.name], status["cv_weight"][scene.name]]  # per scene
     assert shares in SHARES[:, [PLAN, CV]].tolist()
+    # one failing agent among many does not tip the scene's record
+    assert 0.0 < status["e2e_failure_share"][scene.name] < 0.5
+    assert status["scenes_tipped"] == []
     first_plan_frame = on_plan[0][0]
     assert veer_frame < first_plan_frame <= veer_frame + 15  # caught within 1.5 s
     before = [src for f, src, _ in mine if f < veer_frame]

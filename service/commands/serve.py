@@ -48,7 +48,8 @@ with disjoint --scenes split the scenes between them through Zenoh's routing
 filter alone) give the baselines that `hybrid-predict evaluate` compares with.
 Under the hybrid, once a scene's LSTM has failed on more than
 --start-on-plan-share (0.5) of its agents' first 3 s, new agents start on the
-planner and none returns to e2e while that holds (1: never).
+planner and none returns to e2e until the share is a posterior std below it
+again (1: never).
 The published stds are calibrated online (adaptive conformal per source and
 horizon step, from the models' calibration.json where there is one) so that
 their 1- and 2-sigma regions cover what is observed at their nominal rates,
