@@ -43,8 +43,9 @@ the merge's share dipped under 0.5 and back in three of six one-minute scenes
 (in process as below, seeds 7 to 12): held agents returned to e2e and
 switched again (5, 10 and 12 switches back). With the band, none did, and the
 hybrid went 0.560 -> 0.538 m (seed 7), 0.563 -> 0.519 (10) and 0.495 ->
-0.453 (12); the other three, and every other stream, are unchanged. The prior (a share of 0.25, worth four trials)
-takes three failed trials in a row to tip a new stream. Why: each agent's
+0.453 (12); the other three, and every other stream, are unchanged. The prior
+(a share of 0.25, worth four trials) takes three failed trials in a row to tip
+a new stream. Why: each agent's
 detector starts from no evidence, so every agent of a shifted stream was first
 published from the failing LSTM until its own detector fired (on the new map's
 merge 20 % of the agent-frames, at 0.96 m against the plan's 0.56 m on the

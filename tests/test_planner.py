@@ -25,10 +25,10 @@ from predictors.planning.config import (
 from predictors.planning.features import PlanRequest, feature_terms
 from predictors.planning.idm import IdmConfig, desired_gap_m, idm_rollout
 from predictors.planning.planner import PlanningPredictor, PlanStatus
-from predictors.planning.qp import PlanQp
+from predictors.planning.qp import SOLVED, PlanQp
 from predictors.planning.scene import NeighbourModel, neighbour_models
 from replay.geometry import ReferencePath
-from service.bench.planner import bench_planner
+from service.bench.planner import bench_planner, bench_requests
 
 STOP_S_M = 108.0
 STOP_PATH = ReferencePath.from_polyline(
@@ -356,3 +356,28 @@ def test_bench_planner_reports_its_measurements() -> None:
     ):
         assert key in report
     assert report["per_agent_rebuilt_s"] > report["per_agent_parametrised_s"] > 0
+
+
+@pytest.mark.parametrize("slots", [1, 3])
+def test_agents_replanned_with_a_released_stop_line_get_their_own_plan(slots: int) -> None:
+    """Cars at rest 1 m before a line, planned held by it and then released
+    (the same v0 and a0: only their stop bounds change), get the plans a new
+    problem gives. When OSQP's workspace was updated in place, OSQP refused the
+    new bounds and cvxpy went on: the second solve still held the cars at the
+    line, with the status "optimal"."""
+    config = PlannerConfig(slots=slots, stack_max_iter=PlannerConfig().max_iter)  # no cap
+    theta = default_weights(config).effective_theta
+    terms = feature_terms(bench_requests(8 * slots, 3), config)
+    qp = PlanQp(slots, config)
+    at_rest = np.zeros(slots)
+    for group in range(8):
+        moving = terms.subset(np.arange(group * slots, (group + 1) * slots))
+        free = dataclasses.replace(moving, v0_mps=at_rest, a0_mps2=at_rest)
+        held = dataclasses.replace(free, stop_bound_m=np.minimum(free.stop_bound_m, 1.0))
+        first = qp.solve(held, theta)
+        assert first.status in SOLVED and np.all(first.x_m <= 1.0 + 1e-2)
+        again = qp.solve(free, theta)
+        fresh = PlanQp(slots, config).solve(free, theta)
+        assert again.status == fresh.status and fresh.status in SOLVED
+        assert np.all(fresh.x_m[:, -1] > 5.0)  # released, they drive off
+        np.testing.assert_allclose(again.x_m, fresh.x_m, atol=1e-3)

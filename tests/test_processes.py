@@ -66,8 +66,8 @@ def test_the_pool_gives_the_inline_plans_in_order_and_survives_a_dead_worker(cap
     np.testing.assert_allclose(pooled.std_xy_m, inline.std_xy_m, atol=1e-3)
     np.testing.assert_allclose(reversed_rows.mean_xy_m[::-1], inline.mean_xy_m, atol=1e-3)
     np.testing.assert_allclose(small.mean_xy_m, inline.mean_xy_m[:3], atol=1e-3)
-    # inline again: warm-started from the `small` call's solves, within OSQP's tolerance
-    np.testing.assert_allclose(after.mean_xy_m, inline.mean_xy_m, atol=1e-4)
+    # inline again, after the `small` call's solves: every solve is set up anew
+    np.testing.assert_array_equal(after.mean_xy_m, inline.mean_xy_m)
     assert pooled.predictor == inline.predictor
 
 

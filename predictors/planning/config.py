@@ -25,9 +25,8 @@ NUM_FEATURES: Final = len(FEATURE_NAMES)
 
 
 class QpSolver(str, Enum):
-    """cvxpy back ends for the planning QP. OSQP (ADMM, warm-started, factorisation
-    cached between solves) is the fast one for the stacked problem; Clarabel
-    (interior point) is the accurate one."""
+    """cvxpy back ends for the planning QP. OSQP (ADMM) is the fast one for the
+    stacked problem; Clarabel (interior point) is the accurate one."""
 
     OSQP = "OSQP"
     CLARABEL = "CLARABEL"

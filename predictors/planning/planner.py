@@ -160,15 +160,6 @@ class PlanningPredictor(Predictor):
 
     # ---- public ---------------------------------------------------------------
 
-    def start_cold(self) -> None:
-        """The next solve of each QP built so far starts from a fresh workspace
-        (PlanQp.cold_next): what is planned next does not depend on what was
-        planned before."""
-        for name in ("single_qp", "stacked_qp"):
-            qp = self.__dict__.get(name)  # built (functools.cached_property) or not
-            if qp is not None:
-                qp.cold_next = True
-
     def predict_samples(self, samples: Sequence[Sample]) -> Prediction:
         """Each sample's target planned (`plan_samples`), as a Prediction."""
         plan = self.plan_samples(samples)

@@ -6,12 +6,9 @@ with the inferred routes), one sample after another on one core. A
 `PlannerPool` plans the samples of one call in contiguous chunks on `workers`
 processes, each holding its own PlanningPredictor of the same config and
 weights, and gives back the rows in the caller's order, in about 1 / workers
-of the time. Each chunk starts its solves cold (PlanningPredictor.start_cold),
-so a call gives the same plans whichever worker had which chunk: without it
-OSQP's warm start made a solve depend on the worker's previous ones, and one
-that hit max_iter after one history and not another fell back to the IDM
-(metres apart). The plans equal the inline ones within the solver's
-tolerance (about 1e-3 m), where the inline solves' own history allows.
+of the time. Every solve sets its solver up anew (predictors/planning/qp.py),
+so a call gives the same plans whichever worker had which chunk, and the
+inline ones.
 
 Workers are started with spawn (predictors.processes), on the first call
 large enough to be worth it (`min_samples`); smaller calls plan inline. Each
@@ -51,7 +48,6 @@ def _start_worker(config: PlannerConfig, weights: CostWeights) -> None:
 
 def _plan_chunk(samples: Sequence[Sample]) -> tuple[FloatArray, FloatArray]:
     assert _worker_planner is not None, "the worker was not started by PlannerPool"
-    _worker_planner.start_cold()  # the chunk's plans, whichever worker had which chunk before
     prediction = _worker_planner.predict_samples(samples)
     return prediction.mean_xy_m, prediction.std_xy_m
 

@@ -84,7 +84,6 @@ class PlanQp:
     def __init__(self, slots: int, config: PlannerConfig) -> None:
         steps, dt = config.horizon_steps, config.dt_s
         self.slots, self.steps, self.config = slots, steps, config
-        self.cold_next = False  # the next solve starts from a fresh OSQP workspace
         shape = (slots, steps)
         self.s_var = cp.Variable(shape, name="s_var")
         self.v_var = cp.Variable(shape, name="v_var")
@@ -142,14 +141,19 @@ class PlanQp:
         if c.time_limit_s > 0:
             kw["time_limit"] = c.time_limit_s
         if c.solver is QpSolver.OSQP:
-            # warm_start: cvxpy updates the OSQP workspace in place rather than
-            # setting it up anew (about 10 % faster per stacked solve here; starting
-            # from the previous agents' solution saves no iterations). It also makes
-            # a solve depend on the ones before it (one can hit max_iter after one
-            # history and not another): `cold_next` starts the next from scratch,
-            # so a batch planned after it gives the same plans whatever came before.
+            # Every solve sets OSQP up anew (warm_start=False), so that a plan is the
+            # solution of its own problem whatever was solved before. With warm_start
+            # cvxpy updates the workspace in place, sending only the vectors that
+            # changed; when only the upper bounds u did (an agent re-planned with the
+            # same v0 and a0 and another stop bound: a car waiting at a line that
+            # is released), OSQP checks them against its stored, rescaled lower
+            # bounds, refuses the update ("ERROR in osqp_update_data_vec: Problem
+            # data validation") and cvxpy ignores the refusal: the solve used the
+            # old stop line, and returned "optimal" (test_planner). Cost: none
+            # measurable on a 20-agent stack (26.1 against 27.0 ms median), 4.4
+            # against 3.6 ms for one agent (AMD EPYC, 2 cores).
             kw.update(
-                warm_start=not self.cold_next,
+                warm_start=False,
                 eps_abs=c.eps,
                 eps_rel=c.eps,
                 polishing=False,
@@ -200,9 +204,7 @@ class PlanQp:
         try:
             with warnings.catch_warnings():  # "may be inaccurate": the status says so
                 warnings.simplefilter("ignore", UserWarning)
-                kwargs = self._solver_kwargs()
-                self.cold_next = False
-                self.problem.solve(solver=self.config.solver.value, **kwargs)
+                self.problem.solve(solver=self.config.solver.value, **self._solver_kwargs())
             status = str(self.problem.status)
         except (cp.SolverError, ArithmeticError, ValueError) as err:
             status = f"solver_error: {err}"

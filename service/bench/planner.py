@@ -115,7 +115,7 @@ def bench_planner(
         "per_agent_rebuilt_s": rebuilt,
         "rebuild_speedup": rebuilt / parametrised,
     }
-    # a new batch of agents per stacked solve, so that warm starts are not flattered
+    # a new batch of agents per stacked solve
     theta = weights.effective_theta
     batches = feature_terms(bench_requests(agents * (repeats + 1), seed + 2), config)
     for name, solver in (("", QpSolver.OSQP), ("_clarabel", QpSolver.CLARABEL)):
