@@ -45,11 +45,11 @@ switched again (5, 10 and 12 switches back). With the band, none did, and the
 hybrid went 0.560 -> 0.538 m (seed 7), 0.563 -> 0.519 (10) and 0.495 ->
 0.453 (12); the other three, and every other stream, are unchanged. The prior
 (a share of 0.25, worth four trials) takes three failed trials in a row to tip
-a new stream. Why: each agent's
-detector starts from no evidence, so every agent of a shifted stream was first
-published from the failing LSTM until its own detector fired (on the new map's
-merge 20 % of the agent-frames, at 0.96 m against the plan's 0.56 m on the
-same frames), though the stream had shown it long before. In process
+a new stream. Why: each agent's detector starts from no evidence, so every
+agent of a shifted stream was first published from the failing LSTM until its
+own detector fired (on the new map's merge 20 % of the agent-frames, at 0.96 m
+against the plan's 0.56 m on the same frames), though the stream had shown it
+long before. In process
 (`Pipeline.process`, the seed-7, 8 and 9 one-minute scenes, the shipped and
 the roundabout-only models, each agent-frame scored against the recording),
 hybrid ADE without the rule -> with it: the merge 0.598 -> 0.560 m (15 of 23
