@@ -203,14 +203,14 @@ def test_a_late_frame_goes_out_at_once_and_the_schedule_holds(net, monkeypatch) 
     scene = lines_scene()
     obs = Collector(sub, keys(prefix, scene.name).obs, decode_obs)
     publisher = ReplayPublisher(pub, scene, prefix=prefix, speed=10)
-    prepare = publisher._noisy_obs
+    prepare = publisher._frames.obs
 
     def slow_at_frame_5(loop: int, index: int):  # frame 5 takes 6 periods to prepare
         if index == 4:
             time.sleep(0.06)
         return prepare(loop, index)
 
-    monkeypatch.setattr(publisher, "_noisy_obs", slow_at_frame_5)
+    monkeypatch.setattr(publisher._frames, "obs", slow_at_frame_5)
     stats = publisher.run(None, TIMEOUT_S)
     got = obs.take(len(scene))
     late = [(o.t_send_ns - stats.t0_ns - (o.frame - 1) * stats.period_ns) / 1e6 for o in got]

@@ -15,11 +15,9 @@ replay that must keep its schedule against a stalled receiver, as a sensor
 would; Zenoh then also drops a frame when its queue is briefly unavailable on a
 loaded machine, which a replay meant to be measured must not do.
 
-Noise. `noise=(mean, std)` adds i.i.d. Gaussian noise per coordinate and per
-observation (seeded) to the published positions, as experiment III does to
-histories; the published velocity is then the backward difference of the
-agent's noisy positions, and the yaw its direction (the recorded values at an
-agent's first frame, where there is no previous position). Truth stays clean.
+Noise. `noise=(mean, std)` publishes the frames a noisy sensor reports
+(replay.stream.noise: i.i.d. Gaussian noise per coordinate and observation,
+seeded; velocities and yaws from the noisy positions). Truth stays clean.
 """
 
 from __future__ import annotations
@@ -31,12 +29,11 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Final
 
-import numpy as np
 import zenoh
 
-from replay.arrays import FloatArray
+from replay.stream.noise import NoisyFrames
 from replay.stream.scene import ReplayScene
-from replay.stream.wire import ObsFrame, encode_map, encode_obs, encode_truth, keys
+from replay.stream.wire import encode_map, encode_obs, encode_truth, keys
 from replay.types import FRAME_PERIOD_MS
 
 LATE_TOLERANCE_MS: Final = 5.0
@@ -107,10 +104,6 @@ class ReplayPublisher:
     ) -> None:
         if not (math.isfinite(speed) and speed >= 0):
             raise ValueError(f"speed must be finite and >= 0, got {speed}")
-        if noise is not None and not (
-            len(noise) == 2 and all(math.isfinite(v) for v in noise) and noise[1] >= 0
-        ):
-            raise ValueError(f"noise must be (mean, std >= 0), finite, got {noise}")
         self.session = session
         self.scene = scene
         self.keys = keys(prefix, scene.name)
@@ -123,35 +116,13 @@ class ReplayPublisher:
         # A fresh stream epoch per publisher: a receiver starts the scene anew
         # when a restarted replay sends frame ids it has already seen.
         self.epoch = secrets.randbits(63) if epoch is None else epoch
-        self._rng = np.random.default_rng(noise_seed)
-        self._previous: dict[int, tuple[int, FloatArray]] = {}  # noisy: wire id -> (frame, xy)
+        self._frames = NoisyFrames(scene, noise, noise_seed, self.epoch)
         period_ns = 0 if speed == 0 else round(FRAME_PERIOD_MS * _NS_PER_MS / speed)
         self.stats = ReplayStats(scene.name, period_ns)
         self._map_payload = encode_map(scene.map_frame(self.epoch))
         self._queryable: zenoh.Queryable[Any] | None = None
 
     # -- frames
-
-    def _noisy_obs(self, loop: int, index: int) -> ObsFrame:
-        clean = self.scene.obs(loop, index, epoch=self.epoch)
-        if self.noise is None:
-            return clean
-        mean, std = self.noise
-        xy = clean.xy_m.astype(np.float64) + self._rng.normal(mean, std, size=clean.xy_m.shape)
-        velocity = clean.velocity_mps.astype(np.float64)
-        yaw = clean.yaw_rad.astype(np.float64)
-        current: dict[int, tuple[int, FloatArray]] = {}
-        for i, agent in enumerate(clean.ids):
-            before = self._previous.get(agent)
-            if before is not None and before[0] == clean.frame - 1:
-                velocity[i] = (xy[i] - before[1]) / (FRAME_PERIOD_MS / 1000)
-                yaw[i] = math.atan2(velocity[i, 1], velocity[i, 0])
-            current[agent] = (clean.frame, xy[i])
-        self._previous = current
-        f4 = np.float32
-        return self.scene.obs(
-            loop, index, xy.astype(f4), velocity.astype(f4), yaw.astype(f4), self.epoch
-        )
 
     def _serve_queries(self) -> None:
         """Answer the map queries waiting in the queryable's channel."""
@@ -239,7 +210,7 @@ class ReplayPublisher:
                 for index in range(len(scene)):
                     if stop.is_set():
                         break
-                    obs = self._noisy_obs(loop, index)
+                    obs = self._frames.obs(loop, index)
                     truth = None
                     if truth_pub is not None:
                         truth = encode_truth(scene.truth(loop, index, self.epoch))
