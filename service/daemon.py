@@ -192,6 +192,35 @@ def freeze_startup_objects() -> None:
     gc.freeze()
 
 
+def service_pipeline(models: ServiceModels, config: ServeConfig) -> Pipeline:
+    """The pipeline an instance runs: the models' LSTM, the service's planner
+    with their cost, the configured detector, policy and calibration."""
+    if config.detector.value not in models.detectors:
+        raise ValueError(
+            f"no fitted {config.detector.value!r} detector in the models "
+            f"(have {sorted(models.detectors)})"
+        )
+    return Pipeline(
+        models.lstm,
+        PlanningPredictor(SERVICE_PLANNER, models.planner.weights),
+        models.detectors[config.detector.value],
+        PipelineConfig(config.switching()),
+        OnlineCalibrator(models.calibration) if config.calibrate else None,
+    )
+
+
+def decision_log_header(models: ServiceModels, config: ServeConfig) -> dict[str, Any]:
+    """The decision log's header (service.decision_log) for these models and settings."""
+    return {
+        "instance": config.instance,
+        "policy": config.policy.value,
+        "detector": config.detector.value,
+        "threshold": models.detectors[config.detector.value].threshold,
+        "calibrated": config.calibrate,
+        "models": models.manifest,
+    }
+
+
 class Service:
     """One instance of the daemon on an open Zenoh session (module docstring)."""
 
@@ -204,35 +233,13 @@ class Service:
         decision_log_path: Path | None = None,
         log: TextIO | None = sys.stderr,
     ) -> None:
-        if config.detector.value not in models.detectors:
-            raise ValueError(
-                f"no fitted {config.detector.value!r} detector in the models "
-                f"(have {sorted(models.detectors)})"
-            )
         self.session, self.models, self.config, self.rerun = session, models, config, rerun
         self.log = log
-        detector = models.detectors[config.detector.value]
-        self.pipeline = Pipeline(
-            models.lstm,
-            PlanningPredictor(SERVICE_PLANNER, models.planner.weights),
-            detector,
-            PipelineConfig(config.switching()),
-            OnlineCalibrator(models.calibration) if config.calibrate else None,
-        )
+        self.pipeline = service_pipeline(models, config)
         self.decisions = (
             None
             if decision_log_path is None
-            else DecisionLog(
-                decision_log_path,
-                {
-                    "instance": config.instance,
-                    "policy": config.policy.value,
-                    "detector": config.detector.value,
-                    "threshold": detector.threshold,
-                    "calibrated": config.calibrate,
-                    "models": models.manifest,
-                },
-            )
+            else DecisionLog(decision_log_path, decision_log_header(models, config))
         )
         if self.decisions is not None and self.decisions.kept_path is not None:
             self._say(

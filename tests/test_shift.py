@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -34,8 +35,6 @@ FRAMES = 160  # the scenario cut to its first 16 s: short replays, a light load
 
 def short_scenario(config: ShiftConfig) -> None:
     """The demo's roundabout scenario where the demo looks for it, cut to FRAMES."""
-    from dataclasses import replace
-
     from replay.interaction import read_recording, write_recording
     from replay.synth.dataset import RunFiles, generate
     from replay.synth.scenario import ScenarioConfig
@@ -225,3 +224,36 @@ def test_live_run_refuses_bad_runs_before_starting_serve(tmp_path: Path) -> None
         LiveStream(tmp_path / "tracks.csv", "a", noise=(0.5, -1.0))
     with pytest.raises(ValueError, match="not a models folder"):
         run_live(LiveRun(tmp_path, (stream,), tmp_path / "out"), log=None)
+
+
+def test_in_process_runs_give_the_same_logs_and_table_twice(
+    service_models_dir: Path, tmp_path: Path
+) -> None:
+    """shift --in-process: the pipeline in this process, no serve and no clock,
+    writing the decision logs `evaluate` scores; two runs decide alike to the
+    last digit, and the noise stream's frames are the noisy ones."""
+    results = []
+    for run in ("a", "b"):
+        config = ShiftConfig(
+            out_dir=tmp_path / run,
+            models_dir=service_models_dir,
+            work_dir=tmp_path / "work",
+            streams=DEMO_STREAMS,
+            minutes=0.05,
+            in_process=True,
+        )
+        short_scenario(config)
+        results.append(run_shift(config, log=None))
+    first, second = results
+    for row, again in zip(first["rows"], second["rows"], strict=True):
+        assert row["agent_frames"] == again["agent_frames"] > 0
+        assert row["ade_m"] == again["ade_m"]
+        assert row["report"]["logs"][0]["switches"] == again["report"]["logs"][0]["switches"]
+        assert {r["policy"] for r in row["report"]["rows"]} == {"hybrid", "e2e", "plan"}
+        for policy in ("hybrid", "e2e", "plan"):
+            assert (tmp_path / "a" / row["stream"] / policy / "decisions.msgpack").is_file()
+    clean, noisy = (row["ade_m"]["e2e"] for row in first["rows"])
+    assert noisy > clean + 0.1  # the noise stream's positions are off by about 0.7 m
+    assert first["config"]["in_process"] is True
+    with pytest.raises(ValueError, match="no Rerun recording"):
+        replace(config, rerun=True)

@@ -26,7 +26,10 @@ ADE <= 0.9 x min(e2e, plan), in distribution <= 1.03 x e2e, switch delay p50
 <= 0.5 s at <= 10 % false switches. Writes OUT/shift.json (every row, run and
 report) and OUT/STREAM/POLICY/decisions.msgpack (--side-by-side: the streams of
 the same models replayed together, as scenes of one serve run per policy;
-quicker, but a plan-only service with two scenes falls behind with its plans).
+quicker, but a plan-only service with two scenes falls behind with its plans;
+--in-process: no serve, no Zenoh, no clock: the frames through the service's
+pipeline in this process, each plan in before the next frame, the same
+decision logs; deterministic, for comparing two versions of the code).
 
 Streams (each generated scenario: SEED, MINUTES of arrivals):
   in_distribution       the roundabout, served by --models
@@ -86,6 +89,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "for the hybrid)",
     )
     p.add_argument(
+        "--in-process",
+        action="store_true",
+        help="run the service's pipeline in this process, frame after frame (no serve, "
+        "no timing: deterministic)",
+    )
+    p.add_argument(
         "--cv-baseline",
         action="store_true",
         help="a fourth run per stream, the Kalman filter alone (serve --policy cv): what the "
@@ -125,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
             recording_map=args.map,
             bootstrap=args.bootstrap,
             side_by_side=args.side_by_side,
+            in_process=args.in_process,
             cv_baseline=args.cv_baseline,
         )
         result = run_shift(config)

@@ -61,6 +61,7 @@ from replay.files import atomic_write_text
 from replay.synth.dataset import RunFiles
 from replay.types import FRAME_PERIOD_MS
 from service.console import Console
+from service.offline.in_process import run_all_in_process
 from service.offline.live import LiveRun, LiveStream, run_lives
 from service.offline.training import TrainingData
 from service.policy import Policy
@@ -100,6 +101,7 @@ class ShiftConfig:
     side_by_side: bool = False  # streams of the same models in one serve run (`groups`)
     rerun: bool = False  # every run writes a Rerun recording (the same load on each policy)
     cv_baseline: bool = False  # a fourth run per stream: the Kalman filter alone (--policy cv)
+    in_process: bool = False  # the pipeline in this process (service.offline.in_process)
 
     def __post_init__(self) -> None:
         known = (*STREAMS, RECORDING)
@@ -116,6 +118,8 @@ class ShiftConfig:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
         if self.bootstrap < 0:
             raise ValueError(f"bootstrap resamples must be >= 0, got {self.bootstrap}")
+        if self.in_process and self.rerun:
+            raise ValueError("a run in process writes no Rerun recording: drop one")
 
 
 @dataclass(frozen=True)
@@ -342,7 +346,8 @@ def run_shift(config: ShiftConfig, log: TextIO | Console | None = sys.stderr) ->
     policies = POLICIES + ((Policy.CV,) if config.cv_baseline else ())
     for group in groups(streams, config.side_by_side):
         name = "+".join(s.name for s in group)
-        lives = run_lives(
+        runner = run_all_in_process if config.in_process else run_lives
+        lives = runner(
             [
                 LiveRun(
                     group[0].models_dir,
@@ -371,6 +376,7 @@ def run_shift(config: ShiftConfig, log: TextIO | Console | None = sys.stderr) ->
             "side_by_side": config.side_by_side,
             "bootstrap": config.bootstrap,
             "cv_baseline": config.cv_baseline,
+            "in_process": config.in_process,
         },
         "rows": rows,
         "all": pooled(rows),
