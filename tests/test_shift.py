@@ -20,6 +20,7 @@ from service.offline.demo import DemoConfig, format_demo, run_demo
 from service.offline.first_use import ensure_models
 from service.offline.live import LiveRun, LiveStream, run_live
 from service.offline.shift import (
+    POLICIES,
     ShiftConfig,
     format_table,
     groups,
@@ -34,31 +35,33 @@ FRAMES = 160  # the scenario cut to its first 16 s: short replays, a light load
 
 
 def short_scenario(config: ShiftConfig) -> None:
-    """The demo's roundabout scenario where the demo looks for it, cut to FRAMES."""
+    """The demo's roundabout scenario of each seed where the demo looks for it,
+    cut to FRAMES."""
     from replay.interaction import read_recording, write_recording
     from replay.synth.dataset import RunFiles, generate
     from replay.synth.scenario import ScenarioConfig
 
-    files = generate(ScenarioConfig("roundabout", config.minutes, config.seed), scenes_dir(config))
-    recording = read_recording(files.files.tracks)
-    end = min(int(t.frame_ids[0]) for t in recording.tracks) + FRAMES
-    tracks = []
-    for track in recording.tracks:
-        keep = track.frame_ids < end
-        if keep.any():
-            heading = None if track.heading_rad is None else track.heading_rad[keep]
-            tracks.append(
-                replace(
-                    track,
-                    frame_ids=track.frame_ids[keep],
-                    timestamp_ms=track.timestamp_ms[keep],
-                    xy_m=track.xy_m[keep],
-                    velocity_mps=track.velocity_mps[keep],
-                    heading_rad=heading,
+    for seed in config.seeds:
+        files = generate(ScenarioConfig("roundabout", config.minutes, seed), scenes_dir(config))
+        recording = read_recording(files.files.tracks)
+        end = min(int(t.frame_ids[0]) for t in recording.tracks) + FRAMES
+        tracks = []
+        for track in recording.tracks:
+            keep = track.frame_ids < end
+            if keep.any():
+                heading = None if track.heading_rad is None else track.heading_rad[keep]
+                tracks.append(
+                    replace(
+                        track,
+                        frame_ids=track.frame_ids[keep],
+                        timestamp_ms=track.timestamp_ms[keep],
+                        xy_m=track.xy_m[keep],
+                        velocity_mps=track.velocity_mps[keep],
+                        heading_rad=heading,
+                    )
                 )
-            )
-    write_recording(replace(recording, tracks=tuple(tracks)), files.files.tracks)
-    assert RunFiles.of(scenes_dir(config), "roundabout", config.seed).complete()
+        write_recording(replace(recording, tracks=tuple(tracks)), files.files.tracks)
+        assert RunFiles.of(scenes_dir(config), "roundabout", seed).complete()
 
 
 @pytest.fixture(scope="module")
@@ -231,29 +234,39 @@ def test_in_process_runs_give_the_same_logs_and_table_twice(
 ) -> None:
     """shift --in-process: the pipeline in this process, no serve and no clock,
     writing the decision logs `evaluate` scores; two runs decide alike to the
-    last digit, and the noise stream's frames are the noisy ones."""
+    last digit, a second seed is a scene of its own (the first seed's agent-frames
+    score as they did alone), and the noise stream's frames are the noisy ones."""
+    from service.offline.comparison import evaluate
+    from service.offline.evaluate import load_track_scene
+
     results = []
-    for run in ("a", "b"):
+    for run, seeds in (("a", (7,)), ("b", (7, 8))):
         config = ShiftConfig(
             out_dir=tmp_path / run,
             models_dir=service_models_dir,
             work_dir=tmp_path / "work",
             streams=DEMO_STREAMS,
             minutes=0.05,
+            seeds=seeds,
             in_process=True,
         )
         short_scenario(config)
         results.append(run_shift(config, log=None))
-    first, second = results
-    for row, again in zip(first["rows"], second["rows"], strict=True):
-        assert row["agent_frames"] == again["agent_frames"] > 0
-        assert row["ade_m"] == again["ade_m"]
-        assert row["report"]["logs"][0]["switches"] == again["report"]["logs"][0]["switches"]
+    alone, both = results
+    for row, again in zip(alone["rows"], both["rows"], strict=True):
+        assert again["scenes"] == [row["scenes"][0], row["scenes"][0].replace("-7", "-8")]
+        assert again["agent_frames"] > row["agent_frames"] > 0
         assert {r["policy"] for r in row["report"]["rows"]} == {"hybrid", "e2e", "plan"}
-        for policy in ("hybrid", "e2e", "plan"):
-            assert (tmp_path / "a" / row["stream"] / policy / "decisions.msgpack").is_file()
-    clean, noisy = (row["ade_m"]["e2e"] for row in first["rows"])
+        logs = [tmp_path / "b" / row["stream"] / p.value / "decisions.msgpack" for p in POLICIES]
+        first = load_track_scene(Path(row["tracks"][0]), row["scenes"][0])
+        report = evaluate(logs, [first], None, bootstrap=0)
+        assert report["common"]["agent_frames"] == row["agent_frames"]
+        for mine, theirs in zip(report["rows"], row["report"]["rows"], strict=True):
+            assert mine["ade_m"] == theirs["ade_m"] and mine["switches"] == theirs["switches"]
+    clean, noisy = (row["ade_m"]["e2e"] for row in alone["rows"])
     assert noisy > clean + 0.1  # the noise stream's positions are off by about 0.7 m
-    assert first["config"]["in_process"] is True
+    assert both["config"]["in_process"] is True and both["config"]["seeds"] == [7, 8]
     with pytest.raises(ValueError, match="no Rerun recording"):
         replace(config, rerun=True)
+    with pytest.raises(ValueError, match="several seeds need in_process"):
+        replace(config, in_process=False)

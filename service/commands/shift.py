@@ -29,7 +29,9 @@ the same models replayed together, as scenes of one serve run per policy;
 quicker, but a plan-only service with two scenes falls behind with its plans;
 --in-process: no serve, no Zenoh, no clock: the frames through the service's
 pipeline in this process, each plan in before the next frame, the same
-decision logs; deterministic, for comparing two versions of the code).
+decision logs; deterministic, for comparing two versions of the code; with
+several --seed values each stream's scenarios are scenes of one run per policy,
+scored together: more agents, a tighter interval).
 
 Streams (each generated scenario: SEED, MINUTES of arrivals):
   in_distribution       the roundabout, served by --models
@@ -48,6 +50,7 @@ examples:
   hybrid-predict shift
   hybrid-predict shift --minutes 1 --speed 4 --out runs/shift
   hybrid-predict shift --streams in_distribution noise --minutes 0.5
+  hybrid-predict shift --in-process --seed 7 8 9 10 11 12 --out runs/shift-seeds
   hybrid-predict shift --recording DR_USA_Roundabout_FT/vehicle_tracks_000.csv \\
       --map DR_USA_Roundabout_FT.osm --streams in_distribution recording
 """
@@ -75,7 +78,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--minutes", type=float, default=1.0, help="minutes of generated arrivals")
     p.add_argument("--speed", type=float, default=2.0, help="replay speed (x 10 Hz), > 0")
-    p.add_argument("--seed", type=int, default=7, help="scenario seed (not a training run's)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        nargs="+",
+        default=[7],
+        help="scenario seeds (not a training run's); several: scenes of one run per policy, "
+        "scored together (with --in-process)",
+    )
     p.add_argument("--noise", default="0.5,0.1", metavar="MEAN,STD", help="noise stream, m")
     p.add_argument("--train-exit", default="east", help="held_out_exits: the one training exit")
     p.add_argument("--recording", type=Path, default=None, help="a track file never trained on")
@@ -127,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
             streams=tuple(streams),
             minutes=args.minutes,
             speed=args.speed,
-            seed=args.seed,
+            seeds=tuple(args.seed),
             noise=noise,
             train_exit=args.train_exit,
             recording=args.recording,

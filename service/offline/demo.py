@@ -54,7 +54,7 @@ def run_demo(config: DemoConfig, log: TextIO | None = sys.stderr) -> dict[str, A
         streams=STREAMS,
         minutes=config.minutes,
         speed=config.speed,
-        seed=config.seed,
+        seeds=(config.seed,),
         noise=config.noise,
         bootstrap=config.bootstrap,
         rerun=config.rerun,
@@ -68,7 +68,7 @@ def format_demo(result: dict[str, Any]) -> str:
     for row in result["rows"]:
         runs = result["runs"][row["runs"]]
         hybrid = runs[Policy.HYBRID.value]
-        (stream,) = (s for s in hybrid["streams"] if s["scene"] == row["scene"])
+        (stream,) = (s for s in hybrid["streams"] if s["scene"] in row["scenes"])
         lat = stream["latency_ms"]
         observed = stream["observed"]["position_m"]["mean"]
         log = next(r for r in row["report"]["rows"] if r["policy"] == Policy.HYBRID.value)

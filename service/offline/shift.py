@@ -11,8 +11,9 @@ service.offline.comparison.evaluate over the agent-frames all three evaluated
 so it is the baseline that says what the blend owes to the filter; its ADE
 and hybrid / cv are reported beside the targets, which stay the issue's.
 
-Streams (`STREAMS`; every generated one is the scenario of `seed`, `minutes`
-of arrivals, a seed none of the models' training runs of that map used):
+Streams (`STREAMS`; every generated one is the scenario of each of `seeds`,
+`minutes` of arrivals, seeds none of the models' training runs of that map
+used; several seeds are scenes of one run per policy, scored together):
 
     stream                models                            replayed
     in_distribution       --models (the training maps)      the roundabout
@@ -92,7 +93,7 @@ class ShiftConfig:
     streams: tuple[str, ...] = STREAMS
     minutes: float = 1.0
     speed: float = 2.0
-    seed: int = 7
+    seeds: tuple[int, ...] = (7,)
     noise: tuple[float, float] = NOISE_M
     train_exit: str = "east"
     recording: Path | None = None
@@ -114,8 +115,13 @@ class ShiftConfig:
             raise ValueError("a recording's map needs the recording")
         if not (np.isfinite(self.minutes) and self.minutes > 0):
             raise ValueError(f"minutes must be > 0, got {self.minutes:g}")
-        if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, got {self.seed}")
+        if not self.seeds or min(self.seeds) < 0 or len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"seeds {list(self.seeds)}: give distinct seeds >= 0")
+        if len(self.seeds) > 1 and not self.in_process:
+            raise ValueError(
+                "several seeds need in_process: live, their scenes would be replayed side "
+                "by side into one serve run, loading it as no single stream does"
+            )
         if self.bootstrap < 0:
             raise ValueError(f"bootstrap resamples must be >= 0, got {self.bootstrap}")
         if self.in_process and self.rerun:
@@ -131,13 +137,13 @@ class Stream:
     shifted: bool
     models_dir: Path
     data: TrainingData | None  # what the models must be trained on (None: --models as given)
-    live: LiveStream
+    lives: tuple[LiveStream, ...]  # one scene per seed (a recording: itself)
     map_name: str | None = None  # generated on this built-in map, else a given file
 
 
 def plan_streams(config: ShiftConfig) -> list[Stream]:
     """The config's streams (module docstring), files not generated yet."""
-    work, seed = config.work_dir, config.seed
+    work = config.work_dir
     default = (config.models_dir, None)
     new_map = (
         config.new_map_models_dir or work / "service-models-roundabout",
@@ -166,15 +172,21 @@ def plan_streams(config: ShiftConfig) -> list[Stream]:
             assert config.recording is not None  # ShiftConfig checks it
             live = LiveStream(config.recording, RECORDING, config.recording_map)
             what = f"{config.recording.name}, never seen"
-            streams.append(Stream(name, what, True, config.models_dir, None, live))
+            streams.append(Stream(name, what, True, config.models_dir, None, (live,)))
             continue
         map_name, (models_dir, data), stream_noise, shifted, what = generated[name]
-        tracks = RunFiles.of(scenes_dir(config), map_name, seed).tracks
-        scene = f"{name}-{seed}".replace("_", "-")
-        live = LiveStream(tracks, scene, noise=stream_noise, noise_seed=seed)
-        streams.append(
-            Stream(name, f"{what}, seed {seed}", shifted, models_dir, data, live, map_name)
+        lives = tuple(
+            LiveStream(
+                RunFiles.of(scenes_dir(config), map_name, seed).tracks,
+                f"{name}-{seed}".replace("_", "-"),
+                noise=stream_noise,
+                noise_seed=seed,
+            )
+            for seed in config.seeds
         )
+        seeds = ", ".join(str(seed) for seed in config.seeds)
+        what = f"{what}, seed{'s' if len(config.seeds) > 1 else ''} {seeds}"
+        streams.append(Stream(name, what, shifted, models_dir, data, lives, map_name))
     return streams
 
 
@@ -201,21 +213,23 @@ def training_runs(stream: Stream, config: ShiftConfig, console: Console) -> set[
 def ensure_scenario(
     stream: Stream, config: ShiftConfig, trained: set[tuple[str, int]], console: Console
 ) -> None:
-    """Generate the stream's scenario unless on disk; ValueError when it is one
-    of the `trained` runs (map, seed) of its models."""
+    """Generate the stream's scenarios unless on disk; ValueError when one is
+    one of the `trained` runs (map, seed) of its models."""
     from replay.synth.dataset import generate
     from replay.synth.scenario import ScenarioConfig
 
     if stream.map_name is None:
         return
-    if (stream.map_name, config.seed) in trained:
-        raise ValueError(
-            f"seed {config.seed}: the {stream.map_name} run of that seed is in the "
-            f"training data of {stream.models_dir}; pick another seed"
-        )
-    if not RunFiles.of(scenes_dir(config), stream.map_name, config.seed).complete():
-        console.say(f"generating the {stream.map_name}, seed {config.seed}, {config.minutes:g} min")
-        generate(ScenarioConfig(stream.map_name, config.minutes, config.seed), scenes_dir(config))
+    for seed in config.seeds:
+        if (stream.map_name, seed) in trained:
+            raise ValueError(
+                f"seed {seed}: the {stream.map_name} run of that seed is in the "
+                f"training data of {stream.models_dir}; pick another seed"
+            )
+    for seed in config.seeds:
+        if not RunFiles.of(scenes_dir(config), stream.map_name, seed).complete():
+            console.say(f"generating the {stream.map_name}, seed {seed}, {config.minutes:g} min")
+            generate(ScenarioConfig(stream.map_name, config.minutes, seed), scenes_dir(config))
 
 
 def score(stream: Stream, logs: dict[Policy, Path], bootstrap: int, seed: int) -> dict[str, Any]:
@@ -224,10 +238,10 @@ def score(stream: Stream, logs: dict[Policy, Path], bootstrap: int, seed: int) -
     from service.offline.comparison import evaluate
     from service.offline.evaluate import load_track_scene
 
-    track = load_track_scene(stream.live.tracks, stream.live.scene)
+    tracks = [load_track_scene(live.tracks, live.scene) for live in stream.lives]
     ordered = list(logs.values())
     report = evaluate(
-        ordered, [track], None, baseline=logs[Policy.E2E], bootstrap=bootstrap, seed=seed
+        ordered, tracks, None, baseline=logs[Policy.E2E], bootstrap=bootstrap, seed=seed
     )
     rows = {Policy(r["policy"]): r for r in report["rows"]}
     ade = {p.value: rows[p]["ade_m"] for p in logs}
@@ -248,9 +262,9 @@ def score(stream: Stream, logs: dict[Policy, Path], bootstrap: int, seed: int) -
         "what": stream.what,
         "shifted": stream.shifted,
         "models": str(stream.models_dir),
-        "tracks": str(stream.live.tracks),
-        "scene": stream.live.scene,
-        "noise_m": stream.live.noise,
+        "tracks": [str(live.tracks) for live in stream.lives],
+        "scenes": [live.scene for live in stream.lives],
+        "noise_m": stream.lives[0].noise,
         "ade_m": ade,
         "agent_frames": report["common"]["agent_frames"],
         "agents": report["common"]["agents"],
@@ -351,7 +365,7 @@ def run_shift(config: ShiftConfig, log: TextIO | Console | None = sys.stderr) ->
             [
                 LiveRun(
                     group[0].models_dir,
-                    tuple(s.live for s in group),
+                    tuple(live for s in group for live in s.lives),
                     config.out_dir / name / policy.value,
                     policy,
                     config.speed,
@@ -364,13 +378,14 @@ def run_shift(config: ShiftConfig, log: TextIO | Console | None = sys.stderr) ->
         logs = {policy: live.decisions for policy, live in zip(policies, lives, strict=True)}
         runs[name] = {p.value: live.to_json() for p, live in zip(policies, lives, strict=True)}
         for stream in group:
-            rows.append(score(stream, logs, config.bootstrap, config.seed) | {"runs": name})
+            row = score(stream, logs, config.bootstrap, config.seeds[0])
+            rows.append(row | {"runs": name})
             console.say(f"{stream.name}: {format_row(rows[-1])}")
     result = {
         "config": {
             "minutes": config.minutes,
             "speed": config.speed,
-            "seed": config.seed,
+            "seeds": list(config.seeds),
             "noise_m": list(config.noise),
             "train_exit": config.train_exit,
             "side_by_side": config.side_by_side,
