@@ -192,9 +192,11 @@ def freeze_startup_objects() -> None:
     gc.freeze()
 
 
-def service_pipeline(models: ServiceModels, config: ServeConfig) -> Pipeline:
+def service_pipeline(
+    models: ServiceModels, config: ServeConfig, planner: PlannerConfig = SERVICE_PLANNER
+) -> Pipeline:
     """The pipeline an instance runs: the models' LSTM, the service's planner
-    with their cost, the configured detector, policy and calibration."""
+    (`planner`) with their cost, the configured detector, policy and calibration."""
     if config.detector.value not in models.detectors:
         raise ValueError(
             f"no fitted {config.detector.value!r} detector in the models "
@@ -202,7 +204,7 @@ def service_pipeline(models: ServiceModels, config: ServeConfig) -> Pipeline:
         )
     return Pipeline(
         models.lstm,
-        PlanningPredictor(SERVICE_PLANNER, models.planner.weights),
+        PlanningPredictor(planner, models.planner.weights),
         models.detectors[config.detector.value],
         PipelineConfig(config.switching()),
         OnlineCalibrator(models.calibration) if config.calibrate else None,

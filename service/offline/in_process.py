@@ -6,16 +6,19 @@ gives it each stream's map as it arrives over the wire (encoded and decoded),
 and feeds it the frames `hybrid-predict replay` would publish (the track file
 as service.offline.live loads it, with the run's noise: replay.stream.noise),
 each scene's frames in order, the scenes one after another. Each frame's plan
-job is solved before the next frame (Pipeline.process): a planner that is
-never late. The decision log is the one `serve --decision-log` writes, so
-`evaluate` and the shift tables read it as a live run's.
+job is solved before the next frame (Pipeline.process), and without the
+service planner's 20 ms limit per solve (its iteration caps stay): a planner
+that is never late nor cut short. The decision log is the one `serve
+--decision-log` writes, so `evaluate` and the shift tables read it as a live
+run's.
 
 What it leaves out is time: no frame is skipped under load, no plan comes in
-late, and nothing depends on the machine's speed. Two versions of the code
-give the same logs up to their timestamps wherever they decide alike, so the
-difference between them is the code's; a live run of the same stream moved
-the merge's hybrid ADE by 0.03 m between runs that decided alike
-(`shift --in-process`, README).
+late or stops at its time limit, and nothing depends on the machine's speed
+(with the limit, two runs in one test process under load differed in the
+eighth digit). Two versions of the code give the same logs up to their
+timestamps wherever they decide alike, so the difference between them is the
+code's; a live run of the same stream moved the merge's hybrid ADE by 0.03 m
+between runs that decided alike (`shift --in-process`, README).
 """
 
 from __future__ import annotations
@@ -23,13 +26,14 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import TextIO
 
 from replay.stream.noise import NoisyFrames
 from replay.stream.publisher import ReplayStats
 from replay.stream.wire import decode_map, encode_map
 from service.console import Console
-from service.daemon import ServeConfig, decision_log_header, service_pipeline
+from service.daemon import SERVICE_PLANNER, ServeConfig, decision_log_header, service_pipeline
 from service.decision_log import DecisionLog, frame_record
 from service.models import load_models
 from service.offline.live import INSTANCE, LiveResult, LiveRun, StreamResult, load_scene
@@ -47,7 +51,7 @@ def run_in_process(run: LiveRun, log: TextIO | Console | None = sys.stderr) -> L
     decisions.unlink(missing_ok=True)
     models = load_models(run.models_dir)
     config = ServeConfig(policy=run.policy, instance=INSTANCE)
-    pipeline = service_pipeline(models, config)
+    pipeline = service_pipeline(models, config, replace(SERVICE_PLANNER, time_limit_s=0.0))
     sink = DecisionLog(decisions, decision_log_header(models, config))
     streams = []
     try:
