@@ -64,22 +64,28 @@ def short_scenario(config: ShiftConfig) -> None:
         assert RunFiles.of(scenes_dir(config), "roundabout", seed).complete()
 
 
+def short_shift(out_dir: Path, models_dir: Path, work_dir: Path, **options: Any) -> ShiftConfig:
+    """The demo's streams of 0.05 minutes, their scenarios cut to FRAMES."""
+    config = ShiftConfig(
+        out_dir=out_dir,
+        models_dir=models_dir,
+        work_dir=work_dir,
+        streams=DEMO_STREAMS,
+        minutes=0.05,
+        **options,
+    )
+    short_scenario(config)
+    return config
+
+
 @pytest.fixture(scope="module")
 def demo(service_models_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """The demo's two streams, side by side (four serve runs: the demo's three
     policies and the Kalman-only baseline, not eight)."""
     out = tmp_path_factory.mktemp("demo")
-    config = ShiftConfig(
-        out_dir=out,
-        models_dir=service_models_dir,
-        work_dir=out / "work",
-        streams=DEMO_STREAMS,
-        minutes=0.05,
-        side_by_side=True,
-        rerun=True,
-        cv_baseline=True,
+    config = short_shift(
+        out, service_models_dir, out / "work", side_by_side=True, rerun=True, cv_baseline=True
     )
-    short_scenario(config)
     return run_shift(config, log=None) | {"out": out}
 
 
@@ -241,16 +247,9 @@ def test_in_process_runs_give_the_same_logs_and_table_twice(
 
     results = []
     for run, seeds in (("a", (7,)), ("b", (7, 8))):
-        config = ShiftConfig(
-            out_dir=tmp_path / run,
-            models_dir=service_models_dir,
-            work_dir=tmp_path / "work",
-            streams=DEMO_STREAMS,
-            minutes=0.05,
-            seeds=seeds,
-            in_process=True,
+        config = short_shift(
+            tmp_path / run, service_models_dir, tmp_path / "work", seeds=seeds, in_process=True
         )
-        short_scenario(config)
         results.append(run_shift(config, log=None))
     alone, both = results
     for row, again in zip(alone["rows"], both["rows"], strict=True):
