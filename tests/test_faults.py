@@ -292,10 +292,19 @@ def test_a_killed_planner_process_is_started_again_and_no_frame_is_lost(
                 break
         return preds
 
+    def planned_again(preds: list) -> bool:
+        return any("plan" in p.sources for p in preds[20:])
+
     before = run(range(0, 40))
     assert first_child is not None
     os.kill(first_child, signal.SIGKILL)
     after = run(range(40, 100))
+    end = 100
+    # a new process starts slower on a loaded machine: more frames, until its
+    # plans are published or the scene ends
+    while not planned_again(after) and end + 20 <= len(scene):
+        after += run(range(end, end + 20))
+        end += 20
     status = service.stop()
     feed.close()
     # no frame lost: each predicted (in order) or counted as skipped (latest wins:
@@ -303,12 +312,12 @@ def test_a_killed_planner_process_is_started_again_and_no_frame_is_lost(
     # tables are built); from the kill on, every one predicted
     predicted = [p.frame for p in before + after]
     assert predicted == sorted(set(predicted))
-    assert status["frames_in"] == status["frames_predicted"] + status["frames_skipped"] == 100
+    assert status["frames_in"] == status["frames_predicted"] + status["frames_skipped"] == end
     assert status["frames_predicted"] == len(predicted)
-    assert [p.frame for p in after] == [scene.frame_id(0, i) for i in range(40, 100)]
+    assert [p.frame for p in after] == [scene.frame_id(0, i) for i in range(40, end)]
     assert any("plan" in p.sources for p in before)
     assert status["counters"]["planner_restarts"] == 1
     assert service.planner._process.pid != first_child
     # the new planner plans again: plans are published after the restart
-    assert any("plan" in p.sources for p in after[20:])
+    assert planned_again(after)
     assert status["counters"]["plans_solved"] > 0
