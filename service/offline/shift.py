@@ -358,9 +358,9 @@ def run_shift(config: ShiftConfig, log: TextIO | Console | None = sys.stderr) ->
     rows: list[dict[str, Any]] = []
     runs: dict[str, dict[str, Any]] = {}
     policies = POLICIES + ((Policy.CV,) if config.cv_baseline else ())
+    runner = run_all_in_process if config.in_process else run_lives
     for group in groups(streams, config.side_by_side):
         name = "+".join(s.name for s in group)
-        runner = run_all_in_process if config.in_process else run_lives
         lives = runner(
             [
                 LiveRun(
