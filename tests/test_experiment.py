@@ -168,7 +168,7 @@ def test_run_writes_every_row_and_figure_and_reuses_models(work_dir: Path) -> No
         strict=True,
     ):
         # a share is a discrete choice those moves may tip: the same recordings chose one
-        shares = [k for k in first if k.endswith("_blend_shares")]
+        shares = [k for k in first if k.endswith("_shares")]
         assert {k: set(first[k]) for k in shares} == {k: set(second.pop(k)) for k in shares}
         assert second == {
             k: v if isinstance(v, str) or v is None else pytest.approx(v, rel=2e-2, abs=1e-6)
@@ -187,12 +187,13 @@ def _check_blend_rows(rows: dict, split: str) -> None:
     bound = sum(rows[name][f"{split}_ade"] for name in ("e2e", "plan", "cv_route"))
     for name in DETECTOR_ROWS:
         row = rows[name]
-        for key in ("ade_blend", "ade_blend_delayed"):
-            assert 0 < row[f"{split}_{key}"] <= bound + rows["e2e"][f"{split}_ade"]
-        assert row[f"{split}_fde_blend"] >= 0 and row[f"{split}_fde_blend_delayed"] >= 0
-        shares = row[f"{split}_blend_shares"]
-        assert all(Path(recording).is_file() for recording in shares)
-        assert all(list(w) in SHARES.tolist() for w in shares.values())
+        for key in ("blend", "blend_delayed", "blend_all", "blend_all_delayed"):
+            assert 0 < row[f"{split}_ade_{key}"] <= bound + rows["e2e"][f"{split}_ade"]
+            assert row[f"{split}_fde_{key}"] >= 0
+        for key in ("blend_shares", "blend_all_shares"):
+            shares = row[f"{split}_{key}"]
+            assert all(Path(recording).is_file() for recording in shares)
+            assert all(list(w) in SHARES.tolist() for w in shares.values())
 
 
 def _check_inferred_table(results: dict) -> None:

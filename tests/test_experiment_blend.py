@@ -11,7 +11,12 @@ from detectors.evaluation import SplitOutcome
 from predictors.prediction import Prediction
 from replay.samples import Observed, advance
 from replay.types import FUTURE_FRAMES
-from service.offline.experiment_blend import BlendReplay, _delayed, blended_fallback
+from service.offline.experiment_blend import (
+    BlendReplay,
+    _delayed,
+    blended_fallback,
+    blended_trusted,
+)
 from service.plan_blend import SHARES
 
 STRIDE = 5  # frames between samples, as the experiments' windows
@@ -73,6 +78,26 @@ def test_shares_use_only_what_was_observed_before_the_sample() -> None:
     assert not np.array_equal(again[~before], out[~before])
 
 
+def test_the_trusted_blend_starts_from_e2e_and_learns_from_the_trusted_samples_alone() -> None:
+    samples, observed, means = _split(300, ("a", "b"))
+    trusted = np.zeros(len(samples), dtype=bool)
+    trusted[::2] = True
+    replay = blended_trusted(samples, observed, trusted, means)
+    out, last = replay.fallback_xy_m, replay.last_shares()
+    for name, shares in last.items():
+        assert shares in SHARES.tolist()  # (plan, e2e, cv), as the fallback's
+        assert shares[2] >= 0.5  # the source that was right (cv) has the largest share
+        first = next(i for i, s in enumerate(samples) if s.source == name and trusted[i])
+        np.testing.assert_array_equal(out[first], means[first, 1])  # e2e alone at first
+    late = trusted & (np.arange(len(samples)) % 300 > 150)
+    assert _miss_m(out[late], observed[late]).mean() < 0.5 * 3.0  # better than e2e alone
+    # what the other samples' observations say does not reach the trusted blend
+    changed = observed.copy()
+    changed[~trusted] = means[~trusted, 1]
+    again = blended_trusted(samples, changed, trusted, means).fallback_xy_m
+    np.testing.assert_array_equal(again[trusted], out[trusted])
+
+
 class _Shifted:
     """A stand-in predictor: the target's last position moved by `offset_m`
     each step ahead (so later predictions differ from earlier ones)."""
@@ -117,3 +142,10 @@ def test_what_a_robot_had_is_e2e_until_the_fire_step_then_the_blend_made_then() 
                 for share, p in zip(w, (plan, e2e, cv))
             )
             np.testing.assert_allclose(had[i, k:], want)
+    # the all-blend's: another prediction before the fire step, the same after it
+    before = means[cv]
+    had_all = _delayed(replay, split, steps, e2e, cv, before)
+    for i, k in enumerate(steps.tolist()):
+        k = FUTURE_FRAMES if k == NEVER else min(k, FUTURE_FRAMES)
+        np.testing.assert_array_equal(had_all[i, :k], before[i, :k])
+        np.testing.assert_array_equal(had_all[i, k:], had[i, k:])

@@ -9,7 +9,8 @@ predicts every validation and test sample with each predictor and writes
 `results.json` (atomically) with one row per predictor (named by its `name`)
 and per detector (the `cv_route` row: the Kalman filter along the route, the
 service's Kalman source; each detector row's `*_blend` metrics: the hybrid
-with the service's blended fallback, service.offline.experiment_blend):
+with the service's blended fallback, and `*_blend_all`: the samples kept on
+e2e blended too, service.offline.experiment_blend):
 
     {"experiment": 1, "quick": bool, "sizes": {...}, "rows": [
         {"method": "e2e", "val_ade": .., "test_ade": .., "val_fde": .., "test_fde": ..,
@@ -288,6 +289,9 @@ TABLE_COLUMNS: Final = (
     ("val_ade_blend", "Val blend", "{:.3f}"),
     ("test_ade_blend", "Test blend", "{:.3f}"),
     ("test_ade_blend_delayed", "Test blend*", "{:.3f}"),
+    ("val_ade_blend_all", "Val all", "{:.3f}"),
+    ("test_ade_blend_all", "Test all", "{:.3f}"),
+    ("test_ade_blend_all_delayed", "Test all*", "{:.3f}"),
     ("val_delay_frames", "Val dly", "{:.1f}"),
     ("test_delay_frames", "Delay", "{:.1f}"),
     ("test_detection_rate", "Caught", "{:.1%}"),
@@ -311,9 +315,9 @@ def format_table(results: dict[str, Any]) -> str:
     """The paper's Table I layout (Val acc, Test acc, Val ADE, Test ADE), then
     ours: the delay-aware hybrid ADE (*: what a robot had, the planner from the
     step the detector fired), the hybrid with the service's blended fallback
-    (service.offline.experiment_blend), the switch delay in frames over the switch cases
-    (a miss counts as the whole horizon, 30), the share caught on test, and the
-    false-alarm rates. Twice where there are inferred routes: with the
+    and the all-blend (service.offline.experiment_blend), the switch delay in
+    frames over the switch cases (a miss counts as the whole horizon, 30), the
+    share caught on test, and the false-alarm rates. Twice where there are inferred routes: with the
     ground-truth route, then with the route inferred from the history, and the
     comparison of the two."""
     from service.offline.experiment_routes import format_comparison
@@ -344,6 +348,11 @@ def format_table(results: dict[str, Any]) -> str:
     lines.append(
         "blend: the hybrid with the service's fallback, plan, e2e and cv_route blended at the "
         "shares each recording learnt online (blend*: delay-aware)"
+    )
+    lines.append(
+        "all: the blend, and the samples the detector keeps on e2e blended too, at a second set "
+        "of shares learnt online from them, e2e alone until the evidence says otherwise "
+        "(offline only: it needs every agent's plan; all*: delay-aware)"
     )
     return "\n".join(lines)
 

@@ -24,6 +24,18 @@ those k observations, at the shares the scene has then); and
 `{split}_blend_shares`, each recording's shares at its end, (plan, e2e,
 cv). The shares are learnt from the fallback samples' predictions made at
 their current frames in both.
+
+The all-blend (`{split}_ade_blend_all`, `_fde_blend_all`, `_ade_blend_all_delayed`,
+`_fde_blend_all_delayed`, `{split}_blend_all_shares`; offline only): the
+samples the detector does not move are blended too, by a second state per
+recording over those samples alone (`blended_trusted`): the same online
+choice over the same shares, but its prior holds e2e alone where the
+fallback's holds the plan. The detector then only says which of the two
+blends a sample takes. In the delay-aware rows a sample is trusted at its
+current frame unless its detector fires there (the robot does not know yet
+that it will fire later), and takes the trusted blend until its fire step.
+The service does not run it: it plans only the agents on the planner, and
+the trusted blend needs every agent's plan.
 """
 
 from __future__ import annotations
@@ -31,7 +43,7 @@ from __future__ import annotations
 from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 
@@ -100,16 +112,40 @@ def blended_fallback(
     return BlendReplay(out, traces)
 
 
+# the trusted blend's columns: e2e first (the source its prior holds), then plan, cv
+_TRUSTED_ORDER: Final = np.array([E2E, PLAN, CV])
+_FROM_TRUSTED: Final = np.argsort(_TRUSTED_ORDER)
+
+
+def blended_trusted(
+    samples: Sequence[Sample],
+    observed_xy_m: FloatArray,
+    trusted: BoolArray,
+    means_xy_m: FloatArray,
+) -> BlendReplay:
+    """The all-blend's second state (module docstring): each trusted sample's
+    blend of its three means (B, 3, F, 2, SHARES' column order) at its
+    recording's trusted shares when it was made, learnt from the trusted
+    samples alone, starting from e2e alone. Shares in SHARES' column order;
+    the untrusted rows' means are e2e's."""
+    replay = blended_fallback(samples, observed_xy_m, trusted, means_xy_m[:, _TRUSTED_ORDER])
+    shares = {k: (first, trace[:, _FROM_TRUSTED]) for k, (first, trace) in replay.shares.items()}
+    return BlendReplay(replay.fallback_xy_m, shares)
+
+
 def _delayed(
     replay: BlendReplay,
     split: SplitOutcome,
     fire_step: IntArray,
     e2e: Predictor,
     cv_route: Predictor,
+    before_xy_m: FloatArray | None = None,
 ) -> FloatArray:
-    """(B, F, 2) what a robot had (module docstring)."""
+    """(B, F, 2) what a robot had (module docstring); before the fire step
+    `before_xy_m` (B, F, 2), e2e's means by default (the all-blend: the trusted
+    blend's)."""
     horizon = split.truth_xy_m.shape[1]
-    out = split.e2e_xy_m.copy()
+    out = (split.e2e_xy_m if before_xy_m is None else before_xy_m).copy()
     now = fire_step == 0
     out[now] = replay.fallback_xy_m[now]
     later = np.flatnonzero((fire_step > 0) & (fire_step < horizon))
@@ -146,13 +182,24 @@ def add_blend_metrics(
         if per_split is None:
             continue
         for name, split in splits.items():
-            fired = per_split[name].fired
+            fired, fire_step = per_split[name].fired, per_split[name].fire_step
             means, observed = sources[name]
             replay = blended_fallback(split.samples, observed, fired, means)
-            picked = np.where(fired[:, None, None], replay.fallback_xy_m, split.e2e_xy_m)
-            delayed = _delayed(replay, split, per_split[name].fire_step, e2e, cv_route)
-            for suffix, hybrid in (("", picked), ("_delayed", delayed)):
+            trusted = blended_trusted(split.samples, observed, ~fired, means)
+            trusted_then = blended_trusted(split.samples, observed, fire_step != 0, means)
+            hybrids = {
+                "blend": np.where(fired[:, None, None], replay.fallback_xy_m, split.e2e_xy_m),
+                "blend_delayed": _delayed(replay, split, fire_step, e2e, cv_route),
+                "blend_all": np.where(
+                    fired[:, None, None], replay.fallback_xy_m, trusted.fallback_xy_m
+                ),
+                "blend_all_delayed": _delayed(
+                    replay, split, fire_step, e2e, cv_route, trusted_then.fallback_xy_m
+                ),
+            }
+            for key, hybrid in hybrids.items():
                 d = displacement_m(hybrid, split.truth_xy_m)
-                row[f"{name}_ade_blend{suffix}"] = float(d.mean())
-                row[f"{name}_fde_blend{suffix}"] = float(d[:, -1].mean())
+                row[f"{name}_ade_{key}"] = float(d.mean())
+                row[f"{name}_fde_{key}"] = float(d[:, -1].mean())
             row[f"{name}_blend_shares"] = replay.last_shares()
+            row[f"{name}_blend_all_shares"] = trusted.last_shares()
