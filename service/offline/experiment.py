@@ -317,9 +317,9 @@ def format_table(results: dict[str, Any]) -> str:
     step the detector fired), the hybrid with the service's blended fallback
     and the all-blend (service.offline.experiment_blend), the switch delay in
     frames over the switch cases (a miss counts as the whole horizon, 30), the
-    share caught on test, and the false-alarm rates. Twice where there are inferred routes: with the
-    ground-truth route, then with the route inferred from the history, and the
-    comparison of the two."""
+    share caught on test, and the false-alarm rates. Twice where there are
+    inferred routes: with the ground-truth route, then with the route inferred
+    from the history, and the comparison of the two."""
     from service.offline.experiment_routes import format_comparison
 
     lines = [

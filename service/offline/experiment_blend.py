@@ -25,8 +25,9 @@ those k observations, at the shares the scene has then); and
 cv). The shares are learnt from the fallback samples' predictions made at
 their current frames in both.
 
-The all-blend (`{split}_ade_blend_all`, `_fde_blend_all`, `_ade_blend_all_delayed`,
-`_fde_blend_all_delayed`, `{split}_blend_all_shares`; offline only): the
+The all-blend (`{split}_ade_blend_all`, `_fde_blend_all`,
+`_ade_blend_all_delayed`, `_fde_blend_all_delayed`, `{split}_blend_all_shares`;
+offline only): the
 samples the detector does not move are blended too, by a second state per
 recording over those samples alone (`blended_trusted`): the same online
 choice over the same shares, but its prior holds e2e alone where the
