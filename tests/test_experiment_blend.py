@@ -12,8 +12,7 @@ from predictors.prediction import Prediction
 from replay.samples import Observed, advance
 from replay.types import FUTURE_FRAMES
 from service.offline.experiment_blend import (
-    BlendReplay,
-    _delayed,
+    _from_fire_step,
     blended_fallback,
     blended_trusted,
 )
@@ -111,7 +110,52 @@ class _Shifted:
         return Prediction(mean, np.ones_like(mean), None, self.name)
 
 
-def test_what_a_robot_had_is_e2e_until_the_fire_step_then_the_blend_made_then() -> None:
+def test_a_sample_joining_later_resolves_the_steps_ahead_of_its_join() -> None:
+    """A sample that joins j frames after its current frame brings means made
+    then: its step s is observation j + s, and it takes the shares the scene
+    has at its join."""
+    join = 7
+    samples, observed, _ = _split(300, ("a", "b"))
+    side = np.array([0.0, 1.0])
+    ahead = np.concatenate(
+        [observed[:, join:], np.repeat(observed[:, -1:], join, axis=1)], axis=1
+    )  # what the Kalman mean made j frames later gets exactly, held past the window
+    # the plan: what was observed from the current frame on, 7 m behind the join
+    means = np.stack([observed, ahead + 3.0 * side, ahead], axis=1)
+    joined = np.ones(len(samples), dtype=bool)
+    steps = np.full(len(samples), join)
+    replay = blended_fallback(samples, observed, joined, means, steps)
+    for name, shares in replay.last_shares().items():
+        assert shares[2] >= 0.5, name  # read against observation j + s, cv was right
+    # joined at the current frame instead, the plan is the one right
+    unshifted = blended_fallback(samples, observed, joined, means)
+    assert all(w[0] == 1.0 for w in unshifted.last_shares().values())
+    # what is observed after a sample's join frame does not change its blend
+    made = np.array([s.frame_id for s in samples])
+    cut = 100 + STRIDE * 60 + join
+    changed = observed.copy()
+    after = (made[:, None] + np.arange(1, FUTURE_FRAMES + 1)[None]) > cut
+    changed[after] = observed[after] + 5.0
+    again = blended_fallback(samples, changed, joined, means, steps).fallback_xy_m
+    before = made + join <= cut
+    np.testing.assert_array_equal(again[before], replay.fallback_xy_m[before])
+    assert not np.array_equal(again[~before], replay.fallback_xy_m[~before])
+
+
+def test_steps_past_resolve_steps_leave_the_losses() -> None:
+    samples, observed, means = _split(200)
+    trusted = np.ones(len(samples), dtype=bool)
+    first = np.full(len(samples), 5)
+    out = blended_trusted(samples, observed, trusted, means, first).fallback_xy_m
+    changed = observed.copy()
+    changed[:, 5:] += np.array([0.0, 3.0])  # the later steps follow e2e instead
+    again = blended_trusted(samples, changed, trusted, means, first).fallback_xy_m
+    np.testing.assert_array_equal(again, out)
+    everything = blended_trusted(samples, changed, trusted, means).fallback_xy_m
+    assert not np.array_equal(everything, out)
+
+
+def test_what_a_robot_had_from_the_fire_step_is_the_blend_made_then() -> None:
     samples = make_samples(6, seed=2)[:8]
     plan, e2e, cv = _Shifted("p", (1.0, 0.0)), _Shifted("e", (0.0, 1.0)), _Shifted("c", (1, 1))
     observed = [Observed.recorded(s) for s in samples]
@@ -121,31 +165,15 @@ def test_what_a_robot_had_is_e2e_until_the_fire_step_then_the_blend_made_then() 
         samples, observed, truth, means[e2e], means[plan], np.ones(len(samples), bool), plan
     )
     steps = np.array([NEVER, 0, 5, 12, FUTURE_FRAMES, 5, 0, NEVER][: len(samples)])
-    fired = steps != NEVER
     stacked = np.stack([means[plan], means[e2e], means[cv]], axis=1)
-    learnt = blended_fallback(samples, truth, fired, stacked)
-    # shares that weigh every source (these short scenes keep the plan alone)
-    trace = np.tile([0.2, 0.3, 0.5], (1000, 1))
-    replay = BlendReplay(learnt.fallback_xy_m, {s.source: (0, trace) for s in samples})
-    had = _delayed(replay, split, steps, e2e, cv)
+    after, had = _from_fire_step(split, truth, steps, stacked, e2e, cv)
     for i, k in enumerate(steps.tolist()):
         if k == NEVER or k >= FUTURE_FRAMES:
-            np.testing.assert_array_equal(had[i], means[e2e][i])
-        elif k == 0:
-            np.testing.assert_array_equal(had[i], replay.fallback_xy_m[i])
-        else:
-            np.testing.assert_array_equal(had[i, :k], means[e2e][i, :k])
-            later = advance(samples[i], k, observed[i])
-            w = replay.shares_at(samples[i].source, samples[i].frame_id + k)
-            want = sum(
-                share * p.predict_samples([later]).mean_xy_m[0, : FUTURE_FRAMES - k]
-                for share, p in zip(w, (plan, e2e, cv))
-            )
-            np.testing.assert_allclose(had[i, k:], want)
-    # the all-blend's: another prediction before the fire step, the same after it
-    before = means[cv]
-    had_all = _delayed(replay, split, steps, e2e, cv, before)
-    for i, k in enumerate(steps.tolist()):
-        k = FUTURE_FRAMES if k == NEVER else min(k, FUTURE_FRAMES)
-        np.testing.assert_array_equal(had_all[i, :k], before[i, :k])
-        np.testing.assert_array_equal(had_all[i, k:], had[i, k:])
+            assert not after[i].any()
+            continue
+        np.testing.assert_array_equal(after[i], np.arange(FUTURE_FRAMES) >= k)
+        # these short scenes keep the prior's plan alone: the plan made at the fire step
+        later = advance(samples[i], k, observed[i]) if k else samples[i]
+        want = plan.predict_samples([later]).mean_xy_m[0, : FUTURE_FRAMES - k]
+        np.testing.assert_allclose(had[i, k:], want)
+        assert not np.allclose(had[i, k:], means[plan][i, k:]) or k == 0
