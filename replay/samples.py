@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
+from pathlib import PurePath
 from typing import Final
 
 import numpy as np
@@ -228,10 +229,13 @@ def advance(sample: Sample, steps: int, observed: Observed | None = None) -> Sam
 
 def sample_fingerprint(samples: Sequence[Sample]) -> str:
     """sha256 (hex, first 16 digits) of the samples' identities, histories,
-    futures and neighbour histories, in order."""
+    futures and neighbour histories, in order. A sample's recording counts by
+    its file name: the same files reached by another path (`runs` or
+    `./runs`, a data folder moved) give the same fingerprint."""
     digest = hashlib.sha256()
     for s in samples:
-        digest.update(f"{s.source}|{s.target}|{s.frame_id}|{s.reference_path.path_id}".encode())
+        name = PurePath(s.source).name
+        digest.update(f"{name}|{s.target}|{s.frame_id}|{s.reference_path.path_id}".encode())
         for arr in (s.history_xy_m, s.future_xy_m, s.neighbour_history_xy_m):
             digest.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
         digest.update(np.ascontiguousarray(s.neighbour_history_valid).tobytes())

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from replay.geometry import ReferencePath
-from replay.samples import SampleConfig, build_samples, count_windows
+from replay.samples import SampleConfig, build_samples, count_windows, sample_fingerprint
 from replay.types import AgentKey, AgentType, Recording, Track, TrackFormat
 
 LANE = ReferencePath.from_polyline("lane", np.array([[0.0, 0.0], [1000.0, 0.0]]), 10.0)
@@ -122,3 +122,17 @@ def test_missing_reference_path_is_an_error_naming_the_track() -> None:
 def test_bad_config_names_the_field(kwargs: dict) -> None:
     with pytest.raises(ValueError, match=next(iter(kwargs))):
         SampleConfig(**kwargs)
+
+
+def test_the_fingerprint_follows_the_data_not_the_path_it_was_read_by() -> None:
+    track = _track(1, range(1, 61), 0.0, 10.0)
+    by_path = {}
+    for path in ("runs/data/test.csv", "./runs/data/test.csv", "/work/runs/data/test.csv"):
+        rec = Recording(path, TrackFormat.VEHICLE, (track,))
+        by_path[path] = sample_fingerprint(build_samples(rec, _paths(rec)))
+    assert len(set(by_path.values())) == 1
+    faster = _track(1, range(1, 61), 0.0, 10.5)  # other data under the same name
+    rec = Recording("runs/data/test.csv", TrackFormat.VEHICLE, (faster,))
+    assert sample_fingerprint(build_samples(rec, _paths(rec))) not in by_path.values()
+    other = Recording("runs/data/other.csv", TrackFormat.VEHICLE, (track,))
+    assert sample_fingerprint(build_samples(other, _paths(other))) not in by_path.values()
