@@ -161,20 +161,10 @@ def test_run_writes_every_row_and_figure_and_reuses_models(work_dir: Path) -> No
     _check_inferred_table(results)
     again = run_experiment(config, log=None)
     assert {p.name: p.stat().st_mtime_ns for p in models if p.is_file()} == stamps
-    # The same models give the same rows (OSQP warm starts move the planner's within its tolerance).
-    for first, second in zip(
-        results["rows"] + results["inferred_routes"]["rows"],
-        again["rows"] + again["inferred_routes"]["rows"],
-        strict=True,
-    ):
-        # a share is a discrete choice those moves may tip: the same recordings chose one
-        shares = [k for k in first if k.endswith("_shares")]
-        assert {k: set(first[k]) for k in shares} == {k: set(second.pop(k)) for k in shares}
-        assert second == {
-            k: v if isinstance(v, str) or v is None else pytest.approx(v, rel=2e-2, abs=1e-6)
-            for k, v in first.items()
-            if k not in shares
-        }
+    # The same models give the same rows, to the last digit: every planner solve is
+    # set up anew and nothing in a run depends on the clock or the machine's load.
+    assert again["rows"] == results["rows"]
+    assert again["inferred_routes"]["rows"] == results["inferred_routes"]["rows"]
 
 
 def _check_blend_rows(rows: dict, split: str) -> None:
