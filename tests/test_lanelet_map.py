@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -274,6 +275,46 @@ def test_the_route_cap_is_said(monkeypatch: pytest.MonkeyPatch) -> None:
     assert len(road_map.routes) == 2
     assert road_map.info is not None and road_map.info.routes_capped
     assert any("stopped at 2 routes" in e for e in road_map.info.errors)
+
+
+def _josm(text: str) -> str:
+    """The fixture as JOSM writes files it has not uploaded: single quotes,
+    action='modify', every id negative."""
+    text = re.sub(r'(id|ref)="(\d+)"', r"\1='-\2'", text)
+    text = text.replace(' visible="true" version="1"', " action='modify' visible='true'")
+    return text.replace('"', "'")
+
+
+def test_a_josm_file_with_negative_ids_reads_as_the_same_map(
+    tmp_path: Path, branch: RoadMap
+) -> None:
+    path = tmp_path / "branch_josm.osm"
+    path.write_text(_josm(BRANCH.read_text()))
+    josm = read_lanelet_map(path)
+    assert set(josm.lanelets) == {-i for i in branch.lanelets}
+    for i, ll in branch.lanelets.items():
+        twin = josm.lanelets[-i]
+        np.testing.assert_allclose(twin.centre_m, ll.centre_m, atol=1e-6)
+        assert twin.successors == tuple(sorted(-s for s in ll.successors))
+        assert (twin.stop_s_m, twin.yield_s_m) == (ll.stop_s_m, ll.yield_s_m)
+        assert twin.yields_to == tuple(sorted(-s for s in ll.yields_to))
+        assert twin.speed_limit_mps == pytest.approx(ll.speed_limit_mps, nan_ok=True)
+    assert len(josm.routes) == len(branch.routes)
+
+
+def test_a_reversed_lanelet_never_takes_the_id_of_another(tmp_path: Path, branch: RoadMap) -> None:
+    # crosswalk 106 (both ways) renamed -100: its reverse must not replace lanelet 100
+    text = BRANCH.read_text().replace('<relation id="106"', '<relation id="-100"')
+    path = tmp_path / "mixed_ids.osm"
+    path.write_text(text)
+    mixed = read_lanelet_map(path)
+    assert len(mixed.lanelets) == len(branch.lanelets)
+    np.testing.assert_allclose(mixed.lanelets[100].centre_m, branch.lanelets[100].centre_m)
+    assert mixed.lanelets[100].drivable and not mixed.lanelets[-100].drivable
+    (reverse,) = set(mixed.lanelets) - set(branch.lanelets) - {-100}
+    assert abs(reverse) > 106  # past every id of the file
+    np.testing.assert_allclose(mixed.lanelets[reverse].centre_m, branch.lanelets[-106].centre_m)
+    assert len(mixed.routes) == len(branch.routes)
 
 
 # ---- the route derivation ---------------------------------------------------------

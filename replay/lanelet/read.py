@@ -46,7 +46,10 @@
    the map's painted and physical lines (line_thin, line_thick, curbstone,
    road_border, guard_rail, wall, fence; by way id), not virtual lines,
    centrelines or the lines of regulatory elements. Lanelets that may be driven both ways
-   (one_way=no) appear once per direction, the reverse one with the negated id.
+   (one_way=no) appear once per direction, the reverse one with the negated id
+   (where the file has a lanelet of that id too: -(id + 10^d), 10^d past every
+   id's magnitude; JOSM, an editor such maps are drawn in, gives the elements
+   it has not uploaded negative ids, so a file may hold both i and -i).
    The map's name is its lanelets' `hp:map` tag, else the file's stem.
 """
 
@@ -351,8 +354,16 @@ def read_lanelet_map(
     except RuntimeError as exc:
         raise MapFileError(f"{path}: lanelet2 routing graph: {exc}") from None
 
+    ids = {int(ll.id) for ll in lmap.laneletLayer}
+    # past every id's magnitude: a reversed lanelet whose negated id is taken (a
+    # file mixing ids i and -i, as JOSM leaves one partly uploaded) gets -(i + span)
+    span = 10 ** len(str(max(abs(i) for i in ids)))
+
     def key(ll: Any) -> int:
-        return -ll.id if ll.inverted() else int(ll.id)
+        i = int(ll.id)
+        if not ll.inverted():
+            return i
+        return -i if -i not in ids else -(i + span if i > 0 else i - span)
 
     stops: dict[int, list[float]] = {}
     yields: dict[int, list[float]] = {}
