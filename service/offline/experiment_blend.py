@@ -168,8 +168,7 @@ def _from_fire_step(
     sources = [split.later_plans(later, steps)]
     sources += [split.later_means(p, later, steps) for p in (e2e, cv_route)]
     for i, k, *made in zip(later.tolist(), steps.tolist(), *sources):
-        made_then[i, :, : horizon - k] = np.stack(made)
-        made_then[i, :, horizon - k :] = made_then[i, :, horizon - k - 1 : horizon - k]
+        made_then[i, :, : horizon - k] = np.stack(made)  # past F - k: never resolved nor read
     join = np.where(joins, fire_step, 0)
     blended = blended_fallback(split.samples, observed_xy_m, joins, made_then, join).fallback_xy_m
     after = joins[:, None] & (np.arange(horizon)[None, :] >= join[:, None])
