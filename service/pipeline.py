@@ -64,7 +64,7 @@ import itertools
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from typing import Final
 
@@ -81,8 +81,10 @@ from replay.arrays import BoolArray, FloatArray, IntArray
 from replay.geometry import ReferencePath
 from replay.maps import RoadMap
 from replay.path_bank import PathBank
-from replay.routes import RouteBelief, RouteIndex
-from replay.stream.wire import ObsFrame, PredFrame
+from replay.routes import BeliefConfig, RouteBelief, RouteIndex
+from replay.routes.belief import BeliefFrame
+from replay.routes.ways import route_ways
+from replay.stream.wire import ObsFrame, PredFrame, PredModes
 from replay.types import FUTURE_FRAMES, Source, boxes_or_default_m
 from service.plan_blend import CV, PLAN, SHARES, BlendState, blend
 from service.planner_worker import (
@@ -99,6 +101,10 @@ REPLAN_EVERY_FRAMES: Final = 5
 MAX_REPLANS_PER_FRAME: Final = 2
 MAX_PLAN_AGE_FRAMES: Final = 15
 ALONG_ROUTE_WINDOW_M: Final = 10.0  # around the belief's arc length, where it has one
+ROUTE_MODES: Final = 3
+# the routes per agent the belief reports, grouped into ways (replay.routes.ways)
+BELIEF_TOP_K: Final = 8
+_BELIEF: Final = BeliefConfig(top_k=BELIEF_TOP_K)
 _GENERATIONS = itertools.count()
 
 
@@ -129,15 +135,21 @@ class PipelineConfig:
     A plan older than max_plan_age_frames (a planner that cannot keep up: many
     agents on it, a fast replay) is not published: its agent is published from
     its e2e prediction, as one awaiting its first plan, until a newer plan is
-    in (counted per frame as plans_too_old); its re-plan stays due."""
+    in (counted per frame as plans_too_old); its re-plan stays due.
+    route_modes: the most ways (replay.routes.ways) an agent's predictions are
+    published for: its route's, and up to route_modes - 1 other ways as modes,
+    each with its own e2e prediction (1: no modes)."""
 
     switching: SwitchingConfig = field(default_factory=SwitchingConfig)
     replan_every_frames: int = REPLAN_EVERY_FRAMES
     max_replans_per_frame: int = MAX_REPLANS_PER_FRAME
     max_plan_age_frames: int = MAX_PLAN_AGE_FRAMES
     track: TrackConfig = field(default_factory=TrackConfig)
+    route_modes: int = ROUTE_MODES
 
     def __post_init__(self) -> None:
+        if not 1 <= self.route_modes <= BELIEF_TOP_K:
+            raise ValueError(f"route_modes must be in [1, {BELIEF_TOP_K}], got {self.route_modes}")
         if self.replan_every_frames < 1:
             raise ValueError(f"replan_every_frames must be >= 1, got {self.replan_every_frames}")
         if self.max_plan_age_frames < self.replan_every_frames:
@@ -286,6 +298,37 @@ class Observation:
     route_p: FloatArray
     route_s_m: FloatArray
     forgotten: tuple[int, ...] = ()
+    asked: _Asked | None = None  # what the route belief said, None where it was not asked
+
+
+@dataclass(frozen=True, eq=False)
+class _Asked:
+    """The rows (of a frame's N agents) the route belief saw, its update for
+    them and their speeds (m/s)."""
+
+    rows: IntArray
+    frame: BeliefFrame
+    speed_mps: FloatArray
+
+
+@dataclass(frozen=True, eq=False)
+class Modes:
+    """A frame's modes (module docstring): for each, the row of its agent (M,)
+    among the frame's N, the route of its way, the way's probability (M,)
+    and its e2e mean and std (M, F, 2); and per agent (N,) the probability of
+    the way its published predictions follow (NaN: none)."""
+
+    way_p: FloatArray
+    rows: IntArray
+    routes: tuple[str, ...]
+    p: FloatArray
+    mean_xy_m: FloatArray
+    std_xy_m: FloatArray
+
+    @classmethod
+    def none(cls, n: int) -> Modes:
+        empty = np.zeros((0, FUTURE_FRAMES, 2))
+        return cls(np.full(n, np.nan), np.zeros(0, np.int64), (), np.zeros(0), empty, empty)
 
 
 @dataclass(frozen=True, eq=False)
@@ -328,11 +371,13 @@ class FrameResult:
     tail: FloatArray = field(default_factory=lambda: np.zeros(0))
     e2e_tail: FloatArray = field(default_factory=lambda: np.zeros(FUTURE_FRAMES))
     plan_tail: FloatArray = field(default_factory=lambda: np.zeros(FUTURE_FRAMES))
+    modes: Modes | None = None  # the agents' other ways (None: none); their tail is e2e_tail
 
     def pred_frame(
         self, t_recv_ns: int = 0, t_pub_ns: int = 0, stages_ms: dict[str, float] | None = None
     ) -> PredFrame:
         """The prediction message (built and validated once, at publication)."""
+        modes, n = self.modes, len(self.ids)
         return PredFrame(
             scene=self.scene,
             frame=self.frame,
@@ -351,6 +396,19 @@ class FrameResult:
             routes=self.routes,
             route_p=self.route_p.astype(np.float32),
             tail=self.tail.astype(np.float32),
+            way_p=(modes.way_p if modes is not None else np.full(n, np.nan)).astype(np.float32),
+            modes=None
+            if modes is None or not len(modes.rows)
+            else PredModes(
+                rows=tuple(modes.rows.tolist()),
+                routes=modes.routes,
+                p=modes.p.astype(np.float32),
+                mean_xy_m=modes.mean_xy_m.astype(np.float32),
+                std_xy_m=modes.std_xy_m.astype(np.float32),
+                tail=np.broadcast_to(self.e2e_tail, (len(modes.rows), FUTURE_FRAMES)).astype(
+                    np.float32
+                ),
+            ),
         )
 
 
@@ -400,7 +458,7 @@ class Pipeline:
             state.road_map, state.paths, state.bank = old.road_map, old.paths, old.bank
             state.route_index = old.route_index
             if old.route_index is not None:
-                state.belief = RouteBelief(old.route_index)
+                state.belief = RouteBelief(old.route_index, _BELIEF)
 
     def _scene(self, name: str) -> SceneState:
         """The scene's state, a new one for a scene not seen yet."""
@@ -419,7 +477,9 @@ class Pipeline:
         state.paths = road_map.reference_paths()
         state.bank = PathBank(list(state.paths.values())) if state.paths else None
         state.route_index = RouteIndex(road_map) if road_map.routes else None
-        state.belief = None if state.route_index is None else RouteBelief(state.route_index)
+        state.belief = (
+            None if state.route_index is None else RouteBelief(state.route_index, _BELIEF)
+        )
 
     def process(self, obs: ObsFrame) -> FrameResult:
         """Observe, predict and then plan one frame inline (its frame id later
@@ -466,7 +526,7 @@ class Pipeline:
         scene = self._scene(obs.scene)
         ids = np.asarray(obs.ids, dtype=np.int64)
         xy = obs.xy_m.astype(np.float64)
-        routes, route_p, route_s_m = self._routes(scene, obs, ids, xy, counters)
+        routes, route_p, route_s_m, asked = self._routes(scene, obs, ids, xy, counters)
         clock.lap("routes")
         scene.tracks, update = self.track_store.update(
             scene.tracks,
@@ -506,7 +566,9 @@ class Pipeline:
         scene.detector = self.detector.update(det, observed, obs.frame, present)
         clock.lap("detector")
         forgotten = tuple(sorted(gone))
-        return Observation(update.slots, clock, counters, routes, route_p, route_s_m, forgotten)
+        return Observation(
+            update.slots, clock, counters, routes, route_p, route_s_m, forgotten, asked
+        )
 
     def _routes(
         self,
@@ -515,10 +577,10 @@ class Pipeline:
         ids: IntArray,
         xy_m: FloatArray,
         counters: Counter[str],
-    ) -> tuple[tuple[str | None, ...], FloatArray, FloatArray]:
+    ) -> tuple[tuple[str | None, ...], FloatArray, FloatArray, _Asked | None]:
         """The route of each agent of the frame, its probability and the
         belief's arc length on it (module docstring, Observation); the belief
-        sees every vehicle with no route given."""
+        sees every vehicle with no route given, and what it said of them."""
         n = len(obs.ids)
         paths = scene.paths
         given = [r if r is not None and r in paths else None for r in obs.routes]
@@ -528,18 +590,19 @@ class Pipeline:
         ask_rows = [i for i in range(n) if vehicle[i] and given[i] is None]
         counters["no_route_not_a_vehicle"] += n - sum(vehicle)
         if not ask_rows:
-            return tuple(given), p, s_m
+            return tuple(given), p, s_m, None
         if scene.belief is None:
             counters["no_route_no_map"] += len(ask_rows)
-            return tuple(given), p, s_m
+            return tuple(given), p, s_m, None
         # every agent asks, as on a stream with no route hints: no gathers
         ask = slice(None) if len(ask_rows) == n else np.array(ask_rows, dtype=np.int64)
         velocity = obs.velocity_mps[ask]
+        speed_mps = np.hypot(velocity[:, 0], velocity[:, 1]).astype(np.float64)
         frame = scene.belief.update(
             obs.ids if len(ask_rows) == n else ids[ask].tolist(),
             xy_m[ask],
             obs.yaw_rad[ask].astype(np.float64),
-            np.hypot(velocity[:, 0], velocity[:, 1]).astype(np.float64),
+            speed_mps,
             obs.frame,
         )
         for i, route in zip(ask_rows, frame.best_route_ids()):
@@ -547,7 +610,8 @@ class Pipeline:
         p[ask] = frame.best_probability
         s_m[ask] = frame.best_s_m
         counters["no_route_off_map"] += int((frame.candidates == 0).sum())
-        return tuple(given), p, s_m
+        asked = _Asked(np.array(ask_rows, dtype=np.int64), frame, speed_mps)
+        return tuple(given), p, s_m, asked
 
     def predict(self, obs: ObsFrame, observation: Observation) -> FrameResult:
         """Predict every agent of the frame just observed (module docstring)."""
@@ -557,6 +621,8 @@ class Pipeline:
         slots = observation.slots
         e2e, full = self._lstm(scene, obs, ids, slots, observation.route_s_m)
         clock.lap("lstm")
+        modes = self._modes(scene, slots, full, observation.asked)
+        clock.lap("modes")
         score, switches = self.policy.update(scene.switching, ids, full, obs.frame, scene.detector)
         started = tuple(scene.switching.started.tolist())
         observation.counters["agents_started_on_plan"] += len(started)
@@ -612,6 +678,7 @@ class Pipeline:
             tail = np.take(tail_of, rows, axis=0)
             e2e_row, plan_row = SOURCES.index(Source.E2E), SOURCES.index(Source.PLAN)
             e2e_std = e2e_std * scale_of[e2e_row][None, :, None]
+            modes = replace(modes, std_xy_m=modes.std_xy_m * scale_of[e2e_row][None, :, None])
             plan_std = plan_std * scale_of[plan_row][None, :, None]
             e2e_tail, plan_tail = tail_of[e2e_row], tail_of[plan_row]
             clock.lap("calibration")
@@ -654,6 +721,7 @@ class Pipeline:
             plan_tail=plan_tail,
             plan_weight=float(shares[PLAN]),
             cv_weight=float(shares[CV]),
+            modes=modes,
         )
 
     def _lstm(
@@ -704,6 +772,64 @@ class Pipeline:
         e2e.mean_xy_m[full], e2e.std_xy_m[full] = pred.mean_xy_m, pred.std_xy_m
         scene.detector = self.detector.add(scene.detector, pred, obs.frame, ids[full])
         return e2e, full
+
+    def _modes(
+        self, scene: SceneState, slots: IntArray, full: BoolArray, asked: _Asked | None
+    ) -> Modes:
+        """The frame's modes (Modes): the ways (replay.routes.ways) of the agents
+        the route belief saw; for every way past an agent's first, where the
+        agent has an e2e prediction (full (N,)), one more LSTM pass per rank
+        along the way's route, starting from the belief's arc length on it."""
+        modes = Modes.none(len(slots))
+        if asked is None or self.config.route_modes == 1:
+            return modes
+        ways = route_ways(asked.frame, scene.paths, asked.speed_mps, self.config.route_modes)
+        modes.way_p[asked.rows] = ways.probability[:, 0]
+        tracks = scene.tracks
+        paths = [scene.paths.get(r) if r is not None else None for r in tracks.routes]
+        rows: list[IntArray] = []
+        routes: list[str] = []
+        p: list[FloatArray] = []
+        means: list[FloatArray] = []
+        stds: list[FloatArray] = []
+        for rank in range(1, ways.route.shape[1]):
+            at = np.flatnonzero((ways.route[:, rank] >= 0) & full[asked.rows])
+            if not len(at):
+                continue
+            mine = slots[asked.rows[at]]
+            way_paths = list(paths)
+            s_now = np.full(len(tracks), np.nan)
+            names = [ways.route_ids[r] for r in ways.route[at, rank].tolist()]
+            for k, name in zip(mine.tolist(), names):
+                way_paths[k] = scene.paths[name]
+            s_now[mine] = ways.s_m[at, rank]
+            batch, _ = batch_from_scene(
+                tracks.history_xy_m,
+                tracks.history_valid,
+                way_paths,
+                self.lstm.config.inputs,
+                mine,
+                None,
+                scene.bank,
+                s_now,
+            )
+            pred = self.lstm.predict(batch)
+            rows.append(asked.rows[at])
+            routes += names
+            p.append(ways.probability[at, rank])
+            means.append(pred.mean_xy_m)
+            stds.append(pred.std_xy_m)
+        if not rows:
+            return modes
+        order = np.argsort(np.concatenate(rows), kind="stable")  # by agent, then rank
+        return Modes(
+            modes.way_p,
+            np.concatenate(rows)[order],
+            tuple(routes[i] for i in order.tolist()),
+            np.concatenate(p)[order],
+            np.concatenate(means)[order],
+            np.concatenate(stds)[order],
+        )
 
     def _kalman(
         self, scene: SceneState, rows: IntArray, slots: IntArray, cv: _Rows, route_s_m: FloatArray

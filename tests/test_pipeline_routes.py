@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from replay.stream.scene import ReplayScene, synthetic_scene
+from replay.stream.wire import decode_pred, encode_pred
 from replay.types import AgentType, Source
 from service.models import load_models
 from service.pipeline import FrameResult, Pipeline, PipelineConfig
@@ -26,12 +27,12 @@ def scene() -> ReplayScene:
 def pipeline_of(service_models_dir: Path):  # noqa: ANN201
     models = load_models(service_models_dir)
 
-    def make() -> Pipeline:
+    def make(**config: object) -> Pipeline:
         return Pipeline(
             models.lstm,
             models.planner,
             models.detectors["cusum"],
-            PipelineConfig(SwitchingConfig(Policy.E2E)),
+            PipelineConfig(SwitchingConfig(Policy.E2E), **config),  # type: ignore[arg-type]
         )
 
     return make
@@ -120,3 +121,47 @@ def test_new_agents_are_predicted_along_their_route_at_constant_speed(pipeline_o
             checked += 1
             curved += np.abs(result.mean_xy_m[k] - straight.mean_xy_m[k]).max() > 0.5
     assert checked > 30 and curved > 0  # where the lane curves the two part
+
+
+def test_before_a_fork_the_other_ways_are_published_as_modes(pipeline_of) -> None:
+    """Where the belief cannot tell the exits apart, each other way (routes
+    grouped by where they go over the agent's reach) is a mode with its own
+    e2e prediction along it: the nearest of the agent's predictions is then
+    closer to what it did than the published one alone. Past the fork there
+    are none, and `route_modes=1` publishes none."""
+    scene = synthetic_scene("roundabout", 0.5, seed=4, warmup_s=40.0)
+    results = _run(pipeline_of(), scene, len(scene))[20:]
+    published_ade, nearest_ade, with_modes, checked = [], [], set(), 0
+    for index, (obs, result) in enumerate(results, start=20):
+        modes = result.modes
+        assert modes is not None
+        assert modes.way_p.shape == (len(obs.ids),)
+        truth = scene.truth(0, index)
+        future = dict(zip(truth.ids, zip(truth.future_xy_m, truth.future_valid)))
+        for row in np.unique(modes.rows).tolist():
+            mine = np.flatnonzero(modes.rows == row)
+            assert modes.way_p[row] + modes.p[mine].sum() <= 1.0 + 1e-9
+            assert all(modes.routes[j] != result.routes[row] for j in mine)
+            xy, valid = future[obs.ids[row]]
+            if not valid.all() or result.sources[row] is not Source.E2E:
+                continue
+            candidates = np.concatenate([result.e2e_mean_xy_m[row][None], modes.mean_xy_m[mine]])
+            ade = np.linalg.norm(candidates - xy, axis=-1).mean(axis=1)
+            published_ade.append(ade[0])
+            nearest_ade.append(ade.min())
+            with_modes.add(obs.ids[row])
+            checked += 1
+    assert checked > 50 and len(with_modes) >= 3
+    assert np.mean(nearest_ade) < 0.9 * np.mean(published_ade)
+    # past the fork (the last frame of an agent long on its exit) there is one way
+    last_obs, last = results[-1]
+    sure = np.flatnonzero(last.route_p > 0.99)
+    assert len(sure) and not np.isin(sure, last.modes.rows).any()
+    np.testing.assert_allclose(last.modes.way_p[sure], 1.0)
+    # on the wire, and without modes
+    pred = decode_pred(encode_pred(last.pred_frame()))
+    assert pred.modes is not None and pred.modes.rows == tuple(last.modes.rows.tolist())
+    np.testing.assert_allclose(pred.modes.mean_xy_m, last.modes.mean_xy_m, atol=1e-3)
+    np.testing.assert_allclose(pred.way_p, last.modes.way_p, rtol=1e-6)
+    one = _run(pipeline_of(route_modes=1), scene, 60)[-1][1]
+    assert one.modes is not None and not len(one.modes.rows) and np.isnan(one.modes.way_p).all()

@@ -96,13 +96,15 @@ class BeliefFrame:
 
     candidates (N,) how many candidate routes (0: none, the caller falls back);
     top_route (N, K) index rows into route_ids by falling probability, -1 past
-    the candidates; top_probability (N, K), NaN past them; best_s_m, best_d_m
+    the candidates; top_probability (N, K), NaN past them; top_s_m (N, K) the
+    agent's arc length on each of them (NaN past them); best_s_m, best_d_m
     (N,) the Frenet position on the most probable route (NaN: none)."""
 
     route_ids: tuple[str, ...]
     candidates: IntArray
     top_route: IntArray
     top_probability: FloatArray
+    top_s_m: FloatArray
     best_s_m: FloatArray
     best_d_m: FloatArray
 
@@ -284,6 +286,7 @@ class RouteBelief:
         k = self.config.top_k
         top_route = np.full((n, k), -1, dtype=np.int64)
         top_p = np.full((n, k), np.nan)
+        top_s = np.full((n, k), np.nan)
         best_s = np.full(n, np.nan)
         best_d = np.full(n, np.nan)
         count = np.bincount(pairs.agent, minlength=n).astype(np.int64)
@@ -297,10 +300,11 @@ class RouteBelief:
             rows = order[top]
             top_route[a[top], rank[top]] = pairs.route[rows]
             top_p[a[top], rank[top]] = post[rows]
+            top_s[a[top], rank[top]] = pairs.s_m[rows]
             first = order[rank == 0]
             best_s[pairs.agent[first]] = pairs.s_m[first]
             best_d[pairs.agent[first]] = pairs.d_m[first]
-        return BeliefFrame(self.index.route_ids, count, top_route, top_p, best_s, best_d)
+        return BeliefFrame(self.index.route_ids, count, top_route, top_p, top_s, best_s, best_d)
 
     def probabilities(self, agent_id: Hashable) -> dict[str, float]:
         """An agent's whole belief, route id -> probability (empty: none)."""

@@ -51,12 +51,22 @@ infinite).
                    service's most probable route, or the observation's; nil
                    where the agent has none: off the map, a pedestrian),
                    route_p f4 (N,) its probability (1 where the observation
-                   gave it, NaN where none)
+                   gave it, NaN where none), way_p f4 (N,) the probability of
+                   the way the predictions follow (replay.routes.ways: every
+                   route that runs with that one over the agent's reach; NaN
+                   where the service inferred none)
+           modes   the other ways agents may take, one entry per mode (M <=
+                   MAX_AGENTS, by agent): agent [int] the agent's index in
+                   agents (0 <= i < N), route [str] the way's route, p f4 (M,)
+                   the way's probability, mean f4 (M, 30, 2) m, std f4 (M, 30,
+                   2) m (>= 0), tail f4 (M, 30) in [0, 0.5): the e2e
+                   prediction along that route, as the agents' own
            stages_ms (optional) {str: float >= 0}, at most 64 entries
     map    map: RoadMap.to_json() (replay.maps), read back by RoadMap.from_json;
            frame: the first frame the map applies to
 
-Versions: 4 (this one) adds the tail to pred (its steps were Gaussians); 3
+Versions: 5 (this one) adds the ways to pred (way_p and modes); 4 added the
+tail to pred (its steps were Gaussians); 3
 added the chosen route and its probability to pred; 2 added "epoch" and gave
 "no score" and "size unknown" as NaN; version 1 had no stream epoch and sent
 0 for both, which hid the detector's zero and negative scores.
@@ -101,7 +111,7 @@ from replay.arrays import BoolArray, Float32Array
 from replay.maps import MapFileError, RoadMap
 from replay.types import FUTURE_FRAMES, AgentType, Source
 
-WIRE_VERSION: Final = 4
+WIRE_VERSION: Final = 5
 MAX_TAIL: Final = 0.5  # a pred's tail is below it: nu > 2, a finite std
 DEFAULT_PREFIX: Final = "hp"
 MAX_MESSAGE_BYTES: Final = 8 * 1024 * 1024
@@ -411,6 +421,60 @@ class TruthFrame:
 
 
 @dataclass(frozen=True, eq=False)
+class PredModes:
+    """A pred's modes (module docstring, "modes"): per mode (M,) its agent's
+    row among the frame's agents, its route, its probability, mean and std
+    (M, 30, 2) world metres and tail (M, 30)."""
+
+    rows: tuple[int, ...]
+    routes: tuple[str, ...]
+    p: Float32Array
+    mean_xy_m: Float32Array
+    std_xy_m: Float32Array
+    tail: Float32Array
+
+    def check(self, n: int) -> PredModes:
+        """The modes validated against a frame of n agents (WireError else)."""
+        rows = _seq(self.rows, "modes.agent", None)
+        m = len(rows)
+        if m > MAX_AGENTS:
+            raise WireError("too_large", f"modes: {m} modes, more than {MAX_AGENTS}")
+        agent = tuple(_int(r, f"modes.agent[{j}]", 0, max(n - 1, 0)) for j, r in enumerate(rows))
+        if n == 0 and m:
+            raise WireError("range", "modes.agent[0]: no agents")
+        routes = tuple(
+            _str(r, f"modes.route[{j}]") for j, r in enumerate(_seq(self.routes, "modes.route", m))
+        )
+        p = _float_array(self.p, "modes.p", (m,))
+        outside = (p <= 0) | (p > 1)
+        if np.any(outside):
+            raise WireError("range", f"modes.p[{_first(outside)}]: not a probability above 0")
+        shape = (m, FUTURE_FRAMES, 2)
+        tail = _float_array(self.tail, "modes.tail", (m, FUTURE_FRAMES), True)
+        heavy = tail >= MAX_TAIL
+        if np.any(heavy):
+            raise WireError("range", f"modes.tail[{_first(heavy)}]: not below {MAX_TAIL}")
+        return PredModes(
+            agent,
+            routes,
+            p,
+            _float_array(self.mean_xy_m, "modes.mean", shape),
+            _float_array(self.std_xy_m, "modes.std", shape, True),
+            tail,
+        )
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+
+def _no_modes() -> PredModes:
+    empty = np.zeros((0, FUTURE_FRAMES, 2), np.float32)
+    return PredModes(
+        (), (), np.zeros(0, np.float32), empty, empty, np.zeros((0, FUTURE_FRAMES), np.float32)
+    )
+
+
+@dataclass(frozen=True, eq=False)
 class PredFrame:
     """Predictions for one frame (module docstring, "pred"): per agent the chosen
     source, mean and std (N, 30, 2) world metres, the tail (N, 30) (empty: 0,
@@ -418,7 +482,8 @@ class PredFrame:
     whether it is on the planner because its detector fired (switched), the
     frame at which its current source was chosen, the route followed (None
     where none; empty: none for every agent) and its probability (N,) (NaN
-    where none; empty: NaN for every agent)."""
+    where none; empty: NaN for every agent), the probability of its way (N,)
+    (the same), and the modes (None: none)."""
 
     scene: str
     frame: int
@@ -437,10 +502,23 @@ class PredFrame:
     routes: tuple[str | None, ...] = ()
     route_p: Float32Array = field(default_factory=lambda: np.zeros(0, np.float32))
     tail: Float32Array = field(default_factory=lambda: np.zeros(0, np.float32))
+    way_p: Float32Array = field(default_factory=lambda: np.zeros(0, np.float32))
+    modes: PredModes | None = None
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
         n = _check_head_and_ids(self)
+        set_(self, "modes", (self.modes or _no_modes()).check(n))
+        for name in ("route_p", "way_p"):
+            value = getattr(self, name)
+            empty = isinstance(value, np.ndarray) and value.shape == (0,)
+            value = _float_array(
+                np.full(n, np.nan) if empty and n else value, f"agents.{name}", (n,), nan_ok=True
+            )
+            outside = (value < 0) | (value > 1)
+            if np.any(outside):
+                raise WireError("range", f"agents.{name}[{_first(outside)}]: not a probability")
+            set_(self, name, value)
         frame = self.frame
         no_tail = isinstance(self.tail, np.ndarray) and self.tail.shape == (0,)
         tail = np.zeros((n, FUTURE_FRAMES), np.float32) if no_tail else self.tail
@@ -457,13 +535,6 @@ class PredFrame:
                 None if r is None else _str(r, f"agents.route[{i}]") for i, r in enumerate(routes)
             ),
         )
-        no_p = isinstance(self.route_p, np.ndarray) and self.route_p.shape == (0,)
-        route_p = np.full(n, np.nan) if no_p and n else self.route_p
-        route_p = _float_array(route_p, "agents.route_p", (n,), nan_ok=True)
-        outside = (route_p < 0) | (route_p > 1)
-        if np.any(outside):
-            raise WireError("range", f"agents.route_p[{_first(outside)}]: not a probability")
-        set_(self, "route_p", route_p)
         for name in ("t_send_ns", "t_recv_ns", "t_pub_ns"):
             set_(self, name, _time(getattr(self, name), name))
         sources = []
@@ -591,6 +662,16 @@ def encode_pred(pred: PredFrame, t_pub_ns: int | None = None) -> bytes:
         "since_frame": list(pred.since_frame),
         "route": list(pred.routes),
         "route_p": encode_array(pred.route_p, "f4"),
+        "way_p": encode_array(pred.way_p, "f4"),
+    }
+    modes = pred.modes or _no_modes()
+    doc["modes"] = {
+        "agent": list(modes.rows),
+        "route": list(modes.routes),
+        "p": encode_array(modes.p, "f4"),
+        "mean": encode_array(modes.mean_xy_m, "f4"),
+        "std": encode_array(modes.std_xy_m, "f4"),
+        "tail": encode_array(modes.tail, "f4"),
     }
     if pred.stages_ms:
         doc["stages_ms"] = dict(pred.stages_ms)
@@ -770,8 +851,42 @@ def decode_truth(payload: bytes | bytearray | memoryview) -> TruthFrame:
 
 
 _PRED_AGENTS: Final = frozenset(
-    {"source", "mean", "std", "tail", "score", "switched", "since_frame", "route", "route_p"}
+    {
+        "source",
+        "mean",
+        "std",
+        "tail",
+        "score",
+        "switched",
+        "since_frame",
+        "route",
+        "route_p",
+        "way_p",
+    }
 )
+_PRED_MODES: Final = frozenset({"agent", "route", "p", "mean", "std", "tail"})
+
+
+def _modes(doc: Mapping[str, Any]) -> PredModes:
+    modes = doc["modes"]
+    if not isinstance(modes, dict):
+        raise WireError("schema", f"modes: want a map, got {type(modes).__name__}")
+    _fields(modes, "modes.", _PRED_MODES)
+    agent = modes["agent"]
+    if not isinstance(agent, list):
+        raise WireError("schema", f"modes.agent: want a list, got {type(agent).__name__}")
+    m = len(agent)
+    if m > MAX_AGENTS:
+        raise WireError("too_large", f"modes: {m} modes, more than {MAX_AGENTS}")
+    shape = (m, FUTURE_FRAMES, 2)
+    return PredModes(
+        tuple(agent),
+        tuple(_seq(modes["route"], "modes.route", m)),
+        decode_array(modes["p"], "modes.p", "f4", (m,)),
+        decode_array(modes["mean"], "modes.mean", "f4", shape),
+        decode_array(modes["std"], "modes.std", "f4", shape),
+        decode_array(modes["tail"], "modes.tail", "f4", (m, FUTURE_FRAMES)),
+    )
 
 
 def decode_pred(payload: bytes | bytearray | memoryview) -> PredFrame:
@@ -779,7 +894,7 @@ def decode_pred(payload: bytes | bytearray | memoryview) -> PredFrame:
     doc = _message(
         payload,
         "pred",
-        frozenset({"t_send_ns", "t_recv_ns", "t_pub_ns", "agents"}),
+        frozenset({"t_send_ns", "t_recv_ns", "t_pub_ns", "agents", "modes"}),
         frozenset({"stages_ms"}),
     )
     agents, n = _agents(doc, _PRED_AGENTS)
@@ -805,6 +920,8 @@ def decode_pred(payload: bytes | bytearray | memoryview) -> PredFrame:
         epoch=doc["epoch"],
         routes=tuple(_seq(agents["route"], "agents.route", n)),
         route_p=_wire_array(agents, "route_p", "f4", (n,)),
+        way_p=_wire_array(agents, "way_p", "f4", (n,)),
+        modes=_modes(doc),
     )
 
 
