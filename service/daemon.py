@@ -67,7 +67,7 @@ from replay.stream.wire import (
 from replay.types import Source
 from service.decision_log import DecisionLog, frame_record
 from service.models import ServiceModels
-from service.pipeline import FrameResult, Pipeline, PipelineConfig
+from service.pipeline import BELIEF_TOP_K, ROUTE_MODES, FrameResult, Pipeline, PipelineConfig
 from service.planner_worker import ProcessPlanner
 from service.policy import START_ON_PLAN_SHARE, SWITCH_BACK_FRAMES, Policy, SwitchingConfig
 from service.stats import LATENCY_WINDOW, LatencyWindow
@@ -139,9 +139,14 @@ class ServeConfig:
     max_scenes: int = MAX_SCENES
     scene_idle_s: float = SCENE_IDLE_S
     max_frame_jump: int = MAX_FRAME_JUMP
+    # the ways an agent's predictions are published for: its route's and up to
+    # route_modes - 1 others as modes (service.pipeline; 1: none)
+    route_modes: int = ROUTE_MODES
 
     def __post_init__(self) -> None:
         check_name(self.instance, "instance")
+        if not 1 <= self.route_modes <= BELIEF_TOP_K:
+            raise ValueError(f"route_modes must be in [1, {BELIEF_TOP_K}], got {self.route_modes}")
         try:
             zenoh.KeyExpr(f"{self.prefix}/{self.scenes}/obs")
         except zenoh.ZError:
@@ -206,7 +211,7 @@ def service_pipeline(
         models.lstm,
         PlanningPredictor(planner, models.planner.weights),
         models.detectors[config.detector.value],
-        PipelineConfig(config.switching()),
+        PipelineConfig(config.switching(), route_modes=config.route_modes),
         OnlineCalibrator(models.calibration) if config.calibrate else None,
     )
 
@@ -711,7 +716,7 @@ class Service:
     def _log_rerun(self, obs: ObsFrame, result: FrameResult, events: tuple[str, ...]) -> None:
         from service.rerun_log import FrameLog
 
-        tracks, rows = result.tracks, result.slots
+        tracks, rows, modes = result.tracks, result.slots, result.modes
         history = np.where(tracks.history_valid[rows][..., None], tracks.history_xy_m[rows], np.nan)
         truth = self._truth.get((obs.scene, obs.frame))
         truth_xy = None
@@ -751,6 +756,10 @@ class Service:
                 cv_weight=result.cv_weight,
                 e2e_tail=result.e2e_tail,
                 plan_tail=result.plan_tail,
+                mode_rows=None if modes is None else modes.rows,
+                mode_routes=() if modes is None else modes.routes,
+                mode_p=None if modes is None else modes.p,
+                mode_mean_xy_m=None if modes is None else modes.mean_xy_m,
             ),
         )
 

@@ -19,7 +19,10 @@ A file of concatenated msgpack maps (read them with `read_decision_log`):
      written before it), "stages_ms": {..},
      "plan_weight": the plan's share of the rows published from the planner
      (service.plan_blend; absent in logs written before it), "cv_weight" the
-     Kalman prediction's share of them (absent before it joined the blend)}
+     Kalman prediction's share of them (absent before it joined the blend),
+     "mode_ids": [int] the agent of each mode (the other ways an agent may
+     take, wire version 5), "mode_p": f4 (M,) their probabilities,
+     "mode_mean": f4 (M, 30, 2) their e2e means (absent before modes)}
     {"kind": "end", "frames": int, "counters": {..}}
 
 Arrays are the wire's array maps (replay.stream.wire.encode_array: dtype,
@@ -61,6 +64,8 @@ def frame_record(
     message as published (its stages_ms complete), `t_pub_ns` its publish time."""
     other = np.array([src is not Source.E2E for src in pred.sources], dtype=bool)
     other &= np.isfinite(result.e2e_mean_xy_m[:, 0, 0])
+    modes = pred.modes
+    assert modes is not None  # PredFrame always holds its (maybe empty) modes
     return {
         "scene": obs.scene,
         "frame": obs.frame,
@@ -84,6 +89,9 @@ def frame_record(
         "stages_ms": dict(pred.stages_ms),
         "plan_weight": result.plan_weight,
         "cv_weight": result.cv_weight,
+        "mode_ids": [pred.ids[i] for i in modes.rows],
+        "mode_p": encode_array(modes.p),
+        "mode_mean": encode_array(modes.mean_xy_m),
     }
 
 

@@ -83,7 +83,7 @@ from replay.maps import RoadMap
 from replay.path_bank import PathBank
 from replay.routes import BeliefConfig, RouteBelief, RouteIndex
 from replay.routes.belief import BeliefFrame
-from replay.routes.ways import route_ways
+from replay.routes.ways import ROUTE_MODES, route_ways
 from replay.stream.wire import ObsFrame, PredFrame, PredModes
 from replay.types import FUTURE_FRAMES, Source, boxes_or_default_m
 from service.plan_blend import CV, PLAN, SHARES, BlendState, blend
@@ -101,7 +101,6 @@ REPLAN_EVERY_FRAMES: Final = 5
 MAX_REPLANS_PER_FRAME: Final = 2
 MAX_PLAN_AGE_FRAMES: Final = 15
 ALONG_ROUTE_WINDOW_M: Final = 10.0  # around the belief's arc length, where it has one
-ROUTE_MODES: Final = 3
 # the routes per agent the belief reports, grouped into ways (replay.routes.ways)
 BELIEF_TOP_K: Final = 8
 _BELIEF: Final = BeliefConfig(top_k=BELIEF_TOP_K)
@@ -314,9 +313,10 @@ class _Asked:
 @dataclass(frozen=True, eq=False)
 class Modes:
     """A frame's modes (module docstring): for each, the row of its agent (M,)
-    among the frame's N, the route of its way, the way's probability (M,)
-    and its e2e mean and std (M, F, 2); and per agent (N,) the probability of
-    the way its published predictions follow (NaN: none)."""
+    among the frame's N, the route of its way, the way's probability (M,),
+    its e2e mean and std (M, F, 2) and the agent's arc length on the route
+    (M,); and per agent (N,) the probability of the way its published
+    predictions follow (NaN: none)."""
 
     way_p: FloatArray
     rows: IntArray
@@ -324,11 +324,29 @@ class Modes:
     p: FloatArray
     mean_xy_m: FloatArray
     std_xy_m: FloatArray
+    s_m: FloatArray
 
     @classmethod
     def none(cls, n: int) -> Modes:
         empty = np.zeros((0, FUTURE_FRAMES, 2))
-        return cls(np.full(n, np.nan), np.zeros(0, np.int64), (), np.zeros(0), empty, empty)
+        return cls(
+            np.full(n, np.nan), np.zeros(0, np.int64), (), np.zeros(0), empty, empty, np.zeros(0)
+        )
+
+    def take(self, keep: BoolArray) -> Modes:
+        """The modes where `keep` (M,), their means and stds as they are (empty
+        before the LSTM pass)."""
+        pick = np.flatnonzero(keep)
+        predicted = len(self.mean_xy_m) == len(self.rows)
+        return Modes(
+            self.way_p,
+            self.rows[pick],
+            tuple(self.routes[i] for i in pick.tolist()),
+            self.p[pick],
+            self.mean_xy_m[pick] if predicted else self.mean_xy_m,
+            self.std_xy_m[pick] if predicted else self.std_xy_m,
+            self.s_m[pick],
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -619,10 +637,10 @@ class Pipeline:
         clock = observation.clock
         ids = np.asarray(obs.ids, dtype=np.int64)
         slots = observation.slots
-        e2e, full = self._lstm(scene, obs, ids, slots, observation.route_s_m)
+        modes = self._ways(scene, len(ids), observation.asked)
+        clock.lap("ways")
+        e2e, full, modes = self._lstm(scene, obs, ids, slots, observation.route_s_m, modes)
         clock.lap("lstm")
-        modes = self._modes(scene, slots, full, observation.asked)
-        clock.lap("modes")
         score, switches = self.policy.update(scene.switching, ids, full, obs.frame, scene.detector)
         started = tuple(scene.switching.started.tolist())
         observation.counters["agents_started_on_plan"] += len(started)
@@ -731,11 +749,15 @@ class Pipeline:
         ids: IntArray,
         slots: IntArray,
         route_s_m: FloatArray,
-    ) -> tuple[_Rows, BoolArray]:
+        modes: Modes,
+    ) -> tuple[_Rows, BoolArray, Modes]:
         """One batched LSTM pass over every agent with a full history and a path
         (full (N,)); its predictions join the detector's outstanding ones. An
         agent's arc length on its path is the route belief's (route_s_m (N,))
-        where it has one, else its projection near last frame's."""
+        where it has one, else its projection near last frame's. The same pass
+        predicts the modes (`_ways`) of those agents, along their ways' routes
+        from the belief's arc length on them: the modes returned are theirs,
+        with their means and stds."""
         tracks = scene.tracks
         paths = [scene.paths.get(r) if r is not None else None for r in tracks.routes]
         e2e = _Rows.empty(len(ids))
@@ -743,8 +765,10 @@ class Pipeline:
             [paths[k] is not None for k in slots], dtype=bool
         )
         targets = slots[full]
+        kept = full[modes.rows]
+        modes = modes.take(kept)
         if not len(targets):
-            return e2e, full
+            return e2e, full, modes
         # Last frame's arc length on the same route as a hint: the projection
         # then searches a window around it, not the whole path.
         hints = np.full(len(tracks), np.nan)
@@ -765,70 +789,42 @@ class Pipeline:
             hints,
             scene.bank,
             s_now,
+            slots[modes.rows],
+            [scene.paths[r] for r in modes.routes],
+            modes.s_m,
         )
-        for agent, k, s_m in zip(ids[full].tolist(), targets.tolist(), batch.path_s_m):
+        b = len(targets)
+        for agent, k, s_m in zip(ids[full].tolist(), targets.tolist(), batch.path_s_m[:b]):
             scene.path_s_m[agent] = (str(tracks.routes[k]), float(s_m))
         pred = self.lstm.predict(batch)
+        if len(modes.rows):
+            modes = replace(modes, mean_xy_m=pred.mean_xy_m[b:], std_xy_m=pred.std_xy_m[b:])
+            pred = Prediction(pred.mean_xy_m[:b], pred.std_xy_m[:b])
         e2e.mean_xy_m[full], e2e.std_xy_m[full] = pred.mean_xy_m, pred.std_xy_m
         scene.detector = self.detector.add(scene.detector, pred, obs.frame, ids[full])
-        return e2e, full
+        return e2e, full, modes
 
-    def _modes(
-        self, scene: SceneState, slots: IntArray, full: BoolArray, asked: _Asked | None
-    ) -> Modes:
-        """The frame's modes (Modes): the ways (replay.routes.ways) of the agents
-        the route belief saw; for every way past an agent's first, where the
-        agent has an e2e prediction (full (N,)), one more LSTM pass per rank
-        along the way's route, starting from the belief's arc length on it."""
-        modes = Modes.none(len(slots))
-        if asked is None or self.config.route_modes == 1:
+    def _ways(self, scene: SceneState, n: int, asked: _Asked | None) -> Modes:
+        """The frame's modes before their predictions (Modes, means and stds
+        empty): the ways (replay.routes.ways) of the agents the route belief
+        saw, each way past an agent's first a mode along its route."""
+        modes = Modes.none(n)
+        if asked is None or scene.route_index is None or self.config.route_modes == 1:
             return modes
-        ways = route_ways(asked.frame, scene.paths, asked.speed_mps, self.config.route_modes)
+        ways = route_ways(
+            asked.frame, scene.route_index.bank, asked.speed_mps, self.config.route_modes
+        )
         modes.way_p[asked.rows] = ways.probability[:, 0]
-        tracks = scene.tracks
-        paths = [scene.paths.get(r) if r is not None else None for r in tracks.routes]
-        rows: list[IntArray] = []
-        routes: list[str] = []
-        p: list[FloatArray] = []
-        means: list[FloatArray] = []
-        stds: list[FloatArray] = []
-        for rank in range(1, ways.route.shape[1]):
-            at = np.flatnonzero((ways.route[:, rank] >= 0) & full[asked.rows])
-            if not len(at):
-                continue
-            mine = slots[asked.rows[at]]
-            way_paths = list(paths)
-            s_now = np.full(len(tracks), np.nan)
-            names = [ways.route_ids[r] for r in ways.route[at, rank].tolist()]
-            for k, name in zip(mine.tolist(), names):
-                way_paths[k] = scene.paths[name]
-            s_now[mine] = ways.s_m[at, rank]
-            batch, _ = batch_from_scene(
-                tracks.history_xy_m,
-                tracks.history_valid,
-                way_paths,
-                self.lstm.config.inputs,
-                mine,
-                None,
-                scene.bank,
-                s_now,
-            )
-            pred = self.lstm.predict(batch)
-            rows.append(asked.rows[at])
-            routes += names
-            p.append(ways.probability[at, rank])
-            means.append(pred.mean_xy_m)
-            stds.append(pred.std_xy_m)
-        if not rows:
-            return modes
-        order = np.argsort(np.concatenate(rows), kind="stable")  # by agent, then rank
+        agent, rank = np.nonzero(ways.route[:, 1:] >= 0)  # by agent, then rank
+        rank += 1
         return Modes(
             modes.way_p,
-            np.concatenate(rows)[order],
-            tuple(routes[i] for i in order.tolist()),
-            np.concatenate(p)[order],
-            np.concatenate(means)[order],
-            np.concatenate(stds)[order],
+            asked.rows[agent],
+            tuple(ways.route_ids[r] for r in ways.route[agent, rank].tolist()),
+            ways.probability[agent, rank],
+            modes.mean_xy_m,
+            modes.std_xy_m,
+            ways.s_m[agent, rank],
         )
 
     def _kalman(

@@ -21,6 +21,10 @@ escaped entity path parts):
                                        step (0.5 s apart; axis aligned: no rho): the
                                        published std times the 68.27 % radius of the
                                        step's Student-t (detectors.calibration)
+    scenes/<scene>/pred/modes          LineStrips2D, gray, thinner: the e2e prediction
+                                       along each other way an agent may take (the
+                                       service's modes), its opacity the way's
+                                       probability, labels = "<id> <route> p"
     scenes/<scene>/pred/plan/mean      LineStrips2D, orange
     scenes/<scene>/pred/plan/std       Ellipses2D, orange
     scenes/<scene>/truth               LineStrips2D, blue
@@ -99,6 +103,7 @@ AGENT_BOXES: Final = "agents/boxes"
 AGENT_HISTORY: Final = "agents/history"
 E2E_MEAN: Final = "pred/e2e/mean"
 E2E_STD: Final = "pred/e2e/std"
+MODES: Final = "pred/modes"
 PLAN_MEAN: Final = "pred/plan/mean"
 PLAN_STD: Final = "pred/plan/std"
 TRUTH: Final = "truth"
@@ -137,6 +142,7 @@ BOX_RADIUS_UI: Final = -1.25
 HISTORY_RADIUS_UI: Final = -0.75
 PRED_RADIUS_UI: Final = -1.0
 STD_RADIUS_UI: Final = -0.5
+MODE_RADIUS_UI: Final = -0.6
 
 # Class ids and colours (AnnotationContext at the root); avoid gray, orange and
 # blue, which mean e2e, planner and truth.
@@ -189,7 +195,9 @@ class FrameLog:
     plan_weight the scene's plan share in its fallback rows, NaN for none,
     cv_weight the Kalman prediction's share (e2e's: the rest);
     e2e_tail / plan_tail (F,) the tails the layers' stds are published with
-    (None: 0, Gaussian).
+    (None: 0, Gaussian); mode_rows (M,) the agent of each mode (the other
+    ways an agent may take), mode_routes M route ids, mode_p (M,) their
+    probabilities, mode_mean_xy_m (M, F, 2) their e2e means (None: no modes).
     Positions world metres; time_s the data's timestamp, seconds.
     """
 
@@ -216,10 +224,30 @@ class FrameLog:
     cv_weight: float = math.nan  # and of the Kalman prediction
     e2e_tail: np.ndarray | None = None
     plan_tail: np.ndarray | None = None
+    mode_rows: np.ndarray | None = None
+    mode_routes: tuple[str, ...] = ()
+    mode_p: np.ndarray | None = None
+    mode_mean_xy_m: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.agent_ids)
         where = f"FrameLog(scene={self.scene!r}, frame={self.frame})"
+        if self.mode_rows is not None:
+            m = len(self.mode_rows)
+            mean_shape = np.shape(np.asarray(self.mode_mean_xy_m))
+            p_shape = np.shape(np.asarray(self.mode_p))
+            if (
+                p_shape != (m,)
+                or len(self.mode_routes) != m
+                or len(mean_shape) != 3
+                or mean_shape[0] != m
+                or np.any((np.asarray(self.mode_rows) < 0) | (np.asarray(self.mode_rows) >= n))
+            ):
+                raise ValueError(
+                    f"{where}: modes want rows (M,) of the N={n} agents, M routes, p (M,) "
+                    f"and means (M, F, 2); got {m} rows, {len(self.mode_routes)} routes, "
+                    f"p {p_shape}, means {mean_shape}"
+                )
         if np.asarray(self.agent_ids).shape != (n,):
             raise ValueError(f"{where}: agent_ids must be (N,), got {self.agent_ids.shape}")
         if not math.isfinite(self.time_s):
@@ -720,6 +748,29 @@ class RerunLog:
                     ),
                 )
                 drawn.add(std_path)
+
+        if frame.mode_rows is not None and frame.mode_mean_xy_m is not None:
+            modes, _ = _ragged(np.asarray(frame.mode_mean_xy_m, dtype=np.float64))
+            if not modes.empty:
+                p = np.asarray(frame.mode_p, dtype=np.float64)[modes.rows]
+                colors = np.tile(np.array(E2E_RGBA, dtype=np.uint8), (len(modes.rows), 1))
+                colors[:, 3] = np.round(60 + 195 * np.clip(p, 0.0, 1.0)).astype(np.uint8)
+                owner = np.asarray(frame.agent_ids)[np.asarray(frame.mode_rows)[modes.rows]]
+                rec.log(
+                    f"{base}/{MODES}",
+                    rr.LineStrips2D(
+                        _strips(modes.points, modes.counts),
+                        colors=colors,
+                        radii=MODE_RADIUS_UI,
+                        labels=[
+                            f"{a} {frame.mode_routes[j]} {q:.2f}"
+                            for a, j, q in zip(owner.tolist(), modes.rows.tolist(), p.tolist())
+                        ],
+                        show_labels=False,
+                        draw_order=DRAW_ORDER["e2e"],
+                    ),
+                )
+                drawn.add(MODES)
 
         # Whatever was drawn last frame and is not now: cleared, never stale.
         for path in sorted(self._drawn[frame.scene] - drawn):

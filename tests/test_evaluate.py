@@ -931,3 +931,45 @@ def test_what_waiting_for_a_plan_costs(world: World, tmp_path: Path) -> None:
     np.testing.assert_allclose(pending["ade_m"], 3.0 * np.sqrt(2), rtol=1e-5)
     np.testing.assert_allclose(pending["first_plan_ade_m"], 0.1 * np.sqrt(2), rtol=1e-4)
     assert [s["frame"] - start for s in report["switch_list"]] == [5, 40]
+
+
+def test_the_modes_nearest_ade_over_the_agent_frames_that_have_them(
+    world: World, tmp_path: Path
+) -> None:
+    """A log whose predictions all miss by 2 m sideways; agents with an even id
+    have two modes, one 0.5 m off and one 4 m off: over their agent-frames
+    the published ADE is 2 m and the nearest 0.5 m. Logs before modes have none."""
+    log = tmp_path / "modes.log"
+    decisions = DecisionLog(log, {"policy": "e2e", "models": {"switch_threshold_m": 50.0}})
+    with_modes = 0
+    for index in range(len(world.scene)):
+        obs = world.scene.obs(0, index)
+        ids, means, owners, modes = [], [], [], []
+        for agent in obs.ids:
+            future = _future(world.tracks[agent], obs.frame)
+            if future is None:
+                continue
+            ids.append(agent)
+            means.append(future + np.array([0.0, 2.0]))
+            if agent % 2 == 0:
+                owners += [agent, agent]
+                modes += [future + np.array([4.0, 0.0]), future - np.array([0.0, 0.5])]
+                with_modes += 1
+        if not ids:
+            continue
+        record = _record(world.scene.name, obs.frame, ids, ["e2e"] * len(ids), np.stack(means))
+        mode_mean = np.stack(modes) if modes else np.zeros((0, FUTURE_FRAMES, 2))
+        record["mode_ids"] = owners
+        record["mode_p"] = encode_array(np.full(len(owners), 0.25, np.float32))
+        record["mode_mean"] = encode_array(mode_mean.astype(np.float32))
+        decisions.frame(record)
+    decisions.close()
+    assert with_modes
+    report = evaluate_log(log, _tracks(world))
+    assert report["modes"]["agent_frames"] == with_modes
+    assert report["modes"]["ade_m"] == pytest.approx(2.0, rel=1e-5)
+    assert report["modes"]["nearest_ade_m"] == pytest.approx(0.5, rel=1e-5)
+    assert report["ade_m"] == pytest.approx(2.0, rel=1e-5)
+    _offset_log(world, tmp_path / "plain.log", lambda a: 0.5, lambda i: False)
+    plain = evaluate_log(tmp_path / "plain.log", _tracks(world))
+    assert plain["modes"] == {"agent_frames": 0, "ade_m": None, "nearest_ade_m": None}

@@ -146,7 +146,7 @@ def test_the_pipeline_benchmark_times_every_stage_in_both_passes(service_models_
     )
     for key in ("back_to_back_ms", "paused_ms"):
         stages = result[key]
-        pipeline_stages = {"routes", "tracks", "detector", "lstm", "cv", "policy", "plans"}
+        pipeline_stages = {"routes", "tracks", "detector", "ways", "lstm", "cv", "policy", "plans"}
         assert set(stages) == pipeline_stages | {"frame"}
         assert all(s["n"] == 6 for s in stages.values())
         # the frame's time holds every stage's

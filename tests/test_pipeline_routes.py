@@ -165,3 +165,21 @@ def test_before_a_fork_the_other_ways_are_published_as_modes(pipeline_of) -> Non
     np.testing.assert_allclose(pred.way_p, last.modes.way_p, rtol=1e-6)
     one = _run(pipeline_of(route_modes=1), scene, 60)[-1][1]
     assert one.modes is not None and not len(one.modes.rows) and np.isnan(one.modes.way_p).all()
+
+
+def test_route_modes_is_a_setting_of_serve_and_checked() -> None:
+    import argparse
+
+    from service.commands import serve
+    from service.daemon import ServeConfig
+
+    parser = argparse.ArgumentParser()
+    serve.register(parser.add_subparsers())
+    args = parser.parse_args(["serve", "--route-modes", "1"])
+    assert serve.serve_config(args).route_modes == 1
+    assert ServeConfig().route_modes == PipelineConfig().route_modes == 3
+    for bad in (0, 9):
+        with pytest.raises(ValueError, match="route_modes"):
+            PipelineConfig(route_modes=bad)
+        with pytest.raises(ValueError, match="route_modes"):
+            ServeConfig(route_modes=bad)

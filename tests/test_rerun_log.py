@@ -33,6 +33,7 @@ from service.rerun_log import (
     EVENTS,
     MAP_BOUNDARIES,
     MAP_ROUTES,
+    MODES,
     PLAN_MEAN,
     PLAN_STD,
     PLAN_WEIGHT,
@@ -114,7 +115,17 @@ def make_frame(k: int, *, plan_rows: tuple[int, ...] | None, truth: bool) -> Fra
         plan_weight=math.nan if plan_rows is None else 0.25 * k,
         cv_weight=math.nan if plan_rows is None else 0.1 * k,
         e2e_tail=None if k % 2 else np.linspace(0.0, 0.3, F),  # Gaussian in odd frames
+        # modes in odd frames: two other ways of agent index 0, one of index 3
+        mode_rows=np.array(MODE_ROWS) if k % 2 else None,
+        mode_routes=MODE_ROUTES if k % 2 else (),
+        mode_p=np.array(MODE_P) if k % 2 else None,
+        mode_mean_xy_m=mean[list(MODE_ROWS)] + np.arange(1.0, 4.0)[:, None, None]
+        if k % 2
+        else None,
     )
+
+
+MODE_ROWS, MODE_ROUTES, MODE_P = (0, 0, 3), ("w->n", "w->s", "w->n"), (0.3, 0.1, 0.45)
 
 
 # Plan for agent 0 in frame 1, none in 2 (no array) and 3 (array, all NaN),
@@ -295,6 +306,25 @@ def test_plan_only_where_given_and_cleared_after(contents: Contents) -> None:
     assert sorted(contents.at(f"{BASE}/{PLAN_STD}", "Ellipses2D:centers")) == [101, 104]
 
 
+def test_modes_drawn_with_their_probability_and_cleared_after(contents: Contents) -> None:
+    drawn = contents.at(f"{BASE}/{MODES}", "LineStrips2D:strips")
+    labels = contents.at(f"{BASE}/{MODES}", "LineStrips2D:labels")
+    colors = contents.at(f"{BASE}/{MODES}", "LineStrips2D:colors")
+    assert sorted(drawn) == [101, 103]
+    for fr in (FRAMES[0], FRAMES[2]):
+        assert fr.mode_mean_xy_m is not None
+        got = strips(drawn[fr.frame])
+        assert len(got) == len(MODE_ROWS)
+        for strip, want in zip(got, fr.mode_mean_xy_m):
+            np.testing.assert_allclose(strip, want, atol=1e-4)
+        assert [lab.split() for lab in labels[fr.frame]] == [
+            [str(IDS[r]), route, f"{p:.2f}"] for r, route, p in zip(MODE_ROWS, MODE_ROUTES, MODE_P)
+        ]
+        alpha = [c & 0xFF for c in colors[fr.frame]]  # packed RGBA
+        assert np.argsort(alpha).tolist() == np.argsort(MODE_P).tolist()
+    assert sorted(contents.at(f"{BASE}/{MODES}", "Clear:is_recursive")) == [102, 104]
+
+
 def test_truth_only_when_known(contents: Contents) -> None:
     truth = contents.at(f"{BASE}/{TRUTH}", "LineStrips2D:strips")
     assert sorted(truth) == [101, 103, 104]
@@ -323,10 +353,15 @@ def test_a_frame_without_agents_clears_the_scene(tmp_path: Path) -> None:
         score=np.zeros(0),
         switch_events=(),
         truth_xy_m=None,
+        mode_rows=None,
+        mode_routes=(),
+        mode_p=None,
+        mode_mean_xy_m=None,
     )
     write(tmp_path / "e.rrd", (FRAMES[0], empty))
     got = Contents(tmp_path / "e.rrd")
-    for path in (AGENT_BOXES, AGENT_HISTORY, E2E_MEAN, E2E_STD, PLAN_MEAN, PLAN_STD, TRUTH):
+    drawn = (AGENT_BOXES, AGENT_HISTORY, E2E_MEAN, E2E_STD, PLAN_MEAN, PLAN_STD, TRUTH, MODES)
+    for path in drawn:
         assert sorted(got.at(f"{BASE}/{path}", "Clear:is_recursive")) == [200], path
 
 
@@ -457,6 +492,8 @@ FRAME_ERRORS = {
     "std alone": ({"plan_mean_xy_m": None}, "both given or both None"),
     "plan shape": ({"plan_std_xy_m": np.zeros((N, F - 1, 2))}, "shapes differ"),
     "time": ({"time_s": math.nan}, "time_s must be finite"),
+    "mode agent": ({"mode_rows": np.array([0, 0, N])}, "modes want rows"),
+    "mode p": ({"mode_p": np.array([0.5])}, "modes want rows"),
 }
 
 

@@ -450,6 +450,9 @@ def batch_from_scene(
     path_s_hint_m: FloatArray | None = None,
     bank: PathBank | None = None,
     path_s_m: FloatArray | None = None,
+    extra_targets: IntArray | None = None,
+    extra_paths: Sequence[ReferencePath] = (),
+    extra_path_s_m: FloatArray | None = None,
 ) -> tuple[AgentBatch, IntArray]:
     """The batch of every predictable agent of one frame (the service's form).
 
@@ -460,7 +463,10 @@ def batch_from_scene(
     target's neighbour candidates are all other agents present at the current
     (last) frame. path_s_hint_m (N,) optional arc-length hints, NaN for none;
     bank: a PathBank holding the paths; path_s_m (N,) optional known arc
-    lengths, NaN for none (build_batch).
+    lengths, NaN for none (build_batch). extra_targets (E,) optional: agents
+    (with full histories) given rows again after the targets', along
+    extra_paths (E,) from the arc lengths extra_path_s_m (E,) (the service's
+    modes: other ways an agent may take).
     Returns the batch and the (B,) agent index of each row.
     """
     xy = np.asarray(history_xy_m, dtype=np.float64)
@@ -486,12 +492,29 @@ def batch_from_scene(
     candidates = np.broadcast_to(present, (len(idx), len(present)))
     hints = None if path_s_hint_m is None else np.asarray(path_s_hint_m, dtype=np.float64)[idx]
     known = None if path_s_m is None else np.asarray(path_s_m, dtype=np.float64)[idx]
+    row_paths = [paths[i] for i in idx.tolist()]
+    if extra_targets is not None and len(extra_targets):
+        extra = np.asarray(extra_targets, dtype=np.int64)
+        if len(extra_paths) != len(extra) or extra_path_s_m is None:
+            raise ValueError("extra_targets need one path and one arc length each")
+        if not valid[extra].all():
+            raise ValueError(
+                f"extra targets {extra[~valid[extra].all(axis=1)][:5].tolist()} lack a full history"
+            )
+        e = len(extra)
+        idx = np.concatenate([idx, extra])
+        row_paths += list(extra_paths)
+        candidates = np.broadcast_to(present, (len(idx), len(present)))
+        hints = None if hints is None else np.concatenate([hints, np.full(e, np.nan)])
+        known = np.concatenate(
+            [np.full(len(idx) - e, np.nan) if known is None else known, extra_path_s_m]
+        )
     batch = build_batch(
         np.where(valid[..., None], xy, 0.0),
         valid,
         idx,
         candidates,
-        [paths[i] for i in idx],
+        row_paths,
         config,
         path_s_hint_m=hints,
         bank=bank,

@@ -8,11 +8,14 @@ within WAY_TOLERANCE_M of its first (most probable) route's at every one of
 REACH_SAMPLES points over the agent's reach, from where the belief puts the
 agent on each route out to its speed times the horizon plus REACH_MARGIN_M
 (at least MIN_REACH_M). Routes are taken by falling probability, each joining
-the first way it runs with, else starting one; a way's probability is the sum
+the way of the first route it runs with, else starting one; a way's probability is the sum
 of its routes', and its route is its first. An agent's first way is the one
 of its most probable route (the way the service's published predictions
 follow), then the others by falling probability, those below MIN_WAY_P left
-out. Two lanes side by side are two
+out. Routes below MIN_GROUPED_P are not grouped (on a roundabout's circle
+the routes of the other entries hold about 1e-4 each, belief.py): an
+agent's first way then holds up to K x MIN_GROUPED_P less than it might.
+Two lanes side by side are two
 ways (3.5 m apart), as are the branches of a fork once the reach passes it.
 
 The service publishes the predictions of its agents' most probable route as
@@ -23,22 +26,23 @@ which exit a car takes, the modes say where else it may go and how likely.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Final
 
 import numpy as np
 
-from replay.arrays import FloatArray, IntArray
-from replay.geometry import ReferencePath
+from replay.arrays import BoolArray, FloatArray, IntArray
+from replay.path_bank import PathBank
 from replay.routes.belief import BeliefFrame
 from replay.types import FRAME_PERIOD_S, FUTURE_FRAMES
 
 WAY_TOLERANCE_M: Final = 1.0
-REACH_SAMPLES: Final = 9
+REACH_SAMPLES: Final = 5
 REACH_MARGIN_M: Final = 5.0
 MIN_REACH_M: Final = 10.0
 MIN_WAY_P: Final = 0.05
+MIN_GROUPED_P: Final = 1e-3
+ROUTE_MODES: Final = 3  # the ways per agent the service publishes by default
 HORIZON_S: Final = FUTURE_FRAMES * FRAME_PERIOD_S
 
 
@@ -58,7 +62,7 @@ class Ways:
 
 def route_ways(
     frame: BeliefFrame,
-    paths: Mapping[str, ReferencePath],
+    routes: PathBank,
     speed_mps: FloatArray,
     max_ways: int,
     horizon_s: float = HORIZON_S,
@@ -67,46 +71,87 @@ def route_ways(
     """The ways (module docstring) of a belief update's N agents from their
     top routes (the frame's K columns: its belief's top_k bounds what is
     grouped), at most max_ways each, the first always kept and the others
-    from min_probability up. paths: route id -> its reference path;
-    speed_mps (N,) (NaN: standing)."""
+    from min_probability up. routes: the route centrelines in the frame's
+    route order (RouteIndex.bank); speed_mps (N,) (NaN: standing)."""
     if max_ways < 1:
         raise ValueError(f"route_ways: max_ways must be >= 1, got {max_ways}")
     route, p, s = frame.top_route, frame.top_probability, frame.top_s_m
-    n, k = route.shape
-    speed = np.where(np.asarray(speed_mps, dtype=np.float64) > 0, speed_mps, 0.0)
-    reach = np.maximum(speed * horizon_s + REACH_MARGIN_M, MIN_REACH_M)  # (N,)
-    ahead = reach[:, None] * np.linspace(0.0, 1.0, REACH_SAMPLES)[None, :]  # (N, J)
-    points = np.full((n, k, REACH_SAMPLES, 2), np.nan)
-    for row in np.unique(route[route >= 0]).tolist():
-        at = route == row
-        path = paths[frame.route_ids[row]]
-        points[at] = path.point(
-            s[at][:, None] + np.broadcast_to(ahead[:, None], (n, k, REACH_SAMPLES))[at]
+    n = len(route)
+    out_route = np.full((n, max_ways), -1, dtype=np.int64)
+    out_p = np.full((n, max_ways), np.nan)
+    out_s = np.full((n, max_ways), np.nan)
+    out_route[:, 0], out_p[:, 0], out_s[:, 0] = route[:, 0], p[:, 0], s[:, 0]
+    grouped = (route >= 0) & (p >= MIN_GROUPED_P)
+    grouped[:, 0] = route[:, 0] >= 0
+    multi = np.flatnonzero(grouped[:, 1:].any(axis=1))  # the others have one way
+    if len(multi):
+        k = int(grouped[multi].sum(axis=1).max())  # by falling p: the grouped columns lead
+        speed = np.asarray(speed_mps, dtype=np.float64)[multi]
+        ways = _group(
+            route[multi, :k],
+            p[multi, :k],
+            s[multi, :k],
+            grouped[multi, :k],
+            routes,
+            np.maximum(np.where(speed > 0, speed, 0.0) * horizon_s + REACH_MARGIN_M, MIN_REACH_M),
+            max_ways,
+            min_probability,
         )
-    # (N, K, K): whether routes q and r of an agent run one way over its reach
-    gap = np.hypot(*np.moveaxis(points[:, :, None] - points[:, None, :], -1, 0)).max(axis=-1)
-    same = gap <= WAY_TOLERANCE_M
-    valid = route >= 0
-    way_of = np.full((n, k), -1, dtype=np.int64)  # the column of each route's way leader
-    way_of[:, 0] = 0
-    for r in range(1, k):
-        leaders = (way_of[:, :r] == np.arange(r)[None, :]) & same[:, r, :r]
-        joins = leaders.any(axis=1)
-        way_of[:, r] = np.where(joins, leaders.argmax(axis=1), r)
-    way_of[~valid] = -1
+        out_route[multi], out_p[multi], out_s[multi] = ways
+    return Ways(frame.route_ids, out_route, out_p, out_s)
+
+
+def _group(
+    route: IntArray,
+    p: FloatArray,
+    s: FloatArray,
+    valid: BoolArray,
+    routes: PathBank,
+    reach_m: FloatArray,
+    max_ways: int,
+    min_probability: float,
+) -> tuple[IntArray, FloatArray, FloatArray]:
+    """route_ways for agents (n,) with K routes each (valid (n, K)): (n,
+    max_ways) each way's route, probability and arc length (-1, NaN past the
+    agent's ways)."""
+    n, k = route.shape
+    ahead = reach_m[:, None] * np.linspace(0.0, 1.0, REACH_SAMPLES)[None, :]  # (n, J)
+    points = np.full((n, k, REACH_SAMPLES, 2), np.nan)
+    points[valid], _ = routes.point_and_heading(
+        route[valid],
+        s[valid][:, None] + np.broadcast_to(ahead[:, None], (n, k, REACH_SAMPLES))[valid],
+    )
+    # (n, K, K): the farthest two routes of an agent are apart over its reach,
+    # for each pair q > r (samples first: the max runs over whole arrays)
+    x, y = np.moveaxis(points, (3, 2), (0, 1))  # (J, n, K) each
+    later, first = np.tril_indices(k, -1)
+    dx, dy = x[..., later] - x[..., first], y[..., later] - y[..., first]
+    gap = np.full((n, k, k), np.inf)
+    gap[:, later, first] = np.sqrt((dx * dx + dy * dy).max(axis=0))
+    gap[:, np.arange(k), np.arange(k)] = 0.0
+    # each route joins the way of the first (most probable) route it runs with
+    # (itself if none): pointer jumps to that way's first route, the leader
+    earlier = gap <= WAY_TOLERANCE_M  # (n, K, K): r runs with q <= r
+    way_of = earlier.argmax(axis=2)  # (n, K) the first column route r runs with
+    for _ in range(max(k - 1, 0).bit_length()):
+        way_of = np.take_along_axis(way_of, way_of, axis=1)
     mass = np.zeros((n, k))
     rows = np.flatnonzero(valid.ravel())
     np.add.at(mass.reshape(-1), (rows // k) * k + way_of.ravel()[rows], p.ravel()[rows])
     leader = valid & (way_of == np.arange(k)[None, :])
     leader[:, 1:] &= mass[:, 1:] >= min_probability
     rank = np.where(leader, mass, -1.0)
-    rank[:, 0] = np.where(leader[:, 0], 2.0, -1.0)  # the most probable route's way first
+    rank[:, 0] = 2.0  # the most probable route's way first
     order = np.argsort(-rank, axis=1, kind="stable")[:, :max_ways]
     keep = np.take_along_axis(leader, order, axis=1)
     take = np.arange(n)[:, None], order
-    return Ways(
-        frame.route_ids,
+    pad = max_ways - order.shape[1]  # fewer routes than max_ways
+    out = (
         np.where(keep, route[take], -1),
         np.where(keep, mass[take], np.nan),
         np.where(keep, s[take], np.nan),
     )
+    if pad:
+        fill = (-1, np.nan, np.nan)
+        out = tuple(np.pad(a, ((0, 0), (0, pad)), constant_values=f) for a, f in zip(out, fill))  # type: ignore[assignment]
+    return out

@@ -325,6 +325,7 @@ def run_latency(config: LatencyConfig, log: TextIO | None = sys.stderr) -> dict[
             # every prediction reaches the probe (DROP may lose one on a loaded
             # machine); the latency is the same while Zenoh's queue has room
             "block_when_congested": True,
+            "route_modes": config.route_modes,
         }
         service = _start(
             ctx,

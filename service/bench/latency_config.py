@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from detectors.online import Statistic
+from replay.routes.ways import ROUTE_MODES
 from replay.types import FRAME_PERIOD_MS
 from service.models import DEFAULT_MODELS_DIR
 from service.policy import Policy
@@ -29,6 +30,7 @@ class LatencyConfig:
     lead_in_s: float = 3.0
     seed: int = 0
     torch_threads: int = 1
+    route_modes: int = ROUTE_MODES  # ServeConfig.route_modes
     ready_timeout_s: float = 120.0
     drain_timeout_s: float = 30.0
 

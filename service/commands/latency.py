@@ -8,6 +8,7 @@ import json
 import sys
 from pathlib import Path
 
+from replay.routes.ways import ROUTE_MODES
 from service.cli import HelpFormatter
 from service.errors import UserError
 from service.policy import Policy
@@ -64,6 +65,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--lead-in", type=float, default=3.0, metavar="SECONDS", help="warm-up, unmeasured"
     )
     p.add_argument("--seed", type=int, default=0, help="scene seed (>= 0)")
+    p.add_argument(
+        "--route-modes",
+        type=int,
+        default=ROUTE_MODES,
+        metavar="K",
+        help="the service's ways per agent (serve --route-modes; 1: no modes)",
+    )
     p.add_argument("--json", action="store_true", help="print the result as JSON instead")
     p.set_defaults(run=run)
 
@@ -89,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
             policy=args.policy,
             lead_in_s=args.lead_in,
             seed=args.seed,
+            route_modes=args.route_modes,
         )
     except ValueError as exc:
         raise UserError(str(exc)) from None

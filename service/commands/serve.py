@@ -76,6 +76,7 @@ SETTINGS = (
     "switch_back_frames",
     "start_on_plan_share",
     "calibrate",
+    "route_modes",
 )
 
 
@@ -121,6 +122,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         const=False,
         default=None,
         help="publish the predictors' own stds, not the online-calibrated ones",
+    )
+    p.add_argument(
+        "--route-modes",
+        type=int,
+        default=None,
+        metavar="K",
+        help="publish the predictions of up to K ways per agent: its route's and K - 1 "
+        "other ways it may take, each with its e2e prediction (default 3; 1: none)",
     )
     add_zenoh_arguments(p, "listen")
     p.set_defaults(run=run)

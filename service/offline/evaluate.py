@@ -59,6 +59,10 @@ Per log:
   leaves the published 2-sigma region (FUTURE_FRAMES + 1: not within the
   horizon). No observation-driven detector can tell a bad prediction from a
   good one much before its error stands out of the good ones' spread.
+- What the modes are worth (`modes`; logs with them): over the evaluated
+  agent-frames that were published with modes (the other ways the agent may
+  take, each with its e2e prediction), the ADE of what was published and the
+  least ADE of it and its modes (the minADE over the ways).
 - What waiting for a plan costs (`pending_plan`): a switched agent is
   published from its e2e prediction until its plan is in (service.pipeline).
   Per switch, its agent-frames from the switch on that are published from
@@ -163,6 +167,8 @@ class _Joined:
     # bad_e2e_visible: the first step of the e2e prediction's error over
     # VISIBLE_ERROR_M (_steps_until), NaN where not judged
     e2e_error_step: list[np.ndarray] = field(default_factory=list)
+    # the least ADE of the published prediction and the agent's modes (NaN: no modes)
+    nearest_ade: list[np.ndarray] = field(default_factory=list)
 
     def arrays(self) -> dict[str, np.ndarray]:
         sizes = [len(a) for a in self.agent]
@@ -170,7 +176,7 @@ class _Joined:
             "scene": np.repeat(np.asarray(self.scene, dtype=np.int64), sizes)
         }
         names = ("agent", "recorded", "frame", "source", "ade", "fde", "e2e_ade", "e2e_fde")
-        for name in (*names, "step1_m", "e2e_error_step"):
+        for name in (*names, "step1_m", "e2e_error_step", "nearest_ade"):
             parts = getattr(self, name)
             out[name] = np.concatenate(parts) if parts else np.zeros(0)
         for name in ("agent", "recorded", "frame", "source"):
@@ -236,6 +242,7 @@ def _join_record(
             e2e_ade[judged], e2e_fde[judged] = error.mean(axis=1), error[:, -1]
             error_step[judged] = _steps_until(error, VISIBLE_ERROR_M)
     step1 = np.where(valid[:, 0], np.hypot(*(mean[:, 0] - future[:, 0]).T), np.nan)
+    nearest = _nearest_mode_ade(rec, where, frame, ids, future, np.asarray(full), ade)
     radius = np.full((len(ids), FUTURE_FRAMES), np.nan)
     if "std" in rec:
         try:
@@ -272,7 +279,43 @@ def _join_record(
     out.step1_m.append(step1)
     out.radius.append(radius)
     out.e2e_error_step.append(error_step)
+    out.nearest_ade.append(nearest)
     return n, int(keep.sum())
+
+
+def _nearest_mode_ade(
+    rec: dict[str, Any],
+    where: str,
+    frame: int,
+    ids: np.ndarray,
+    future: np.ndarray,
+    full: np.ndarray,
+    ade: np.ndarray,
+) -> np.ndarray:
+    """(n,) for each joined agent with modes and a whole future, the least ADE
+    of its published prediction and its modes' means; NaN elsewhere (and in
+    logs written before modes)."""
+    nearest = np.full(len(ids), np.nan)
+    if "mode_ids" not in rec:
+        return nearest
+    try:
+        owners = np.asarray(rec["mode_ids"], dtype=np.int64)
+        means = decode_array(rec["mode_mean"], "mode_mean").astype(np.float64)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise EvaluationError(f"{where}: malformed modes ({exc!r})") from None
+    if means.shape != (len(owners), FUTURE_FRAMES, 2):
+        raise EvaluationError(f"{where}: frame {frame}: mode_mean disagrees with mode_ids")
+    row_of = {int(a): i for i, a in enumerate(ids)}
+    rows = np.array([row_of.get(int(a), -1) for a in owners], dtype=np.int64)
+    scored = rows >= 0
+    scored[scored] &= full[rows[scored]]
+    if not scored.any():
+        return nearest
+    rows = rows[scored]
+    mode_ade = ade_m(means[scored], future[rows])
+    nearest[rows] = ade[rows]
+    np.minimum.at(nearest, rows, mode_ade)
+    return nearest
 
 
 def _steps_until(values: np.ndarray, threshold: float) -> np.ndarray:
@@ -736,6 +779,11 @@ def score_log(
             "steps_outside_2_sigma": distribution(
                 _steps_until(bad_radius, region_radius(LEVELS[1]))
             ),
+        },
+        "modes": {
+            "agent_frames": int(np.isfinite(a["nearest_ade"]).sum()),
+            "ade_m": mean_or_none(a["ade"][np.isfinite(a["nearest_ade"])]),
+            "nearest_ade_m": mean_or_none(a["nearest_ade"]),
         },
         "coverage": coverage_by_source(a["radius"], a["source"], SOURCES),
         "step1_error_m_median": step1_median,
