@@ -18,13 +18,18 @@ from typing import Any
 from service.bench.latency_scene import latency_scene
 from service.daemon import SERVICE_PLANNER
 from service.models import load_models
-from service.pipeline import Pipeline, PipelineConfig
+from service.pipeline import ROUTE_MODES, Pipeline, PipelineConfig
 from service.policy import SwitchingConfig
 from service.stats import percentiles
 
 
 def _pass(
-    models_dir: Path, scene: Any, lead_in: int, pause_s: float, planner_agents: int
+    models_dir: Path,
+    scene: Any,
+    lead_in: int,
+    pause_s: float,
+    planner_agents: int,
+    route_modes: int,
 ) -> dict[str, Any]:
     from predictors.planning.planner import PlanningPredictor
 
@@ -33,7 +38,7 @@ def _pass(
         models.lstm,
         PlanningPredictor(SERVICE_PLANNER, models.planner.weights),
         models.detectors["cusum"],
-        PipelineConfig(SwitchingConfig(force_plan_agents=planner_agents)),
+        PipelineConfig(SwitchingConfig(force_plan_agents=planner_agents), route_modes=route_modes),
     )
     pipeline.warm_up()
     pipeline.set_map(scene.name, scene.road_map)
@@ -60,6 +65,7 @@ def bench_pipeline(
     pause_s: float = 0.1,
     planner_agents: int = 5,
     lead_in: int = 30,
+    route_modes: int = ROUTE_MODES,
 ) -> dict[str, Any]:
     """Per-stage ms (p50 / p90 / p99 / max) back to back and with `pause_s`
     between frames, and the ratio of the frame's p50 and p99 (paused / back to
@@ -67,8 +73,8 @@ def bench_pipeline(
     if agents < 1 or frames < 1 or lead_in < 0 or not pause_s >= 0:
         raise ValueError("agents and frames must be >= 1, lead_in and pause_s >= 0")
     scene = latency_scene(agents, lead_in + frames)
-    back_to_back = _pass(models_dir, scene, lead_in, 0.0, planner_agents)
-    paused = _pass(models_dir, scene, lead_in, pause_s, planner_agents)
+    back_to_back = _pass(models_dir, scene, lead_in, 0.0, planner_agents, route_modes)
+    paused = _pass(models_dir, scene, lead_in, pause_s, planner_agents, route_modes)
 
     def ratio(key: str) -> float:
         return float(paused["frame"][key]) / float(back_to_back["frame"][key])

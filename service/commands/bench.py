@@ -19,6 +19,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from replay.routes.ways import ROUTE_MODES
 from service.cli import HelpFormatter
 from service.errors import UserError
 
@@ -160,6 +161,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     pipe.add_argument("--frames", type=int, default=100, help="measured frames per pass")
     pipe.add_argument("--pause-ms", type=float, default=100.0, help="pause between frames")
     pipe.add_argument("--planner-agents", type=int, default=5, help="agents held on the planner")
+    pipe.add_argument(
+        "--route-modes", type=int, default=ROUTE_MODES, metavar="K", help="serve --route-modes"
+    )
     pipe.add_argument("--models", type=Path, default=None, help="models (default: the service's)")
     pipe.add_argument("--work", type=Path, default=Path("runs"), help="data to train them on")
     pipe.add_argument("--json", action="store_true", help="print one JSON object")
@@ -303,15 +307,23 @@ def run_pipeline(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     models_dir = args.models or DEFAULT_MODELS_DIR
     ensure_models(models_dir, args.work)  # trained on first use, as `serve` does
+    if not 1 <= args.route_modes <= 8:
+        raise UserError("--route-modes must be in [1, 8]")
     result = bench_pipeline(
-        models_dir, args.agents, args.frames, args.pause_ms / 1e3, args.planner_agents
+        models_dir,
+        args.agents,
+        args.frames,
+        args.pause_ms / 1e3,
+        args.planner_agents,
+        route_modes=args.route_modes,
     )
     if args.json:
         print(json.dumps(result, indent=1))
         return 0
     hot, cold = result["back_to_back_ms"], result["paused_ms"]
     print(f"bench pipeline: {args.agents} agents, {args.frames} frames per pass, "
-          f"{args.planner_agents} on the planner, one torch thread")  # fmt: skip
+          f"{args.planner_agents} on the planner, {args.route_modes} ways per agent, "
+          "one torch thread")  # fmt: skip
     print(f"  {'ms':<12}{'back to back':>16}{f'paused {args.pause_ms:g} ms':>22}")
     print(f"  {'':<12}{'p50':>8}{'p99':>8}{'p50':>11}{'p99':>11}")
     for name in hot:
