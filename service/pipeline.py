@@ -334,18 +334,16 @@ class Modes:
         )
 
     def take(self, keep: BoolArray) -> Modes:
-        """The modes where `keep` (M,), their means and stds as they are (empty
-        before the LSTM pass)."""
+        """The modes where `keep` (M,), before the LSTM pass (no means yet)."""
+        if len(self.mean_xy_m):
+            raise ValueError("Modes.take: only before the modes are predicted")
         pick = np.flatnonzero(keep)
-        predicted = len(self.mean_xy_m) == len(self.rows)
-        return Modes(
-            self.way_p,
-            self.rows[pick],
-            tuple(self.routes[i] for i in pick.tolist()),
-            self.p[pick],
-            self.mean_xy_m[pick] if predicted else self.mean_xy_m,
-            self.std_xy_m[pick] if predicted else self.std_xy_m,
-            self.s_m[pick],
+        return replace(
+            self,
+            rows=self.rows[pick],
+            routes=tuple(self.routes[i] for i in pick.tolist()),
+            p=self.p[pick],
+            s_m=self.s_m[pick],
         )
 
 

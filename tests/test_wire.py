@@ -22,6 +22,7 @@ from replay.stream.wire import (
     MapFrame,
     ObsFrame,
     PredFrame,
+    PredModes,
     TruthFrame,
     WireError,
     check_name,
@@ -89,6 +90,15 @@ def make_pred(n: int = 3) -> PredFrame:
         routes=tuple(["east->north", None, "west->south"][i % 3] for i in range(n)),
         route_p=np.array([[0.75, np.nan, 1.0][i % 3] for i in range(n)], np.float32),
         tail=RNG.uniform(0, 0.4, (n, 30)).astype(np.float32),
+        way_p=np.array([[0.75, np.nan, 1.0][i % 3] for i in range(n)], np.float32),
+        modes=PredModes(
+            rows=(0, 0, n - 1),
+            routes=("east->west", "east->south", "west->east"),
+            p=np.array([0.15, 0.1, 0.05], np.float32),
+            mean_xy_m=RNG.normal(0, 10, (3, 30, 2)).astype(np.float32),
+            std_xy_m=RNG.uniform(0, 2, (3, 30, 2)).astype(np.float32),
+            tail=RNG.uniform(0, 0.4, (3, 30)).astype(np.float32),
+        ),
     )
 
 
@@ -155,9 +165,22 @@ def test_pred_round_trip() -> None:
     assert (back.t_send_ns, back.t_recv_ns, back.t_pub_ns) == (5, 6, 99)
     assert back.sources == ("e2e", "plan", "cv") and back.switched == (False, True, False)
     assert back.since_frame == (0, 1, 2) and back.stages_ms == {"lstm": 1.5, "planner": 3.25}
-    for name in ("mean_xy_m", "std_xy_m", "tail", "score", "route_p"):
+    for name in ("mean_xy_m", "std_xy_m", "tail", "score", "route_p", "way_p"):
         np.testing.assert_array_equal(getattr(back, name), getattr(pred, name))
     assert back.routes == ("east->north", None, "west->south")
+    assert pred.modes is not None and back.modes is not None
+    assert back.modes.rows == (0, 0, 2) and back.modes.routes == pred.modes.routes
+    for name in ("p", "mean_xy_m", "std_xy_m", "tail"):
+        np.testing.assert_array_equal(getattr(back.modes, name), getattr(pred.modes, name))
+
+
+def test_a_pred_without_modes_sends_an_empty_modes_map() -> None:
+    pred = PredFrame(**{**make_pred().__dict__, "modes": None, "way_p": np.zeros(0, np.float32)})
+    back = decode_pred(encode_pred(pred))
+    assert (
+        back.modes is not None and len(back.modes) == 0 and back.modes.mean_xy_m.shape == (0, 30, 2)
+    )
+    assert np.isnan(back.way_p).all()
 
 
 def test_a_pred_built_without_tails_publishes_gaussians() -> None:
@@ -309,6 +332,16 @@ def _delete(path: str) -> Mutation:
 def _array_value(path: str, index: tuple[int, ...], value: float) -> Mutation:
     def mutate(doc: dict[str, Any]) -> None:
         field = doc["agents"][path]
+        a = np.frombuffer(field["data"], "<f4").reshape(field["shape"]).copy()
+        a[index] = value
+        field["data"] = a.tobytes()
+
+    return mutate
+
+
+def _mode_value(path: str, index: tuple[int, ...], value: float) -> Mutation:
+    def mutate(doc: dict[str, Any]) -> None:
+        field = doc["modes"][path]
         a = np.frombuffer(field["data"], "<f4").reshape(field["shape"]).copy()
         a[index] = value
         field["data"] = a.tobytes()
@@ -474,6 +507,19 @@ PRED_REJECTIONS: dict[str, tuple[Mutation, str, str]] = {
     "tail at 1/2": (_array_value("tail", (2, 0), 0.5), "range", "agents.tail[2]"),
     "tail NaN": (_array_value("tail", (0, 7), np.nan), "non_finite", "agents.tail[0]"),
     "missing tail": (_delete("agents.tail"), "schema", "agents.tail"),
+    "way_p above 1": (_array_value("way_p", (1,), 1.5), "range", "agents.way_p[1]"),
+    "missing modes": (_delete("modes"), "schema", "modes"),
+    "modes as list": (_set("modes", [1]), "schema", "modes"),
+    "unknown mode field": (_set("modes.weight", [1.0]), "schema", "modes.weight"),
+    "mode of no agent": (_set("modes.agent", [0, 3, 2]), "range", "modes.agent[1]"),
+    "mode agent as bool": (_set("modes.agent", [0, True, 2]), "schema", "modes.agent[1]"),
+    "mode routes short": (_set("modes.route", ["a"]), "shape", "modes.route"),
+    "mode p zero": (_mode_value("p", (2,), 0.0), "range", "modes.p[2]"),
+    "mode p above 1": (_mode_value("p", (0,), 1.01), "range", "modes.p[0]"),
+    "mode mean NaN": (_mode_value("mean", (1, 3, 0), np.nan), "non_finite", "modes.mean[1]"),
+    "mode std negative": (_mode_value("std", (0, 0, 0), -1.0), "range", "modes.std[0]"),
+    "mode tail at 1/2": (_mode_value("tail", (2, 5), 0.5), "range", "modes.tail[2]"),
+    "mode mean shape": (_set("modes.mean.shape", [2, 30, 2]), "shape", "modes.mean"),
 }
 
 
