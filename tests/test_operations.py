@@ -332,16 +332,8 @@ def test_tls_and_an_acl_let_only_listed_certificates_through(
     try:
         assert router.stderr is not None and router.stderr.readline().startswith("router: up")
         serve = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "service.cli",
-                "serve",
-                "--models",
-                str(service_models_dir),
-                "--zenoh-config",
-                str(tmp_path / "serve.json5"),
-            ],  # fmt: skip
+            [sys.executable, "-m", "service.cli", "serve", "--models", str(service_models_dir),
+             "--zenoh-config", str(tmp_path / "serve.json5")],  # fmt: skip
             stderr=subprocess.PIPE,
             text=True,
         )
