@@ -973,3 +973,5 @@ def test_the_modes_nearest_ade_over_the_agent_frames_that_have_them(
     _offset_log(world, tmp_path / "plain.log", lambda a: 0.5, lambda i: False)
     plain = evaluate_log(tmp_path / "plain.log", _tracks(world))
     assert plain["modes"] == {"agent_frames": 0, "ade_m": None, "nearest_ade_m": None}
+    table = format_table(evaluate([log, tmp_path / "plain.log"], _tracks(world)))
+    assert table.count("modes (other ways") == 1 and "0.50 m the nearest" in table

@@ -417,5 +417,12 @@ def format_table(report: dict[str, Any]) -> str:
                 f"{_f(pending['ade_m'])} m; the first plans after them "
                 f"{_f(pending['first_plan_ade_m'])} m"
             )
+        modes = log["modes"]
+        if modes["agent_frames"]:
+            lines.append(
+                f"  modes (other ways the agent may take): {modes['agent_frames']} agent-frames "
+                f"had them, ADE {_f(modes['ade_m'])} m published, "
+                f"{_f(modes['nearest_ade_m'])} m the nearest of it and its modes"
+            )
         lines += [f"  {line}" for line in format_coverage(log["coverage"])]
     return "\n".join(lines)
