@@ -17,6 +17,7 @@ from replay.routes.bench import bench_belief
 from replay.routes.candidates import Pairs
 from replay.routes.evaluate import branch_points, ranked_credit
 from replay.routes.raster import frenet_table
+from replay.routes.ways import route_ways
 from replay.sources import companion_files, load_source
 from replay.synth.dataset import generate
 from replay.synth.maps_builtin import MAP_NAMES, build_map
@@ -340,14 +341,25 @@ def test_routes_evaluate_reports_accuracy_as_json(
         "<-30", "-30..-20", "-20..-10", "-10..0", "0..10", ">10"
     ]  # fmt: skip
     overall = report["after_history"]
-    assert set(overall) == {"frames", "top1", "top3", "no_candidate", "mean_best_probability"}
+    assert set(overall) == {
+        "frames", "top1", "top3", "no_candidate", "mean_best_probability", "first_way", "in_ways"
+    }  # fmt: skip
     assert overall["frames"] > 0 and 0.0 <= overall["top1"] <= overall["top3"] <= 1.0
-    assert report["by_distance_to_branch_m"]["0..10"]["top1"] >= 0.9
+    by_distance = report["by_distance_to_branch_m"]
+    assert by_distance["0..10"]["top1"] >= 0.9
+    # the ways: far before the fork every route runs one way over the reach;
+    # just before it the published ways (the first and the modes) hold the
+    # true route where top-1 cannot tell it
+    assert by_distance["<-30"]["first_way"] >= 0.95
+    before = by_distance["-10..0"]
+    assert before["in_ways"] >= 0.95 and before["in_ways"] >= before["top1"] + 0.3
+    assert all(0.0 <= t["first_way"] <= t["in_ways"] <= 1.0 for t in by_distance.values())
     assert report["files"][0]["truth"] == "assignment"
     assert report["no_candidate_share"] == 0.0
     # the human-readable table, and a map given by name
     assert main(["routes", "evaluate", "--map", "intersection", "--tracks", str(track_file)]) == 0
-    assert "branch 0..10 m" in capsys.readouterr().out
+    table = capsys.readouterr().out
+    assert "branch 0..10 m" in table and "in ways" in table
 
 
 def test_routes_evaluate_without_an_assignment_uses_map_matching(
@@ -364,3 +376,36 @@ def test_routes_evaluate_without_an_assignment_uses_map_matching(
 def test_routes_evaluate_rejects_a_missing_map(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["routes", "evaluate", "--map", "nowhere.json", "--tracks", "x.csv"]) == 2
     assert "not a built-in map" in capsys.readouterr().err
+
+
+def test_ways_group_the_routes_that_run_together_over_the_reach(
+    indexes: dict[str, RouteIndex],
+) -> None:
+    """An intersection's approach: far from the junction its three routes run
+    one way over a car's 3 s (one way, p 1); within reach of the junction they
+    are three ways of 1/3, the most probable route's first; past it, one."""
+    index = indexes["intersection"]
+    row = index.row_of["east->north"]
+    belief = RouteBelief(index, BeliefConfig(top_k=8))
+    seen = {}
+    for k in range(130):
+        s = 2.0 + 8.0 * DT_S * k
+        xy, heading = index.bank.point_and_heading(np.array([row]), np.array([s]), 0.2)
+        frame = belief.update([1], xy, heading, np.array([8.0]))
+        seen[round(s)] = (frame, route_ways(frame, index.bank, np.array([8.0]), 3))
+    far_frame, far = seen[2]
+    assert far_frame.candidates[0] == 3 and far.probability[0, 0] == pytest.approx(1.0)
+    assert np.isnan(far.probability[0, 1:]).all() and far.member[0, :3].tolist() == [0, 0, 0]
+    near_frame, near = seen[26]
+    assert near.probability[0] == pytest.approx([1 / 3] * 3)
+    assert near.route[0, 0] == near_frame.top_route[0, 0]
+    assert sorted(near.member[0, :3].tolist()) == [0, 1, 2]
+    assert {index.route_ids[r] for r in near.route[0]} == {
+        "east->north",
+        "east->west",
+        "east->south",
+    }
+    _, past = seen[max(seen)]
+    assert index.route_ids[past.route[0, 0]] == "east->north" and (past.route[0, 1:] < 0).all()
+    with pytest.raises(ValueError, match="max_ways"):
+        route_ways(far_frame, index.bank, np.array([8.0]), 0)

@@ -14,6 +14,11 @@ is the true one) and top-3 accuracy, and the share with no candidate (counted
 wrong). Routes that share their way have exactly equal probabilities there; a
 tie across the cut is scored as a random tie-break would be, in expectation
 (the true route tied with two others for first place: a third of a hit).
+And the ways the service publishes (replay.routes.ways, ROUTE_MODES of
+them): `first_way`, the true route runs the way of the most probable route
+(the way the published predictions follow), and `in_ways`, it runs one of
+the published ways (that or a mode); as the service publishes them, ties
+broken in the belief's order.
 
 The curve is against the distance to the branching point: the arc length of
 the agent on its true route minus the route's branch point, where the route
@@ -44,6 +49,7 @@ from replay.maps import RoadMap
 from replay.routes.belief import BeliefConfig, RouteBelief, fit_route_prior
 from replay.routes.candidates import RouteIndex
 from replay.routes.matching import MatchConfig, match_track_detail
+from replay.routes.ways import ROUTE_MODES, Ways, route_ways
 from replay.sources import load_source
 from replay.types import HISTORY_FRAMES, AgentKey, Recording
 
@@ -126,13 +132,18 @@ class _Tally:
     top3: float = 0.0
     no_candidate: int = 0
     best_probability: float = 0.0
+    first_way: int = 0
+    in_ways: int = 0
 
-    def add(self, top1: np.ndarray, top3: np.ndarray, none: np.ndarray, p: np.ndarray) -> None:
+    def add(self, top1: np.ndarray, top3: np.ndarray, none: np.ndarray, p: np.ndarray,
+            way: np.ndarray) -> None:  # fmt: skip
         self.frames += int(len(top1))
         self.top1 += float(top1.sum())
         self.top3 += float(top3.sum())
         self.no_candidate += int(none.sum())
         self.best_probability += float(np.nansum(p))
+        self.first_way += int((way == 0).sum())
+        self.in_ways += int((way >= 0).sum())
 
     def report(self) -> dict[str, Any]:
         share = (lambda k: round(k / self.frames, 4)) if self.frames else (lambda k: None)
@@ -142,6 +153,8 @@ class _Tally:
             "top3": share(self.top3),
             "no_candidate": share(self.no_candidate),
             "mean_best_probability": share(self.best_probability),
+            "first_way": share(self.first_way),
+            "in_ways": share(self.in_ways),
         }
 
 
@@ -237,7 +250,8 @@ def evaluate_recording(
                 run.update_agents.append(len(keys))
                 run.vehicle_frames += len(keys)
                 run.vehicle_frames_no_candidate += int((result.candidates == 0).sum())
-                _score(run, result, keys, seen, truth, s_true, branches, index, config)
+                ways = route_ways(result, index.bank, speed, ROUTE_MODES)
+                _score(run, result, ways, keys, seen, truth, s_true, branches, index, config)
             belief.forget([k for k in frame.keys if last_frame[k] == frame.frame_id])
     summary["tracks"] = len(recording.tracks)
     summary["vehicle_tracks"] = sum(t.agent_type.is_vehicle for t in recording.tracks)
@@ -248,6 +262,7 @@ def evaluate_recording(
 def _score(
     run: _Run,
     result: Any,
+    ways: Ways,
     keys: Sequence[AgentKey],
     seen: Counter[AgentKey],
     truth: dict[AgentKey, str],
@@ -285,27 +300,31 @@ def _score(
     top1, top3 = ranked_credit(result.top_route[rows], result.top_probability[rows], true_row)
     none = result.candidates[rows] == 0
     p = result.top_probability[rows, 0]
-    run.overall.add(top1, top3, none, p)
+    # the published way holding the true route (0: the first; -1: none of them)
+    hit = result.top_route[rows] == true_row[:, None]
+    way = np.where(hit.any(axis=1), ways.member[rows, hit.argmax(axis=1)], -1)
+    columns = (top1, top3, none, p, way)
+    run.overall.add(*columns)
     late = np.array(joined)
-    run.from_entry.add(top1[~late], top3[~late], none[~late], p[~late])
-    run.mid_route.add(top1[late], top3[late], none[late], p[late])
+    run.from_entry.add(*(c[~late] for c in columns))
+    run.mid_route.add(*(c[late] for c in columns))
     kind = np.array(kinds)
     for name, tally in ((UNSHARED, run.unshared), (IDENTICAL, run.identical)):
         m = kind == name
-        tally.add(top1[m], top3[m], none[m], p[m])
+        tally.add(*(c[m] for c in columns))
     branched = kind == ""
     bins = distance_bin(np.array(distance)[branched])
-    b_top1, b_top3, b_none, b_p = top1[branched], top3[branched], none[branched], p[branched]
+    b_columns = tuple(c[branched] for c in columns)
     b_late = late[branched]
     for b, label in enumerate(BIN_LABELS):
         m = bins == b
-        run.bins[label].add(b_top1[m], b_top3[m], b_none[m], b_p[m])
+        run.bins[label].add(*(c[m] for c in b_columns))
         m &= ~b_late
-        run.bins_from_entry[label].add(b_top1[m], b_top3[m], b_none[m], b_p[m])
+        run.bins_from_entry[label].add(*(c[m] for c in b_columns))
     for r in np.unique(true_row).tolist():
         m = true_row == r
         tally = run.by_route.setdefault(index.route_ids[r], _Tally())
-        tally.add(top1[m], top3[m], none[m], p[m])
+        tally.add(*(c[m] for c in columns))
 
 
 def route_prior_from_files(

@@ -52,12 +52,15 @@ class Ways:
     probability, at most K (module docstring): route (N, K)
     the way's first route, index rows into route_ids (-1 past the agent's
     ways), probability (N, K) (NaN past them), s_m (N, K) the agent's arc
-    length on the way's route (NaN past them)."""
+    length on the way's route (NaN past them); member (N, R) for each of
+    the frame's top routes (its R columns) the index of the way it is in,
+    -1 where none of the agent's ways holds it."""
 
     route_ids: tuple[str, ...]
     route: IntArray
     probability: FloatArray
     s_m: FloatArray
+    member: IntArray
 
 
 def route_ways(
@@ -81,6 +84,8 @@ def route_ways(
     out_p = np.full((n, max_ways), np.nan)
     out_s = np.full((n, max_ways), np.nan)
     out_route[:, 0], out_p[:, 0], out_s[:, 0] = route[:, 0], p[:, 0], s[:, 0]
+    member = np.full(route.shape, -1, dtype=np.int64)
+    member[:, 0] = np.where(route[:, 0] >= 0, 0, -1)
     grouped = (route >= 0) & (p >= MIN_GROUPED_P)
     grouped[:, 0] = route[:, 0] >= 0
     multi = np.flatnonzero(grouped[:, 1:].any(axis=1))  # the others have one way
@@ -97,8 +102,8 @@ def route_ways(
             max_ways,
             min_probability,
         )
-        out_route[multi], out_p[multi], out_s[multi] = ways
-    return Ways(frame.route_ids, out_route, out_p, out_s)
+        out_route[multi], out_p[multi], out_s[multi], member[multi, :k] = ways
+    return Ways(frame.route_ids, out_route, out_p, out_s, member)
 
 
 def _group(
@@ -110,10 +115,10 @@ def _group(
     reach_m: FloatArray,
     max_ways: int,
     min_probability: float,
-) -> tuple[IntArray, FloatArray, FloatArray]:
+) -> tuple[IntArray, FloatArray, FloatArray, IntArray]:
     """route_ways for agents (n,) with K routes each (valid (n, K)): (n,
     max_ways) each way's route, probability and arc length (-1, NaN past the
-    agent's ways)."""
+    agent's ways), and (n, K) the way of each route (-1: none kept)."""
     n, k = route.shape
     ahead = reach_m[:, None] * np.linspace(0.0, 1.0, REACH_SAMPLES)[None, :]  # (n, J)
     points = np.full((n, k, REACH_SAMPLES, 2), np.nan)
@@ -145,6 +150,9 @@ def _group(
     order = np.argsort(-rank, axis=1, kind="stable")[:, :max_ways]
     keep = np.take_along_axis(leader, order, axis=1)
     take = np.arange(n)[:, None], order
+    way_rank = np.full((n, k), -1, dtype=np.int64)  # by leader column: its way's index
+    way_rank[take] = np.where(keep, np.arange(order.shape[1])[None, :], -1)
+    member = np.where(valid, np.take_along_axis(way_rank, way_of, axis=1), -1)
     pad = max_ways - order.shape[1]  # fewer routes than max_ways
     out = (
         np.where(keep, route[take], -1),
@@ -154,4 +162,4 @@ def _group(
     if pad:
         fill = (-1, np.nan, np.nan)
         out = tuple(np.pad(a, ((0, 0), (0, pad)), constant_values=f) for a, f in zip(out, fill))  # type: ignore[assignment]
-    return out
+    return (*out, member)

@@ -138,10 +138,12 @@ def _print_report(report: dict[str, Any]) -> None:
         m = f["matching"]
         print(f"  {f['file']}: truth {f['truth']}, {f['scored_tracks']} of "
               f"{f['vehicle_tracks']} vehicle tracks scored; matching {json.dumps(m)}")  # fmt: skip
-    print(f"{'':22}{'frames':>8} {'top-1':>7} {'top-3':>7} {'no cand':>8} {'mean p':>7}")
+    print(f"{'':22}{'frames':>8} {'top-1':>7} {'top-3':>7} {'no cand':>8} {'mean p':>7} "
+          f"{'way-1':>7} {'in ways':>7}")  # fmt: skip
 
     def row(label: str, t: dict[str, Any]) -> None:
         shares = (t["top1"], t["top3"], t["no_candidate"], t["mean_best_probability"])
+        shares += (t["first_way"], t["in_ways"])
         print(f"  {label:20}{t['frames']:8d} " + " ".join(f"{_share(v):>7}" for v in shares))
 
     row("all", report["after_history"])
@@ -157,6 +159,8 @@ def _print_report(report: dict[str, Any]) -> None:
     print(f"no candidate: {_share(report['no_candidate_share'])} of "
           f"{report['vehicle_frames']} vehicle agent-frames; skipped "
           f"{json.dumps(report['skipped_frames'])}")  # fmt: skip
+    print("way-1: the true route runs the published predictions' way; in ways: it or one of "
+          "the modes (the service's ways per agent, replay.routes.ways)")  # fmt: skip
     if report["update_ms"]:
         t = report["update_ms"]
         print(f"belief update: p50 {t['p50']:.3f} ms, p90 {t['p90']:.3f} ms per frame "
