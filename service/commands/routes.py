@@ -142,8 +142,8 @@ def _print_report(report: dict[str, Any]) -> None:
           f"{'way-1':>7} {'in ways':>7}")  # fmt: skip
 
     def row(label: str, t: dict[str, Any]) -> None:
-        shares = (t["top1"], t["top3"], t["no_candidate"], t["mean_best_probability"])
-        shares += (t["first_way"], t["in_ways"])
+        shares = (t["top1"], t["top3"], t["no_candidate"], t["mean_best_probability"],
+                  t["first_way"], t["in_ways"])  # fmt: skip
         print(f"  {label:20}{t['frames']:8d} " + " ".join(f"{_share(v):>7}" for v in shares))
 
     row("all", report["after_history"])
