@@ -31,6 +31,16 @@ prediction bent onto its route: as far along it as the constant velocity goes,
 at the lateral offset it has now (`_along_routes`), instead of straight ahead
 off a curving lane.
 
+Modes. The agents the route belief saw have their candidate routes grouped
+into ways (replay.routes.ways, the `ways` stage); each way past an agent's
+first, up to PipelineConfig.route_modes - 1 of probability 0.05 or more, is a
+mode: its rows join the frame's one LSTM batch, along the way's route from the
+belief's arc length on it (an agent with no full history has none). The
+frame publishes them (wire `modes`, their stds calibrated as the e2e
+source's, with its tail) and each agent's `way_p`, the probability of the way
+its published predictions follow. The detector and the policy see the main
+rows only.
+
 Calibration. With an online calibrator (detectors.calibration) every std
 the frame publishes (and the e2e and plan stds the Rerun recording draws) is
 the raw one times the calibrator's scale for its source and horizon step, and

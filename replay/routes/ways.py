@@ -3,20 +3,20 @@
 Routes that share their way so far tie in the belief (belief.py) until the
 geometry tells them apart, and many of them also run the same way over the
 next few seconds (a roundabout's routes to two later exits): one prediction
-serves them all. A way is such a group: the routes whose centrelines stay
-within WAY_TOLERANCE_M of its first (most probable) route's at every one of
-REACH_SAMPLES points over the agent's reach, from where the belief puts the
-agent on each route out to its speed times the horizon plus REACH_MARGIN_M
-(at least MIN_REACH_M). Routes are taken by falling probability, each joining
-the way of the first route it runs with, else starting one; a way's probability is the sum
-of its routes', and its route is its first. An agent's first way is the one
-of its most probable route (the way the service's published predictions
-follow), then the others by falling probability, those below MIN_WAY_P left
-out. Routes below MIN_GROUPED_P are not grouped (on a roundabout's circle
-the routes of the other entries hold about 1e-4 each, belief.py): an
-agent's first way then holds up to K x MIN_GROUPED_P less than it might.
-Two lanes side by side are two
-ways (3.5 m apart), as are the branches of a fork once the reach passes it.
+serves them all. Two routes run together when their centrelines stay within
+WAY_TOLERANCE_M of each other at every one of REACH_SAMPLES points over the
+agent's reach: from where the belief puts the agent on each route out to its
+speed times the horizon plus REACH_MARGIN_M (at least MIN_REACH_M). Taken by
+falling probability, each route joins the way of the first route it runs
+with, else starts one; a way's probability is the sum of its routes', and
+its route is its first. An agent's first way is the one of its most
+probable route (the way the service's published predictions follow), then
+the others by falling probability, those below MIN_WAY_P left out. Routes
+below MIN_GROUPED_P are not grouped (on a roundabout's circle the routes of
+the other entries hold about 1e-4 each, belief.py): an agent's first way may
+hold up to K x MIN_GROUPED_P less than it would. Two lanes side by side are
+two ways (3.5 m apart), as are the branches of a fork once the reach passes
+it.
 
 The service publishes the predictions of its agents' most probable route as
 before, and each further way of probability MIN_WAY_P or more as a mode with
@@ -126,8 +126,8 @@ def _group(
         route[valid],
         s[valid][:, None] + np.broadcast_to(ahead[:, None], (n, k, REACH_SAMPLES))[valid],
     )
-    # (n, K, K): the farthest two routes of an agent are apart over its reach,
-    # for each pair q > r (samples first: the max runs over whole arrays)
+    # (n, K, K): how far apart each pair r > q of an agent's routes gets over
+    # its reach (samples first: the max runs over whole arrays)
     x, y = np.moveaxis(points, (3, 2), (0, 1))  # (J, n, K) each
     later, first = np.tril_indices(k, -1)
     dx, dy = x[..., later] - x[..., first], y[..., later] - y[..., first]
@@ -136,8 +136,8 @@ def _group(
     gap[:, np.arange(k), np.arange(k)] = 0.0
     # each route joins the way of the first (most probable) route it runs with
     # (itself if none): pointer jumps to that way's first route, the leader
-    earlier = gap <= WAY_TOLERANCE_M  # (n, K, K): r runs with q <= r
-    way_of = earlier.argmax(axis=2)  # (n, K) the first column route r runs with
+    earlier = gap <= WAY_TOLERANCE_M  # (n, K, K): route r runs with route q <= r
+    way_of = earlier.argmax(axis=2)  # (n, K): the first route each one runs with
     for _ in range(max(k - 1, 0).bit_length()):
         way_of = np.take_along_axis(way_of, way_of, axis=1)
     mass = np.zeros((n, k))
