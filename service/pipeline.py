@@ -93,9 +93,10 @@ from replay.maps import RoadMap
 from replay.path_bank import PathBank
 from replay.routes import BeliefConfig, RouteBelief, RouteIndex
 from replay.routes.belief import BeliefFrame
-from replay.routes.ways import ROUTE_MODES, route_ways
+from replay.routes.ways import ROUTE_MODES
 from replay.stream.wire import ObsFrame, PredFrame, PredModes
 from replay.types import FUTURE_FRAMES, Source, boxes_or_default_m
+from service.modes import Modes, frame_modes
 from service.plan_blend import CV, PLAN, SHARES, BlendState, blend
 from service.planner_worker import (
     PlanJob,
@@ -318,43 +319,6 @@ class _Asked:
     rows: IntArray
     frame: BeliefFrame
     speed_mps: FloatArray
-
-
-@dataclass(frozen=True, eq=False)
-class Modes:
-    """A frame's modes (module docstring): for each, the row of its agent (M,)
-    among the frame's N, the route of its way, the way's probability (M,),
-    its e2e mean and std (M, F, 2) and the agent's arc length on the route
-    (M,); and per agent (N,) the probability of the way its published
-    predictions follow (NaN: none)."""
-
-    way_p: FloatArray
-    rows: IntArray
-    routes: tuple[str, ...]
-    p: FloatArray
-    mean_xy_m: FloatArray
-    std_xy_m: FloatArray
-    s_m: FloatArray
-
-    @classmethod
-    def none(cls, n: int) -> Modes:
-        empty = np.zeros((0, FUTURE_FRAMES, 2))
-        return cls(
-            np.full(n, np.nan), np.zeros(0, np.int64), (), np.zeros(0), empty, empty, np.zeros(0)
-        )
-
-    def take(self, keep: BoolArray) -> Modes:
-        """The modes where `keep` (M,), before the LSTM pass (no means yet)."""
-        if len(self.mean_xy_m):
-            raise ValueError("Modes.take: only before the modes are predicted")
-        pick = np.flatnonzero(keep)
-        return replace(
-            self,
-            rows=self.rows[pick],
-            routes=tuple(self.routes[i] for i in pick.tolist()),
-            p=self.p[pick],
-            s_m=self.s_m[pick],
-        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -645,7 +609,12 @@ class Pipeline:
         clock = observation.clock
         ids = np.asarray(obs.ids, dtype=np.int64)
         slots = observation.slots
-        modes = self._ways(scene, len(ids), observation.asked)
+        asked, index = observation.asked, scene.route_index
+        modes = Modes.none(len(ids))
+        if asked is not None and index is not None and self.config.route_modes > 1:
+            modes = frame_modes(
+                asked.frame, asked.rows, asked.speed_mps, index, self.config.route_modes, len(ids)
+            )
         clock.lap("ways")
         e2e, full, modes = self._lstm(scene, obs, ids, slots, observation.route_s_m, modes)
         clock.lap("lstm")
@@ -763,7 +732,7 @@ class Pipeline:
         (full (N,)); its predictions join the detector's outstanding ones. An
         agent's arc length on its path is the route belief's (route_s_m (N,))
         where it has one, else its projection near last frame's. The same pass
-        predicts the modes (`_ways`) of those agents, along their ways' routes
+        predicts the modes (service.modes) of those agents, along their ways' routes
         from the belief's arc length on them: the modes returned are theirs,
         with their means and stds."""
         tracks = scene.tracks
@@ -811,29 +780,6 @@ class Pipeline:
         e2e.mean_xy_m[full], e2e.std_xy_m[full] = pred.mean_xy_m, pred.std_xy_m
         scene.detector = self.detector.add(scene.detector, pred, obs.frame, ids[full])
         return e2e, full, modes
-
-    def _ways(self, scene: SceneState, n: int, asked: _Asked | None) -> Modes:
-        """The frame's modes before their predictions (Modes, means and stds
-        empty): the ways (replay.routes.ways) of the agents the route belief
-        saw, each way past an agent's first a mode along its route."""
-        modes = Modes.none(n)
-        if asked is None or scene.route_index is None or self.config.route_modes == 1:
-            return modes
-        ways = route_ways(
-            asked.frame, scene.route_index.bank, asked.speed_mps, self.config.route_modes
-        )
-        modes.way_p[asked.rows] = ways.probability[:, 0]
-        agent, rank = np.nonzero(ways.route[:, 1:] >= 0)  # by agent, then rank
-        rank += 1
-        return Modes(
-            modes.way_p,
-            asked.rows[agent],
-            tuple(ways.route_ids[r] for r in ways.route[agent, rank].tolist()),
-            ways.probability[agent, rank],
-            modes.mean_xy_m,
-            modes.std_xy_m,
-            ways.s_m[agent, rank],
-        )
 
     def _kalman(
         self, scene: SceneState, rows: IntArray, slots: IntArray, cv: _Rows, route_s_m: FloatArray
