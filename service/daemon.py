@@ -51,6 +51,7 @@ from detectors.calibration import OnlineCalibrator
 from detectors.online import Statistic
 from predictors.planning.config import PlannerConfig
 from predictors.planning.planner import PlanningPredictor
+from replay.routes.ways import ROUTE_MODES, check_route_modes
 from replay.stream.wire import (
     ObsFrame,
     TruthFrame,
@@ -67,7 +68,7 @@ from replay.stream.wire import (
 from replay.types import Source
 from service.decision_log import DecisionLog, frame_record
 from service.models import ServiceModels
-from service.pipeline import BELIEF_TOP_K, ROUTE_MODES, FrameResult, Pipeline, PipelineConfig
+from service.pipeline import FrameResult, Pipeline, PipelineConfig
 from service.planner_worker import ProcessPlanner
 from service.policy import START_ON_PLAN_SHARE, SWITCH_BACK_FRAMES, Policy, SwitchingConfig
 from service.stats import LATENCY_WINDOW, LatencyWindow
@@ -145,8 +146,7 @@ class ServeConfig:
 
     def __post_init__(self) -> None:
         check_name(self.instance, "instance")
-        if not 1 <= self.route_modes <= BELIEF_TOP_K:
-            raise ValueError(f"route_modes must be in [1, {BELIEF_TOP_K}], got {self.route_modes}")
+        check_route_modes(self.route_modes)
         try:
             zenoh.KeyExpr(f"{self.prefix}/{self.scenes}/obs")
         except zenoh.ZError:

@@ -93,7 +93,7 @@ from replay.maps import RoadMap
 from replay.path_bank import PathBank
 from replay.routes import BeliefConfig, RouteBelief, RouteIndex
 from replay.routes.belief import BeliefFrame
-from replay.routes.ways import ROUTE_MODES
+from replay.routes.ways import BELIEF_TOP_K, ROUTE_MODES, check_route_modes
 from replay.stream.wire import ObsFrame, PredFrame, PredModes
 from replay.types import FUTURE_FRAMES, Source, boxes_or_default_m
 from service.modes import Modes, frame_modes
@@ -112,8 +112,6 @@ REPLAN_EVERY_FRAMES: Final = 5
 MAX_REPLANS_PER_FRAME: Final = 2
 MAX_PLAN_AGE_FRAMES: Final = 15
 ALONG_ROUTE_WINDOW_M: Final = 10.0  # around the belief's arc length, where it has one
-# the routes per agent the belief reports, grouped into ways (replay.routes.ways)
-BELIEF_TOP_K: Final = 8
 _BELIEF: Final = BeliefConfig(top_k=BELIEF_TOP_K)
 _GENERATIONS = itertools.count()
 
@@ -158,8 +156,7 @@ class PipelineConfig:
     route_modes: int = ROUTE_MODES
 
     def __post_init__(self) -> None:
-        if not 1 <= self.route_modes <= BELIEF_TOP_K:
-            raise ValueError(f"route_modes must be in [1, {BELIEF_TOP_K}], got {self.route_modes}")
+        check_route_modes(self.route_modes)
         if self.replan_every_frames < 1:
             raise ValueError(f"replan_every_frames must be >= 1, got {self.replan_every_frames}")
         if self.max_plan_age_frames < self.replan_every_frames:

@@ -170,6 +170,7 @@ def test_before_a_fork_the_other_ways_are_published_as_modes(pipeline_of) -> Non
 def test_route_modes_is_a_setting_of_serve_and_checked() -> None:
     import argparse
 
+    from service.bench.latency_config import LatencyConfig
     from service.commands import serve
     from service.daemon import ServeConfig
 
@@ -183,3 +184,5 @@ def test_route_modes_is_a_setting_of_serve_and_checked() -> None:
             PipelineConfig(route_modes=bad)
         with pytest.raises(ValueError, match="route_modes"):
             ServeConfig(route_modes=bad)
+        with pytest.raises(ValueError, match="route_modes"):
+            LatencyConfig(route_modes=bad)

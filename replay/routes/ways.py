@@ -43,7 +43,18 @@ MIN_REACH_M: Final = 10.0
 MIN_WAY_P: Final = 0.05
 MIN_GROUPED_P: Final = 1e-3
 ROUTE_MODES: Final = 3  # the ways per agent the service publishes by default
+# the routes per agent the service's belief reports, grouped into ways: the
+# most ways an agent can have
+BELIEF_TOP_K: Final = 8
 HORIZON_S: Final = FUTURE_FRAMES * FRAME_PERIOD_S
+
+
+def check_route_modes(route_modes: int) -> int:
+    """route_modes (the ways per agent the service publishes), or ValueError
+    unless in [1, BELIEF_TOP_K]."""
+    if not 1 <= route_modes <= BELIEF_TOP_K:
+        raise ValueError(f"route_modes must be in [1, {BELIEF_TOP_K}], got {route_modes}")
+    return route_modes
 
 
 @dataclass(frozen=True, eq=False)

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from detectors.online import Statistic
-from replay.routes.ways import ROUTE_MODES
+from replay.routes.ways import ROUTE_MODES, check_route_modes
 from replay.types import FRAME_PERIOD_MS
 from service.models import DEFAULT_MODELS_DIR
 from service.policy import Policy
@@ -47,6 +47,7 @@ class LatencyConfig:
             raise ValueError(f"planner_agents must be in [0, agents], got {self.planner_agents}")
         if not (math.isfinite(self.lead_in_s) and self.lead_in_s >= 0):
             raise ValueError(f"lead_in_s must be >= 0, got {self.lead_in_s:g}")
+        check_route_modes(self.route_modes)
         if self.torch_threads < 1:
             raise ValueError(f"torch_threads must be >= 1, got {self.torch_threads}")
 

@@ -19,7 +19,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from replay.routes.ways import ROUTE_MODES
+from replay.routes.ways import ROUTE_MODES, check_route_modes
 from service.cli import HelpFormatter
 from service.errors import UserError
 
@@ -307,8 +307,10 @@ def run_pipeline(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     models_dir = args.models or DEFAULT_MODELS_DIR
     ensure_models(models_dir, args.work)  # trained on first use, as `serve` does
-    if not 1 <= args.route_modes <= 8:
-        raise UserError("--route-modes must be in [1, 8]")
+    try:
+        check_route_modes(args.route_modes)
+    except ValueError as exc:
+        raise UserError(f"--route-modes: {exc}") from None
     result = bench_pipeline(
         models_dir,
         args.agents,
