@@ -304,13 +304,13 @@ def run_pipeline(args: argparse.Namespace) -> int:
         raise UserError("--agents and --frames must be >= 1, --pause-ms >= 0")
     if not 0 <= args.planner_agents <= args.agents:
         raise UserError("--planner-agents must be in [0, --agents]")
-    torch.set_num_threads(1)
-    models_dir = args.models or DEFAULT_MODELS_DIR
-    ensure_models(models_dir, args.work)  # trained on first use, as `serve` does
     try:
         check_route_modes(args.route_modes)
     except ValueError as exc:
         raise UserError(f"--route-modes: {exc}") from None
+    torch.set_num_threads(1)
+    models_dir = args.models or DEFAULT_MODELS_DIR
+    ensure_models(models_dir, args.work)  # trained on first use, as `serve` does
     result = bench_pipeline(
         models_dir,
         args.agents,
