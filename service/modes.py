@@ -65,7 +65,7 @@ def frame_modes(
     `frame` of the agents at `rows`, their speeds (m/s)), at most route_modes
     each, every way past an agent's first a mode along its route."""
     modes = Modes.none(n)
-    ways = route_ways(frame, index.bank, speed_mps, route_modes)
+    ways = route_ways(frame, index, speed_mps, route_modes)
     modes.way_p[rows] = ways.probability[:, 0]
     agent, rank = np.nonzero(ways.route[:, 1:] >= 0)  # by agent, then rank
     rank += 1

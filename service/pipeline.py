@@ -93,6 +93,7 @@ from replay.maps import RoadMap
 from replay.path_bank import PathBank
 from replay.routes import BeliefConfig, RouteBelief, RouteIndex
 from replay.routes.belief import BeliefFrame
+from replay.routes.together import together_table
 from replay.routes.ways import BELIEF_TOP_K, ROUTE_MODES, check_route_modes
 from replay.stream.wire import ObsFrame, PredFrame, PredModes
 from replay.types import FUTURE_FRAMES, Source, boxes_or_default_m
@@ -467,6 +468,8 @@ class Pipeline:
         state.belief = (
             None if state.route_index is None else RouteBelief(state.route_index, _BELIEF)
         )
+        if state.route_index is not None and self.config.route_modes > 1:
+            together_table(state.route_index)  # built now, not in a frame (service.modes)
 
     def process(self, obs: ObsFrame) -> FrameResult:
         """Observe, predict and then plan one frame inline (its frame id later

@@ -17,6 +17,7 @@ from replay.routes.bench import bench_belief
 from replay.routes.candidates import Pairs
 from replay.routes.evaluate import branch_points, ranked_credit
 from replay.routes.raster import frenet_table
+from replay.routes.together import WAY_TOLERANCE_M, RunTogether, together_table
 from replay.routes.ways import route_ways
 from replay.sources import companion_files, load_source
 from replay.synth.dataset import generate
@@ -378,6 +379,65 @@ def test_routes_evaluate_rejects_a_missing_map(capsys: pytest.CaptureFixture[str
     assert "not a built-in map" in capsys.readouterr().err
 
 
+def _parting_s_m(index: RouteIndex, q: int, r: int, s0_m: float, tolerance_m: float) -> float:
+    """Route q's arc length from s0 on at which route r's centreline first lies
+    more than tolerance_m off it: q's points every 5 cm projected exactly onto r."""
+    s = np.arange(s0_m, index.length_m[q], 0.05)
+    xy, _ = index.bank.point_and_heading(np.full(len(s), q), s)
+    _, d = index.paths[r].project(xy)
+    apart = np.flatnonzero(np.abs(d) > tolerance_m)
+    return float(s[apart[0]]) if len(apart) else float(index.length_m[q])
+
+
+def test_the_together_table_parts_routes_where_their_centrelines_do(
+    indexes: dict[str, RouteIndex],
+) -> None:
+    """Where two routes part, by the table, is where their centrelines part
+    by WAY_TOLERANCE_M, by exact projection, to within a sample step; routes
+    that merge run together from the merge on; two lanes never do."""
+    index = indexes["intersection"]
+    table = together_table(index)
+    q, others = index.row_of["east->west"], ("east->north", "east->south", "north->west")
+    for name in others[:2]:  # the same approach, then a turn
+        r = index.row_of[name]
+        parting = _parting_s_m(index, q, r, 0.0, WAY_TOLERANCE_M)
+        assert 20.0 < parting < index.length_m[q] - 20.0
+        until = np.arange(5.0, parting + 10.0, 0.25)
+        runs = table.runs_with(
+            np.full(len(until), q), np.full(len(until), r), np.zeros(len(until)), until
+        )
+        last = until[runs].max()
+        assert abs(last - parting) <= table.step_m, (name, last, parting)
+    # another entry: never along the first 40 m; the same exit after the junction
+    r = index.row_of["north->west"]
+    assert not table.runs_with(np.array([q]), np.array([r]), np.array([0.0]), np.array([40.0]))[0]
+    joined = _parting_s_m(index, q, r, index.length_m[q] - 1.0, 0.0)  # (no parting: the end)
+    far = index.length_m[q] - 15.0
+    assert table.runs_with(np.array([q]), np.array([r]), np.array([far]), np.array([joined]))[0]
+    assert table.runs_with(np.array([q]), np.array([q]), np.array([0.0]), np.array([500.0]))[0]
+    merge = indexes["merge"]
+    ramp, right = merge.row_of["ramp->east_right"], merge.row_of["west_right->east_right"]
+    s_end = merge.length_m[ramp]
+    merged = together_table(merge).runs_with(
+        np.array([ramp, ramp]),
+        np.array([right, right]),
+        np.array([5.0, s_end - 60.0]),
+        np.array([30.0, s_end]),
+    )
+    assert merged.tolist() == [False, True]
+    lanes = RouteIndex(_two_lanes())
+    assert (
+        not together_table(lanes)
+        .runs_with(
+            np.array([0, 1]), np.array([1, 0]), np.array([0.0, 100.0]), np.array([10.0, 110.0])
+        )
+        .any()
+    )
+    assert len(together_table(lanes)) == 0
+    with pytest.raises(ValueError, match="step_m"):
+        RunTogether(lanes, step_m=0.0)
+
+
 def test_ways_group_the_routes_that_run_together_over_the_reach(
     indexes: dict[str, RouteIndex],
 ) -> None:
@@ -392,7 +452,7 @@ def test_ways_group_the_routes_that_run_together_over_the_reach(
         s = 2.0 + 8.0 * DT_S * k
         xy, heading = index.bank.point_and_heading(np.array([row]), np.array([s]), 0.2)
         frame = belief.update([1], xy, heading, np.array([8.0]))
-        seen[round(s)] = (frame, route_ways(frame, index.bank, np.array([8.0]), 3))
+        seen[round(s)] = (frame, route_ways(frame, index, np.array([8.0]), 3))
     far_frame, far = seen[2]
     assert far_frame.candidates[0] == 3 and far.probability[0, 0] == pytest.approx(1.0)
     assert np.isnan(far.probability[0, 1:]).all() and far.member[0, :3].tolist() == [0, 0, 0]
@@ -408,4 +468,4 @@ def test_ways_group_the_routes_that_run_together_over_the_reach(
     _, past = seen[max(seen)]
     assert index.route_ids[past.route[0, 0]] == "east->north" and (past.route[0, 1:] < 0).all()
     with pytest.raises(ValueError, match="max_ways"):
-        route_ways(far_frame, index.bank, np.array([8.0]), 0)
+        route_ways(far_frame, index, np.array([8.0]), 0)

@@ -250,7 +250,7 @@ def evaluate_recording(
                 run.update_agents.append(len(keys))
                 run.vehicle_frames += len(keys)
                 run.vehicle_frames_no_candidate += int((result.candidates == 0).sum())
-                ways = route_ways(result, index.bank, speed, ROUTE_MODES)
+                ways = route_ways(result, index, speed, ROUTE_MODES)
                 _score(run, result, ways, keys, seen, truth, s_true, branches, index, config)
             belief.forget([k for k in frame.keys if last_frame[k] == frame.frame_id])
     summary["tracks"] = len(recording.tracks)

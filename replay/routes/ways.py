@@ -3,10 +3,12 @@
 Routes that share their way so far tie in the belief (belief.py) until the
 geometry tells them apart, and many of them also run the same way over the
 next few seconds (a roundabout's routes to two later exits): one prediction
-serves them all. Two routes run together when their centrelines stay within
-WAY_TOLERANCE_M of each other at every one of REACH_SAMPLES points over the
-agent's reach: from where the belief puts the agent on each route out to its
-speed times the horizon plus REACH_MARGIN_M (at least MIN_REACH_M). Taken by
+serves them all. A route runs with a more probable one when its centreline
+stays within WAY_TOLERANCE_M of the other's over the agent's reach: from
+where the belief puts the agent on the more probable route out to its speed
+times the horizon plus REACH_MARGIN_M (at least MIN_REACH_M), looked up in
+the map's table of where its routes run together (together.py, built once
+per map, `together_table`). Taken by
 falling probability, each route joins the way of the first route it runs
 with, else starts one; a way's probability is the sum of its routes', and
 its route is its first. An agent's first way is the one of its most
@@ -32,12 +34,11 @@ from typing import Final
 import numpy as np
 
 from replay.arrays import BoolArray, FloatArray, IntArray
-from replay.path_bank import PathBank
 from replay.routes.belief import BeliefFrame
+from replay.routes.candidates import RouteIndex
+from replay.routes.together import RunTogether, together_table
 from replay.types import FRAME_PERIOD_S, FUTURE_FRAMES
 
-WAY_TOLERANCE_M: Final = 1.0
-REACH_SAMPLES: Final = 5
 REACH_MARGIN_M: Final = 5.0
 MIN_REACH_M: Final = 10.0
 MIN_WAY_P: Final = 0.05
@@ -76,7 +77,7 @@ class Ways:
 
 def route_ways(
     frame: BeliefFrame,
-    routes: PathBank,
+    index: RouteIndex,
     speed_mps: FloatArray,
     max_ways: int,
     horizon_s: float = HORIZON_S,
@@ -85,8 +86,9 @@ def route_ways(
     """The ways (module docstring) of a belief update's N agents from their
     top routes (the frame's K columns: its belief's top_k bounds what is
     grouped), at most max_ways each, the first always kept and the others
-    from min_probability up. routes: the route centrelines in the frame's
-    route order (RouteIndex.bank); speed_mps (N,) (NaN: standing)."""
+    from min_probability up. index: the routes of the frame's belief (its
+    table of where they run together is built on the first call, then
+    kept); speed_mps (N,) (NaN: standing)."""
     if max_ways < 1:
         raise ValueError(f"route_ways: max_ways must be >= 1, got {max_ways}")
     route, p, s = frame.top_route, frame.top_probability, frame.top_s_m
@@ -108,7 +110,7 @@ def route_ways(
             p[multi, :k],
             s[multi, :k],
             grouped[multi, :k],
-            routes,
+            together_table(index),
             np.maximum(np.where(speed > 0, speed, 0.0) * horizon_s + REACH_MARGIN_M, MIN_REACH_M),
             max_ways,
             min_probability,
@@ -122,7 +124,7 @@ def _group(
     p: FloatArray,
     s: FloatArray,
     valid: BoolArray,
-    routes: PathBank,
+    together: RunTogether,
     reach_m: FloatArray,
     max_ways: int,
     min_probability: float,
@@ -131,23 +133,18 @@ def _group(
     max_ways) each way's route, probability and arc length (-1, NaN past the
     agent's ways), and (n, K) the way of each route (-1: none kept)."""
     n, k = route.shape
-    ahead = reach_m[:, None] * np.linspace(0.0, 1.0, REACH_SAMPLES)[None, :]  # (n, J)
-    points = np.full((n, k, REACH_SAMPLES, 2), np.nan)
-    points[valid], _ = routes.point_and_heading(
-        route[valid],
-        s[valid][:, None] + np.broadcast_to(ahead[:, None], (n, k, REACH_SAMPLES))[valid],
-    )
-    # (n, K, K): how far apart each pair r > q of an agent's routes gets over
-    # its reach (samples first: the max runs over whole arrays)
-    x, y = np.moveaxis(points, (3, 2), (0, 1))  # (J, n, K) each
+    # (n, K, K): route r runs with route q <= r over the reach from q's arc length
     later, first = np.tril_indices(k, -1)
-    dx, dy = x[..., later] - x[..., first], y[..., later] - y[..., first]
-    gap = np.full((n, k, k), np.inf)
-    gap[:, later, first] = np.sqrt((dx * dx + dy * dy).max(axis=0))
-    gap[:, np.arange(k), np.arange(k)] = 0.0
+    both = valid[:, later] & valid[:, first]
+    agent, pair = np.nonzero(both)
+    q, s_q = route[agent, first[pair]], s[agent, first[pair]]
+    earlier = np.zeros((n, k, k), dtype=bool)
+    earlier[agent, later[pair], first[pair]] = together.runs_with(
+        q, route[agent, later[pair]], s_q, s_q + reach_m[agent]
+    )
+    earlier[:, np.arange(k), np.arange(k)] = True
     # each route joins the way of the first (most probable) route it runs with
     # (itself if none): pointer jumps to that way's first route, the leader
-    earlier = gap <= WAY_TOLERANCE_M  # (n, K, K): route r runs with route q <= r
     way_of = earlier.argmax(axis=2)  # (n, K): the first route each one runs with
     for _ in range(max(k - 1, 0).bit_length()):
         way_of = np.take_along_axis(way_of, way_of, axis=1)
