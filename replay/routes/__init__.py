@@ -1,5 +1,7 @@
 """Honest routes: route candidates from the map (`candidates.py`), an online
-Bayesian belief over each agent's route (`belief.py`), map matching of whole
+Bayesian belief over each agent's route (`belief.py`), its routes grouped into
+the ways it may take (`ways.py`, from where the map's routes run together:
+`together.py`), map matching of whole
 tracks (`matching.py`), their evaluation on track files (`evaluate.py`) and
 the belief's cost per frame (`bench.py`)."""
 
