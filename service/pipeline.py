@@ -552,7 +552,7 @@ class Pipeline:
         det = scene.detector
         row_of = rows_of(ids, det.owner)
         present = row_of >= 0
-        observed = xy[np.maximum(row_of, 0)] if len(det) else np.zeros((0, 2))
+        observed = xy[np.maximum(row_of, 0)] if len(xy) else np.zeros((len(row_of), 2))
         scene.detector = self.detector.update(det, observed, obs.frame, present)
         clock.lap("detector")
         forgotten = tuple(sorted(gone))

@@ -376,9 +376,12 @@ class SwitchingPolicy:
         state.since_frame[at] = since
         owner, statistic = detector.owner, detector.statistic
         mine, present = state.find(owner)
-        current = present & full_row[mine]
+        current = present.copy()  # (predictions of agents the state no longer holds: none)
+        held = mine[present]
+        current[present] = full_row[held] & (
+            detector.made_frame[present] >= state.since_frame[held]
+        )
         current &= np.isfinite(statistic)
-        current &= detector.made_frame >= state.since_frame[mine]
         counted_rows = mine[current]
         alarm_row = np.full(len(state.ids), -np.inf)
         np.maximum.at(alarm_row, counted_rows, statistic[current])

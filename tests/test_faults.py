@@ -12,6 +12,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -237,6 +238,45 @@ def test_forged_maps_are_not_kept_and_cannot_replace_the_stream_s_map(
     assert frames and status["frames_predicted"] + status["frames_skipped"] == 6
     kept = service.pipeline.scenes[scene.name].road_map
     assert kept is not None and kept.to_json() == scene.road_map.to_json()
+
+
+def test_a_frame_with_nobody_in_it_is_served_and_the_scene_goes_on(
+    sessions: tuple[zenoh.Session, zenoh.Session], scene: ReplayScene, service_models_dir: Path
+) -> None:
+    """A sensor that sees nobody for a while reports empty frames: each is
+    predicted (an empty prediction), no frame is missing, and the agents seen
+    again after them (forgotten meanwhile: 15 frames > DROP_AFTER_FRAMES) are
+    predicted anew."""
+    server, client = sessions
+    service = _service(server, service_models_dir)
+    feed = Feed(client, scene)
+    nobody = {
+        "ids": (),
+        "agent_types": (),
+        "routes": (),
+        **{f: np.zeros((0, 2), np.float32) for f in ("xy_m", "velocity_mps")},
+        **{f: np.zeros(0, np.float32) for f in ("yaw_rad", "length_m", "width_m")},
+    }
+    got: dict[int, int] = {}  # frame -> agents predicted
+
+    def send_and_wait(i: int, **changes: object) -> None:
+        feed.send(i, **changes)
+        deadline = time.monotonic() + TIMEOUT_S
+        while scene.frame_id(0, i) not in got and time.monotonic() < deadline:
+            try:
+                pred = feed.preds.get(timeout=0.2)
+                got[pred.frame] = len(pred.ids)
+            except queue.Empty:
+                pass
+
+    for i in range(50):  # one at a time: each frame predicted, none skipped as stale
+        send_and_wait(i, **(nobody if 15 <= i < 30 else {}))
+    status = service.stop()
+    feed.close()
+    assert status["counters"].get("internal_errors", 0) == 0 and status["rejected"] == {}
+    assert status["frames_missing"] == 0
+    assert [got.get(scene.frame_id(0, i)) for i in range(15, 30)] == [0] * 15
+    assert got[scene.frame_id(0, 49)] == len(scene.obs(0, 49).ids) > 0
 
 
 def test_missing_frames_are_counted(

@@ -191,7 +191,9 @@ def test_frames_follow_the_absolute_schedule(net) -> None:
     errors_ms = np.array(
         [(o.t_send_ns - stats.t0_ns - (o.frame - 1) * stats.period_ns) / 1e6 for o in got]
     )
-    assert [o.frame for o in got] == [*range(1, 21), *range(26, 51)]  # the gap keeps its time
+    # every frame, on time: the gap's (nobody there) as empty observations
+    assert [o.frame for o in got] == list(range(1, 51))
+    assert [len(o.ids) for o in got[20:25]] == [0] * 5 and all(len(o.ids) for o in got[25:])
     assert errors_ms.min() > -2.0, errors_ms  # never early
     assert np.median(errors_ms) < 5.0, errors_ms  # on time, typically
     assert errors_ms[-10:].mean() < 15.0, errors_ms  # no drift accumulates
@@ -247,9 +249,9 @@ def test_noise_is_gaussian_and_velocity_follows_the_noisy_positions(net) -> None
     ReplayPublisher(pub, scene, prefix=prefix, speed=0, noise=(0.5, 0.1), noise_seed=3).run(
         None, TIMEOUT_S
     )
-    got = obs.take(len(scene))
+    got = [o for o in obs.take(len(scene)) if o.ids]  # the gap's frames are empty
     clean = scene_frames(scene.tracks)
-    offsets = np.concatenate([o.xy_m - f.xy_m for o, f in zip(got, clean)])
+    offsets = np.concatenate([o.xy_m - f.xy_m for o, f in zip(got, clean, strict=True)])
     assert abs(offsets.mean() - 0.5) < 0.03 and abs(offsets.std() - 0.1) < 0.02
     previous: dict[int, tuple[int, np.ndarray]] = {}
     for o in got:

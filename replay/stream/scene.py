@@ -28,7 +28,9 @@ power of ten above every track id; else the rank of its key (1-based, key
 order). The cases of a challenge file are replayed one after another as one
 scene: case k's frames follow case k-1's last frame, so frame ids keep
 increasing. `t_data_ms` is the first frame's timestamp plus 100 ms per frame
-since.
+since. A scene's frames are every frame from its first to its last: one with
+no agent in it is an empty observation (a sensor that sees nobody still
+reports), so a receiver sees neither missing frames nor a jump.
 
 Loops. A replay can start again at the end (the publisher's `loop`); pass p's
 frame ids are the first pass's plus p * span (span = frames in a pass) and its
@@ -128,20 +130,26 @@ class ReplayScene:
         order = np.lexsort((owner, frames))
         starts = np.flatnonzero(np.r_[True, np.diff(frames[order]) != 0])
         ends = np.r_[starts[1:], len(order)]
-        self._rows = [order[a:b] for a, b in zip(starts, ends)]
-        self.offsets: tuple[int, ...] = tuple(
-            int(frames[r[0]]) - self.first_frame for r in self._rows
-        )
-        for i, r in enumerate(self._rows):
+        # the rows of each frame with agents, by its offset in the pass
+        self._rows: dict[int, IntArray] = {
+            int(frames[order[a]]) - self.first_frame: order[a:b] for a, b in zip(starts, ends)
+        }
+        for offset, r in self._rows.items():
             if len(set(owner[r].tolist())) != len(r):
-                raise ValueError(f"scene {name}: a track appears twice in frame {self.offsets[i]}")
+                raise ValueError(f"scene {name}: a track appears twice in frame {offset}")
+        self._no_rows: IntArray = np.zeros(0, dtype=np.int64)
 
     def __len__(self) -> int:
-        """Frames (with at least one agent) in one pass."""
-        return len(self._rows)
+        """Frames in one pass: every frame from the first to the last, those
+        with no agent too (a sensor reports them: an empty observation)."""
+        return self.span
+
+    def agents_in(self, index: int) -> int:
+        """How many agents frame `index` of a pass holds."""
+        return len(self._rows.get(index, self._no_rows))
 
     def frame_id(self, loop: int, index: int) -> int:
-        return self.first_frame + loop * self.span + self.offsets[index]
+        return self.first_frame + loop * self.span + index
 
     def obs(
         self,
@@ -155,9 +163,9 @@ class ReplayScene:
         """Frame `index` of pass `loop` of stream `epoch`, as recorded unless
         positions, velocities or yaws are given (the noisy ones); t_send_ns is 0
         until encoded."""
-        rows = self._rows[index]
+        rows = self._rows.get(index, self._no_rows)
         owner = self._owner[rows]
-        offset = loop * self.span + self.offsets[index]
+        offset = loop * self.span + index
         return ObsFrame(
             scene=self.name,
             frame=self.first_frame + offset,
@@ -180,7 +188,7 @@ class ReplayScene:
 
     def truth(self, loop: int, index: int, epoch: int = 0) -> TruthFrame:
         """The next FUTURE_FRAMES recorded positions of each agent of a frame."""
-        rows = self._rows[index]
+        rows = self._rows.get(index, self._no_rows)
         owner = self._owner[rows]
         ahead = rows[:, None] + np.arange(1, FUTURE_FRAMES + 1)
         inside = ahead < self._track_end[owner][:, None]

@@ -118,16 +118,13 @@ class TrackScene:
     path: Path
     name: str
     scene: ReplayScene
-    index_of_offset: dict[int, int] = field(repr=False)
 
     def locate(self, frame: int) -> tuple[int, int] | None:
         """(pass, frame index) of a wire frame id, or None if not in the recording."""
         offset = frame - self.scene.first_frame
         if offset < 0:
             return None
-        loop, offset = divmod(offset, self.scene.span)
-        index = self.index_of_offset.get(offset)
-        return None if index is None else (loop, index)
+        return divmod(offset, self.scene.span)
 
 
 def load_track_scene(path: Path, name: str) -> TrackScene:
@@ -143,7 +140,7 @@ def load_track_scene(path: Path, name: str) -> TrackScene:
         raise EvaluationError(f"{path}: cannot read it ({exc.strerror or exc})") from None
     except ValueError as exc:
         raise EvaluationError(f"{path}: {exc}") from None
-    return TrackScene(Path(path), name, scene, {o: i for i, o in enumerate(scene.offsets)})
+    return TrackScene(Path(path), name, scene)
 
 
 # ------------------------------------------------------------------ reading a log

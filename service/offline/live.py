@@ -148,12 +148,11 @@ def load_scene(stream: LiveStream) -> ReplayScene:
 def observed_error(scene: ReplayScene, payloads: Sequence[bytes]) -> dict[str, Any]:
     """Per agent-frame, how far the obs messages' positions (m) and velocities
     (m/s) lie from the recording's (module docstring)."""
-    index_of = {scene.first_frame + off: i for i, off in enumerate(scene.offsets)}
     position: list[np.ndarray] = [np.empty(0)]
     velocity: list[np.ndarray] = [np.empty(0)]
     for payload in payloads:
         seen = decode_obs(payload)
-        clean = scene.obs(0, index_of[seen.frame])
+        clean = scene.obs(0, seen.frame - scene.first_frame)
         position.append(np.linalg.norm(seen.xy_m - clean.xy_m, axis=1))
         velocity.append(np.linalg.norm(seen.velocity_mps - clean.velocity_mps, axis=1))
     return {
