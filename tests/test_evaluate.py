@@ -379,6 +379,27 @@ def test_a_second_loop_pass_maps_back_to_the_recording(world: World, tmp_path: P
     assert second["ade_m"] == pytest.approx(first["ade_m"], rel=1e-12)
 
 
+def test_a_recording_replayed_twice_into_one_run_is_evaluated_once(
+    world: World, tmp_path: Path
+) -> None:
+    """The same recording replayed again into the same serve run (a new
+    stream of the scene: its frames start over): the log's later stream is
+    not evaluated, said with its counts, and every figure is the first's."""
+    records = list(read_decision_log(world.runs["hybrid"].log))
+    frames = [rec for rec in records if rec.get("kind") == "frame"]
+    twice = tmp_path / "twice.log"
+    decisions = DecisionLog(twice, {k: v for k, v in records[0].items() if k not in ("kind", "v")})
+    for rec in frames + frames[:50]:
+        decisions.frame(rec)
+    decisions.close()
+    once, again = evaluate([world.runs["hybrid"].log, twice], _tracks(world))["logs"]
+    for name in ("agent_frames", "ade_m", "fde_m", "e2e", "episodes", "switches", "by_source"):
+        assert again[name] == once[name], name
+    (warning,) = [w for w in again["warnings"] if "streamed again" in w]
+    agent_frames = sum(len(rec["ids"]) for rec in frames[:50])
+    assert f"50 frame records ({agent_frames} agent-frames)" in warning
+
+
 # ----------------------------------------------------------------------------- the command
 
 

@@ -585,6 +585,12 @@ def score_log(
     logged = joined_n = 0
     switches_back = 0
     frames_read = 0  # a log still being written may have grown since the scan
+    # a scene's frames rise within a stream; one at or before the scene's last
+    # is a later stream of it (the recording replayed again into this serve
+    # run): only its first is evaluated, the rest counted
+    last_frame: dict[str, int] = {}
+    repeated = [0, 0]  # frame records, agent-frames
+    repeated_scenes: set[str] = set()
     for rec in _records(path):
         if rec.get("kind") != "frame":
             continue
@@ -593,6 +599,15 @@ def score_log(
         if scene not in matched:
             continue
         where = f"{path}: frame record of scene {scene!r}"
+        frame = rec.get("frame")
+        if not isinstance(frame, int):
+            raise EvaluationError(f"{where}: frame {frame!r} is not an integer")
+        if frame <= last_frame.get(scene, frame - 1) or scene in repeated_scenes:
+            repeated_scenes.add(scene)
+            repeated[0] += 1
+            repeated[1] += len(rec.get("ids") or ())
+            continue
+        last_frame[scene] = frame
         n, j = _join_record(rec, where, tracks[matched[scene]], scene_ids[scene], joined)
         logged += n
         joined_n += j
@@ -612,6 +627,13 @@ def score_log(
             raise EvaluationError(
                 f"{where}: malformed switches or started_on_plan ({exc})"
             ) from None
+    if repeated[0]:
+        warnings.append(
+            f"{path}: scene(s) {', '.join(sorted(repeated_scenes))} streamed again after "
+            f"their first stream (a recording replayed again into one serve run): "
+            f"{repeated[0]} frame records ({repeated[1]} agent-frames) after the first "
+            "stream are not evaluated"
+        )
     files = ", ".join(str(tracks[i].path) for i in sorted(set(matched.values())))
     if not matched:
         names = ", ".join(repr(s) for s in log_scenes) or "none"
@@ -699,12 +721,7 @@ def score_log(
     keys["track"] = track_of_scene[a["scene"][evaluated]]
     keys["frame"] = a["frame"][evaluated]
     keys["agent"] = a["agent"][evaluated]
-    keys, first = np.unique(keys, return_index=True)
-    if len(keys) < evaluated.sum():
-        warnings.append(
-            f"{path}: {int(evaluated.sum()) - len(key)} evaluated agent-frames are logged "
-            "more than once (the same scene, frame and agent); the rows use the first"
-        )
+    keys, first = np.unique(keys, return_index=True)  # (unique already: sorted)
     rows_of = np.flatnonzero(evaluated)[first]
     scored = ScoredFrames(
         keys,
