@@ -21,8 +21,9 @@ from replay.types import FRAME_PERIOD_S, Track
 QUANTILES: Final = (5, 25, 50, 75, 95)
 YAW_MIN_SPEED_MPS: Final = 2.0
 
-# 5/25/50/75/95 % quantiles measured on real INTERACTION roundabout and
-# intersection recordings: the range (low, high) over those recordings.
+# 5/25/50/75/95 % quantiles measured on the vehicles of real INTERACTION
+# roundabout and intersection recordings: the range (low, high) over those
+# recordings.
 REFERENCE: Final[dict[str, tuple[tuple[float, float], ...]]] = {
     "speed_mps": ((0, 0), (2.6, 4.4), (5.0, 5.9), (6.7, 7.2), (8.6, 9.4)),
     "accel_mps2": ((-1.2, -1.2), (-0.3, -0.3), (0.0, 0.0), (0.5, 0.5), (1.2, 1.2)),
@@ -68,14 +69,19 @@ def motion_quantiles(tracks: Iterable[Track]) -> dict[str, dict[str, float]]:
     return out
 
 
-def format_quantile_table(stats: dict[str, dict[str, float]], title: str) -> str:
-    """A text table: measured quantiles with the real-recording reference beside them."""
+def format_quantile_table(
+    stats: dict[str, dict[str, float]], title: str, reference: bool = True
+) -> str:
+    """A text table: measured quantiles with the real-recording reference (the
+    vehicles' of real recordings) beside them unless `reference` is False."""
     lines = [title, f"{'quantity':<16}" + "".join(f"{'p' + str(q):>16}" for q in QUANTILES)]
     for name, row in stats.items():
         measured = "".join(f"{row[f'p{q}']:>16.2f}" for q in QUANTILES)
-        ref = "".join(
-            f"{(f'{lo:g}' if lo == hi else f'{lo:g}..{hi:g}'):>16}" for lo, hi in REFERENCE[name]
-        )
         lines.append(f"{name:<16}{measured}")
-        lines.append(f"{'  real':<16}{ref}")
+        if reference:
+            ref = "".join(
+                f"{(f'{lo:g}' if lo == hi else f'{lo:g}..{hi:g}'):>16}"
+                for lo, hi in REFERENCE[name]
+            )
+            lines.append(f"{'  real':<16}{ref}")
     return "\n".join(lines)

@@ -46,7 +46,8 @@ class Experiment:
     training runs), and whether the test histories get noise."""
 
     number: int
-    description: str
+    description: str  # of the generated runs
+    file_description: str  # of a run on real files (--train, --test)
     train_maps: tuple[str, ...] | None  # the maps whose training runs train; None: every map
     # test on every run of the maps not trained on (they are new, so all their
     # runs are unseen); else on the test runs of the maps trained on
@@ -118,11 +119,11 @@ class Experiment:
 
             return keep
 
-        description = f"{self.description} (real files)"
+        description = f"{self.file_description} (real files)"
         keep: Callable[[Sample], bool] = _every
         if self.one_exit:
             keep, chosen = one_exit_filter(train_sources, train_exit, "the training files'")
-            description = f"{self.description} (real files, training exit {chosen})"
+            description = f"{self.file_description} (real files, training exit {chosen})"
         train, val = split_train_val(train_sources, config, routed("train_files", keep))
         test = all_samples(test_sources, config, routed("test_files", _every))
         return FileSplit(train, val, test, description, excluded)
@@ -193,18 +194,21 @@ EXPERIMENTS: Final[dict[int, Experiment]] = {
         Experiment(
             1,
             "new exits: roundabout, train on one exit, test on all",
+            "new exits: train on the targets leaving the map by one exit, test on all",
             train_maps=("roundabout",),
             one_exit=True,
         ),
         Experiment(
             2,
             "new maps: train on the roundabout, test on the intersection and the merge",
+            "new maps: train on the --train files, test on the --test files",
             train_maps=("roundabout",),
             test_other_maps=True,
         ),
         Experiment(
             3,
             "noise: train on all maps, test with N(0.5 m, 0.1 m) noise on the history",
+            "noise: test with N(0.5 m, 0.1 m) noise on the history",
             train_maps=None,
             noisy_test=True,
         ),

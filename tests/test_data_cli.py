@@ -101,6 +101,23 @@ def test_stats_reads_prefixed_boxless_tracks(
     assert out["tracks"] == 3 and out["quantiles"]["speed_mps"]["n"] > 0
 
 
+def test_stats_sets_pedestrians_apart_from_the_vehicles_reference(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The real-recording reference is vehicles': the pedestrians' quantiles
+    are a table of their own, with no reference beside them."""
+    path = tmp_path / "challenge.csv"
+    path.write_text(CHALLENGE_WITH_PEDESTRIANS)
+    assert main(["data", "stats", str(path)]) == 0
+    out = capsys.readouterr().out.split("pedestrians, bicycles and others (2 tracks")
+    assert len(out) == 2 and "vehicles (1 tracks)" in out[0] and "  real" in out[0]
+    assert "  real" not in out[1] and "speed_mps" in out[1]
+    assert main(["data", "stats", "--json", str(path)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert (info["vehicle_tracks"], info["other_tracks"]) == (1, 2)
+    assert info["other_quantiles"]["speed_mps"]["n"] > 0
+
+
 def test_inspect_exits_1_when_any_file_has_errors_but_reports_all(
     files: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -412,6 +412,7 @@ def test_real_files_with_their_map_split_by_the_maps_exits(work_dir: Path, tmp_p
     assert set(data.maps) == {str(train), str(test)}
     exits = {road_map.routes[s.route_id].exit for s in data.train + data.val}
     assert len(exits) == 1 and f"(real files, training exit {exits.pop()})" in data.description
+    assert "roundabout" not in data.description  # a real map's kind is not known
     assert len({road_map.routes[s.route_id].exit for s in data.test}) >= 3
     # a map-matched target's path is its route's centreline, never its own track
     assert all(s.route_id is not None for s in data.train + data.val + data.test)

@@ -542,9 +542,10 @@ def test_inspect_takes_a_speed_limit_and_an_origin(capsys: pytest.CaptureFixture
     [
         (["--origin", "north"], "--origin 'north'"),
         (["--origin", "91,0"], "--origin '91,0'"),
-        (["--speed-limit", "-1"], "--speed-limit must be > 0"),
+        (["--speed-limit", "-1"], "--speed-limit must be a road's speed limit"),
+        (["--speed-limit", "1e9"], "0 < MPS <= 70 m/s"),  # a unit slip, not a road
     ],
-    ids=["origin-text", "origin-range", "speed-limit"],
+    ids=["origin-text", "origin-range", "speed-limit", "speed-limit-huge"],
 )
 def test_inspect_rejects_bad_arguments(
     argv: list[str], message: str, capsys: pytest.CaptureFixture[str]

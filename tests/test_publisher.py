@@ -320,6 +320,37 @@ def test_routes_go_on_the_wire_only_for_comparison_runs_or_as_a_labelled_oracle(
     )
 
 
+def test_a_recording_off_its_given_map_is_warned_of(
+    merge_scene, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """replay FILE --map: where most vehicle tracks follow none of the map's
+    routes (another place's map, a wrong origin), replay says so; on its own
+    map it does not."""
+    from replay.lanelet.write import write_lanelet_map
+    from replay.synth.maps_builtin import build_map
+    from service.cli import build_parser
+    from service.commands.replay import _scenes
+
+    path = tmp_path / "vehicle_tracks_000.csv"
+    write_recording(Recording("x", TrackFormat.VEHICLE, merge_scene.tracks), path)
+    for name, road_map in (
+        ("merge", merge_scene.road_map),
+        ("roundabout", build_map("roundabout")),
+    ):
+        map_path = tmp_path / f"{name}.osm"
+        write_lanelet_map(road_map, map_path)
+        args = build_parser().parse_args(["replay", str(path), "--map", str(map_path)])
+        _scenes(args)
+        err = capsys.readouterr().err
+        warned = [line for line in err.splitlines() if "warning" in line]
+        if name == "merge":
+            assert warned == []
+        else:
+            (line,) = warned
+            assert f"{len(merge_scene.tracks)} of {len(merge_scene.tracks)} vehicle tracks" in line
+            assert str(map_path) in line and "--origin" in line
+
+
 def test_challenge_cases_play_one_after_another(tmp_path: Path) -> None:
     tracks = [
         line_track(1, np.arange(1, 41), 0.0, case=3),

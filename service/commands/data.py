@@ -53,10 +53,12 @@ example:
 
 STATS_DESCRIPTION = """\
 Print, for each FILE, the 5/25/50/75/95 % quantiles of speed, longitudinal
-acceleration, jerk and yaw rate over all its tracks (replay/realism.py), with the
-figures measured on real INTERACTION recordings beside them. With --json, one
-JSON object per file and line instead: {"file", "tracks", "quantiles": {quantity:
-{"p5", ..., "p95", "n"}}} (null where a quantity has no values).
+acceleration, jerk and yaw rate over its vehicle tracks (replay/realism.py), with
+the figures measured on the vehicles of real INTERACTION recordings beside them,
+then the same over its other tracks (pedestrians, bicycles: no reference; yaw
+rate only above 2 m/s). With --json, one JSON object per file and line instead:
+{"file", "tracks", "vehicle_tracks", "quantiles": {quantity: {"p5", ..., "p95",
+"n"}}, "other_tracks", "other_quantiles"} (null where a quantity has no values).
 
 exit status: 0 when every file was read, 1 when any could not be (reason on stderr).
 
@@ -127,12 +129,30 @@ def run_stats(args: argparse.Namespace) -> int:
             continue
         for warning in warnings:
             print(f"hybrid-predict data stats: warning: {path}: {warning}", file=sys.stderr)
-        quantiles = motion_quantiles(recording.tracks)
+        vehicles = [t for t in recording.tracks if t.agent_type.is_vehicle]
+        others = [t for t in recording.tracks if not t.agent_type.is_vehicle]
+        quantiles, other_quantiles = motion_quantiles(vehicles), motion_quantiles(others)
         if args.json:
-            out = {"file": str(path), "tracks": len(recording.tracks), "quantiles": quantiles}
+            out = {
+                "file": str(path),
+                "tracks": len(recording.tracks),
+                "vehicle_tracks": len(vehicles),
+                "quantiles": quantiles,
+                "other_tracks": len(others),
+                "other_quantiles": other_quantiles,
+            }
             print(json.dumps(_json_safe(out)), flush=True)
         else:
             title = f"{path}: {len(recording.tracks)} tracks, {recording.format.value}"
-            print(("\n" if printed else "") + format_quantile_table(quantiles, title), flush=True)
+            tables = []
+            if vehicles or not others:
+                tables.append(format_quantile_table(quantiles, f"vehicles ({len(vehicles)} tracks)"))
+            if others:
+                heading = (
+                    f"pedestrians, bicycles and others ({len(others)} tracks; no real "
+                    "reference: the real figures are vehicles')"
+                )
+                tables.append(format_quantile_table(other_quantiles, heading, reference=False))
+            print(("\n" if printed else "") + title + "\n" + "\n".join(tables), flush=True)
             printed = True
     return 1 if failed else 0

@@ -11,7 +11,7 @@ import argparse
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, Final
 
 from service.cli import HelpFormatter
 from service.errors import UserError
@@ -72,6 +72,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     inspect.set_defaults(run=run_inspect)
 
 
+# above any road's limit (252 km/h): a larger one is a unit slip (km/h or mph as m/s)
+MAX_SPEED_LIMIT_MPS: Final = 70.0
+
+
 def add_map_options(parser: argparse.ArgumentParser) -> None:
     """--origin and --speed-limit: how a map file is read (every command that reads one)."""
     parser.add_argument(
@@ -92,8 +96,11 @@ def add_map_options(parser: argparse.ArgumentParser) -> None:
 def read_map_argument(path: Path, origin: str | None, speed_limit_mps: float | None) -> Any:
     """The RoadMap a command's map arguments name, or UserError saying what is wrong."""
     origin_latlon = parse_origin(origin)
-    if speed_limit_mps is not None and not (math.isfinite(speed_limit_mps) and speed_limit_mps > 0):
-        raise UserError(f"--speed-limit must be > 0 m/s, got {speed_limit_mps:g}")
+    if speed_limit_mps is not None and not (0 < speed_limit_mps <= MAX_SPEED_LIMIT_MPS):
+        raise UserError(
+            f"--speed-limit must be a road's speed limit, 0 < MPS <= {MAX_SPEED_LIMIT_MPS:g} m/s "
+            f"(a limit in km/h or mph is given as m/s: 50 km/h = 13.9), got {speed_limit_mps:g}"
+        )
 
     from replay.maps import MapFileError, load_map
 

@@ -198,9 +198,19 @@ def _scenes(args: argparse.Namespace) -> list[Any]:
             elif source.oracle_keys and road_map is not None:
                 print(
                     f"replay: {path}: {len(source.routes)} tracks matched to the map's "
-                    f"routes, {len(source.oracle_keys)} matched none (no route on the wire)",
+                    f"routes, {len(source.oracle_keys)} matched none (pedestrians, cars off "
+                    "the lanes: no true route for --oracle-routes; the service infers "
+                    "routes for all)",
                     file=sys.stderr,
                 )
+                vehicles = {t.key for t in source.recording.tracks if t.agent_type.is_vehicle}
+                if vehicles and len(vehicles & source.oracle_keys) > len(vehicles) / 2:
+                    print(
+                        f"replay: warning: {path}: {len(vehicles & source.oracle_keys)} of "
+                        f"{len(vehicles)} vehicle tracks follow none of the map's routes: is "
+                        f"{args.map} this recording's map (and --origin its origin)?",
+                        file=sys.stderr,
+                    )
             scenes.append(scene)
         except (TrackFileError, MapFileError) as exc:
             raise UserError(str(exc)) from None
