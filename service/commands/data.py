@@ -146,7 +146,9 @@ def run_stats(args: argparse.Namespace) -> int:
             title = f"{path}: {len(recording.tracks)} tracks, {recording.format.value}"
             tables = []
             if vehicles or not others:
-                tables.append(format_quantile_table(quantiles, f"vehicles ({len(vehicles)} tracks)"))
+                tables.append(
+                    format_quantile_table(quantiles, f"vehicles ({len(vehicles)} tracks)")
+                )
             if others:
                 heading = (
                     f"pedestrians, bicycles and others ({len(others)} tracks; no real "
