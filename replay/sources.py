@@ -16,12 +16,19 @@ Two kinds of file, one result:
   oracle: such tracks are listed in `TrackSource.oracle_keys`. Real files
   carry no speed limits; unless one is given, the file's 95th percentile of
   moving vehicle speed stands in for it (at least 5 m/s).
+
+One recording, several files: INTERACTION writes a recording's vehicles and
+its pedestrians and bicycles to two files (`vehicle_tracks_NNN.csv`,
+`pedestrian_tracks_NNN.csv`) on the same frames. `load_sources(paths)` reads
+them as one source (`merge_sources`): the same map, no track in two files,
+and the same clock (frame ids and timestamps agreeing alike in every file).
 """
 
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Final
 
@@ -156,3 +163,69 @@ def load_source(
     assignment = load_assignment(routes_file, road_map)
     paths, routes = route_paths(recording, road_map, assignment, str(routes_file))
     return TrackSource(recording, paths, routes, road_map)
+
+
+def merge_sources(sources: Sequence[TrackSource]) -> TrackSource:
+    """One source of the files of one recording (module docstring), their
+    tracks in file order; ValueError naming the files where they are not one
+    recording's."""
+    if not sources:
+        raise ValueError("merge_sources: no source")
+    if len(sources) == 1:
+        return sources[0]
+    names = " + ".join(s.recording.source for s in sources)
+    if any(s.road_map is not sources[0].road_map for s in sources[1:]):
+        raise ValueError(f"{names}: the files lie on different maps, so they are not one recording")
+    clock: dict[int, str] = {}  # timestamp_ms - 100 x frame_id -> the file where seen
+    owner: dict[AgentKey, str] = {}
+    for s in sources:
+        for track in s.recording.tracks:
+            if track.key in owner:
+                raise ValueError(
+                    f"{names}: track {track.key} is in {owner[track.key]} and "
+                    f"{s.recording.source}: files of one recording hold distinct tracks"
+                )
+            owner[track.key] = s.recording.source
+        offsets = {
+            int(o)
+            for t in s.recording.tracks
+            for o in np.unique(t.timestamp_ms - 100 * t.frame_ids)
+        }
+        for offset in offsets:
+            clock.setdefault(offset, s.recording.source)
+    if len(clock) > 1:
+        seen = ", ".join(f"{file}: {offset} ms" for offset, file in sorted(clock.items()))
+        raise ValueError(
+            f"{names}: the files' frames run on different clocks (timestamp_ms - 100 x frame_id: "
+            f"{seen}), so they are not one recording"
+        )
+    first = sources[0].recording
+    recording = replace(
+        first,
+        source=names,
+        tracks=tuple(t for s in sources for t in s.recording.tracks),
+        extra_columns=tuple(dict.fromkeys(c for s in sources for c in s.recording.extra_columns)),
+        defaulted_agent_type=any(s.recording.defaulted_agent_type for s in sources),
+    )
+    return TrackSource(
+        recording,
+        {k: v for s in sources for k, v in s.paths.items()},
+        {k: v for s in sources for k, v in s.routes.items()},
+        sources[0].road_map,
+        frozenset(k for s in sources for k in s.oracle_keys),
+    )
+
+
+def load_sources(
+    paths: Sequence[Path | str],
+    speed_limit_mps: float | None = None,
+    road_map: RoadMap | None = None,
+) -> TrackSource:
+    """`load_source` of each file, as one recording's (merge_sources): the
+    files after the first on the map the first brought (a generated file's,
+    beside it) unless `road_map` is given."""
+    if not paths:
+        raise ValueError("load_sources: no file")
+    first = load_source(paths[0], speed_limit_mps, road_map)
+    rest = [load_source(p, speed_limit_mps, first.road_map) for p in paths[1:]]
+    return merge_sources([first, *rest])

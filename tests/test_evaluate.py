@@ -27,12 +27,12 @@ import numpy as np
 import pytest
 
 from replay.interaction import write_recording
-from replay.sources import load_source
+from replay.sources import load_source, load_sources
 from replay.stream.scene import ReplayScene, scene_from_source
 from replay.stream.wire import ObsFrame, encode_array
 from replay.synth.dataset import generate
 from replay.synth.scenario import ScenarioConfig
-from replay.types import FUTURE_FRAMES, Recording, Track
+from replay.types import FUTURE_FRAMES, AgentKey, AgentType, Recording, Track, TrackFormat
 from service.cli import main
 from service.decision_log import DecisionLog, frame_record, read_decision_log
 from service.models import ServiceModels, load_models
@@ -398,6 +398,60 @@ def test_a_recording_replayed_twice_into_one_run_is_evaluated_once(
     (warning,) = [w for w in again["warnings"] if "streamed again" in w]
     agent_frames = sum(len(rec["ids"]) for rec in frames[:50])
     assert f"50 frame records ({agent_frames} agent-frames)" in warning
+
+
+def _walkers(first_frame: int, frames: int, shift_ms: int = 0) -> Recording:
+    """Pedestrians P1-P3 walking across the scene's first frames, written as
+    INTERACTION's pedestrian file of the same recording (the same clock unless
+    shift_ms)."""
+    tracks = []
+    for k in range(1, 4):
+        ids = np.arange(first_frame + 5 * k, first_frame + 5 * k + frames, dtype=np.int64)
+        xy = np.stack([np.full(len(ids), 20.0 * k), 1.3 * 0.1 * (ids - ids[0])], axis=1)
+        tracks.append(
+            Track(
+                AgentKey(None, k, "P"),
+                AgentType.PEDESTRIAN_BICYCLE,
+                ids,
+                100 * ids + shift_ms,
+                xy,
+                np.tile([0.0, 1.3], (len(ids), 1)),
+            )
+        )
+    return Recording("walkers", TrackFormat.PEDESTRIAN, tuple(tracks))
+
+
+def test_one_recording_s_vehicle_and_pedestrian_files_are_one_scene(
+    world: World, tmp_path: Path, service_models_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """replay FILE... --scene NAME: a recording's vehicle and pedestrian files
+    are one scene, cars and pedestrians in the same frames; evaluate --scene
+    reads the log against both files; files that are not one recording's
+    are refused, naming them."""
+    first = int(world.scene.first_frame)
+    walkers = tmp_path / "pedestrian_tracks_000.csv"
+    write_recording(_walkers(first, 60), walkers)
+    files = [world.track_file, walkers]
+    scene = scene_from_source(load_sources(files), "rec")
+    kinds = {t.is_vehicle for i in range(20, 40) for t in scene.obs(0, i).agent_types}
+    assert kinds == {True, False} and len(set(scene.ids.tolist())) == len(scene.ids)
+    log = tmp_path / "rec.log"
+    _run(load_models(service_models_dir), scene, "e2e", log, 80)
+    argv = ["evaluate", "--decisions", str(log), "--tracks", *map(str, files)]
+    assert main([*argv, "--scene", "rec", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    (own,) = report["logs"]
+    expected = sum(int(scene.truth(0, i).future_valid.all(axis=1).sum()) for i in range(80))
+    assert own["agent_frames"]["evaluated"] == expected
+    assert own["by_source"]["cv"]["evaluated"] > 0  # the pedestrians: no route, the filter
+    assert main(argv) == 2  # as two scenes: the log's one has no track file
+    assert "none of its scenes" in capsys.readouterr().err
+    shifted = tmp_path / "pedestrian_tracks_001.csv"
+    write_recording(_walkers(first, 60, shift_ms=40), shifted)
+    with pytest.raises(ValueError, match="different clocks"):
+        load_sources([world.track_file, shifted])
+    with pytest.raises(ValueError, match="distinct tracks"):
+        load_sources([world.track_file, walkers, walkers])
 
 
 # ----------------------------------------------------------------------------- the command

@@ -351,6 +351,36 @@ def test_a_recording_off_its_given_map_is_warned_of(
             assert str(map_path) in line and "--origin" in line
 
 
+def test_replay_scene_makes_one_recording_s_files_one_scene(merge_scene, tmp_path: Path) -> None:
+    """replay V P --scene NAME: one scene holding both files' agents in the
+    same frames; without --scene, a scene per file."""
+    from service.cli import build_parser
+    from service.commands.replay import _scenes
+
+    cars = tmp_path / "vehicle_tracks_000.csv"
+    write_recording(Recording("v", TrackFormat.VEHICLE, merge_scene.tracks), cars)
+    walker = Track(
+        AgentKey(None, 1, "P"),
+        AgentType.PEDESTRIAN_BICYCLE,
+        merge_scene.tracks[0].frame_ids,
+        merge_scene.tracks[0].timestamp_ms,
+        merge_scene.tracks[0].xy_m + [0.0, 6.0],
+        merge_scene.tracks[0].velocity_mps * 0.1,
+    )
+    people = tmp_path / "pedestrian_tracks_000.csv"
+    write_recording(Recording("p", TrackFormat.PEDESTRIAN, (walker,)), people)
+    from replay.lanelet.write import write_lanelet_map
+
+    write_lanelet_map(merge_scene.road_map, tmp_path / "m.osm")
+    files = [str(cars), str(people), "--map", str(tmp_path / "m.osm")]
+    (one,) = _scenes(build_parser().parse_args(["replay", *files, "--scene", "rec"]))
+    frame = one.obs(0, int(walker.frame_ids[0]) - one.first_frame)
+    assert one.name == "rec" and len(one.tracks) == len(merge_scene.tracks) + 1
+    assert {t.is_vehicle for t in frame.agent_types} == {True, False}
+    two = _scenes(build_parser().parse_args(["replay", *files]))
+    assert [s.name for s in two] == ["vehicle_tracks_000", "pedestrian_tracks_000"]
+
+
 def test_challenge_cases_play_one_after_another(tmp_path: Path) -> None:
     tracks = [
         line_track(1, np.arange(1, 41), 0.0, case=3),

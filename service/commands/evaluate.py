@@ -58,6 +58,8 @@ examples:
   hybrid-predict evaluate --decisions hybrid.log e2e.log --baseline e2e.log \\
       --tracks data/merge/vehicle_tracks_000.csv --bootstrap 5000 --seed 1
   hybrid-predict evaluate --decisions run.log --tracks a.csv b.csv --bad-ade-m 2.0 --json
+  hybrid-predict evaluate --decisions run.log --scene ep0-000 \\
+      --tracks vehicle_tracks_000.csv pedestrian_tracks_000.csv
 """
 
 
@@ -83,6 +85,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         required=True,
         metavar="FILE",
         help="the INTERACTION track files that were replayed",
+    )
+    parser.add_argument(
+        "--scene",
+        metavar="NAME",
+        help="the --tracks files were replayed as one scene of this name (replay FILE... "
+        "--scene NAME: one recording's vehicle and pedestrian files)",
     )
     parser.add_argument(
         "--bad-ade-m",
@@ -132,9 +140,12 @@ def run(args: argparse.Namespace) -> int:
     from service.offline.comparison import evaluate, format_table
     from service.offline.evaluate import DEFAULT_BOOTSTRAP, EvaluationError, load_track_scene
 
-    names = file_scene_names(list(args.tracks))
     try:
-        tracks = [load_track_scene(p, n) for p, n in zip(args.tracks, names)]
+        if args.scene is not None:
+            tracks = [load_track_scene(list(args.tracks), args.scene)]
+        else:
+            names = file_scene_names(list(args.tracks))
+            tracks = [load_track_scene(p, n) for p, n in zip(args.tracks, names)]
         report = evaluate(
             args.decisions,
             tracks,

@@ -22,9 +22,12 @@ MAP_NAMES = ("roundabout", "intersection", "merge")  # replay.synth.maps_builtin
 DESCRIPTION = """\
 Replay recordings over Zenoh at 10 Hz x SPEED, one obs message per frame, on an
 absolute schedule (never drifting; when behind, frames go out at once and the
-lateness is counted). Each FILE is a scene of its own (named after the file, or
---scene with one file), replayed side by side; --synthetic simulates a scene on
-a built-in map in memory (named MAP-SEED).
+lateness is counted). Each FILE is a scene of its own (named after the file),
+replayed side by side; with --scene NAME the FILEs are one scene: one
+recording's files (INTERACTION's vehicle_tracks_NNN.csv and
+pedestrian_tracks_NNN.csv), so the cars and the pedestrians are each other's
+neighbours. --synthetic simulates a scene on a built-in map in memory (named
+MAP-SEED).
 
 Keys, under --prefix (message schema: replay/stream/wire.py):
   PREFIX/SCENE/obs     observations (reliable)
@@ -52,8 +55,11 @@ the exit status is 0.
 examples:
   hybrid-predict replay --synthetic roundabout --minutes 5 --seed 0 --truth
   hybrid-predict replay data/roundabout/vehicle_tracks_000.csv --speed 2 --loop
-  hybrid-predict replay DR_USA_Roundabout_FT/vehicle_tracks_000.csv \
+  hybrid-predict replay DR_USA_Roundabout_FT/vehicle_tracks_000.csv \\
       --map maps/DR_USA_Roundabout_FT.osm --truth
+  hybrid-predict replay DR_USA_Intersection_EP0/vehicle_tracks_000.csv \\
+      DR_USA_Intersection_EP0/pedestrian_tracks_000.csv --scene ep0-000 \\
+      --map maps/DR_USA_Intersection_EP0.osm
   hybrid-predict replay DR_USA_Roundabout_FT/vehicle_tracks_000.csv --scene ft \\
       --noise 0.5,0.1 --mode client --connect tcp/10.0.0.5:7447
   hybrid-predict replay --synthetic merge --minutes 1 --speed 0 --zenoh-config zenoh.json5
@@ -88,7 +94,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="Gaussian noise on published positions, metres (experiment III: 0.5,0.1)",
     )
     parser.add_argument("--noise-seed", type=int, default=0, help="seed of --noise")
-    parser.add_argument("--scene", metavar="NAME", help="scene name (one FILE or --synthetic)")
+    parser.add_argument(
+        "--scene",
+        metavar="NAME",
+        help="scene name (--synthetic, or the FILEs as one recording's: one scene)",
+    )
     parser.add_argument(
         "--truth", action="store_true", help="also publish each frame's future on SCENE/truth"
     )
@@ -153,7 +163,7 @@ def file_scene_names(files: list[Path]) -> list[str]:
 def _scenes(args: argparse.Namespace) -> list[Any]:
     from replay.interaction import TrackFileError
     from replay.maps import MapFileError
-    from replay.sources import load_source
+    from replay.sources import load_sources
     from replay.stream.scene import scene_from_source, synthetic_scene
     from replay.stream.wire import WireError, check_name
 
@@ -178,16 +188,17 @@ def _scenes(args: argparse.Namespace) -> list[Any]:
                 publish_routes=args.oracle_routes,
             )
         ]
-    if args.scene is not None and len(args.files) > 1:
-        raise UserError("--scene names one scene: give one FILE")
+    # --scene NAME: the FILEs are one recording's (its vehicle and pedestrian files), one scene
+    groups = [list(args.files)] if args.scene is not None else [[f] for f in args.files]
     names = [args.scene] if args.scene is not None else file_scene_names(args.files)
     road_map = None
     if args.map is not None:
         road_map = read_map_argument(args.map, args.origin, args.speed_limit)
     scenes = []
-    for path, name in zip(args.files, names):
+    for group, name in zip(groups, names):
+        path = " + ".join(str(f) for f in group)
         try:
-            source = load_source(path, road_map=road_map)
+            source = load_sources(group, road_map=road_map)
             scene = scene_from_source(source, name, publish_routes=args.oracle_routes)
             if scene.oracle_routes_only:
                 print(

@@ -101,7 +101,7 @@ def evaluate(
         "version": REPORT_VERSION,
         "horizon_frames": HORIZON,
         "frame_period_ms": FRAME_PERIOD_MS,
-        "tracks": [{"file": str(t.path), "scene": t.name} for t in tracks],
+        "tracks": [{"file": t.label, "scene": t.name} for t in tracks],
         "common": {
             "agent_frames": int(len(common)),
             "agents": int(agents.max() + 1) if len(agents) else 0,

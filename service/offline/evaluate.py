@@ -89,7 +89,7 @@ import numpy as np
 from detectors.base import NEVER, first_crossing
 from detectors.calibration import LEVELS, gaussian_radius, normalised_radius, region_radius
 from predictors.prediction import Prediction, ade_m, displacement_m, fde_m
-from replay.sources import load_source
+from replay.sources import load_sources
 from replay.stream.scene import ReplayScene, scene_from_source
 from replay.stream.wire import decode_array
 from replay.types import FRAME_PERIOD_MS, FUTURE_FRAMES, Source
@@ -113,11 +113,17 @@ class EvaluationError(ValueError):
 
 @dataclass(frozen=True, eq=False)
 class TrackScene:
-    """A track file as the replay publishes it, and where its frames lie."""
+    """A recording as the replay publishes it (its file, or the files of one
+    recording replayed as one scene), and where its frames lie."""
 
-    path: Path
+    paths: tuple[Path, ...]
     name: str
     scene: ReplayScene
+
+    @property
+    def label(self) -> str:
+        """The files, for messages: `a.csv` or `a.csv + b.csv`."""
+        return " + ".join(str(p) for p in self.paths)
 
     def locate(self, frame: int) -> tuple[int, int] | None:
         """(pass, frame index) of a wire frame id, or None if not in the recording."""
@@ -127,20 +133,25 @@ class TrackScene:
         return divmod(offset, self.scene.span)
 
 
-def load_track_scene(path: Path, name: str) -> TrackScene:
-    """The scene `hybrid-predict replay PATH` publishes (scene name `name`)."""
+def load_track_scene(path: Path | Sequence[Path], name: str) -> TrackScene:
+    """The scene `hybrid-predict replay PATH` publishes (scene name `name`);
+    several paths: the files of one recording, as `replay FILE... --scene
+    NAME` publishes them (replay.sources.load_sources)."""
     from replay.interaction import TrackFileError
     from replay.maps import MapFileError
 
+    paths = (Path(path),) if isinstance(path, (str, Path)) else tuple(Path(p) for p in path)
+    label = " + ".join(str(p) for p in paths)
     try:
-        scene = scene_from_source(load_source(path), name)
+        scene = scene_from_source(load_sources(paths), name)
     except (TrackFileError, MapFileError) as exc:
         raise EvaluationError(str(exc)) from None
     except OSError as exc:
-        raise EvaluationError(f"{path}: cannot read it ({exc.strerror or exc})") from None
+        raise EvaluationError(f"{label}: cannot read it ({exc.strerror or exc})") from None
     except ValueError as exc:
-        raise EvaluationError(f"{path}: {exc}") from None
-    return TrackScene(Path(path), name, scene)
+        text = str(exc)
+        raise EvaluationError(text if text.startswith(label) else f"{label}: {text}") from None
+    return TrackScene(paths, name, scene)
 
 
 # ------------------------------------------------------------------ reading a log
@@ -634,12 +645,12 @@ def score_log(
             f"{repeated[0]} frame records ({repeated[1]} agent-frames) after the first "
             "stream are not evaluated"
         )
-    files = ", ".join(str(tracks[i].path) for i in sorted(set(matched.values())))
+    files = ", ".join(tracks[i].label for i in sorted(set(matched.values())))
     if not matched:
         names = ", ".join(repr(s) for s in log_scenes) or "none"
         raise EvaluationError(
             f"{path}: none of its scenes ({names}) has a track file among --tracks "
-            f"({', '.join(str(t.path) for t in tracks)})"
+            f"({', '.join(t.label for t in tracks)})"
         )
     if joined_n == 0:
         raise EvaluationError(
@@ -750,7 +761,7 @@ def score_log(
         "detector_threshold": _json_float(header.get("threshold")),
         "bad_ade_m": threshold,
         "bad_ade_from": threshold_from,
-        "scenes": {s: str(tracks[i].path) for s, i in matched.items()},
+        "scenes": {s: tracks[i].label for s, i in matched.items()},
         "unmatched_scenes": unmatched,
         "frame_records": frames_read,
         "counters": (end or {}).get("counters", {}),
