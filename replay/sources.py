@@ -38,7 +38,7 @@ from replay.geometry import ReferencePath
 from replay.interaction import read_recording
 from replay.maps import MapFileError, RoadMap, load_assignment, load_map
 from replay.samples import SampleConfig, build_samples
-from replay.types import AgentKey, Recording, Sample
+from replay.types import FRAME_PERIOD_MS, AgentKey, Recording, Sample
 
 MIN_INFERRED_LIMIT_MPS: Final = 5.0
 MOVING_SPEED_MPS: Final = 0.5
@@ -176,7 +176,9 @@ def merge_sources(sources: Sequence[TrackSource]) -> TrackSource:
     names = " + ".join(s.recording.source for s in sources)
     if any(s.road_map is not sources[0].road_map for s in sources[1:]):
         raise ValueError(f"{names}: the files lie on different maps, so they are not one recording")
-    clock: dict[int, str] = {}  # timestamp_ms - 100 x frame_id -> the file where seen
+    # the reader holds timestamp_ms - FRAME_PERIOD_MS x frame_id fixed per file
+    # (per case in a challenge file): one recording's files agree on it
+    clock: dict[int | None, tuple[int, str]] = {}  # case -> (offset ms, the file)
     owner: dict[AgentKey, str] = {}
     for s in sources:
         for track in s.recording.tracks:
@@ -186,19 +188,14 @@ def merge_sources(sources: Sequence[TrackSource]) -> TrackSource:
                     f"{s.recording.source}: files of one recording hold distinct tracks"
                 )
             owner[track.key] = s.recording.source
-        offsets = {
-            int(o)
-            for t in s.recording.tracks
-            for o in np.unique(t.timestamp_ms - 100 * t.frame_ids)
-        }
-        for offset in offsets:
-            clock.setdefault(offset, s.recording.source)
-    if len(clock) > 1:
-        seen = ", ".join(f"{file}: {offset} ms" for offset, file in sorted(clock.items()))
-        raise ValueError(
-            f"{names}: the files' frames run on different clocks (timestamp_ms - 100 x frame_id: "
-            f"{seen}), so they are not one recording"
-        )
+            offset = int(track.timestamp_ms[0] - FRAME_PERIOD_MS * track.frame_ids[0])
+            seen, where = clock.setdefault(track.key.case_id, (offset, s.recording.source))
+            if offset != seen:
+                raise ValueError(
+                    f"{names}: the files' frames run on different clocks (timestamp_ms - "
+                    f"{FRAME_PERIOD_MS} x frame_id: {where}: {seen} ms, {s.recording.source}: "
+                    f"{offset} ms), so they are not one recording"
+                )
     first = sources[0].recording
     recording = replace(
         first,

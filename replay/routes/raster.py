@@ -37,7 +37,8 @@ from __future__ import annotations
 import math
 import threading
 import weakref
-from typing import TYPE_CHECKING, Final
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Final, TypeVar
 
 import numpy as np
 
@@ -50,6 +51,7 @@ if TYPE_CHECKING:
 RASTER_CELL_M: Final = 1.0
 _CURVATURE_STEP_M: Final = 0.5  # kappa from the tangent's turn over +-this
 _BUILD_CHUNK: Final = 40_000
+T = TypeVar("T")
 
 
 class FrenetRaster:
@@ -182,15 +184,21 @@ class FrenetRaster:
         return agent, self._route[entry], s, d, np.asarray(error, dtype=np.float64)
 
 
-_TABLES: weakref.WeakKeyDictionary[RouteIndex, FrenetRaster] = weakref.WeakKeyDictionary()
-_TABLES_LOCK = threading.Lock()
+def per_index(build: Callable[[RouteIndex], T]) -> Callable[[RouteIndex], T]:
+    """`build(index)` kept per RouteIndex: built on the first call and kept
+    while the index lives (one per map, whatever number of users it has)."""
+    tables: weakref.WeakKeyDictionary[RouteIndex, T] = weakref.WeakKeyDictionary()
+    lock = threading.Lock()
+
+    def table(index: RouteIndex) -> T:
+        with lock:
+            found = tables.get(index)
+            if found is None:
+                found = tables[index] = build(index)
+            return found
+
+    return table
 
 
-def frenet_table(index: RouteIndex) -> FrenetRaster:
-    """The index's table, built on the first call and kept while the index
-    lives (one per map, whatever number of beliefs use it)."""
-    with _TABLES_LOCK:
-        table = _TABLES.get(index)
-        if table is None:
-            table = _TABLES[index] = FrenetRaster(index)
-        return table
+frenet_table: Callable[[RouteIndex], FrenetRaster] = per_index(FrenetRaster)
+"""The index's Frenet table (per_index: one per map)."""

@@ -28,14 +28,13 @@ needs no more memory than a chunk's lookups.
 from __future__ import annotations
 
 import math
-import threading
-import weakref
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Final
 
 import numpy as np
 
 from replay.arrays import BoolArray, FloatArray, IntArray
-from replay.routes.raster import frenet_table
+from replay.routes.raster import frenet_table, per_index
 
 if TYPE_CHECKING:
     from replay.routes.candidates import RouteIndex
@@ -56,11 +55,9 @@ class RunTogether:
         self.routes = len(index)
         margin = index.config.end_margin_m
         raster = frenet_table(index)
-        self._first_s = np.full(self.routes, -margin)
-        self._last_s = np.empty(self.routes)
+        self._first_s = -margin  # every route's first sample
         samples = [np.arange(-margin, length + margin + 1e-9, step_m) for length in index.length_m]
-        for q, s in enumerate(samples):
-            self._last_s[q] = s[-1]
+        self._last_s: FloatArray = np.array([s[-1] for s in samples])  # each route's last
         pair_parts, lo_parts, hi_parts = [], [], []
         q = 0
         while q < self.routes:
@@ -96,14 +93,13 @@ class RunTogether:
             hi_parts.append(s[point[end]])
             q = stop
         self._pair: IntArray = np.concatenate(pair_parts).astype(np.int64)
-        self._lo: FloatArray = np.concatenate(lo_parts)
         self._hi: FloatArray = np.concatenate(hi_parts)
         # keys: pair x offset + (lo - the first sample), rising: the chunks come
         # by q, each sorted by (pair = q x routes + r, lo)
         span = float(np.max(self._last_s - self._first_s, initial=0.0)) + 2 * step_m
         self._offset = float(10 ** math.ceil(math.log10(span + 1.0)))
         self._key: FloatArray = self._pair * self._offset + (
-            self._lo - self._first_s[self._pair // self.routes]
+            np.concatenate(lo_parts) - self._first_s
         )
 
     def __len__(self) -> int:
@@ -118,29 +114,19 @@ class RunTogether:
         runs with itself."""
         q = np.asarray(q, dtype=np.int64)
         r = np.asarray(r, dtype=np.int64)
+        if not len(self._key):
+            return np.asarray(q == r, dtype=bool)
         half = 0.5 * self.step_m
-        first, last = self._first_s[q], self._last_s[q]
-        s = np.clip(np.asarray(s_m, dtype=np.float64), first, last)
+        last = self._last_s[q]
+        s = np.clip(np.asarray(s_m, dtype=np.float64), self._first_s, last)
         until = np.clip(np.asarray(until_m, dtype=np.float64), s, last)
         pair = q * self.routes + r
         # the stretch of the pair starting last at or before s (to within a half step)
-        j = np.searchsorted(self._key, pair * self._offset + (s - first) + half, side="right") - 1
-        if not len(self._key):
-            return np.asarray(q == r, dtype=bool)
-        j = np.maximum(j, 0)
+        key = pair * self._offset + (s - self._first_s) + half
+        j = np.maximum(np.searchsorted(self._key, key, side="right") - 1, 0)
         found = (self._pair[j] == pair) & (self._hi[j] + half >= until)
         return np.asarray(found | (q == r), dtype=bool)
 
 
-_TABLES: weakref.WeakKeyDictionary[RouteIndex, RunTogether] = weakref.WeakKeyDictionary()
-_TABLES_LOCK = threading.Lock()
-
-
-def together_table(index: RouteIndex) -> RunTogether:
-    """The index's table, built on the first call and kept while the index
-    lives (one per map)."""
-    with _TABLES_LOCK:
-        table = _TABLES.get(index)
-        if table is None:
-            table = _TABLES[index] = RunTogether(index)
-        return table
+together_table: Callable[[RouteIndex], RunTogether] = per_index(RunTogether)
+"""The index's table of where its routes run together (raster.per_index: one per map)."""

@@ -144,10 +144,6 @@ class ReplayScene:
         with no agent too (a sensor reports them: an empty observation)."""
         return self.span
 
-    def agents_in(self, index: int) -> int:
-        """How many agents frame `index` of a pass holds."""
-        return len(self._rows.get(index, self._no_rows))
-
     def frame_id(self, loop: int, index: int) -> int:
         return self.first_frame + loop * self.span + index
 

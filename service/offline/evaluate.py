@@ -600,8 +600,8 @@ def score_log(
     # is a later stream of it (the recording replayed again into this serve
     # run): only its first is evaluated, the rest counted
     last_frame: dict[str, int] = {}
-    repeated = [0, 0]  # frame records, agent-frames
     repeated_scenes: set[str] = set()
+    repeated_records = repeated_agent_frames = 0
     for rec in _records(path):
         if rec.get("kind") != "frame":
             continue
@@ -613,10 +613,10 @@ def score_log(
         frame = rec.get("frame")
         if not isinstance(frame, int):
             raise EvaluationError(f"{where}: frame {frame!r} is not an integer")
-        if frame <= last_frame.get(scene, frame - 1) or scene in repeated_scenes:
+        if scene in repeated_scenes or frame <= last_frame.get(scene, frame - 1):
             repeated_scenes.add(scene)
-            repeated[0] += 1
-            repeated[1] += len(rec.get("ids") or ())
+            repeated_records += 1
+            repeated_agent_frames += len(rec.get("ids") or ())
             continue
         last_frame[scene] = frame
         n, j = _join_record(rec, where, tracks[matched[scene]], scene_ids[scene], joined)
@@ -626,24 +626,22 @@ def score_log(
             for agent_id, to_source, _, steps in rec.get("switches") or ():
                 if to_source == "plan":
                     who_switched = (scene_ids[scene], int(agent_id))
-                    switch_sets.setdefault(who_switched, set()).add(int(rec["frame"]))
+                    switch_sets.setdefault(who_switched, set()).add(frame)
                     detector_steps.append(float(steps))
                 elif to_source == "e2e":
                     switches_back += 1
             for agent_id in rec.get("started_on_plan") or ():
-                start_sets.setdefault((scene_ids[scene], int(agent_id)), set()).add(
-                    int(rec["frame"])
-                )
+                start_sets.setdefault((scene_ids[scene], int(agent_id)), set()).add(frame)
         except (TypeError, ValueError) as exc:
             raise EvaluationError(
                 f"{where}: malformed switches or started_on_plan ({exc})"
             ) from None
-    if repeated[0]:
+    if repeated_records:
         warnings.append(
             f"{path}: scene(s) {', '.join(sorted(repeated_scenes))} streamed again after "
             f"their first stream (a recording replayed again into one serve run): "
-            f"{repeated[0]} frame records ({repeated[1]} agent-frames) after the first "
-            "stream are not evaluated"
+            f"{repeated_records} frame records ({repeated_agent_frames} agent-frames) after "
+            "the first stream are not evaluated"
         )
     files = ", ".join(tracks[i].label for i in sorted(set(matched.values())))
     if not matched:
