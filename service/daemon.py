@@ -51,6 +51,7 @@ from detectors.calibration import OnlineCalibrator
 from detectors.online import Statistic
 from predictors.planning.config import PlannerConfig
 from predictors.planning.planner import PlanningPredictor
+from replay.routes.prior import RoutePrior
 from replay.routes.ways import ROUTE_MODES, check_route_modes
 from replay.stream.wire import (
     ObsFrame,
@@ -143,10 +144,21 @@ class ServeConfig:
     # the ways an agent's predictions are published for: its route's and up to
     # route_modes - 1 others as modes (service.pipeline; 1: none)
     route_modes: int = ROUTE_MODES
+    # route frequencies per map (replay.routes.prior; in the JSON file a list of
+    # prior files, relative to it): a scene's route belief starts from the one
+    # counted for its map's routes, uniform where none is
+    route_priors: tuple[RoutePrior, ...] = ()
 
     def __post_init__(self) -> None:
         check_name(self.instance, "instance")
         check_route_modes(self.route_modes)
+        object.__setattr__(self, "route_priors", tuple(self.route_priors))
+        for i, a in enumerate(self.route_priors):
+            for b in self.route_priors[i + 1 :]:
+                if a.lanelets == b.lanelets:
+                    raise ValueError(
+                        f"two route priors for the same routes: {a.describe()}, {b.describe()}"
+                    )
         try:
             zenoh.KeyExpr(f"{self.prefix}/{self.scenes}/obs")
         except zenoh.ZError:
@@ -181,6 +193,13 @@ class ServeConfig:
         unknown = sorted(set(doc) - known)
         if unknown:
             raise ValueError(f"{source}: unknown setting(s) {unknown}; known: {sorted(known)}")
+        doc = dict(doc)
+        if "route_priors" in doc:
+            files = doc["route_priors"]
+            if not isinstance(files, list) or not all(isinstance(f, str) for f in files):
+                raise ValueError(f"{source}: route_priors must be a list of route prior files")
+            here = Path(source).parent
+            doc["route_priors"] = tuple(RoutePrior.load(here / f) for f in files)
         try:
             return cls(**doc)
         except (TypeError, ValueError) as exc:
@@ -211,7 +230,9 @@ def service_pipeline(
         models.lstm,
         PlanningPredictor(planner, models.planner.weights),
         models.detectors[config.detector.value],
-        PipelineConfig(config.switching(), route_modes=config.route_modes),
+        PipelineConfig(
+            config.switching(), route_modes=config.route_modes, route_priors=config.route_priors
+        ),
         OnlineCalibrator(models.calibration) if config.calibrate else None,
     )
 
@@ -224,6 +245,7 @@ def decision_log_header(models: ServiceModels, config: ServeConfig) -> dict[str,
         "detector": config.detector.value,
         "threshold": models.detectors[config.detector.value].threshold,
         "calibrated": config.calibrate,
+        "route_priors": [p.describe() for p in config.route_priors],
         "models": models.manifest,
     }
 
@@ -451,7 +473,17 @@ class Service:
             self.pipeline.set_map(frame.scene, frame.road_map)
             if self.rerun is not None:
                 self._sink("rerun", self.rerun.log_map, frame.scene, frame.road_map)
-            self._say(f"map of {frame.scene}: {len(frame.road_map.routes)} routes")
+            routes = len(frame.road_map.routes)
+            self._say(f"map of {frame.scene}: {routes} routes{self._prior_note(frame.scene)}")
+
+    def _prior_note(self, scene: str) -> str:
+        """What the scene's route belief starts from, where priors were given."""
+        if not self.config.route_priors:
+            return ""
+        prior = self.pipeline.scenes[scene].route_prior
+        if prior is not None:
+            return f"; its belief starts from the {prior.describe()}"
+        return "; no route prior was counted for its routes: its belief starts uniform"
 
     def _ask_map(self, scene: str) -> None:
         """Query the scene's map without waiting: the replies are polled by

@@ -93,6 +93,7 @@ from replay.maps import RoadMap
 from replay.path_bank import PathBank
 from replay.routes import BeliefConfig, RouteBelief, RouteIndex
 from replay.routes.belief import BeliefFrame
+from replay.routes.prior import RoutePrior, prior_for
 from replay.routes.together import together_table
 from replay.routes.ways import BELIEF_TOP_K, ROUTE_MODES, check_route_modes
 from replay.stream.wire import ObsFrame, PredFrame, PredModes
@@ -147,7 +148,10 @@ class PipelineConfig:
     in (counted per frame as plans_too_old); its re-plan stays due.
     route_modes: the most ways (replay.routes.ways) an agent's predictions are
     published for: its route's, and up to route_modes - 1 other ways as modes,
-    each with its own e2e prediction (1: no modes)."""
+    each with its own e2e prediction (1: no modes). route_priors: route
+    frequencies counted on recordings of the maps the service may be sent
+    (replay.routes.prior); a scene's route belief starts from the one counted
+    for its map's routes, uniform where none is."""
 
     switching: SwitchingConfig = field(default_factory=SwitchingConfig)
     replan_every_frames: int = REPLAN_EVERY_FRAMES
@@ -155,6 +159,7 @@ class PipelineConfig:
     max_plan_age_frames: int = MAX_PLAN_AGE_FRAMES
     track: TrackConfig = field(default_factory=TrackConfig)
     route_modes: int = ROUTE_MODES
+    route_priors: tuple[RoutePrior, ...] = ()
 
     def __post_init__(self) -> None:
         check_route_modes(self.route_modes)
@@ -277,6 +282,7 @@ class SceneState:
     road_map: RoadMap | None = None
     route_index: RouteIndex | None = None  # the map's routes, for the route belief
     belief: RouteBelief | None = None
+    route_prior: RoutePrior | None = None  # the belief's prior (None: uniform)
     tracks: SceneTracks = field(default_factory=SceneTracks)
     detector: OnlineState = field(default_factory=OnlineState)
     switching: SwitchingState = field(default_factory=SwitchingState)
@@ -400,6 +406,12 @@ class FrameResult:
         )
 
 
+def _belief(index: RouteIndex | None, prior: RoutePrior | None) -> RouteBelief | None:
+    if index is None:
+        return None
+    return RouteBelief(index, _BELIEF, None if prior is None else prior.weights)
+
+
 class Pipeline:
     """The per-frame processing of every scene an instance serves."""
 
@@ -444,9 +456,8 @@ class Pipeline:
         state = self.scenes[scene] = SceneState(scene)
         if old is not None:
             state.road_map, state.paths, state.bank = old.road_map, old.paths, old.bank
-            state.route_index = old.route_index
-            if old.route_index is not None:
-                state.belief = RouteBelief(old.route_index, _BELIEF)
+            state.route_index, state.route_prior = old.route_index, old.route_prior
+            state.belief = _belief(state.route_index, state.route_prior)
 
     def _scene(self, name: str) -> SceneState:
         """The scene's state, a new one for a scene not seen yet."""
@@ -465,9 +476,8 @@ class Pipeline:
         state.paths = road_map.reference_paths()
         state.bank = PathBank(list(state.paths.values())) if state.paths else None
         state.route_index = RouteIndex(road_map) if road_map.routes else None
-        state.belief = (
-            None if state.route_index is None else RouteBelief(state.route_index, _BELIEF)
-        )
+        state.route_prior = prior_for(road_map, self.config.route_priors)
+        state.belief = _belief(state.route_index, state.route_prior)
         if state.route_index is not None and self.config.route_modes > 1:
             together_table(state.route_index)  # built now, not in a frame (service.modes)
 

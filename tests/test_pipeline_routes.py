@@ -186,3 +186,92 @@ def test_route_modes_is_a_setting_of_serve_and_checked() -> None:
             ServeConfig(route_modes=bad)
         with pytest.raises(ValueError, match="route_modes"):
             LatencyConfig(route_modes=bad)
+
+
+def _favouring(road_map, favourite: dict[str, str]):  # noqa: ANN001, ANN202
+    """A route prior of `road_map` giving each entry's `favourite` exit 0.9 of
+    that entry's share (uniform over an entry's exits without one)."""
+    from replay.routes.prior import RoutePrior, route_signature
+
+    routes = road_map.routes
+    entries = {r.entry for r in routes.values()}
+    weights = {}
+    for rid, r in routes.items():
+        mine = [q for q in routes.values() if q.entry == r.entry]
+        if r.entry not in favourite:
+            share = 1.0 / len(mine)
+        else:
+            share = 0.9 if r.exit == favourite[r.entry] else 0.1 / (len(mine) - 1)
+        weights[rid] = share / len(entries)
+    return RoutePrior(road_map.name, weights, route_signature(road_map), 0, 1.0)
+
+
+def test_a_route_prior_counted_for_the_scenes_map_starts_its_belief(pipeline_of, scene) -> None:
+    """Before a fork the routes that share the way tie: uniform, the map's
+    first listed is followed; from a prior of the map, its favourite. A prior
+    of another map's routes is not used."""
+    from replay.synth.maps_builtin import build_map
+
+    road_map = scene.road_map
+    first = {}
+    for r in road_map.routes.values():
+        first.setdefault(r.entry, r.exit)
+    # favour, per entry, an exit the map lists last (a tie-break never picks it)
+    last = {r.entry: r.exit for r in road_map.routes.values()}
+    assert all(last[e] != first[e] for e in first)
+    prior = _favouring(road_map, last)
+    other = _favouring(build_map("roundabout"), {})
+    assert other.mismatch(road_map) is not None and prior.mismatch(road_map) is None
+
+    def first_routes(pipeline: Pipeline) -> dict[int, str]:
+        """Each agent's route at its first frame with one."""
+        seen: dict[int, str] = {}
+        for obs, result in _run(pipeline, scene, len(scene)):
+            for agent, route in zip(obs.ids, result.routes):
+                if route is not None:
+                    seen.setdefault(agent, route)
+        return seen
+
+    uniform = first_routes(pipeline_of())
+    informed_pipeline = pipeline_of(route_priors=(other, prior))
+    informed = first_routes(informed_pipeline)
+    assert informed_pipeline.scenes[scene.name].route_prior is prior
+    entry = {rid: r.entry for rid, r in road_map.routes.items()}
+    tied = [a for a, rid in uniform.items() if road_map.routes[rid].exit == first[entry[rid]]]
+    assert len(tied) >= 3
+    assert all(road_map.routes[informed[a]].exit == last[entry[informed[a]]] for a in tied)
+    ignored_pipeline = pipeline_of(route_priors=(other,))
+    assert first_routes(ignored_pipeline) == uniform
+    assert ignored_pipeline.scenes[scene.name].route_prior is None
+
+
+def test_route_priors_are_a_setting_of_serve_read_from_files(tmp_path: Path) -> None:
+    import argparse
+    import json
+
+    from replay.routes.prior import RoutePrior
+    from replay.synth.maps_builtin import build_map
+    from service.commands import serve
+    from service.daemon import ServeConfig
+    from service.errors import UserError
+
+    for name in ("intersection", "merge"):
+        _favouring(build_map(name), {}).save(tmp_path / f"{name}.json")
+    config_file = tmp_path / "serve.json"
+    config_file.write_text(json.dumps({"route_priors": ["intersection.json", "merge.json"]}))
+    parser = argparse.ArgumentParser()
+    serve.register(parser.add_subparsers())
+    config = serve.serve_config(parser.parse_args(["serve", "--config", str(config_file)]))
+    assert [p.map_name for p in config.route_priors] == ["intersection", "merge"]
+    assert config.route_priors[0] == RoutePrior.load(tmp_path / "intersection.json")
+    args = parser.parse_args(["serve", "--config", str(config_file),
+                              "--route-prior", str(tmp_path / "merge.json")])  # fmt: skip
+    assert [p.map_name for p in serve.serve_config(args).route_priors] == ["merge"]
+    with pytest.raises(ValueError, match="two route priors for the same routes"):
+        ServeConfig(route_priors=config.route_priors[:1] * 2)
+    missing = tmp_path / "nowhere.json"
+    with pytest.raises(UserError, match="nowhere.json"):
+        serve.serve_config(parser.parse_args(["serve", "--route-prior", str(missing)]))
+    config_file.write_text(json.dumps({"route_priors": "intersection.json"}))
+    with pytest.raises(UserError, match="route_priors must be a list"):
+        serve.serve_config(parser.parse_args(["serve", "--config", str(config_file)]))

@@ -49,6 +49,7 @@ from replay.maps import RoadMap
 from replay.routes.belief import BeliefConfig, RouteBelief, fit_route_prior
 from replay.routes.candidates import RouteIndex
 from replay.routes.matching import MatchConfig, match_track_detail
+from replay.routes.prior import RoutePrior
 from replay.routes.ways import ROUTE_MODES, Ways, route_ways
 from replay.sources import load_source
 from replay.types import HISTORY_FRAMES, AgentKey, Recording
@@ -328,39 +329,48 @@ def _score(
 
 
 def route_prior_from_files(
-    index: RouteIndex, track_files: Sequence[Path | str], config: EvaluateConfig = EvaluateConfig()
+    index: RouteIndex,
+    track_files: Sequence[Path | str],
+    pseudo_count: float = 1.0,
+    config: EvaluateConfig = EvaluateConfig(),
 ) -> tuple[dict[str, float], int]:
     """A route prior (`fit_route_prior`) counted on other track files: their
     truth as evaluation takes it (assignment, else unambiguous matches); and how
-    many tracks it counted."""
+    many tracks it counted. `replay.routes.prior.count_route_prior` keeps it
+    with the routes it was counted for."""
     observed: list[str] = []
     for path in track_files:
         source = load_source(Path(path))
         truth, _ = _truth(source.recording, source.routes, index, config)
         observed += truth.values()
-    return fit_route_prior(index.route_ids, observed), len(observed)
+    return fit_route_prior(index.route_ids, observed, pseudo_count), len(observed)
 
 
 def evaluate_files(
     road_map: RoadMap,
     track_files: Sequence[Path | str],
     config: EvaluateConfig = EvaluateConfig(),
-    prior_files: Sequence[Path | str] = (),
+    route_prior: RoutePrior | None = None,
 ) -> dict[str, Any]:
     """The report (one JSON-ready object) of `track_files` replayed on
-    `road_map`; with `prior_files`, the belief starts from the route
-    frequencies counted on them (`route_prior_from_files`) instead of uniform."""
+    `road_map`; with `route_prior` (counted for this map's routes:
+    replay.routes.prior), the belief starts from its route frequencies instead
+    of uniform."""
     # every candidate ranked, so that ties across the top-3 cut are seen
     config = replace(config, belief=replace(config.belief, top_k=max(config.belief.top_k, 16)))
     index = RouteIndex(road_map, config.belief.candidates)
     branches = branch_points(index, config.branch_tolerance_m)
     prior: dict[str, float] | None = None
     prior_report: dict[str, Any] | None = None
-    if prior_files:
-        prior, counted = route_prior_from_files(index, prior_files, config)
+    if route_prior is not None:
+        why_not = route_prior.mismatch(road_map)
+        if why_not is not None:
+            raise ValueError(f"{route_prior.describe()} is not for map {road_map.name}: {why_not}")
+        prior = route_prior.weights
         prior_report = {
-            "files": [str(p) for p in prior_files],
-            "tracks": counted,
+            "file": route_prior.source or None,
+            "files": list(route_prior.files),
+            "tracks": route_prior.tracks,
             "weights": {rid: round(w, 4) for rid, w in prior.items()},
         }
     run = _Run()

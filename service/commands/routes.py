@@ -44,7 +44,8 @@ in expectation.
 
 By default the belief starts uniform over an agent's candidates; with
 --prior-tracks it starts from the route frequencies counted on those other
-files (add-one smoothed): a prior that can favour a route before its fork.
+files (add-one smoothed): a prior that can favour a route before its fork;
+--prior FILE reads one saved by `routes prior` (it must be this map's).
 MAP is a map file (replay/maps.py) or a built-in map name (roundabout,
 intersection, merge). --json prints one JSON object.
 
@@ -55,6 +56,22 @@ examples:
   hybrid-predict routes evaluate --map data/roundabout/map.json \
       --tracks data/roundabout/vehicle_tracks_000.csv \
       --prior-tracks data/roundabout/vehicle_tracks_001.csv data/roundabout/vehicle_tracks_002.csv
+"""
+
+PRIOR_DESCRIPTION = """\
+Count the routes the vehicle tracks of recordings of one map took (each
+track's true route as `routes evaluate` takes it: a generated file's
+assignment, else the unambiguous map match of the whole track), add
+--pseudo-count to every route of the map (none is ruled out) and write the
+frequencies to OUT (JSON, replay/routes/prior.py) with the routes they were
+counted for. `serve --route-prior OUT` starts the route belief of every scene
+on that map from them, and `routes evaluate --prior OUT` measures what they
+give. Count on recordings other than the ones you evaluate on.
+
+examples:
+  hybrid-predict routes prior --map data/roundabout/map.osm \
+      --tracks data/roundabout/vehicle_tracks_001.csv data/roundabout/vehicle_tracks_002.csv \
+      --out runs/roundabout_prior.json
 """
 
 BENCH_DESCRIPTION = """\
@@ -94,9 +111,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="FILE",
         help="other track files: start the belief from their route frequencies (default uniform)",
     )
+    evaluate.add_argument(
+        "--prior", type=Path, default=None, metavar="FILE", help="a route prior (`routes prior`)"
+    )
     evaluate.add_argument("--json", action="store_true", help="print one JSON object")
     add_map_options(evaluate)
     evaluate.set_defaults(run=run_evaluate)
+    prior = sub.add_parser(
+        "prior",
+        help="count the routes tracks took: a route prior for serve --route-prior",
+        description=PRIOR_DESCRIPTION,
+        formatter_class=HelpFormatter,
+    )
+    prior.add_argument("--map", required=True, metavar="MAP", help="map file or built-in name")
+    prior.add_argument(
+        "--tracks", nargs="+", type=Path, required=True, metavar="FILE", help="track files"
+    )
+    prior.add_argument(
+        "--pseudo-count", type=float, default=1.0, help="added to every route's count"
+    )
+    prior.add_argument("--out", type=Path, required=True, help="the prior file to write")
+    add_map_options(prior)
+    prior.set_defaults(run=run_prior)
     bench = sub.add_parser(
         "bench",
         help="cost per frame of the route belief",
@@ -167,23 +203,58 @@ def _print_report(report: dict[str, Any]) -> None:
               f"({t['mean_agents']} vehicles on average, at most {t['max_agents']})")  # fmt: skip
 
 
+def _check_files(option: str, paths: list[Path]) -> None:
+    missing = [str(p) for p in paths if not p.is_file()]
+    if missing:
+        raise UserError(f"{option}: no such file: {', '.join(missing)}")
+
+
 def run_evaluate(args: argparse.Namespace) -> int:
     road_map = _load_map(args)
-    missing = [str(p) for p in [*args.tracks, *args.prior_tracks] if not p.is_file()]
-    if missing:
-        raise UserError(f"--tracks: no such file: {', '.join(missing)}")
+    _check_files("--tracks", args.tracks)
+    _check_files("--prior-tracks", args.prior_tracks)
+    if args.prior is not None and args.prior_tracks:
+        raise UserError("give --prior or --prior-tracks, not both")
     from replay.interaction.format import TrackFileError
     from replay.maps import MapFileError
     from replay.routes.evaluate import evaluate_files
+    from replay.routes.prior import RoutePrior, count_route_prior
 
     try:
-        report = evaluate_files(road_map, args.tracks, prior_files=args.prior_tracks)
-    except (TrackFileError, MapFileError, OSError) as exc:
+        prior = None
+        if args.prior is not None:
+            prior = RoutePrior.load(args.prior)
+        elif args.prior_tracks:
+            prior = count_route_prior(road_map, args.prior_tracks)
+        report = evaluate_files(road_map, args.tracks, route_prior=prior)
+    except (TrackFileError, MapFileError, ValueError, OSError) as exc:
         raise UserError(str(exc)) from None
     if args.json:
         print(json.dumps(report))
     else:
         _print_report(report)
+    return 0
+
+
+def run_prior(args: argparse.Namespace) -> int:
+    road_map = _load_map(args)
+    _check_files("--tracks", args.tracks)
+    if not args.pseudo_count > 0:
+        raise UserError(f"--pseudo-count must be > 0 (no route ruled out), got {args.pseudo_count}")
+    from replay.interaction.format import TrackFileError
+    from replay.maps import MapFileError
+    from replay.routes.prior import count_route_prior
+
+    try:
+        prior = count_route_prior(road_map, args.tracks, args.pseudo_count)
+        prior.save(args.out)
+    except (TrackFileError, MapFileError, ValueError, OSError) as exc:
+        raise UserError(str(exc)) from None
+    print(f"route prior of {road_map.name}: {prior.tracks} tracks counted over "
+          f"{len(prior.weights)} routes (pseudo-count {prior.pseudo_count:g}) -> "
+          f"{args.out}")  # fmt: skip
+    for rid, p in sorted(prior.weights.items(), key=lambda kv: -kv[1]):
+        print(f"  {rid:32} {100 * p:5.1f}%")
     return 0
 
 

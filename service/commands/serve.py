@@ -131,6 +131,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="publish the predictions of up to K ways per agent: its route's and K - 1 "
         "other ways it may take, each with its e2e prediction (default 3; 1: none)",
     )
+    p.add_argument(
+        "--route-prior",
+        type=Path,
+        action="append",
+        default=None,
+        metavar="FILE",
+        help="route frequencies of a map (`routes prior`); repeat for several maps: a scene's "
+        "route belief starts from the one counted for its map's routes (default uniform)",
+    )
     add_zenoh_arguments(p, "listen")
     p.set_defaults(run=run)
 
@@ -149,6 +158,10 @@ def serve_config(args: argparse.Namespace):  # noqa: ANN201 (ServeConfig, import
                 raise UserError(f"--config {args.config}: not JSON: {exc}") from None
             config = ServeConfig.from_json(doc, str(args.config))
         overrides = {k: getattr(args, k) for k in SETTINGS if getattr(args, k) is not None}
+        if args.route_prior is not None:
+            from replay.routes.prior import RoutePrior
+
+            overrides["route_priors"] = tuple(RoutePrior.load(p) for p in args.route_prior)
         return replace(config, **overrides)
     except ValueError as exc:
         raise UserError(str(exc)) from None
