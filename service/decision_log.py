@@ -3,7 +3,8 @@
 A file of concatenated msgpack maps (read them with `read_decision_log`):
 
     {"kind": "header", "v": 2, "instance", "policy", "detector", "threshold",
-     "models": manifest}
+     "calibrated", "route_priors": [str] the route priors given (serve
+     --route-prior; absent in logs written before them), "models": manifest}
     {"kind": "frame", "scene", "frame", "t_data_ms", "t_send_ns", "t_recv_ns",
      "t_pub_ns", "ids": [int], "source": [str], "score": f4 (N,) (NaN: none),
      "since_frame": [int], "mean": f4 (N, 30, 2) the published means,

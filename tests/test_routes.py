@@ -469,3 +469,100 @@ def test_ways_group_the_routes_that_run_together_over_the_reach(
     assert index.route_ids[past.route[0, 0]] == "east->north" and (past.route[0, 1:] < 0).all()
     with pytest.raises(ValueError, match="max_ways"):
         route_ways(far_frame, index, np.array([8.0]), 0)
+
+
+def test_routes_prior_counts_the_routes_the_tracks_took(
+    generated: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """`routes prior` counts each track's assigned route (add-one), saves the
+    counts with the map's routes, and `routes evaluate --prior` starts the
+    belief from that file; a prior of another map is refused by name."""
+    from collections import Counter
+
+    from replay.maps import load_assignment, load_map
+    from replay.routes.prior import RoutePrior
+
+    track_file = generated["intersection"]
+    companions = companion_files(track_file)
+    assert companions is not None
+    map_file, routes_file = companions[0], companions[1]
+    assert routes_file is not None
+    road_map = load_map(map_file)
+    out = tmp_path / "prior.json"
+    assert main(["routes", "prior", "--map", str(map_file), "--tracks", str(track_file),
+                 "--out", str(out)]) == 0  # fmt: skip
+    assert "tracks counted" in capsys.readouterr().out
+    prior = RoutePrior.load(out)
+    taken = Counter(load_assignment(routes_file).values())
+    n, r = sum(taken.values()), len(road_map.routes)
+    assert prior.tracks == n > 0 and set(prior.weights) == set(road_map.routes)
+    for rid, p in prior.weights.items():
+        assert p == pytest.approx((taken[rid] + 1) / (n + r), abs=1e-6)
+    assert prior.mismatch(road_map) is None
+    assert main(["routes", "evaluate", "--map", str(map_file), "--tracks", str(track_file),
+                 "--prior", str(out), "--json"]) == 0  # fmt: skip
+    report = json.loads(capsys.readouterr().out)["route_prior"]
+    assert report["file"] == str(out) and report["tracks"] == n
+    assert report["weights"] == {rid: round(p, 4) for rid, p in prior.weights.items()}
+    assert main(["routes", "evaluate", "--map", "merge", "--tracks", str(generated["merge"]),
+                 "--prior", str(out)]) == 2  # fmt: skip
+    assert "is not for map merge" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda d: [], "not a route prior"),
+        (lambda d: {**d, "version": 9}, "version 9"),
+        (lambda d: {**d, "tracks": -1}, '"tracks"'),
+        (lambda d: {**d, "routes": []}, '"routes" must be a non-empty list'),
+        (lambda d: {**d, "routes": d["routes"] + d["routes"][:1]}, r"routes\[12\]: \"id\""),
+        (
+            lambda d: {**d, "routes": [{**d["routes"][0], "p": -0.1}] + d["routes"][1:]},
+            r"routes\[0\] \(east->north\): \"p\"",
+        ),  # fmt: skip
+        (
+            lambda d: {**d, "routes": [{**d["routes"][0], "lanelets": "x"}] + d["routes"][1:]},
+            r"routes\[0\] \(east->north\): \"lanelets\"",
+        ),  # fmt: skip
+        (lambda d: {**d, "routes": d["routes"][1:]}, "sum to"),
+    ],
+)
+def test_a_bad_route_prior_file_is_refused_naming_the_field(
+    tmp_path: Path,
+    edit,  # noqa: ANN001
+    message: str,
+) -> None:
+    from replay.routes.prior import PriorFileError, RoutePrior, route_signature
+
+    road_map = build_map("intersection")
+    n = len(road_map.routes)
+    good = RoutePrior("intersection", dict.fromkeys(road_map.routes, 1 / n),
+                      route_signature(road_map), 0, 1.0)  # fmt: skip
+    path = tmp_path / "prior.json"
+    good.save(path)
+    assert RoutePrior.load(path).weights == pytest.approx(good.weights)
+    path.write_text(json.dumps(edit(good.to_json())))
+    with pytest.raises(PriorFileError, match=message) as raised:
+        RoutePrior.load(path)
+    assert str(path) in str(raised.value)
+    path.write_text("{")
+    with pytest.raises(PriorFileError, match="not JSON"):
+        RoutePrior.load(path)
+
+
+def test_a_route_prior_applies_only_to_the_routes_it_was_counted_for() -> None:
+    from dataclasses import replace
+
+    from replay.routes.prior import RoutePrior, prior_for, route_signature
+
+    road_map = build_map("intersection")
+    n = len(road_map.routes)
+    prior = RoutePrior("intersection", dict.fromkeys(road_map.routes, 1 / n),
+                       route_signature(road_map), 0, 1.0)  # fmt: skip
+    assert prior_for(road_map, [prior]) is prior
+    assert "not in the prior" in (prior.mismatch(build_map("roundabout")) or "")
+    rid = next(iter(road_map.routes))
+    moved = {**prior.lanelets, rid: (*prior.lanelets[rid], 99999)}
+    assert "other lanelets" in (replace(prior, lanelets=moved).mismatch(road_map) or "")
+    assert prior_for(road_map, [replace(prior, lanelets=moved)]) is None

@@ -138,7 +138,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         metavar="FILE",
         help="route frequencies of a map (`routes prior`); repeat for several maps: a scene's "
-        "route belief starts from the one counted for its map's routes (default uniform)",
+        "route belief starts from the one counted for its map's routes (default uniform). "
+        "It makes the published route right more often before a fork, not the predicted "
+        "trajectories better (README, Routes)",
     )
     add_zenoh_arguments(p, "listen")
     p.set_defaults(run=run)
