@@ -10,10 +10,19 @@ umask; mkstemp's 0o600 would hide results from other users).
 
 `atomic_folder(path)` does the same for a folder of files (a models folder):
 written under a temporary name, renamed over `path` when the block ends.
+
+`OutputLock(path)` claims an output that a long-running process writes for its
+whole life (the service's decision log and Rerun recording): an exclusive
+flock on a hidden lock file beside it (`.NAME.lock`, holding the owner's pid),
+released by `release()` or by the process's end, however it ends (a SIGKILL
+included). A second process asking for the same path gets `OutputBusy`
+naming the path and the owner, before it touches anything: two writers can
+never rename each other's files.
 """
 
 from __future__ import annotations
 
+import fcntl
 import os
 import secrets
 import shutil
@@ -91,3 +100,45 @@ def atomic_folder(path: Path | str) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+class OutputBusy(OSError):
+    """Another running process holds the output (OutputLock)."""
+
+
+class OutputLock:
+    """An exclusive claim on `path` for this process (module docstring)."""
+
+    def __init__(self, path: Path | str) -> None:
+        self.path = Path(path)
+        self._lock_path = self.path.with_name(f".{self.path.name}.lock")
+        while True:
+            fd = os.open(self._lock_path, os.O_RDWR | os.O_CREAT, 0o666)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                owner = os.pread(fd, 64, 0).decode(errors="replace").strip() or "pid unknown"
+                os.close(fd)
+                raise OutputBusy(
+                    f"{self.path} is being written by another running process ({owner})"
+                ) from None
+            # the lock file may have been removed by its last owner between our
+            # open and our lock: then this lock guards nothing, try again
+            try:
+                same = os.path.samestat(os.fstat(fd), os.stat(self._lock_path))
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()}".encode(), 0)
+        self._fd: int | None = fd
+
+    def release(self) -> None:
+        """Give the path up (idempotent); the lock file goes with it."""
+        if self._fd is None:
+            return
+        self._lock_path.unlink(missing_ok=True)
+        os.close(self._fd)  # closing drops the flock
+        self._fd = None

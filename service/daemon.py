@@ -391,9 +391,13 @@ class Service:
         elif name == "rerun" and self.rerun is not None:
             self._say(f"Rerun recording: {why}")
 
-    def run_until_signal(self) -> dict[str, Any]:
-        """Serve until SIGINT or SIGTERM (main thread only), then stop."""
-        wake = threading.Event()
+    def run_until_signal(
+        self, wake: threading.Event | None = None, restore: dict[int, Any] | None = None
+    ) -> dict[str, Any]:
+        """Serve until SIGINT or SIGTERM (main thread only) or `wake` is set (a
+        signal that came while starting up), then restore the signals'
+        handlers (`restore`, else those before) and stop."""
+        wake = wake or threading.Event()
         previous = {
             sig: signal.signal(sig, lambda *_: wake.set())
             for sig in (signal.SIGINT, signal.SIGTERM)
@@ -402,7 +406,7 @@ class Service:
             while not wake.wait(0.5):
                 pass
         finally:
-            for sig, handler in previous.items():
+            for sig, handler in (restore or previous).items():
                 signal.signal(sig, handler)
         return self.stop()
 
@@ -482,8 +486,8 @@ class Service:
             return ""
         prior = self.pipeline.scenes[scene].route_prior
         if prior is not None:
-            return f"; its belief starts from the {prior.describe()}"
-        return "; no route prior was counted for its routes: its belief starts uniform"
+            return f"; its route belief starts from the {prior.describe()}"
+        return "; no route prior given was counted for its routes: its route belief starts uniform"
 
     def _ask_map(self, scene: str) -> None:
         """Query the scene's map without waiting: the replies are polled by

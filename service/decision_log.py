@@ -48,6 +48,7 @@ from typing import TYPE_CHECKING, Any, BinaryIO, Final
 import msgpack
 import numpy as np
 
+from replay.files import OutputLock
 from replay.stream.wire import encode_array
 from replay.types import Source
 
@@ -101,9 +102,17 @@ class DecisionLog:
         self.path = Path(path)
         if not self.path.parent.is_dir():
             raise ValueError(f"decision log {self.path}: folder {self.path.parent} does not exist")
+        if self.path.is_dir():
+            raise IsADirectoryError(f"decision log {self.path} is a folder")
         self.part_path = self.path.with_name(self.path.name + ".part")
-        self.kept_path = _keep_crashed(self.part_path)
-        self._file: BinaryIO | None = open(self.part_path, "xb")  # noqa: SIM115
+        # held until close: a PATH.part of a live run is never taken for a crashed one
+        self._lock = OutputLock(self.path)
+        try:
+            self.kept_path = _keep_crashed(self.part_path)
+            self._file: BinaryIO | None = open(self.part_path, "xb")  # noqa: SIM115
+        except BaseException:
+            self._lock.release()
+            raise
         self._packer = msgpack.Packer(use_bin_type=True)
         self.frames = 0
         self._flush_every_s = flush_every_s
@@ -139,6 +148,7 @@ class DecisionLog:
             except OSError:
                 pass  # the buffered tail could not be written either
             self._file = None
+        self._lock.release()
         return self.part_path
 
     def close(self, counters: dict[str, Any] | None = None) -> None:
@@ -150,7 +160,10 @@ class DecisionLog:
         os.fsync(self._file.fileno())
         self._file.close()
         self._file = None
-        os.replace(self.part_path, self.path)
+        try:
+            os.replace(self.part_path, self.path)
+        finally:
+            self._lock.release()
 
 
 def _keep_crashed(part_path: Path) -> Path | None:

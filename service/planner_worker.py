@@ -36,6 +36,7 @@ import gc
 import multiprocessing
 import os
 import queue
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -128,7 +129,10 @@ def warm_up_planner(planner: PlanningPredictor) -> None:
 def _child(jobs: Connection, results: Connection, config: PlannerConfig, weights: Any) -> None:
     """The planner process: warm up, say ready, then solve jobs until None or EOF.
     It runs at a lower priority (nice +PLANNER_NICENESS): on a machine with few
-    cores a solve must give way to the frame path, never hold it."""
+    cores a solve must give way to the frame path, never hold it. It ignores
+    SIGINT: a terminal's Ctrl-C reaches the whole process group, and the
+    service, which it belongs to, stops it (None, then EOF) as it stops."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.nice(PLANNER_NICENESS)
     planner = PlanningPredictor(config, weights)
     warm_up_planner(planner)

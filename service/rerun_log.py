@@ -83,6 +83,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from detectors.calibration import LEVELS, region_radii
+from replay.files import OutputLock
 from replay.maps import RoadMap
 from replay.types import AgentType, boxes_or_default_m
 
@@ -459,6 +460,7 @@ class RerunLog:
             )
         self.save_path = None if save_path is None else Path(save_path)
         self._part_path: Path | None = None
+        self._lock: OutputLock | None = None
         if self.save_path is not None:
             folder = self.save_path.parent
             if not folder.is_dir():
@@ -467,13 +469,18 @@ class RerunLog:
                 )
             if self.save_path.is_dir():
                 raise IsADirectoryError(f"Rerun recording {self.save_path} is a folder")
-            fd, part = tempfile.mkstemp(
-                dir=folder, prefix=f".{self.save_path.name}.", suffix=".part"
-            )
+            self._lock = OutputLock(self.save_path)  # held until close (replay.files)
             try:
-                os.fchmod(fd, 0o666 & ~_umask())  # as a plain open() would give
-            finally:
-                os.close(fd)
+                fd, part = tempfile.mkstemp(
+                    dir=folder, prefix=f".{self.save_path.name}.", suffix=".part"
+                )
+                try:
+                    os.fchmod(fd, 0o666 & ~_umask())  # as a plain open() would give
+                finally:
+                    os.close(fd)
+            except BaseException:
+                self._lock.release()
+                raise
             self._part_path = Path(part)
         self.scalar_batch_frames = scalar_batch_frames
         self.failure: str | None = None  # why the file could not be completed (close)
@@ -505,6 +512,8 @@ class RerunLog:
         except BaseException:
             if self._part_path is not None:
                 self._part_path.unlink(missing_ok=True)
+            if self._lock is not None:
+                self._lock.release()
             raise
         self._scene_bounds: dict[str, tuple[float, float, float, float] | None] = {}
         self._drawn: dict[str, set[str]] = {}  # scene -> per-frame paths drawn last frame
@@ -558,14 +567,33 @@ class RerunLog:
                 self.failure = f"cannot write {self.save_path} ({exc})"
             log.warning("Rerun: %s", exc)
         finally:
-            self._rec.disconnect()  # closes the file sink: footer written
-            if self._part_path is not None and self.save_path is not None:
-                if self.failure is None:
-                    os.replace(self._part_path, self.save_path)
-                else:  # incomplete: visible as such, never under the final name
-                    kept = self.save_path.with_name(self.save_path.name + ".part")
-                    os.replace(self._part_path, kept)
-                    self.failure += f"; the incomplete recording is {kept}"
+            try:
+                self._rec.disconnect()  # closes the file sink: footer written
+                if self._part_path is not None and self.save_path is not None:
+                    if self.failure is None:
+                        os.replace(self._part_path, self.save_path)
+                    else:  # incomplete: visible as such, never under the final name
+                        kept = self.save_path.with_name(self.save_path.name + ".part")
+                        os.replace(self._part_path, kept)
+                        self.failure += f"; the incomplete recording is {kept}"
+            finally:
+                if self._lock is not None:
+                    self._lock.release()
+
+    def discard(self) -> None:
+        """Close without keeping anything (a run that failed to start): the
+        file is removed, not given its final name, and a file already under
+        that name stays as it was."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._rec.disconnect()
+        finally:
+            if self._part_path is not None:
+                self._part_path.unlink(missing_ok=True)
+            if self._lock is not None:
+                self._lock.release()
 
     def _check_open(self) -> None:
         if self._closed:

@@ -65,3 +65,25 @@ def test_a_sigkilled_run_keeps_its_records_and_the_next_start_keeps_its_file(
     again = DecisionLog(path, {"instance": "again"})
     assert again.kept_path not in (None, restarted.kept_path)
     again.close()
+
+
+def test_a_log_another_live_run_writes_is_refused_and_left_alone(tmp_path: Path) -> None:
+    """A second writer of the same path (a serve started while the last still
+    runs) is refused before it touches anything: the first's PATH.part is not
+    taken for a crashed run's, and its log ends complete under its name."""
+    import pytest
+
+    from replay.files import OutputBusy
+
+    path = tmp_path / "d.msgpack"
+    first = DecisionLog(path, {"instance": "first"})
+    first.frame({"frame": 0})
+    with pytest.raises(OutputBusy, match="being written by another running process"):
+        DecisionLog(path, {"instance": "second"})
+    assert sorted(p.name for p in tmp_path.glob("*.part")) == ["d.msgpack.part"]
+    first.frame({"frame": 1})
+    first.close()
+    assert _frames(path) == [0, 1] and not list(tmp_path.glob("*crashed*"))
+    DecisionLog(path, {"instance": "third"}).close()  # free again once closed
+    with pytest.raises(IsADirectoryError, match="is a folder"):
+        DecisionLog(tmp_path, {"instance": "folder"})

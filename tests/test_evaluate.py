@@ -383,21 +383,34 @@ def test_a_recording_replayed_twice_into_one_run_is_evaluated_once(
     world: World, tmp_path: Path
 ) -> None:
     """The same recording replayed again into the same serve run (a new
-    stream of the scene: its frames start over): the log's later stream is
-    not evaluated, said with its counts, and every figure is the first's."""
+    stream of the scene: its frames start over): by default the log's later
+    stream is not evaluated, said with its counts, and every figure is the
+    first's; `stream=2` scores the second alone, as a log of it alone."""
     records = list(read_decision_log(world.runs["hybrid"].log))
     frames = [rec for rec in records if rec.get("kind") == "frame"]
-    twice = tmp_path / "twice.log"
-    decisions = DecisionLog(twice, {k: v for k, v in records[0].items() if k not in ("kind", "v")})
-    for rec in frames + frames[:50]:
-        decisions.frame(rec)
-    decisions.close()
+    header = {k: v for k, v in records[0].items() if k not in ("kind", "v")}
+
+    def log_of(name: str, recs: list) -> Path:
+        decisions = DecisionLog(tmp_path / name, header)
+        for rec in recs:
+            decisions.frame(rec)
+        decisions.close()
+        return tmp_path / name
+
+    twice = log_of("twice.log", frames + frames[:50])
     once, again = evaluate([world.runs["hybrid"].log, twice], _tracks(world))["logs"]
     for name in ("agent_frames", "ade_m", "fde_m", "e2e", "episodes", "switches", "by_source"):
         assert again[name] == once[name], name
-    (warning,) = [w for w in again["warnings"] if "streamed again" in w]
+    (warning,) = [w for w in again["warnings"] if "streamed more than once" in w]
     agent_frames = sum(len(rec["ids"]) for rec in frames[:50])
     assert f"50 frame records ({agent_frames} agent-frames)" in warning
+    second = evaluate([twice], _tracks(world), stream=2)["logs"][0]
+    alone = evaluate([log_of("alone.log", frames[:50])], _tracks(world))["logs"][0]
+    assert second["agent_frames"] == alone["agent_frames"]
+    assert 0 < second["agent_frames"]["evaluated"] < once["agent_frames"]["evaluated"]
+    assert second["ade_m"] == pytest.approx(alone["ade_m"], rel=1e-12)
+    with pytest.raises(EvaluationError, match="no scene was streamed 3 times"):
+        evaluate([twice], _tracks(world), stream=3)
 
 
 def _walkers(first_frame: int, frames: int, shift_ms: int = 0) -> Recording:
@@ -1050,3 +1063,20 @@ def test_the_modes_nearest_ade_over_the_agent_frames_that_have_them(
     assert plain["modes"] == {"agent_frames": 0, "ade_m": None, "nearest_ade_m": None}
     table = format_table(evaluate([log, tmp_path / "plain.log"], _tracks(world)))
     assert table.count("modes (other ways") == 1 and "0.50 m the nearest" in table
+
+
+def test_logs_are_labelled_by_the_shortest_part_of_their_paths_that_tells_them_apart(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from service.offline.comparison import short_labels
+
+    labels = short_labels(["runs/a/hybrid/d.msgpack", "runs/b/hybrid/d.msgpack", "e2e/d.msgpack",
+                           "plan.msgpack"])  # fmt: skip
+    assert labels == {"runs/a/hybrid/d.msgpack": "a/hybrid/d.msgpack",
+                      "runs/b/hybrid/d.msgpack": "b/hybrid/d.msgpack",
+                      "e2e/d.msgpack": "e2e/d.msgpack", "plan.msgpack": "plan.msgpack"}  # fmt: skip
+    tracks = tmp_path / "tracks.csv"
+    tracks.write_text("")
+    log = tmp_path / "d.msgpack"
+    assert main(["evaluate", "--decisions", str(log), str(log), "--tracks", str(tracks)]) == 2
+    assert "the same log given twice" in capsys.readouterr().err

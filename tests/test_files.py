@@ -85,3 +85,36 @@ def test_atomic_folder_replaces_a_folder_and_cleans_up_on_error(tmp_path: Path) 
     with atomic_folder(fresh) as folder:
         (folder / "a.txt").write_text("a")
     assert (fresh / "a.txt").read_text() == "a"
+
+
+def test_an_output_lock_is_exclusive_and_dies_with_its_process(tmp_path: Path) -> None:
+    """A second claim on a held output names it and its owner; a release or
+    the owner's death (SIGKILL) frees it, and no lock file is left behind."""
+    import signal
+    import subprocess
+    import sys
+
+    from replay.files import OutputBusy, OutputLock
+
+    out = tmp_path / "decisions.msgpack"
+    held = OutputLock(out)
+    busy = rf"decisions.msgpack is being written .*pid {os.getpid()}"
+    with pytest.raises(OutputBusy, match=busy):
+        OutputLock(out)
+    held.release()
+    held.release()  # idempotent
+    assert [p.name for p in tmp_path.iterdir()] == []
+    OutputLock(out).release()
+    owner = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from replay.files import OutputLock; "
+         f"OutputLock({str(out)!r}); print('held', flush=True); time.sleep(60)"],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert owner.stdout is not None and owner.stdout.readline().strip() == "held"
+        with pytest.raises(OutputBusy, match=f"pid {owner.pid}"):
+            OutputLock(out)
+    finally:
+        owner.send_signal(signal.SIGKILL)
+        owner.wait()
+    OutputLock(out).release()

@@ -4,6 +4,9 @@ prediction, counted as plans_too_old) until a newer plan is in."""
 
 from __future__ import annotations
 
+import os
+import signal
+import time
 from pathlib import Path
 
 import numpy as np
@@ -112,6 +115,9 @@ def test_the_planner_process_hands_over_each_result_as_it_arrives(
     try:
         planner.warm_up()
         assert planner.take() == ([], [])
+        # a terminal's Ctrl-C reaches the whole process group: the child lives on
+        os.kill(planner._process.pid, signal.SIGINT)
+        time.sleep(0.5)
         planner.submit(job)
         assert arrived.wait(30.0), "no result read within 30 s"
         done, lost = planner.take()
@@ -120,6 +126,7 @@ def test_the_planner_process_hands_over_each_result_as_it_arrives(
         assert plans.mean_xy_m.shape == (len(job.agent_ids), FUTURE_FRAMES, 2)
         assert np.isfinite(plans.mean_xy_m).all() and done[0].solve_ms > 0
         assert planner.take() == ([], []) and planner.in_flight() == 0
+        assert planner._process.is_alive()
     finally:
         planner.close()
 

@@ -566,3 +566,13 @@ def test_a_route_prior_applies_only_to_the_routes_it_was_counted_for() -> None:
     moved = {**prior.lanelets, rid: (*prior.lanelets[rid], 99999)}
     assert "other lanelets" in (replace(prior, lanelets=moved).mismatch(road_map) or "")
     assert prior_for(road_map, [replace(prior, lanelets=moved)]) is None
+
+
+def test_routes_prior_refuses_files_that_follow_none_of_the_maps_routes(
+    generated: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "prior.json"
+    assert main(["routes", "prior", "--map", "intersection", "--tracks", str(generated["merge"]),
+                 "--out", str(out)]) == 2  # fmt: skip
+    assert "follows a route of map intersection" in capsys.readouterr().err
+    assert not out.exists()

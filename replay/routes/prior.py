@@ -66,19 +66,22 @@ class RoutePrior:
         missing = sorted(set(mine) - set(theirs))
         extra = sorted(set(theirs) - set(mine))
         if missing or extra:
-            return (
-                f"the map has {len(theirs)} routes, the prior {len(mine)}; "
-                f"{len(extra)} of the map's are not in the prior (e.g. {extra[:2]}), "
-                f"{len(missing)} of the prior's are not on the map (e.g. {missing[:2]})"
-            )
+            parts = [f"the map has {len(theirs)} routes, the prior {len(mine)}"]
+            if extra:
+                parts.append(f"{len(extra)} of the map's are not in the prior (e.g. {extra[:2]})")
+            if missing:
+                parts.append(
+                    f"{len(missing)} of the prior's are not on the map (e.g. {missing[:2]})"
+                )
+            return "; ".join(parts)
         moved = sorted(rid for rid in mine if mine[rid] != theirs[rid])
         if moved:
             return f"{len(moved)} routes run through other lanelets on the map (e.g. {moved[:2]})"
         return None
 
     def describe(self) -> str:
-        where = f"{self.source}: " if self.source else ""
-        return f"{where}route prior of {self.map_name} ({self.tracks} tracks)"
+        where = f", {self.source}" if self.source else ""
+        return f"route prior of {self.map_name} ({self.tracks} tracks{where})"
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -179,6 +182,12 @@ def count_route_prior(
     if not pseudo_count > 0:
         raise ValueError(f"pseudo_count must be > 0 (no route ruled out), got {pseudo_count}")
     weights, counted = route_prior_from_files(RouteIndex(road_map), track_files, pseudo_count)
+    if counted == 0:
+        raise ValueError(
+            f"no vehicle track of {', '.join(str(p) for p in track_files)} follows a route "
+            f"of map {road_map.name} (none assigned to one, none matched): are they its "
+            "recordings?"
+        )
     return RoutePrior(
         road_map.name,
         weights,

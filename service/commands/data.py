@@ -30,8 +30,8 @@ Inspect and summarise INTERACTION track files (vehicle, pedestrian/bicycle and
 prediction-challenge variants; see replay/interaction/ for what is accepted).
 
 examples:
-  hybrid-predict data inspect runs/roundabout/tracks.csv
-  hybrid-predict data stats --json runs/*/tracks.csv
+  hybrid-predict data inspect data/roundabout/vehicle_tracks_000.csv
+  hybrid-predict data stats --json data/*/vehicle_tracks_*.csv
 """
 
 INSPECT_DESCRIPTION = f"""\
@@ -63,7 +63,7 @@ rate only above 2 m/s). With --json, one JSON object per file and line instead:
 exit status: 0 when every file was read, 1 when any could not be (reason on stderr).
 
 example:
-  hybrid-predict data stats runs/roundabout/tracks.csv
+  hybrid-predict data stats data/roundabout/vehicle_tracks_000.csv
 """
 
 

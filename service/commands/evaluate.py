@@ -116,6 +116,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--seed", type=int, default=0, help="seed of the bootstrap resamples (default 0)"
     )
+    parser.add_argument(
+        "--stream",
+        type=int,
+        default=1,
+        metavar="N",
+        help="where a recording was replayed more than once into the serve run: which of "
+        "its streams to evaluate (default 1, the first)",
+    )
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     parser.add_argument(
         "--out", type=Path, default=None, metavar="DIR", help="write DIR/evaluation.json"
@@ -131,7 +139,12 @@ def run(args: argparse.Namespace) -> int:
     for path in args.tracks:
         if not path.is_file():
             raise UserError(f"--tracks {path}: no such file")
+    twice = sorted({str(p) for p in args.decisions if args.decisions.count(p) > 1})
+    if twice:
+        raise UserError(f"--decisions: the same log given twice: {', '.join(twice)}")
 
+    if args.stream < 1:
+        raise UserError(f"--stream counts from 1, got {args.stream}")
     if args.bootstrap is not None and args.bootstrap < 0:
         raise UserError(f"--bootstrap must be >= 0, got {args.bootstrap}")
 
@@ -153,6 +166,7 @@ def run(args: argparse.Namespace) -> int:
             baseline=args.baseline,
             bootstrap=DEFAULT_BOOTSTRAP if args.bootstrap is None else args.bootstrap,
             seed=args.seed,
+            stream=args.stream,
         )
     except EvaluationError as exc:
         raise UserError(str(exc)) from None

@@ -21,7 +21,7 @@ them updated every frame (an HMM forward filter), and map matching of whole
 tracks (replay/routes/).
 
 examples:
-  hybrid-predict routes evaluate --map data/roundabout/map.json \
+  hybrid-predict routes evaluate --map data/roundabout/map.osm \
       --tracks data/roundabout/vehicle_tracks_000.csv
   hybrid-predict routes bench --agents 50 --frames 300
 """
@@ -50,10 +50,10 @@ MAP is a map file (replay/maps.py) or a built-in map name (roundabout,
 intersection, merge). --json prints one JSON object.
 
 examples:
-  hybrid-predict routes evaluate --map data/roundabout/map.json \
+  hybrid-predict routes evaluate --map data/roundabout/map.osm \
       --tracks data/roundabout/vehicle_tracks_000.csv
   hybrid-predict routes evaluate --map merge --tracks data/merge/vehicle_tracks_*.csv --json
-  hybrid-predict routes evaluate --map data/roundabout/map.json \
+  hybrid-predict routes evaluate --map data/roundabout/map.osm \
       --tracks data/roundabout/vehicle_tracks_000.csv \
       --prior-tracks data/roundabout/vehicle_tracks_001.csv data/roundabout/vehicle_tracks_002.csv
 """

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
+import threading
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from detectors.online import Statistic
 from service.cli import HelpFormatter
@@ -161,43 +164,96 @@ def serve_config(args: argparse.Namespace):  # noqa: ANN201 (ServeConfig, import
             config = ServeConfig.from_json(doc, str(args.config))
         overrides = {k: getattr(args, k) for k in SETTINGS if getattr(args, k) is not None}
         if args.route_prior is not None:
-            from replay.routes.prior import RoutePrior
+            from replay.routes.prior import PriorFileError, RoutePrior
 
-            overrides["route_priors"] = tuple(RoutePrior.load(p) for p in args.route_prior)
+            try:
+                overrides["route_priors"] = tuple(RoutePrior.load(p) for p in args.route_prior)
+            except PriorFileError as exc:
+                raise UserError(f"--route-prior: {exc}") from None
         return replace(config, **overrides)
     except ValueError as exc:
         raise UserError(str(exc)) from None
 
 
+def _check_outputs(args: argparse.Namespace) -> None:
+    """The recording's and the log's paths, before anything is loaded."""
+    given = {"--rerun-save": args.rerun_save, "--decision-log": args.decision_log}
+    outputs = {flag: path for flag, path in given.items() if path is not None}
+    for flag, path in outputs.items():
+        if not path.parent.is_dir():
+            raise UserError(f"{flag} {path}: folder {path.parent} does not exist")
+        if path.is_dir():
+            raise UserError(f"{flag} {path} is a folder")
+    if len(outputs) == 2 and args.rerun_save.resolve() == args.decision_log.resolve():
+        raise UserError(f"--rerun-save and --decision-log are the same file ({args.rerun_save})")
+    for flag, path in outputs.items():
+        if path.exists():
+            print(f"serve: {flag} {path} exists: this run replaces it when it stops",
+                  file=sys.stderr)  # fmt: skip
+
+
+def _stop_requests() -> tuple[threading.Event, dict[int, Any]]:
+    """SIGINT and SIGTERM while starting up (models, ONNX export, the planner
+    process: seconds) set the returned event instead of interrupting an import
+    or a load half-way; and the handlers they had."""
+    asked = threading.Event()
+
+    def ask(signum: int, _frame: Any) -> None:
+        if not asked.is_set():
+            print(f"serve: {signal.Signals(signum).name} while starting: stopping once started",
+                  file=sys.stderr)  # fmt: skip
+        asked.set()
+
+    return asked, {sig: signal.signal(sig, ask) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+
 def run(args: argparse.Namespace) -> int:
+    stop, original_handlers = _stop_requests()
+    try:
+        return _serve(args, stop, original_handlers)
+    finally:
+        for sig, handler in original_handlers.items():
+            signal.signal(sig, handler)
+
+
+def _serve(args: argparse.Namespace, stop: threading.Event, original_handlers: dict) -> int:
+    from replay.files import OutputBusy
     from service.daemon import Service
     from service.offline.first_use import ensure_models
 
     config = serve_config(args)
-    for path in (args.rerun_save, args.decision_log):
-        if path is not None and not path.parent.is_dir():
-            raise UserError(f"{path}: folder {path.parent} does not exist")
+    _check_outputs(args)
     try:
         models = ensure_models(args.models, args.work, lstm=args.lstm_engine)
     except (ValueError, OSError) as exc:
         raise UserError(f"--models {args.models}: {exc}") from None
+    if stop.is_set():  # nothing written yet
+        print("serve: stopped while starting: nothing was served", file=sys.stderr)
+        return 0
     rerun = None
     if args.rerun_save is not None or args.rerun_connect is not None:
         from service.rerun_log import RerunLog
 
         try:
             rerun = RerunLog(save_path=args.rerun_save, connect_url=args.rerun_connect)
+        except OutputBusy as exc:
+            raise UserError(f"--rerun-save: {exc}") from None
         except (ValueError, OSError) as exc:
             raise UserError(str(exc)) from None
-    session = open_session(args)
+    try:
+        session = open_session(args)
+    except BaseException:
+        if rerun is not None:
+            rerun.discard()
+        raise
     try:
         try:
             service = Service(session, models, config, rerun, args.decision_log)
         except OSError as exc:
             if rerun is not None:
-                rerun.close()
+                rerun.discard()
             raise UserError(f"--decision-log {args.decision_log}: cannot write it: {exc}") from None
-        status = service.start().run_until_signal()
+        status = service.start().run_until_signal(stop, original_handlers)
     finally:
         session.close()
     print(

@@ -67,13 +67,15 @@ def evaluate(
     baseline: Path | None = None,
     bootstrap: int = DEFAULT_BOOTSTRAP,
     seed: int = 0,
+    stream: int = 1,
 ) -> dict[str, Any]:
     """The report of several logs of the same track files: `logs`, each log's
     own report (`evaluate_log`); `rows`, one per log over the agent-frames all
     the logs evaluated (`common`); `comparison`, each row's ADE difference to
     the baseline row (the first log unless `baseline`, one of `logs`) and the
     hybrid / min(e2e, plan) ADE ratio, with `bootstrap` resamples of agents from
-    `seed` (0: no intervals). Module docstring for the definitions."""
+    `seed` (0: no intervals); `stream`, which stream of a scene replayed more
+    than once into a serve run (score_log). Module docstring for the definitions."""
     if bad_ade_m is not None and not (np.isfinite(bad_ade_m) and bad_ade_m > 0):
         raise EvaluationError(f"the bad-prediction threshold must be > 0 m, got {bad_ade_m}")
     if bootstrap < 0:
@@ -81,7 +83,7 @@ def evaluate(
     if not logs:
         raise EvaluationError("no decision log given")
     base = 0 if baseline is None else _log_index(logs, baseline)
-    reports, scored = zip(*(score_log(p, tracks, bad_ade_m) for p in logs))
+    reports, scored = zip(*(score_log(p, tracks, bad_ade_m, stream) for p in logs))
     common = scored[0].key
     for other in scored[1:]:
         common = np.intersect1d(common, other.key, assume_unique=True)
@@ -309,11 +311,30 @@ def _signed(value: float | None) -> str:
     return "-" if value is None else f"{value:+.3f}"
 
 
+def short_labels(paths: list[str]) -> dict[str, str]:
+    """Each path by its shortest trailing part that no other path ends in
+    (`hybrid/decisions.msgpack` beside `e2e/decisions.msgpack`)."""
+    parts = {p: Path(p).parts or (p,) for p in paths}
+    depth = dict.fromkeys(paths, 1)
+    while True:
+        labels = {p: "/".join(parts[p][-depth[p] :]) for p in paths}
+        seen: dict[str, list[str]] = {}
+        for p, label in labels.items():
+            seen.setdefault(label, []).append(p)
+        clash = [p for group in seen.values() if len(group) > 1 for p in group]
+        deeper = [p for p in clash if depth[p] < len(parts[p])]
+        if not deeper:
+            return labels
+        for p in deeper:
+            depth[p] += 1
+
+
 def format_table(report: dict[str, Any]) -> str:
     """One row per log over the common agent-frames, then the ADE differences
     and ratios, then each log's own numbers (module docstring)."""
     rows = report["rows"]
-    names = [Path(row["log"]).name for row in rows]
+    label = short_labels(list(dict.fromkeys(str(row["log"]) for row in rows)))
+    names = [label[str(row["log"])] for row in rows]
     width = max([len("log"), *(len(n) for n in names)])
     head = (
         f"{'log':<{width}}  {'policy':<6}  {'scored':>8}  {'own':>8}  {'ADE m':>6}  "
@@ -361,22 +382,23 @@ def format_table(report: dict[str, Any]) -> str:
         else:
             how = "no interval (--bootstrap 0 or fewer than 2 agents)"
         lines.append(
-            f"ADE difference to {Path(comparison['baseline']).name} over the scored "
+            f"ADE difference to {label.get(str(comparison['baseline']), comparison['baseline'])} "
+            "over the scored "
             f"agent-frames, m ({how}):"
         )
         for diff in comparison["ade_diff"]:
             ci = diff["ci95_m"]
             interval = "" if ci is None else f"  [{_signed(ci[0])}, {_signed(ci[1])}]"
             lines.append(
-                f"  {Path(diff['log']).name:<{width}}  {_signed(diff['mean_m'])}{interval}"
+                f"  {label[str(diff['log'])]:<{width}}  {_signed(diff['mean_m'])}{interval}"
             )
     for ratio in comparison["ade_ratio"]:
         ci = ratio["ci95"]
         interval = "" if ci is None else f" [{ci[0]:.3f}, {ci[1]:.3f}]"
-        against = ", ".join(Path(p).name for p in ratio["against"])
+        against = ", ".join(label[str(p)] for p in ratio["against"])
         lines.append(
-            f"ADE {Path(ratio['log']).name} / min({against}) = "
-            f"{_f(ratio['ratio'], 3)}{interval} (lowest: {Path(ratio['lowest']).name})"
+            f"ADE {label[str(ratio['log'])]} / min({against}) = "
+            f"{_f(ratio['ratio'], 3)}{interval} (lowest: {label[str(ratio['lowest'])]})"
         )
         if ratio["oracle_ratio"] is not None:
             lines.append(

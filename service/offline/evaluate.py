@@ -549,18 +549,22 @@ class ScoredFrames:
 
 
 def evaluate_log(
-    path: Path, tracks: Sequence[TrackScene], bad_ade_m: float | None = None
+    path: Path, tracks: Sequence[TrackScene], bad_ade_m: float | None = None, stream: int = 1
 ) -> dict[str, Any]:
     """The report of one decision log (module docstring); EvaluationError when it
     cannot be evaluated."""
-    return score_log(path, tracks, bad_ade_m)[0]
+    return score_log(path, tracks, bad_ade_m, stream)[0]
 
 
 def score_log(
-    path: Path, tracks: Sequence[TrackScene], bad_ade_m: float | None = None
+    path: Path, tracks: Sequence[TrackScene], bad_ade_m: float | None = None, stream: int = 1
 ) -> tuple[dict[str, Any], ScoredFrames]:
     """`evaluate_log`'s report and the agent-frames it scored, for comparing
-    logs over the agent-frames they share (service.offline.comparison)."""
+    logs over the agent-frames they share (service.offline.comparison).
+    stream: which stream of each scene is scored where a recording was
+    replayed into the serve run more than once (1: the first)."""
+    if stream < 1:
+        raise EvaluationError(f"the stream to evaluate is counted from 1, got {stream}")
     path = Path(path)
     scan = _scan(path)
     header, end = scan.header, scan.end
@@ -598,10 +602,10 @@ def score_log(
     frames_read = 0  # a log still being written may have grown since the scan
     # a scene's frames rise within a stream; one at or before the scene's last
     # is a later stream of it (the recording replayed again into this serve
-    # run): only its first is evaluated, the rest counted
+    # run): only stream `stream` is evaluated, the others counted
     last_frame: dict[str, int] = {}
-    repeated_scenes: set[str] = set()
-    repeated_records = repeated_agent_frames = 0
+    streams: dict[str, int] = {}  # scene -> its streams so far
+    other_records = other_agent_frames = 0
     for rec in _records(path):
         if rec.get("kind") != "frame":
             continue
@@ -613,12 +617,13 @@ def score_log(
         frame = rec.get("frame")
         if not isinstance(frame, int):
             raise EvaluationError(f"{where}: frame {frame!r} is not an integer")
-        if scene in repeated_scenes or frame <= last_frame.get(scene, frame - 1):
-            repeated_scenes.add(scene)
-            repeated_records += 1
-            repeated_agent_frames += len(rec.get("ids") or ())
-            continue
+        if frame <= last_frame.get(scene, frame - 1) or scene not in streams:
+            streams[scene] = streams.get(scene, 0) + 1
         last_frame[scene] = frame
+        if streams[scene] != stream:
+            other_records += 1
+            other_agent_frames += len(rec.get("ids") or ())
+            continue
         n, j = _join_record(rec, where, tracks[matched[scene]], scene_ids[scene], joined)
         logged += n
         joined_n += j
@@ -636,12 +641,20 @@ def score_log(
             raise EvaluationError(
                 f"{where}: malformed switches or started_on_plan ({exc})"
             ) from None
-    if repeated_records:
+    repeated = {s: n for s, n in streams.items() if n > 1}
+    if repeated:
+        counts = ", ".join(f"{s} {n}" for s, n in sorted(repeated.items()))
         warnings.append(
-            f"{path}: scene(s) {', '.join(sorted(repeated_scenes))} streamed again after "
-            f"their first stream (a recording replayed again into one serve run): "
-            f"{repeated_records} frame records ({repeated_agent_frames} agent-frames) after "
-            "the first stream are not evaluated"
+            f"{path}: scene(s) streamed more than once into the serve run (a recording "
+            f"replayed again; streams: {counts}): stream {stream} is evaluated, "
+            f"{other_records} frame records ({other_agent_frames} agent-frames) of the "
+            "others are not (evaluate --stream N picks another)"
+        )
+    if streams and max(streams.values()) < stream:
+        raise EvaluationError(
+            f"{path}: no scene was streamed {stream} times (streams: "
+            + ", ".join(f"{s} {n}" for s, n in sorted(streams.items()))
+            + ")"
         )
     files = ", ".join(tracks[i].label for i in sorted(set(matched.values())))
     if not matched:
