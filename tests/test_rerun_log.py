@@ -21,6 +21,7 @@ import pytest
 import rerun as rr
 
 from detectors.calibration import LEVELS, region_radius
+from replay.files import OutputLock
 from replay.maps import Boundary, RoadMap, Route
 from replay.types import DEFAULT_BOX_M, AgentType
 from service.bench.rerun import bench_rerun
@@ -447,8 +448,9 @@ def test_a_file_under_its_final_name_is_complete(tmp_path: Path) -> None:
         log.log_frame(frame)
     log.flush()
     assert not final.exists()
-    (part,) = tmp_path.iterdir()
+    part, lock = sorted(tmp_path.iterdir())  # the lock: held while the file is written
     assert re.fullmatch(r"\.live\.rrd\..+\.part", part.name)
+    assert lock.name == ".live.rrd.lock"
     log.close()
     assert [p.name for p in tmp_path.iterdir()] == ["live.rrd"]
 
@@ -469,8 +471,11 @@ def test_a_crash_leaves_only_the_part_file(tmp_path: Path) -> None:
         cwd=Path(__file__).resolve().parents[1],
     )
     assert done.returncode == 3, done.stderr
-    names = [p.name for p in tmp_path.iterdir()]
-    assert len(names) == 1 and names[0].endswith(".part"), names
+    # the part file, and the dead writer's lock file (freed with the process)
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert len(names) == 2 and names[0].endswith(".part"), names
+    assert names[1] == ".x.rrd.lock"
+    OutputLock(tmp_path / "x.rrd").release()
 
 
 def test_two_logs_side_by_side(tmp_path: Path) -> None:
