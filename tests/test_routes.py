@@ -576,3 +576,15 @@ def test_routes_prior_refuses_files_that_follow_none_of_the_maps_routes(
                  "--out", str(out)]) == 2  # fmt: skip
     assert "follows a route of map intersection" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_routes_evaluate_warns_when_the_tracks_follow_none_of_the_maps_routes(
+    generated: dict[str, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["routes", "evaluate", "--map", "merge", "--tracks",
+                 str(generated["intersection"]), "--json"]) == 0  # fmt: skip
+    err = capsys.readouterr().err
+    assert "vehicle tracks follow a route of merge: is it a recording of this map?" in err
+    assert main(["routes", "evaluate", "--map", "merge", "--tracks", str(generated["merge"]),
+                 "--json"]) == 0  # fmt: skip
+    assert "warning" not in capsys.readouterr().err

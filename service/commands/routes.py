@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -229,6 +230,11 @@ def run_evaluate(args: argparse.Namespace) -> int:
         report = evaluate_files(road_map, args.tracks, route_prior=prior)
     except (TrackFileError, MapFileError, ValueError, OSError) as exc:
         raise UserError(str(exc)) from None
+    for f in report["files"]:
+        if f["scored_tracks"] < 0.5 * f["vehicle_tracks"]:
+            print(f"routes evaluate: warning: {f['file']}: only {f['scored_tracks']} of its "
+                  f"{f['vehicle_tracks']} vehicle tracks follow a route of {report['map']}: "
+                  "is it a recording of this map?", file=sys.stderr)  # fmt: skip
     if args.json:
         print(json.dumps(report))
     else:
