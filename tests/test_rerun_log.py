@@ -448,9 +448,11 @@ def test_a_file_under_its_final_name_is_complete(tmp_path: Path) -> None:
         log.log_frame(frame)
     log.flush()
     assert not final.exists()
-    part, lock = sorted(tmp_path.iterdir())  # the lock: held while the file is written
-    assert re.fullmatch(r"\.live\.rrd\..+\.part", part.name)
-    assert lock.name == ".live.rrd.lock"
+    # the part file, and the lock held while it is written
+    names = {p.name for p in tmp_path.iterdir()}
+    assert ".live.rrd.lock" in names and len(names) == 2
+    (part,) = names - {".live.rrd.lock"}
+    assert re.fullmatch(r"\.live\.rrd\..+\.part", part)
     log.close()
     assert [p.name for p in tmp_path.iterdir()] == ["live.rrd"]
 
@@ -472,9 +474,9 @@ def test_a_crash_leaves_only_the_part_file(tmp_path: Path) -> None:
     )
     assert done.returncode == 3, done.stderr
     # the part file, and the dead writer's lock file (freed with the process)
-    names = sorted(p.name for p in tmp_path.iterdir())
-    assert len(names) == 2 and names[0].endswith(".part"), names
-    assert names[1] == ".x.rrd.lock"
+    names = {p.name for p in tmp_path.iterdir()}
+    assert ".x.rrd.lock" in names and len(names) == 2, names
+    assert next(iter(names - {".x.rrd.lock"})).endswith(".part"), names
     OutputLock(tmp_path / "x.rrd").release()
 
 

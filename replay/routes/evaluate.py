@@ -46,9 +46,9 @@ import numpy as np
 
 from replay.arrays import FloatArray
 from replay.maps import RoadMap
-from replay.routes.belief import BeliefConfig, RouteBelief, fit_route_prior
+from replay.routes.belief import BeliefConfig, RouteBelief
 from replay.routes.candidates import RouteIndex
-from replay.routes.matching import MatchConfig, match_track_detail
+from replay.routes.matching import MatchConfig, recording_truth
 from replay.routes.prior import RoutePrior
 from replay.routes.ways import ROUTE_MODES, Ways, route_ways
 from replay.sources import load_source
@@ -180,43 +180,6 @@ class _Run:
     skipped: Counter[str] = field(default_factory=Counter)
 
 
-def _truth(
-    recording: Recording,
-    assignment: dict[Any, str],
-    index: RouteIndex,
-    config: EvaluateConfig,
-) -> tuple[dict[AgentKey, str], dict[str, Any]]:
-    """key -> true route id for every vehicle track, and what the file's truth was."""
-    usable = bool(assignment) and all(r in index.row_of for r in assignment.values())
-    truth: dict[AgentKey, str] = {}
-    matching: Counter[str] = Counter()
-    for track in recording.tracks:
-        if not track.agent_type.is_vehicle:
-            continue
-        m = match_track_detail(index, track.xy_m, track.yaw_rad, config.match)
-        matching["tracks"] += 1
-        if m.route_id is None:
-            matching[f"none_{m.reason}"] += 1
-        elif m.ambiguous:
-            matching["ambiguous"] += 1
-        if usable:
-            given = assignment.get(track.key)
-            if given is None:
-                continue
-            truth[track.key] = given
-            if m.route_id == given:
-                matching["agree"] += 1
-            elif given in m.ambiguous:
-                matching["disagree_fits_alike"] += 1  # the given route fits as well
-            else:
-                matching["disagree"] += 1
-        elif m.route_id is not None and not m.ambiguous:
-            truth[track.key] = m.route_id
-        else:
-            matching["unscored"] += 1
-    return truth, {"truth": "assignment" if usable else "matched", "matching": dict(matching)}
-
-
 def evaluate_recording(
     recording: Recording,
     index: RouteIndex,
@@ -227,7 +190,7 @@ def evaluate_recording(
     route_prior: Mapping[str, float] | None = None,
 ) -> dict[str, Any]:
     """Replay one recording into `run`; the file's own summary."""
-    truth, summary = _truth(recording, assignment, index, config)
+    truth, summary = recording_truth(recording, assignment, index, config.match)
     tracks = {t.key: t for t in recording.tracks}
     s_true: dict[AgentKey, FloatArray] = {}
     for key, rid in truth.items():
@@ -326,24 +289,6 @@ def _score(
         m = true_row == r
         tally = run.by_route.setdefault(index.route_ids[r], _Tally())
         tally.add(*(c[m] for c in columns))
-
-
-def route_prior_from_files(
-    index: RouteIndex,
-    track_files: Sequence[Path | str],
-    pseudo_count: float = 1.0,
-    config: EvaluateConfig = EvaluateConfig(),
-) -> tuple[dict[str, float], int]:
-    """A route prior (`fit_route_prior`) counted on other track files: their
-    truth as evaluation takes it (assignment, else unambiguous matches); and how
-    many tracks it counted. `replay.routes.prior.count_route_prior` keeps it
-    with the routes it was counted for."""
-    observed: list[str] = []
-    for path in track_files:
-        source = load_source(Path(path))
-        truth, _ = _truth(source.recording, source.routes, index, config)
-        observed += truth.values()
-    return fit_route_prior(index.route_ids, observed, pseudo_count), len(observed)
 
 
 def evaluate_files(

@@ -18,11 +18,17 @@ Routes with the same geometry over the track's extent (a track first seen on a
 roundabout's circle fits every entry's route to its exit) score alike: the
 match names them in `ambiguous` (RMS offsets within `ambiguity_m` of the
 best's), and the best is taken all the same (lowest RMS, then map order).
+
+`recording_truth` gives the vehicle tracks of a recording their true routes:
+a generated file's assignment, else the unambiguous match (what `routes
+evaluate` scores against and `routes prior` counts).
 """
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -30,6 +36,7 @@ from replay.arrays import FloatArray
 from replay.geometry import arc_length_m
 from replay.maps import RoadMap
 from replay.routes.candidates import RouteIndex
+from replay.types import AgentKey, Recording
 
 
 @dataclass(frozen=True)
@@ -114,3 +121,43 @@ def match_track(
 ) -> str | None:
     """The route a whole (T, 2) track drove (module docstring), or None."""
     return match_track_detail(road_map, xy_m, heading_rad, config).route_id
+
+
+def recording_truth(
+    recording: Recording,
+    assignment: dict[Any, str],
+    index: RouteIndex,
+    config: MatchConfig = MatchConfig(),
+) -> tuple[dict[AgentKey, str], dict[str, Any]]:
+    """key -> true route id of every vehicle track of a recording that has one:
+    its assignment (a generated file's routes file, when the map has every
+    route it names), else its unambiguous match; and what the file's truth
+    was (`truth`: assignment or matched; `matching`: the matches' counts)."""
+    usable = bool(assignment) and all(r in index.row_of for r in assignment.values())
+    truth: dict[AgentKey, str] = {}
+    matching: Counter[str] = Counter()
+    for track in recording.tracks:
+        if not track.agent_type.is_vehicle:
+            continue
+        m = match_track_detail(index, track.xy_m, track.yaw_rad, config)
+        matching["tracks"] += 1
+        if m.route_id is None:
+            matching[f"none_{m.reason}"] += 1
+        elif m.ambiguous:
+            matching["ambiguous"] += 1
+        if usable:
+            given = assignment.get(track.key)
+            if given is None:
+                continue
+            truth[track.key] = given
+            if m.route_id == given:
+                matching["agree"] += 1
+            elif given in m.ambiguous:
+                matching["disagree_fits_alike"] += 1  # the given route fits as well
+            else:
+                matching["disagree"] += 1
+        elif m.route_id is not None and not m.ambiguous:
+            truth[track.key] = m.route_id
+        else:
+            matching["unscored"] += 1
+    return truth, {"truth": "assignment" if usable else "matched", "matching": dict(matching)}

@@ -31,6 +31,10 @@ from typing import Any, Final, TypeGuard
 
 from replay.files import atomic_write_text
 from replay.maps import RoadMap
+from replay.routes.belief import fit_route_prior
+from replay.routes.candidates import RouteIndex
+from replay.routes.matching import recording_truth
+from replay.sources import load_source
 
 PRIOR_FORMAT: Final = "hybrid-predict route prior"
 PRIOR_VERSION: Final = 1
@@ -176,12 +180,15 @@ def count_route_prior(
 ) -> RoutePrior:
     """The route frequencies of `track_files` (recordings of `road_map`), each
     track's true route as `routes evaluate` takes it (module docstring)."""
-    from replay.routes.candidates import RouteIndex
-    from replay.routes.evaluate import route_prior_from_files
-
     if not pseudo_count > 0:
         raise ValueError(f"pseudo_count must be > 0 (no route ruled out), got {pseudo_count}")
-    weights, counted = route_prior_from_files(RouteIndex(road_map), track_files, pseudo_count)
+    index = RouteIndex(road_map)
+    observed: list[str] = []
+    for path in track_files:
+        source = load_source(Path(path))
+        truth, _ = recording_truth(source.recording, source.routes, index)
+        observed += truth.values()
+    weights, counted = fit_route_prior(index.route_ids, observed, pseudo_count), len(observed)
     if counted == 0:
         raise ValueError(
             f"no vehicle track of {', '.join(str(p) for p in track_files)} follows a route "
