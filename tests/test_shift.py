@@ -191,6 +191,7 @@ def test_streams_share_a_serve_run_only_side_by_side(tmp_path: Path) -> None:
         (["--minutes", "-1"], "minutes must be > 0"),
         (["--streams", "recording"], "the 'recording' stream and a recording file go together"),
         (["--recording", "missing.csv"], "missing.csv: no such file"),
+        (["--route-prior", "missing.json"], "missing.json: no such file"),
     ],
 )
 def test_bad_options_are_refused_by_name(
@@ -199,6 +200,26 @@ def test_bad_options_are_refused_by_name(
     assert main(["shift", "--out", str(tmp_path / "out"), *argv]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "out" / "shift.json").exists()
+
+
+def test_route_priors_go_to_every_serve_run_and_are_checked_first(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from service.offline.live import _serve_command
+
+    prior = tmp_path / "prior.json"
+    prior.write_text("{}")
+    assert main(["shift", "--out", str(tmp_path / "out"), "--route-prior", str(prior)]) == 2
+    assert "--route-prior: " in (err := capsys.readouterr().err) and "not a route prior" in err
+    assert not (tmp_path / "out").exists()
+    stream = LiveStream(tmp_path / "tracks.csv", "a")
+    command = _serve_command(
+        LiveRun(tmp_path, (stream,), tmp_path, route_priors=(prior, tmp_path / "b.json")),
+        7447, tmp_path / "d.msgpack", None,
+    )  # fmt: skip
+    i = command.index("--route-prior")
+    other = str(tmp_path / "b.json")
+    assert command[i : i + 4] == ["--route-prior", str(prior), "--route-prior", other]
 
 
 def test_a_training_seed_is_refused(

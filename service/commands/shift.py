@@ -110,6 +110,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="a fourth run per stream, the Kalman filter alone (serve --policy cv): what the "
         "hybrid's fallback blend owes to the filter",
     )
+    p.add_argument(
+        "--route-prior",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="every run's serve --route-prior (`routes prior`): the route belief of the "
+        "streams on that map starts from it",
+    )
     p.set_defaults(run=run)
 
 
@@ -124,9 +133,16 @@ def run(args: argparse.Namespace) -> int:
     streams = list(args.streams)
     if args.recording is not None and "recording" not in streams:
         streams.append("recording")
-    for path in (args.recording, args.map):
+    for path in (args.recording, args.map, *args.route_prior):
         if path is not None and not path.is_file():
             raise UserError(f"{path}: no such file")
+    from replay.routes.prior import PriorFileError, RoutePrior
+
+    for path in args.route_prior:  # checked before anything is trained or replayed
+        try:
+            RoutePrior.load(path)
+        except PriorFileError as exc:
+            raise UserError(f"--route-prior: {exc}") from None
     try:
         config = ShiftConfig(
             out_dir=args.out,
@@ -146,6 +162,7 @@ def run(args: argparse.Namespace) -> int:
             side_by_side=args.side_by_side,
             in_process=args.in_process,
             cv_baseline=args.cv_baseline,
+            route_priors=tuple(args.route_prior),
         )
         result = run_shift(config)
     except (RuntimeError, ValueError, OSError) as exc:  # bad files and options, serve failing

@@ -29,6 +29,7 @@ from collections.abc import Sequence
 from dataclasses import replace
 from typing import TextIO
 
+from replay.routes.prior import RoutePrior
 from replay.stream.noise import NoisyFrames
 from replay.stream.publisher import ReplayStats
 from replay.stream.wire import decode_map, encode_map
@@ -50,7 +51,8 @@ def run_in_process(run: LiveRun, log: TextIO | Console | None = sys.stderr) -> L
     decisions = run.out_dir / "decisions.msgpack"
     decisions.unlink(missing_ok=True)
     models = load_models(run.models_dir)
-    config = ServeConfig(policy=run.policy, instance=INSTANCE)
+    priors = tuple(RoutePrior.load(p) for p in run.route_priors)
+    config = ServeConfig(policy=run.policy, instance=INSTANCE, route_priors=priors)
     pipeline = service_pipeline(models, config, replace(SERVICE_PLANNER, time_limit_s=0.0))
     sink = DecisionLog(decisions, decision_log_header(models, config))
     streams = []

@@ -83,6 +83,7 @@ class LiveRun:
     policy: Policy = Policy.HYBRID
     speed: float = 2.0
     rerun: bool = False
+    route_priors: tuple[Path, ...] = ()  # serve --route-prior (replay.routes.prior)
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.speed) and self.speed > 0):
@@ -193,6 +194,8 @@ def _serve_command(run: LiveRun, port: int, decisions: Path, rrd: Path | None) -
         *("--instance", INSTANCE, "--policy", Policy(run.policy).value),
         *("--listen", f"tcp/127.0.0.1:{port}"),
     ]
+    for prior in run.route_priors:
+        command += ["--route-prior", str(prior)]
     return command + ([] if rrd is None else ["--rerun-save", str(rrd)])
 
 

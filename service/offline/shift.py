@@ -103,6 +103,7 @@ class ShiftConfig:
     rerun: bool = False  # every run writes a Rerun recording (the same load on each policy)
     cv_baseline: bool = False  # a fourth run per stream: the Kalman filter alone (--policy cv)
     in_process: bool = False  # the pipeline in this process (service.offline.in_process)
+    route_priors: tuple[Path, ...] = ()  # every run's serve --route-prior (replay.routes.prior)
 
     def __post_init__(self) -> None:
         known = (*STREAMS, RECORDING)
@@ -370,6 +371,7 @@ def run_shift(config: ShiftConfig, log: TextIO | Console | None = sys.stderr) ->
                     policy,
                     config.speed,
                     rerun=config.rerun,
+                    route_priors=config.route_priors,
                 )
                 for policy in policies
             ],
@@ -392,6 +394,7 @@ def run_shift(config: ShiftConfig, log: TextIO | Console | None = sys.stderr) ->
             "bootstrap": config.bootstrap,
             "cv_baseline": config.cv_baseline,
             "in_process": config.in_process,
+            "route_priors": [str(p) for p in config.route_priors],
         },
         "rows": rows,
         "all": pooled(rows),
