@@ -100,6 +100,11 @@ SERVICE_PLANNER: Final = PlannerConfig(
 )
 MAX_OBS_WAITING: Final = 4096  # observations not yet taken by the worker; more are dropped
 MAX_MAPS_WAITING: Final = 16  # map publications not yet taken by the worker; more are dropped
+# other instances' status (service._on_status): how many are remembered, for how
+# long since their last status, and the largest status message read
+MAX_OTHER_INSTANCES: Final = 64
+OTHER_INSTANCE_TTL_S: Final = 5.0
+MAX_STATUS_BYTES: Final = 1 << 20
 HELD_FRAMES: Final = 20  # per scene waiting for its map (2 s at 10 Hz); older ones are dropped
 PUBLISH_GRACE_S: Final = 0.002  # then what follows a publication (_let_the_prediction_leave)
 
@@ -299,6 +304,9 @@ class Service:
         self._last_idle_check_s = time.monotonic()
         self._truth: dict[tuple[str, int], TruthFrame] = {}
         self._logged: dict[str, float] = {}
+        # other instances on the same prefix: instance -> (its scenes, when heard)
+        self._others: dict[str, tuple[frozenset[str], float]] = {}
+        self._said_shared: set[tuple[str, str]] = set()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._handles: list[Any] = []
         self._threads: list[threading.Thread] = []
@@ -327,6 +335,7 @@ class Service:
             self.session.declare_subscriber(f"{p}/{s}/obs", self._on_obs),
             self.session.declare_subscriber(f"{p}/{s}/truth", self._on_truth),
             self.session.declare_subscriber(f"{p}/{s}/map", self._on_map),
+            self.session.declare_subscriber(f"{p}/status/*", self._on_status),
         ]
         self._status_pub = self.session.declare_publisher(status_key(p, self.config.instance))
         self._token = self.session.liveliness().declare_token(status_key(p, self.config.instance))
@@ -432,6 +441,56 @@ class Service:
             self._truth[(truth.scene, truth.frame)] = truth
             while len(self._truth) > 64:
                 self._truth.pop(next(iter(self._truth)))
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        """Another instance's status: which scenes it serves (a scene two
+        instances serve gets two predictions of each frame: `_say_shared`).
+        Anything unreadable is ignored: it changes no decision."""
+        payload = sample.payload.to_bytes()
+        if len(payload) > MAX_STATUS_BYTES:
+            return
+        try:
+            doc = msgpack.unpackb(payload)
+        except Exception:  # noqa: BLE001 (any malformed bytes)
+            return
+        if not isinstance(doc, dict):
+            return
+        instance, scenes = doc.get("instance"), doc.get("scenes")
+        if not isinstance(instance, str) or instance == self.config.instance:
+            return
+        if not isinstance(scenes, list) or not all(isinstance(x, str) for x in scenes):
+            return
+        with self._cond:
+            self._others.pop(instance, None)
+            self._others[instance] = (frozenset(scenes), time.monotonic())
+            while len(self._others) > MAX_OTHER_INSTANCES:
+                self._others.pop(next(iter(self._others)))
+
+    def scenes_also_served(self) -> dict[str, list[str]]:
+        """My scenes that another instance heard from in the last
+        OTHER_INSTANCE_TTL_S also serves: scene -> those instances."""
+        now = time.monotonic()
+        with self._cond:
+            others = [
+                (i, sc) for i, (sc, t) in self._others.items() if now - t <= OTHER_INSTANCE_TTL_S
+            ]
+        mine = {s for s in list(self.pipeline.scenes)}
+        shared: dict[str, list[str]] = {}
+        for instance, scenes in others:
+            for scene in sorted(mine & scenes):
+                shared.setdefault(scene, []).append(instance)
+        return {scene: sorted(names) for scene, names in sorted(shared.items())}
+
+    def _say_shared(self, shared: dict[str, list[str]]) -> None:
+        for scene, instances in shared.items():
+            for instance in instances:
+                if (scene, instance) not in self._said_shared:
+                    self._said_shared.add((scene, instance))
+                    self._say(
+                        f"scene {scene} is also served by instance {instance}: its "
+                        "subscribers get two predictions of each frame (give each instance "
+                        "its own --scenes)"
+                    )
 
     def _on_map(self, sample: zenoh.Sample) -> None:
         with self._cond:
@@ -840,12 +899,15 @@ class Service:
             "frames_missing": self.streams.frames_missing,
             "scenes_open": len(self.streams.scenes),
             "sink_errors": dict(self.sink_errors),
+            "scenes_also_served": self.scenes_also_served(),
         }
 
     def _report(self) -> None:
         while not self._stop.wait(self.config.status_period_s):
             try:
-                self._status_pub.put(msgpack.packb(self.status()))
+                status = self.status()
+                self._status_pub.put(msgpack.packb(status))
+                self._say_shared(status["scenes_also_served"])
             except zenoh.ZError as exc:
                 self._say_rate_limited("status", f"status not published: {exc}")
             except Exception as exc:  # a bug here must not end the status for good

@@ -342,3 +342,55 @@ def test_instances_split_the_scenes_by_key_expression(
     assert east["scenes"] == ["east-1"] and east["frames_in"] == sent["east-1"]
     assert west["scenes"] == ["west-1", "west-2"]
     assert west["frames_in"] == sent["west-1"] + sent["west-2"]
+
+
+def test_a_scene_two_instances_serve_is_said_by_each(
+    scene: ReplayScene, service_models_dir: Path
+) -> None:
+    """Two instances that both serve every scene (no --scenes split): each
+    hears the other's status and says which of its scenes the other serves
+    too (`scenes_also_served`); a status message that is not one is ignored."""
+    import io
+
+    port = free_port()
+    router_config = loopback_config(port, listen=True)
+    router_config.insert_json5("mode", '"router"')
+    router = zenoh.open(router_config)
+
+    def client_session() -> zenoh.Session:
+        config = loopback_config(port, listen=False)
+        config.insert_json5("mode", '"client"')
+        return zenoh.open(config)
+
+    first, second, client = client_session(), client_session(), client_session()
+    models = load_models(service_models_dir)
+    logs = [io.StringIO(), io.StringIO()]
+    services = [
+        Service(session, models, ServeConfig(instance=name, status_period_s=0.2), log=log).start()
+        for session, name, log in ((first, "north", logs[0]), (second, "south", logs[1]))
+    ]
+    try:
+        client.put("hp/status/forged", b"\xc1 not msgpack")
+        client.put("hp/status/forged", msgpack.packb({"instance": 7, "scenes": "all"}))
+        short = [t for t in scene.tracks if t.frame_ids[0] < scene.first_frame + 30]
+        renamed = ReplayScene("shared-1", scene.road_map, short, scene.ids[: len(short)],
+                              scene.routes[: len(short)])  # fmt: skip
+        ReplayPublisher(client, renamed, speed=0.0).run(wait_for_subscriber_s=5.0)
+        deadline = time.monotonic() + TIMEOUT_S
+        while time.monotonic() < deadline and not all(
+            s.status()["scenes_also_served"] for s in services
+        ):
+            time.sleep(0.05)
+        north, south = (s.status()["scenes_also_served"] for s in services)
+        assert north == {"shared-1": ["south"]} and south == {"shared-1": ["north"]}
+        time.sleep(0.5)  # a status period or two: said once, on the status thread
+    finally:
+        for service in services:
+            service.stop()
+        for session in (client, second, first, router):
+            session.close()
+    said = [line for line in logs[0].getvalue().splitlines() if "also served" in line]
+    assert said == [
+        "serve: scene shared-1 is also served by instance south: its subscribers get two "
+        "predictions of each frame (give each instance its own --scenes)"
+    ]
