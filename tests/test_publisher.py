@@ -120,6 +120,7 @@ def test_every_frame_arrives_in_order_and_matches_the_recording(net, merge_scene
     expected = scene_frames(merge_scene.tracks)
     got = obs.take(len(expected))
     assert stats.frames_sent == len(expected) and obs.rest() == []
+    assert stats.heard_at_start and stats.heard_at_end and "heard" not in stats.summary()
     assert [o.frame for o in got] == [f.frame_id for f in expected]
     assert all(a.t_send_ns <= b.t_send_ns for a, b in zip(got, got[1:]))
     for o, f in zip(got, expected):
@@ -131,6 +132,13 @@ def test_every_frame_arrives_in_order_and_matches_the_recording(net, merge_scene
         np.testing.assert_allclose(o.velocity_mps, f.velocity_mps, atol=1e-4)
         np.testing.assert_allclose(o.yaw_rad, f.heading_rad, atol=1e-5)
         np.testing.assert_allclose(o.length_m, f.length_m, atol=1e-5)
+
+
+def test_a_replay_nobody_hears_says_so(net, merge_scene) -> None:
+    _, pub, _, _ = net
+    stats = ReplayPublisher(pub, merge_scene, prefix="nobody", speed=0).run(None, 0.0)
+    assert stats.frames_sent > 0 and stats.heard_at_start is False
+    assert stats.heard_at_end is False and "NO SUBSCRIBER heard it" in stats.summary()
 
 
 def test_map_is_published_and_answered_and_the_publisher_is_alive(net) -> None:

@@ -59,6 +59,10 @@ class ReplayStats:
     stopped: bool = False
     last_frame: int | None = None
     errors: list[str] = field(default_factory=list)
+    # whether a subscriber of the obs or truth key matched when the frames
+    # started and when they ended (None: not started)
+    heard_at_start: bool | None = None
+    heard_at_end: bool | None = None
 
     def summary(self) -> str:
         parts = [
@@ -72,8 +76,18 @@ class ReplayStats:
                 else "unpaced"
             ),
             "stopped" if self.stopped else "",
+            self._unheard(),
         ]
         return ", ".join(p for p in parts if p)
+
+    def _unheard(self) -> str:
+        if self.heard_at_start is False and self.heard_at_end is False:
+            return "NO SUBSCRIBER heard it (is serve running and reachable?)"
+        if self.heard_at_start is False:
+            return "no subscriber yet when it started: the first frames went unheard"
+        if self.heard_at_end is False:
+            return "the subscriber had gone by its end"
+        return ""
 
 
 def _matching(publisher: zenoh.Publisher) -> bool:
@@ -184,14 +198,20 @@ class ReplayPublisher:
             declared.append(self._queryable)
             if self.liveliness:
                 declared.append(session.liveliness().declare_token(self.keys.alive))
+
+            def heard() -> bool:  # a subscriber of the obs or truth key matches
+                return _matching(obs_pub) or (truth_pub is not None and _matching(truth_pub))
+
             deadline = time.monotonic_ns() + round(max(wait_for_subscriber_s, 0.0) * 1e9)
-            while not (_matching(obs_pub) or (truth_pub is not None and _matching(truth_pub))):
+            while not heard():
                 if time.monotonic_ns() >= deadline or self._wait_until(
                     min(deadline, time.monotonic_ns() + _POLL_NS), stop
                 ):
                     break
+            self.stats.heard_at_start = heard()
             map_pub.put(self._map_payload)
             self._send_frames(stop, obs_pub, truth_pub)
+            self.stats.heard_at_end = heard()
         finally:
             self._queryable = None
             for entity in reversed(declared):
