@@ -295,22 +295,26 @@ def test_sigterm_flushes_the_recording_and_the_decision_log(
     assert "predicted" in err
 
 
+def _router_with_clients(n: int) -> tuple[zenoh.Session, list[zenoh.Session]]:
+    """A Zenoh router on a free loopback port and `n` client sessions of it."""
+    port = free_port()
+    router_config = loopback_config(port, listen=True)
+    router_config.insert_json5("mode", '"router"')
+    router = zenoh.open(router_config)
+    clients = []
+    for _ in range(n):
+        config = loopback_config(port, listen=False)
+        config.insert_json5("mode", '"client"')
+        clients.append(zenoh.open(config))
+    return router, clients
+
+
 def test_instances_split_the_scenes_by_key_expression(
     scene: ReplayScene, service_models_dir: Path
 ) -> None:
     """Two instances with disjoint --scenes joined through a Zenoh router: each
     serves only its own scenes, Zenoh doing the routing."""
-    port = free_port()
-    router_config = loopback_config(port, listen=True)
-    router_config.insert_json5("mode", '"router"')
-    router = zenoh.open(router_config)
-
-    def client_session() -> zenoh.Session:
-        config = loopback_config(port, listen=False)
-        config.insert_json5("mode", '"client"')
-        return zenoh.open(config)
-
-    first, second, client = client_session(), client_session(), client_session()
+    router, (first, second, client) = _router_with_clients(3)
     models = load_models(service_models_dir)
     services = [
         Service(session, models, ServeConfig(instance=name, scenes=pattern), log=None).start()
@@ -352,17 +356,7 @@ def test_a_scene_two_instances_serve_is_said_by_each(
     too (`scenes_also_served`); a status message that is not one is ignored."""
     import io
 
-    port = free_port()
-    router_config = loopback_config(port, listen=True)
-    router_config.insert_json5("mode", '"router"')
-    router = zenoh.open(router_config)
-
-    def client_session() -> zenoh.Session:
-        config = loopback_config(port, listen=False)
-        config.insert_json5("mode", '"client"')
-        return zenoh.open(config)
-
-    first, second, client = client_session(), client_session(), client_session()
+    router, (first, second, client) = _router_with_clients(3)
     models = load_models(service_models_dir)
     logs = [io.StringIO(), io.StringIO()]
     services = [
