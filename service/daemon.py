@@ -474,7 +474,7 @@ class Service:
             others = [
                 (i, sc) for i, (sc, t) in self._others.items() if now - t <= OTHER_INSTANCE_TTL_S
             ]
-        mine = {s for s in list(self.pipeline.scenes)}
+        mine = set(list(self.pipeline.scenes))  # one C-level copy: the worker adds scenes
         shared: dict[str, list[str]] = {}
         for instance, scenes in others:
             for scene in sorted(mine & scenes):

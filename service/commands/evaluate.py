@@ -143,8 +143,6 @@ def run(args: argparse.Namespace) -> int:
     if twice:
         raise UserError(f"--decisions: the same log given twice: {', '.join(twice)}")
 
-    if args.stream < 1:
-        raise UserError(f"--stream counts from 1, got {args.stream}")
     if args.bootstrap is not None and args.bootstrap < 0:
         raise UserError(f"--bootstrap must be >= 0, got {args.bootstrap}")
 

@@ -382,8 +382,7 @@ def format_table(report: dict[str, Any]) -> str:
         else:
             how = "no interval (--bootstrap 0 or fewer than 2 agents)"
         lines.append(
-            f"ADE difference to {label.get(str(comparison['baseline']), comparison['baseline'])} "
-            "over the scored "
+            f"ADE difference to {label[str(comparison['baseline'])]} over the scored "
             f"agent-frames, m ({how}):"
         )
         for diff in comparison["ade_diff"]:

@@ -617,7 +617,7 @@ def score_log(
         frame = rec.get("frame")
         if not isinstance(frame, int):
             raise EvaluationError(f"{where}: frame {frame!r} is not an integer")
-        if frame <= last_frame.get(scene, frame - 1) or scene not in streams:
+        if scene not in last_frame or frame <= last_frame[scene]:  # a stream starts
             streams[scene] = streams.get(scene, 0) + 1
         last_frame[scene] = frame
         if streams[scene] != stream:
